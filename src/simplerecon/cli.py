@@ -1,0 +1,66 @@
+"""The ``simplerecon`` console command.
+
+Each subcommand lives in its own module that defines ``add_parser(subparsers)``; the parser
+it adds sets ``func`` (called with the parsed namespace, returning an exit code). Modules keep
+heavy imports inside ``func`` so ``simplerecon --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from simplerecon.data.scan import ScanError
+
+# name -> module; order is the order of ``--help``.
+COMMANDS: dict[str, str] = {
+    "demo": "simplerecon.pipeline.demo_cli",
+    "reconstruct": "simplerecon.pipeline.reconstruct_cli",
+    "live": "simplerecon.pipeline.live_cli",
+    "synth": "simplerecon.data.synthetic.cli",
+    "tuples": "simplerecon.data.tuples_cli",
+    "evaluate": "simplerecon.evaluation.cli",
+    "train": "simplerecon.training.cli",
+}
+
+
+class UserError(Exception):
+    """An error caused by the user's input: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="simplerecon", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name == module:  # command not built in this version
+                continue
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ScanError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
+        print(f"simplerecon {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; outputs written so far are kept and the run can be resumed", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
