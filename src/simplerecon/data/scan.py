@@ -56,6 +56,9 @@ class Frame:
         depth_scale: raw depth units per metre (e.g. 1000 for uint16 mm).
         depth_K: optional 3×3 intrinsics of the depth map at ``depth_K_size``; when None the
             depth map is assumed registered to colour and ``K``/``K_size`` are used.
+        index: position of the frame in the capture, counting frames that were dropped
+            (ScanNet: the frame number). Used to detect gaps (lost tracking); None means
+            "same as the position in :attr:`Scan.frames`".
     """
 
     frame_id: str
@@ -67,6 +70,7 @@ class Frame:
     depth_scale: float = 1000.0
     depth_K: np.ndarray | None = None
     depth_K_size: Size | None = None
+    index: int | None = None
 
     def K_at(self, size: Size) -> np.ndarray:
         """3×3 colour intrinsics rescaled to an image of ``size`` = (width, height)."""
@@ -153,7 +157,8 @@ def read_depth_raw(path: Path) -> np.ndarray:
 
 
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:
-    """Validate a pose as a finite 4×4 matrix with last row (0, 0, 0, 1); returns float64."""
+    """Validate a pose as a finite 4×4 rigid matrix (last row 0 0 0 1, orthonormal rotation to
+    1e-2); returns float64. ``where`` (usually the file) is named in the :class:`ScanError`."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ScanError(f"{where}: pose must be 4x4, got shape {T.shape}")
@@ -161,7 +166,111 @@ def check_pose(T: np.ndarray, where: str) -> np.ndarray:
         raise ScanError(f"{where}: pose contains NaN or inf")
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
         raise ScanError(f"{where}: pose last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-2):
+        raise ScanError(f"{where}: pose rotation is not orthonormal (not a rigid camera-to-world transform)")
     return T
+
+
+def read_matrix_file(path: Path, what: str = "matrix") -> np.ndarray:
+    """Read a whitespace-separated text matrix (one row per line) as float64 [rows, cols].
+
+    ``nan`` / ``inf`` / ``-inf`` are parsed (ScanNet writes ``-inf`` poses for lost tracking).
+    Raises :class:`ScanError` naming the file if it is missing, unreadable, ragged or empty.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ScanError(f"{path}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScanError(f"{path}: cannot read {what} file ({type(e).__name__}: {e})") from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].replace(",", " ").strip()
+        if not line:
+            continue
+        try:
+            rows.append([float(x) for x in line.split()])
+        except ValueError:
+            raise ScanError(f"{path}:{n}: {what} file holds a non-number: {line[:60]!r}") from None
+    if not rows:
+        raise ScanError(f"{path}: {what} file is empty")
+    if len({len(r) for r in rows}) != 1:
+        raise ScanError(f"{path}: {what} file has rows of different lengths {sorted({len(r) for r in rows})}")
+    return np.asarray(rows, dtype=np.float64)
+
+
+def read_pose_file(path: Path) -> np.ndarray:
+    """Read one 4×4 ``world_T_cam`` text file and validate it with :func:`check_pose`.
+
+    Raises :class:`ScanError` naming the file when it is missing, not 4×4, holds NaN/inf or is
+    not a rigid transform (callers usually turn that into a dropped frame).
+    """
+    T = read_matrix_file(path, "pose")
+    return check_pose(T, str(path))
+
+
+def read_intrinsics_file(path: Path) -> np.ndarray:
+    """Read intrinsics as a 3×3 float64 matrix from a text file holding a 3×3 or 4×4 matrix,
+    or one line ``fx fy cx cy`` (pixels). :class:`ScanError` naming the file otherwise."""
+    M = read_matrix_file(path, "intrinsics")
+    if M.shape == (1, 4):
+        fx, fy, cx, cy = M[0]
+        M = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    elif M.shape == (4, 4):
+        M = M[:3, :3].copy()
+    elif M.shape != (3, 3):
+        raise ScanError(f"{path}: intrinsics must be 3x3, 4x4 or 'fx fy cx cy', got shape {M.shape}")
+    if not np.all(np.isfinite(M)) or M[0, 0] <= 0 or M[1, 1] <= 0:
+        raise ScanError(f"{path}: intrinsics must be finite with positive focal lengths, got {M.tolist()}")
+    return M
+
+
+def image_size(path: Path) -> Size:
+    """(width, height) of an image file, reading only its header; :class:`ScanError` if unreadable."""
+    try:
+        if Path(path).suffix == ".npy":
+            arr = np.load(path, mmap_mode="r")
+            return int(arr.shape[1]), int(arr.shape[0])
+        with Image.open(path) as im:
+            return im.size
+    except FileNotFoundError:
+        raise ScanError(f"{path}: image not found") from None
+    except Exception as e:
+        raise ScanError(f"{path}: cannot read image ({type(e).__name__}: {e})") from None
+
+
+#: At most this many frame drops are reported one by one; further ones are summarised.
+MAX_DROP_WARNINGS = 5
+
+
+def assemble_scan(
+    name: str,
+    root: Path,
+    frames: list[Frame],
+    dropped: list[tuple[str, str]],
+    fmt: str,
+    gt_mesh_path: Path | None = None,
+) -> Scan:
+    """Build a :class:`Scan` from a reader's valid frames and ``dropped`` (frame_id, reason).
+
+    Emits one :class:`FrameDroppedWarning` per dropped frame (the first
+    :data:`MAX_DROP_WARNINGS`, then one summary) and raises :class:`ScanError` naming ``root``
+    if no frame is usable.
+    """
+    for fid, reason in dropped[:MAX_DROP_WARNINGS]:
+        warnings.warn(f"scan {name}: frame {fid} dropped: {reason}", FrameDroppedWarning, stacklevel=3)
+    if len(dropped) > MAX_DROP_WARNINGS:
+        warnings.warn(
+            f"scan {name}: {len(dropped) - MAX_DROP_WARNINGS} more frames dropped (see Scan.dropped)",
+            FrameDroppedWarning,
+            stacklevel=3,
+        )
+    if not frames:
+        detail = f" ({len(dropped)} dropped; first: frame {dropped[0][0]}: {dropped[0][1]})" if dropped else ""
+        raise ScanError(f"{root}: scan {name} has no usable frames{detail}")
+    return Scan(name=name, root=Path(root), frames=frames, gt_mesh_path=gt_mesh_path, format=fmt, dropped=list(dropped))
 
 
 @dataclass

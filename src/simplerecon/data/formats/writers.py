@@ -1,0 +1,175 @@
+"""Writers for the supported layouts (the inverse of the readers).
+
+Used to build small scans in tests and to export any :class:`Scan`-like data to a layout the
+official tools read. Inputs: colour uint8 [N, H, W, 3] (or a list), depth float metres [N, h, w]
+with NaN/0 invalid (optional), poses ``world_T_cam`` [N, 4, 4] (camera-to-world, OpenCV axes),
+K [3, 3] pixels at the colour resolution (ScanNet/SensReader: at the depth resolution, as the
+official code assumes). Every file is written atomically (temp file, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from PIL import Image
+
+from simplerecon.geometry import invert_pose
+
+
+def _atomic(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    _atomic(Path(path), lambda t: Path(t).write_text(text))
+
+
+def write_matrix(path: Path, M: np.ndarray) -> None:
+    """Write a 2-D matrix as text rows (``-inf``/``nan`` kept, as ScanNet does)."""
+    M = np.atleast_2d(np.asarray(M, dtype=np.float64))
+    write_text(path, "\n".join(" ".join(repr(float(x)) if not math.isfinite(x) else f"{x:.9g}" for x in r) for r in M) + "\n")
+
+
+def write_image(path: Path, img: np.ndarray) -> None:
+    """Write a uint8 RGB image (format from the suffix)."""
+    path = Path(path)
+    fmt = {"jpg": "JPEG", "jpeg": "JPEG", "png": "PNG"}[path.suffix.lower().lstrip(".")]
+    im = Image.fromarray(np.asarray(img, dtype=np.uint8))
+    opts = {"quality": 95} if fmt == "JPEG" else {}
+    _atomic(path, lambda t: im.save(t, format=fmt, **opts))
+
+
+def depth_to_uint16(depth_m: np.ndarray, depth_scale: float = 1000.0) -> np.ndarray:
+    """Metres (NaN/<=0 invalid) to uint16 in ``depth_scale`` units per metre, 0 = invalid."""
+    d = np.asarray(depth_m, dtype=np.float64) * depth_scale
+    d = np.where(np.isfinite(d) & (d > 0), np.round(d), 0)
+    return np.clip(d, 0, 65535).astype(np.uint16)
+
+
+def write_depth_png(path: Path, depth_m: np.ndarray, depth_scale: float = 1000.0) -> None:
+    """Write depth (metres) as a 16-bit PNG."""
+    _atomic(Path(path), lambda t: Image.fromarray(depth_to_uint16(depth_m, depth_scale)).save(t, format="PNG"))
+
+
+def _K44(K: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = np.asarray(K)[:3, :3]
+    return out
+
+
+def write_scannet(
+    out_root: Path,
+    scene: str,
+    colors: Sequence[np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    depths: Sequence[np.ndarray] | None = None,
+) -> Path:
+    """Write ``<out_root>/<scene>`` in the official ScanNet exported layout; returns the folder.
+
+    ``K`` is the intrinsics at the depth resolution (= colour resolution when no depth).
+    """
+    d = Path(out_root) / scene
+    sd = d / "sensor_data"
+    h, w = (depths[0].shape if depths is not None else colors[0].shape[:2])
+    ch, cw = colors[0].shape[:2]
+    for i, (c, T) in enumerate(zip(colors, poses)):
+        write_image(sd / f"frame-{i:06d}.color.jpg", c)
+        write_matrix(sd / f"frame-{i:06d}.pose.txt", T)
+        if depths is not None:
+            write_depth_png(sd / f"frame-{i:06d}.depth.png", depths[i])
+    meta = {
+        "colorWidth": cw, "colorHeight": ch, "depthWidth": w, "depthHeight": h,
+        "numColorFrames": len(colors), "numDepthFrames": len(colors) if depths is not None else 0,
+    }
+    write_text(d / f"{scene}.txt", "".join(f"{k} = {v}\n" for k, v in meta.items()))
+    write_matrix(d / "intrinsic" / "intrinsic_depth.txt", _K44(K))
+    return d
+
+
+def write_sensreader(
+    out_root: Path,
+    scene: str,
+    colors: Sequence[np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    depths: Sequence[np.ndarray] | None = None,
+) -> Path:
+    """Write ``<out_root>/<scene>`` as SensReader exports it (color/ depth/ pose/ intrinsic/)."""
+    d = Path(out_root) / scene
+    for i, (c, T) in enumerate(zip(colors, poses)):
+        write_image(d / "color" / f"{i}.jpg", c)
+        write_matrix(d / "pose" / f"{i}.txt", T)
+        if depths is not None:
+            write_depth_png(d / "depth" / f"{i}.png", depths[i])
+    write_matrix(d / "intrinsic" / ("intrinsic_depth.txt" if depths is not None else "intrinsic_color.txt"), _K44(K))
+    return d
+
+
+def write_sevenscenes(
+    out_root: Path,
+    scene: str,
+    seq: str,
+    colors: Sequence[np.ndarray],
+    poses: np.ndarray,
+    depths: Sequence[np.ndarray] | None = None,
+    projected: bool = True,
+    undo_world_rotation: bool = True,
+) -> Path:
+    """Write ``<out_root>/<scene>/<seq>`` in the 7-Scenes layout; returns the sequence folder.
+
+    With ``undo_world_rotation`` the poses are given in the reader's z-up world and the inverse of
+    the reader's Rx(π/2) rotation is applied before writing, so reading them back round-trips.
+    """
+    from simplerecon.data.formats.sevenscenes import WORLD_ROTATION
+
+    d = Path(out_root) / scene / seq
+    for i, (c, T) in enumerate(zip(colors, poses)):
+        stem = d / f"frame-{i:06d}"
+        write_image(Path(f"{stem}.color.png"), c)
+        T = invert_pose(WORLD_ROTATION) @ T if undo_world_rotation else T
+        write_matrix(Path(f"{stem}.pose.txt"), T)
+        if depths is not None:
+            write_depth_png(Path(f"{stem}.depth.proj.png" if projected else f"{stem}.depth.png"), depths[i])
+    return d
+
+
+def write_generic(
+    out_dir: Path,
+    colors: Sequence[np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    depths: Sequence[np.ndarray] | None = None,
+    single_pose_file: bool = False,
+    stems: Sequence[str] | None = None,
+) -> Path:
+    """Write a generic folder (images/, K.txt, poses/ or poses.txt, depth/); returns it."""
+    d = Path(out_dir)
+    stems = list(stems) if stems is not None else [f"{i:05d}" for i in range(len(colors))]
+    for s, c in zip(stems, colors):
+        write_image(d / "images" / f"{s}.png", c)
+    if single_pose_file:
+        write_matrix(d / "poses.txt", np.asarray(poses).reshape(-1, 16))
+    else:
+        for s, T in zip(stems, poses):
+            write_matrix(d / "poses" / f"{s}.txt", T)
+    write_matrix(d / "K.txt", np.asarray(K)[:3, :3])
+    if depths is not None:
+        for s, dep in zip(stems, depths):
+            write_depth_png(d / "depth" / f"{s}.png", dep)
+    return d
