@@ -222,7 +222,10 @@ def compute_losses(
     ms = multiscale_log_l1_loss(log_preds, depth_gt_b1hw)
     grad = gradient_loss(depth_s0, depth_gt_b1hw)
     with torch.autocast(device_type=depth_s0.device.type, enabled=False):
-        n_gt = normals_from_depth(depth_gt_b1hw.float(), invK_b44.float())
+        gt_nan = torch.where(
+            valid_depth_mask(depth_gt_b1hw), depth_gt_b1hw.float(), torch.full_like(depth_gt_b1hw.float(), float("nan"))
+        )
+        n_gt = normals_from_depth(gt_nan, invK_b44.float())
         n_pred = normals_from_depth(depth_s0, invK_b44.float())
         norm = normals_loss(n_pred, n_gt)
     if src_depth_gt_bk1hw is not None and weights.mv != 0:
