@@ -1,0 +1,136 @@
+"""A self-contained HTML report: headings, text, tables and images embedded as base64 PNG.
+
+One file, no external assets, so it can be mailed or opened from any folder. Written
+atomically (temporary file in the same folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from PIL import Image
+
+__all__ = ["HtmlReport", "png_bytes", "save_png", "atomic_write_bytes"]
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:24px;color:#222;max-width:1400px}
+h1{font-size:1.6em} h2{font-size:1.25em;margin-top:1.6em;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:8px 0} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+.row{display:flex;flex-wrap:wrap;gap:10px;align-items:flex-start}
+figure{margin:0} figcaption{font-size:.85em;color:#555}
+img{image-rendering:auto;border:1px solid #ddd}
+pre{background:#f7f7f7;padding:6px}
+"""
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """Encode a uint8 image [H, W, 3] (RGB), [H, W] (grey) or uint16 [H, W] as PNG bytes."""
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG", optimize=False, compress_level=6)
+    return buf.getvalue()
+
+
+def save_png(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Save an image as PNG atomically (see :func:`png_bytes` for accepted arrays)."""
+    return atomic_write_bytes(path, png_bytes(image))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, (float, np.floating)):
+        if not np.isfinite(v):
+            return "–"
+        a = abs(float(v))
+        return f"{v:.4f}" if a < 10 else f"{v:.2f}"
+    return html.escape(str(v))
+
+
+class HtmlReport:
+    """Collects sections and writes one self-contained HTML file.
+
+    Example::
+
+        rep = HtmlReport("SimpleRecon demo")
+        rep.heading("Depth")
+        rep.images([("frame 0", rgb_uint8)])
+        rep.table([{"metric": "abs_rel", "value": 0.05}])
+        rep.write("out/report.html")
+    """
+
+    def __init__(self, title: str):
+        self.title = title
+        self._parts: list[str] = []
+
+    def heading(self, text: str, level: int = 2) -> "HtmlReport":
+        self._parts.append(f"<h{level}>{html.escape(text)}</h{level}>")
+        return self
+
+    def text(self, text: str, pre: bool = False) -> "HtmlReport":
+        """A paragraph (escaped), or preformatted text with ``pre``."""
+        tag = "pre" if pre else "p"
+        self._parts.append(f"<{tag}>{html.escape(text)}</{tag}>")
+        return self
+
+    def table(self, rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> "HtmlReport":
+        """A table with one row per dict; columns default to the keys of all rows in order."""
+        if not rows:
+            return self.text("(no rows)")
+        if columns is None:
+            columns = list(dict.fromkeys(k for r in rows for k in r))
+        head = "".join(f"<th>{html.escape(str(c))}</th>" for c in columns)
+        body = "".join(
+            "<tr>" + "".join(f"<td>{_fmt(r.get(c, ''))}</td>" for c in columns) + "</tr>" for r in rows
+        )
+        self._parts.append(f"<table><tr>{head}</tr>{body}</table>")
+        return self
+
+    def images(self, items: Sequence[tuple[str, np.ndarray]], width: int | None = None) -> "HtmlReport":
+        """A row of captioned images (uint8 arrays), embedded as base64 PNG."""
+        figs = []
+        for caption, img in items:
+            b64 = base64.b64encode(png_bytes(img)).decode("ascii")
+            wattr = f' width="{int(width)}"' if width else ""
+            figs.append(
+                f'<figure><img alt="{html.escape(caption)}"{wattr} src="data:image/png;base64,{b64}">'
+                f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+            )
+        self._parts.append('<div class="row">' + "".join(figs) + "</div>")
+        return self
+
+    def link(self, href: str, text: str) -> "HtmlReport":
+        self._parts.append(f'<p><a href="{html.escape(href)}">{html.escape(text)}</a></p>')
+        return self
+
+    def render(self) -> str:
+        """The complete HTML document as a string."""
+        t = html.escape(self.title)
+        return (
+            f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{t}</title>'
+            f"<style>{_CSS}</style></head><body><h1>{t}</h1>\n" + "\n".join(self._parts) + "\n</body></html>\n"
+        )
+
+    def write(self, path: str | os.PathLike) -> Path:
+        """Write the report atomically; returns the path."""
+        return atomic_write_bytes(path, self.render().encode("utf-8"))
