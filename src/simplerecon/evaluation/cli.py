@@ -1,0 +1,325 @@
+"""``simplerecon evaluate depth|mesh``: metrics with the published protocols, as JSON + markdown.
+
+Depth::
+
+    simplerecon evaluate depth --pred PRED_DIR --scan SCAN [--pred ... --scan ...] [--out DIR]
+
+``PRED_DIR`` holds one file per predicted frame, ``<frame_id>.npz`` (key ``depth``, float metres,
+NaN invalid), ``<frame_id>.npy`` (float metres) or ``<frame_id>.png`` (uint16 millimetres, 0
+invalid); frame ids match the scan's (``12`` also matches ``000012``). If ``SCAN`` is a dataset
+root holding several scans, predictions are read from ``PRED_DIR/<scan name>/``.
+
+Mesh::
+
+    simplerecon evaluate mesh --pred mesh.ply --gt GT.ply [--scan SCAN]
+        [--protocol transformerfusion|doubletake|atlas] [--visibility FILE] [--out DIR]
+
+Repeat ``--pred/--gt`` (and ``--scan``/``--visibility``) for several scenes, or give folders:
+``--pred DIR`` with ``<scene>.ply`` files, ``--gt DIR`` with ``<scene>.ply``,
+``<scene>/<scene>_vh_clean_2.ply`` or ``<scene>/mesh_gt.ply``, ``--scan ROOT`` with ``<scene>/``.
+
+Outputs ``depth_metrics.json|.md`` / ``mesh_metrics_<protocol>.json|.md`` in ``--out``
+(default ``./evaluation``): per scene and averaged; distances in the tables are in cm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+_GT_CANDIDATES = ("{s}.ply", "{s}/{s}_vh_clean_2.ply", "{s}/{s}_vh_clean.ply", "{s}/mesh_gt.ply", "{s}_vh_clean_2.ply")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("evaluate", help="depth and mesh metrics (SimpleRecon / TransformerFusion / ATLAS protocols)")
+    sub = p.add_subparsers(dest="eval_kind", metavar="KIND")
+    sub.required = True
+
+    d = sub.add_parser("depth", help="depth metrics of predicted depth maps against a scan's GT depth")
+    d.add_argument("--pred", action="append", required=True, type=Path, help="folder of per-frame predictions (repeatable)")
+    d.add_argument("--scan", action="append", required=True, type=Path, help="scan folder or dataset root (repeatable, pairs with --pred)")
+    d.add_argument("--format", default="auto", help="scan format (default: auto)")
+    d.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
+    d.set_defaults(func=run)
+
+    m = sub.add_parser("mesh", help="mesh metrics of predicted meshes against GT meshes")
+    m.add_argument("--pred", action="append", required=True, type=Path, help="predicted mesh .ply or folder of <scene>.ply (repeatable)")
+    m.add_argument("--gt", action="append", required=True, type=Path, help="GT mesh .ply or folder (repeatable, pairs with --pred)")
+    m.add_argument("--scan", action="append", type=Path, help="scan folder (repeatable) or dataset root: cameras/GT depth for visibility or atlas")
+    m.add_argument("--protocol", choices=("transformerfusion", "doubletake", "atlas"), default="transformerfusion")
+    m.add_argument("--visibility", action="append", type=Path, help="visibility volume .npz or TransformerFusion occlusion_mask.npy (repeatable)")
+    m.add_argument("--n-points", type=int, default=200_000, help="points sampled on the prediction (default 200000)")
+    m.add_argument("--threshold", type=float, default=0.05, help="precision/recall threshold in metres (default 0.05)")
+    m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    m.add_argument("--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)")
+    m.add_argument("--format", default="auto", help="scan format (default: auto)")
+    m.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
+    m.set_defaults(func=run)
+
+
+# ---------------------------------------------------------------------- helpers
+def _fmt(x, scale: float = 1.0, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "nan"
+    return f"{x * scale:.{digits}f}"
+
+
+def _write_outputs(out_dir: Path, stem: str, result: dict, table: str) -> tuple[Path, Path]:
+    from simplerecon.data.formats.writers import write_text
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jp, mp = out_dir / f"{stem}.json", out_dir / f"{stem}.md"
+    write_text(jp, json.dumps(result, indent=2, allow_nan=True) + "\n")
+    write_text(mp, table)
+    return jp, mp
+
+
+def _pair(preds: list[Path], others: list[Path] | None, name: str, allow_broadcast_one: bool = True) -> list:
+    from simplerecon.cli import UserError
+
+    if others is None:
+        return [None] * len(preds)
+    if len(others) == len(preds):
+        return list(others)
+    if allow_broadcast_one and len(others) == 1 and len(preds) == 1:
+        return list(others)
+    raise UserError(f"got {len(preds)} --pred but {len(others)} --{name}; give one --{name} per --pred")
+
+
+# ---------------------------------------------------------------------- depth
+def _read_pred_depth(path: Path):
+    import numpy as np
+    from PIL import Image
+
+    from simplerecon.cli import UserError
+
+    try:
+        if path.suffix == ".npz":
+            with np.load(path) as z:
+                if "depth" not in z:
+                    raise UserError(f"{path}: prediction .npz has no key 'depth' (keys: {', '.join(z.files)})")
+                d = np.asarray(z["depth"], dtype=np.float32)
+        elif path.suffix == ".npy":
+            d = np.asarray(np.load(path), dtype=np.float32)
+        else:
+            with Image.open(path) as im:
+                raw = np.asarray(im)
+            if raw.dtype.kind not in "ui":
+                raise UserError(f"{path}: prediction PNG must be 16-bit millimetres, got {raw.dtype}")
+            d = raw.astype(np.float32) / 1000.0
+            d[raw == 0] = np.nan
+    except UserError:
+        raise
+    except Exception as e:
+        raise UserError(f"{path}: cannot read predicted depth ({type(e).__name__}: {e})") from None
+    d = np.squeeze(d)
+    if d.ndim != 2:
+        raise UserError(f"{path}: predicted depth must be [H, W], got shape {d.shape}")
+    return d
+
+
+def _norm_id(s: str) -> str:
+    return str(int(s)) if s.isdigit() else s
+
+
+def _pred_files(pred_dir: Path) -> dict[str, Path]:
+    files: dict[str, Path] = {}
+    for ext in (".png", ".npy", ".npz"):  # later extensions win
+        for p in sorted(pred_dir.glob(f"*{ext}")):
+            files[p.stem] = p
+    return files
+
+
+def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
+    from simplerecon.cli import UserError
+    from simplerecon.evaluation.depth import depth_metrics
+
+    if not pred_dir.is_dir():
+        raise UserError(f"{pred_dir}: prediction folder not found")
+    files = _pred_files(pred_dir)
+    by_norm = {_norm_id(k): v for k, v in files.items()}
+    if not scan.has_depth:
+        raise UserError(f"{scan.root}: scan {scan.name} has no GT depth maps")
+    metrics, ids, n_unmatched = [], [], 0
+    matched = set()
+    for f in scan.frames:
+        p = files.get(f.frame_id) or by_norm.get(_norm_id(f.frame_id))
+        if p is None:
+            continue
+        matched.add(p)
+        gt, _ = f.load_depth()
+        metrics.append(depth_metrics(_read_pred_depth(p), gt))
+        ids.append(f.frame_id)
+    n_unmatched = len(set(files.values()) - matched)
+    if not metrics:
+        raise UserError(
+            f"{pred_dir}: no prediction file (<frame_id>.npz|.npy|.png) matches a frame of scan {scan.name} "
+            f"({len(files)} files, {len(scan.frames)} frames)"
+        )
+    return metrics, ids, n_unmatched
+
+
+def _depth_table(res: dict) -> str:
+    from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS
+
+    head = "| scene | frames | " + " | ".join(DEPTH_METRIC_KEYS) + " |\n"
+    head += "|---|---:|" + "---:|" * len(DEPTH_METRIC_KEYS) + "\n"
+
+    def row(name, m, n):
+        return f"| {name} | {n} | " + " | ".join(_fmt(m[k], 1, 2 if k.startswith("a") and k[1:].isdigit() else 4) for k in DEPTH_METRIC_KEYS) + " |\n"
+
+    body = "".join(row(s, m, m["n_frames"]) for s, m in res["scenes"].items())
+    body += row("**frame average**", res["frame_average"], res["frame_average"]["n_frames"])
+    body += row("**scene average**", res["scene_average"], res["scene_average"]["n_scenes"])
+    note = "\nabs_diff, rmse in metres; a5..a3 in percent; valid GT > 0.5 m, no upper cap; scene average column 2 = scenes.\n"
+    return "# Depth metrics (SimpleRecon protocol)\n\n" + head + body + note
+
+
+def _run_depth(args) -> int:
+    from simplerecon.cli import UserError
+    from simplerecon.data.formats import list_scans, load_scan
+    from simplerecon.evaluation.depth import average_scenes
+
+    scans_arg = _pair(args.pred, args.scan, "scan")
+    per_scene: dict[str, list[dict]] = {}
+    frames: dict[str, list[str]] = {}
+    for pred_dir, scan_path in zip(args.pred, scans_arg):
+        roots = list_scans(scan_path)
+        if not roots:
+            raise UserError(f"{scan_path}: no scan found")
+        multi = len(roots) > 1 or roots[0] != Path(scan_path)
+        for root in roots:
+            scan = load_scan(root, format=args.format)
+            pdir = pred_dir / scan.name if multi else pred_dir
+            if multi and not pdir.is_dir():
+                log.warning("scan %s: no prediction folder %s, skipped", scan.name, pdir)
+                continue
+            metrics, ids, n_unmatched = _eval_depth_scan(scan, pdir)
+            if n_unmatched:
+                log.warning("%s: %d prediction files match no frame of %s", pdir, n_unmatched, scan.name)
+            name = scan.name if scan.name not in per_scene else f"{scan.name}#{len(per_scene)}"
+            per_scene[name] = metrics
+            frames[name] = ids
+    if not per_scene:
+        raise UserError("no scan had predictions to evaluate")
+    res = average_scenes(per_scene)
+    res["protocol"] = "simplerecon: nearest upsampling to GT, valid GT > 0.5 m, no upper cap; a* in percent"
+    res["frames"] = {s: [dict(frame_id=i, **m) for i, m in zip(frames[s], per_scene[s])] for s in per_scene}
+    table = _depth_table(res)
+    jp, mp = _write_outputs(args.out, "depth_metrics", res, table)
+    print(table)
+    print(f"wrote {jp} and {mp}")
+    return 0
+
+
+# ---------------------------------------------------------------------- mesh
+def _find_gt(gt_dir: Path, scene: str) -> Path | None:
+    for pat in _GT_CANDIDATES:
+        p = gt_dir / pat.format(s=scene)
+        if p.is_file():
+            return p
+    return None
+
+
+def _mesh_jobs(args) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
+    """(scene, pred, gt, scan_path, visibility) for every scene to evaluate."""
+    from simplerecon.cli import UserError
+
+    scans = _pair(args.pred, args.scan, "scan")
+    vis = _pair(args.pred, args.visibility, "visibility")
+    gts = _pair(args.pred, args.gt, "gt")
+    jobs = []
+    for pred, gt, scan, v in zip(args.pred, gts, scans, vis):
+        if pred.is_dir():
+            if not gt.is_dir():
+                raise UserError(f"{gt}: with a prediction folder ({pred}) --gt must be a folder too")
+            plys = sorted(pred.glob("*.ply"))
+            if not plys:
+                raise UserError(f"{pred}: no <scene>.ply prediction in the folder")
+            for p in plys:
+                s = p.stem
+                g = _find_gt(gt, s)
+                if g is None:
+                    raise UserError(f"{gt}: no GT mesh for scene {s} (tried {', '.join(c.format(s=s) for c in _GT_CANDIDATES)})")
+                sp = (scan / s if (scan / s).is_dir() else scan) if scan is not None else None
+                vp = None
+                if v is not None:
+                    vp = v / f"{s}.npz" if v.is_dir() else v
+                    if v.is_dir() and not vp.is_file():
+                        vp = v / s / "occlusion_mask.npy"
+                jobs.append((s, p, g, sp, vp))
+        else:
+            if gt.is_dir():
+                s = pred.stem
+                g = _find_gt(gt, s)
+                if g is None:
+                    raise UserError(f"{gt}: no GT mesh for scene {s}")
+                gt = g
+            jobs.append((pred.stem, pred, gt, scan, v))
+    return jobs
+
+
+def _mesh_table(res: dict, protocol: str) -> str:
+    from simplerecon.evaluation.mesh import MESH_METRIC_KEYS
+
+    head = "| scene | acc (cm) | comp (cm) | chamfer (cm) | precision | recall | F-score |\n|---|---:|---:|---:|---:|---:|---:|\n"
+
+    def row(name, m):
+        return f"| {name} | " + " | ".join(
+            _fmt(m[k], 100.0, 2) if k in ("acc", "comp", "chamfer") else _fmt(m[k], 1.0, 3) for k in MESH_METRIC_KEYS
+        ) + " |\n"
+
+    body = "".join(row(s, m) for s, m in res["scenes"].items())
+    body += row(f"**mean ({res['average']['n_scenes']} scenes)**", res["average"])
+    return f"# Mesh metrics ({protocol} protocol)\n\n" + head + body
+
+
+def _run_mesh(args) -> int:
+    from simplerecon.cli import UserError
+    from simplerecon.data.formats import load_scan
+    from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh
+
+    if args.n_points <= 0:
+        raise UserError("--n-points must be positive")
+    if args.protocol == "atlas" and not args.scan:
+        raise UserError("--protocol atlas needs --scan (the GT cameras to render the prediction into)")
+    if args.protocol == "doubletake" and not args.scan and not args.visibility:
+        raise UserError("--protocol doubletake needs --scan (to build the visibility volume) or --visibility")
+    per_scene: dict[str, dict] = {}
+    for scene, pred, gt, scan_path, vis in _mesh_jobs(args):
+        scan = load_scan(scan_path, format=args.format) if scan_path is not None else None
+        if args.protocol == "transformerfusion" and vis is None and scan is None:
+            log.warning("%s: no visibility mask and no scan: no visibility culling", scene)
+        log.info("evaluating %s (%s protocol)", scene, args.protocol)
+        m = evaluate_mesh(
+            pred, gt, protocol=args.protocol, scan=scan, visibility=vis,
+            n_points=args.n_points, threshold=args.threshold, seed=args.seed, frame_stride=args.frame_stride,
+        )
+        name = scene if scene not in per_scene else f"{scene}#{len(per_scene)}"
+        per_scene[name] = m
+    res = {
+        "protocol": args.protocol,
+        "threshold_m": args.threshold,
+        "n_points": args.n_points,
+        "seed": args.seed,
+        "units": "acc, comp, chamfer in metres",
+        "scenes": per_scene,
+        "average": average_meshes(per_scene),
+    }
+    table = _mesh_table(res, args.protocol)
+    jp, mp = _write_outputs(args.out, f"mesh_metrics_{args.protocol}", res, table)
+    print(table)
+    print(f"wrote {jp} and {mp}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``simplerecon evaluate``."""
+    if args.eval_kind == "depth":
+        return _run_depth(args)
+    return _run_mesh(args)

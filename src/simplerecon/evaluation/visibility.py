@@ -1,0 +1,324 @@
+"""Visibility volumes: which parts of space the ground-truth cameras actually observed.
+
+Mesh accuracy is only fair on predicted surface that the GT could have confirmed. A
+:class:`VisibilityVolume` is a voxel grid of visibility values in [0, 1] with a world -> grid
+transform; :meth:`VisibilityVolume.sample` trilinearly interpolates it at world points (grid
+coordinate i is the centre of voxel i, i.e. ``align_corners=True``; outside the grid reads 0).
+
+Sources:
+
+* :meth:`VisibilityVolume.from_depth_maps` / :meth:`VisibilityVolume.from_scan` build one the
+  DoubleTake way: 2 cm voxels over the GT bounds +/- 0.5 m; a voxel is visible if some camera
+  sees it (inside the image, z > 0, valid depth at its pixel) no further than the observed
+  depth + 0.3 m.
+* :meth:`VisibilityVolume.from_transformerfusion` reads TransformerFusion's
+  ``occlusion_mask.npy`` + ``world2grid.txt`` (visibility = 1 - occlusion, grid axes x, y, z).
+
+Poses are ``world_T_cam`` (camera -> world), OpenCV axes, metres.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from simplerecon.data.scan import ScanError
+from simplerecon.geometry import invert_pose
+
+__all__ = ["VisibilityVolume"]
+
+
+@dataclass
+class VisibilityVolume:
+    """Voxel grid of visibility in [0, 1] (bool or float), indexed ``grid[i, j, k]`` along x, y, z.
+
+    Attributes:
+        grid: [X, Y, Z] visibility (True / 1 = seen by a GT camera).
+        world_to_grid: 4x4 transform from world metres to continuous grid coordinates, where
+            integer coordinates are voxel centres.
+    """
+
+    grid: np.ndarray
+    world_to_grid: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.grid = np.asarray(self.grid)
+        if self.grid.ndim != 3:
+            raise ValueError(f"visibility grid must be 3-D, got shape {self.grid.shape}")
+        self.world_to_grid = np.asarray(self.world_to_grid, dtype=np.float64)
+        if self.world_to_grid.shape != (4, 4):
+            raise ValueError(f"world_to_grid must be 4x4, got {self.world_to_grid.shape}")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_origin(cls, grid: np.ndarray, origin: Sequence[float], voxel_size: float) -> "VisibilityVolume":
+        """Axis-aligned volume: voxel (i, j, k) has its centre at ``origin + voxel_size * (i, j, k)`` (m)."""
+        T = np.eye(4)
+        T[:3, :3] /= float(voxel_size)
+        T[:3, 3] = -np.asarray(origin, dtype=np.float64) / float(voxel_size)
+        return cls(grid, T)
+
+    @property
+    def voxel_size(self) -> float:
+        """Voxel edge length in metres (mean scale of ``world_to_grid``)."""
+        return float(1.0 / np.cbrt(abs(np.linalg.det(self.world_to_grid[:3, :3]))))
+
+    @property
+    def origin(self) -> np.ndarray:
+        """World position (m) of the centre of voxel (0, 0, 0)."""
+        return (np.linalg.inv(self.world_to_grid) @ np.array([0.0, 0.0, 0.0, 1.0]))[:3]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.grid.shape)  # type: ignore[return-value]
+
+    @classmethod
+    def from_depth_maps(
+        cls,
+        depths: Sequence[np.ndarray],
+        Ks: Sequence[np.ndarray],
+        world_T_cams: Sequence[np.ndarray],
+        bounds: tuple[Sequence[float], Sequence[float]],
+        voxel_size: float = 0.02,
+        margin: float = 0.3,
+        chunk: int = 1 << 20,
+    ) -> "VisibilityVolume":
+        """Mark voxels seen by any camera in front of its observed surface, up to ``margin`` behind it.
+
+        Args:
+            depths: per camera z-depth [H, W] in metres (NaN / <= 0 invalid: such pixels see nothing).
+            Ks: per camera 3x3 intrinsics (pixels, at the depth map's resolution, centres at +0.5).
+            world_T_cams: per camera 4x4 camera -> world poses.
+            bounds: (min_xyz, max_xyz) world box in metres that the grid covers.
+            voxel_size: voxel edge (m); DoubleTake uses 0.02.
+            margin: how far behind the observed depth (m) still counts as visible (DoubleTake 0.3).
+            chunk: voxels processed at a time (memory ~ 40 bytes per voxel of a chunk).
+
+        A voxel centre X is visible from a camera if z > 0, its pixel floor(K X / z) lies in the
+        image, the depth d there is valid and z <= d + margin.
+        """
+        import torch
+
+        if not (len(depths) == len(Ks) == len(world_T_cams)):
+            raise ValueError("depths, Ks and world_T_cams must have the same length")
+        lo = np.asarray(bounds[0], dtype=np.float64)
+        hi = np.asarray(bounds[1], dtype=np.float64)
+        dims = np.maximum(np.ceil((hi - lo) / voxel_size).astype(np.int64) + 1, 1)
+        n_vox = int(np.prod(dims))
+        vis = np.zeros(n_vox, dtype=bool)
+        vol = cls.from_origin(vis.reshape(*dims), lo, voxel_size)
+        if len(depths) == 0:
+            return vol
+
+        # Per camera: P = K @ cam_T_world (3x4), depth map with invalid as -inf (never passes z <= d + m).
+        cams = []
+        for depth, K, T in zip(depths, Ks, world_T_cams):
+            d = np.asarray(depth, dtype=np.float32)
+            d = np.where(np.isfinite(d) & (d > 0), d, -np.inf).astype(np.float32)
+            P = np.asarray(K, dtype=np.float64)[:3, :3] @ invert_pose(np.asarray(T, dtype=np.float64))[:3]
+            cams.append((torch.from_numpy(P.astype(np.float32)), torch.from_numpy(d.reshape(-1)), d.shape))
+
+        lo_t = torch.tensor(lo, dtype=torch.float32)
+        dims_t = torch.tensor(dims)
+        for start in range(0, n_vox, chunk):
+            idx = torch.arange(start, min(start + chunk, n_vox), dtype=torch.int64)
+            k = idx % dims_t[2]
+            j = (idx // dims_t[2]) % dims_t[1]
+            i = idx // (dims_t[2] * dims_t[1])
+            pts = torch.stack([i, j, k], 1).to(torch.float32) * voxel_size + lo_t  # [n, 3]
+            for P, dflat, (H, W) in cams:
+                if idx.numel() == 0:
+                    break
+                cam = pts @ P[:, :3].T + P[:, 3]
+                z = cam[:, 2]
+                front = z > 1e-6
+                zs = torch.where(front, z, torch.ones_like(z))
+                u = torch.floor(cam[:, 0] / zs)
+                v = torch.floor(cam[:, 1] / zs)
+                inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+                pix = (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)).to(torch.int64)
+                seen = inside & (z <= dflat[pix] + margin)
+                if bool(seen.any()):
+                    vis[idx[seen].numpy()] = True
+                    keep = ~seen
+                    idx, pts = idx[keep], pts[keep]
+        return vol
+
+    @classmethod
+    def from_scan(
+        cls,
+        scan,
+        gt_mesh=None,
+        source: str = "depth",
+        size: tuple[int, int] | None = (256, 192),
+        voxel_size: float = 0.02,
+        margin: float = 0.3,
+        padding: float = 0.5,
+        frame_stride: int = 1,
+    ) -> "VisibilityVolume":
+        """DoubleTake-style visibility volume of a :class:`~simplerecon.data.scan.Scan`.
+
+        Args:
+            scan: the scan; its frames give cameras (``world_T_cam``) and GT depth.
+            gt_mesh: GT mesh (path or ``trimesh.Trimesh``) whose bounds +/- ``padding`` (m) set the
+                grid; defaults to ``scan.gt_mesh_path``; without one, the bounds of the
+                back-projected GT depth are used.
+            source: ``"depth"`` uses the scan's GT depth maps; ``"mesh"`` ray-casts ``gt_mesh``
+                into every camera (what DoubleTake does with its renders).
+            size: (width, height) at which depth is used; DoubleTake renders at 256x192. None keeps
+                the native depth resolution.
+            voxel_size, margin: see :meth:`from_depth_maps`.
+            frame_stride: use every n-th frame (1 = all, the protocol).
+        """
+        from simplerecon.evaluation.mesh import load_mesh
+
+        if source not in ("depth", "mesh"):
+            raise ValueError(f"source must be 'depth' or 'mesh', got {source!r}")
+        frames = list(scan.frames)[:: max(1, int(frame_stride))]
+        if not frames:
+            raise ScanError(f"{scan.root}: scan {scan.name} has no frames to build a visibility volume from")
+        mesh = None
+        if gt_mesh is None and scan.gt_mesh_path is not None and Path(scan.gt_mesh_path).is_file():
+            gt_mesh = scan.gt_mesh_path
+        if gt_mesh is not None:
+            mesh = load_mesh(gt_mesh, what="GT mesh")
+        if source == "mesh" and (mesh is None or len(mesh.faces) == 0):
+            raise ScanError(f"{scan.root}: visibility from mesh renders needs a GT mesh with faces")
+
+        depths, Ks, poses = [], [], []
+        if source == "mesh":
+            from simplerecon.evaluation.raycast import MeshRaycaster
+
+            caster = MeshRaycaster(mesh)
+            for f in frames:
+                sz = tuple(size) if size is not None else tuple(f.depth_K_size or f.K_size)
+                K = (f.depth_K if f.depth_K is not None else f.K)
+                from simplerecon.geometry import scale_intrinsics
+
+                K = scale_intrinsics(K, f.depth_K_size or f.K_size, sz)
+                depths.append(caster.render_depth(K, f.world_T_cam, sz))
+                Ks.append(K)
+                poses.append(f.world_T_cam)
+        else:
+            if not scan.has_depth:
+                raise ScanError(f"{scan.root}: scan {scan.name} has no GT depth maps for a visibility volume")
+            for f in frames:
+                d, K = f.load_depth(size=size)
+                depths.append(d)
+                Ks.append(K)
+                poses.append(f.world_T_cam)
+
+        if mesh is not None and len(mesh.vertices):
+            lo, hi = mesh.bounds[0] - padding, mesh.bounds[1] + padding
+        else:
+            lo, hi = _depth_bounds(depths, Ks, poses)
+            lo, hi = lo - padding, hi + padding
+        return cls.from_depth_maps(depths, Ks, poses, (lo, hi), voxel_size=voxel_size, margin=margin)
+
+    @classmethod
+    def from_transformerfusion(cls, occlusion_mask_path, world2grid_path=None) -> "VisibilityVolume":
+        """Read TransformerFusion's ``occlusion_mask.npy`` (grid [x, y, z], 1 = occluded) and
+        ``world2grid.txt`` (4x4 world -> grid); visibility = 1 - occlusion.
+
+        ``world2grid_path`` defaults to ``world2grid.txt`` next to the mask.
+        """
+        mpath = Path(occlusion_mask_path)
+        wpath = Path(world2grid_path) if world2grid_path is not None else mpath.with_name("world2grid.txt")
+        try:
+            occ = np.load(mpath)
+        except FileNotFoundError:
+            raise ScanError(f"{mpath}: occlusion mask not found") from None
+        except Exception as e:
+            raise ScanError(f"{mpath}: cannot read occlusion mask ({type(e).__name__}: {e})") from None
+        try:
+            T = np.loadtxt(wpath, dtype=np.float64).reshape(4, 4)
+        except FileNotFoundError:
+            raise ScanError(f"{wpath}: world2grid transform not found (needed with {mpath.name})") from None
+        except Exception as e:
+            raise ScanError(f"{wpath}: cannot read a 4x4 world2grid matrix ({type(e).__name__}: {e})") from None
+        if occ.ndim != 3:
+            raise ScanError(f"{mpath}: occlusion mask must be 3-D, got shape {occ.shape}")
+        return cls(1.0 - occ.astype(np.float32), T)
+
+    # ------------------------------------------------------------------ use
+    def sample(self, points_n3: np.ndarray) -> np.ndarray:
+        """Trilinear visibility at world points [N, 3] (m) -> float64 [N] in [0, 1].
+
+        Grid coordinates come from ``world_to_grid``; integer coordinates are voxel centres
+        (``align_corners=True``); corners outside the grid count as 0 (zero padding).
+        """
+        p = np.asarray(points_n3, dtype=np.float64).reshape(-1, 3)
+        g = p @ self.world_to_grid[:3, :3].T + self.world_to_grid[:3, 3]
+        base = np.floor(g)
+        frac = g - base
+        base = base.astype(np.int64)
+        grid = self.grid.astype(np.float32, copy=False)
+        dims = np.array(grid.shape)
+        out = np.zeros(len(p), dtype=np.float64)
+        for dx in (0, 1):
+            wx = frac[:, 0] if dx else 1.0 - frac[:, 0]
+            for dy in (0, 1):
+                wy = frac[:, 1] if dy else 1.0 - frac[:, 1]
+                for dz in (0, 1):
+                    wz = frac[:, 2] if dz else 1.0 - frac[:, 2]
+                    c = base + (dx, dy, dz)
+                    ok = np.all((c >= 0) & (c < dims), axis=1)
+                    if ok.any():
+                        cc = c[ok]
+                        out[ok] += (wx * wy * wz)[ok] * grid[cc[:, 0], cc[:, 1], cc[:, 2]]
+        return out
+
+    def save(self, path) -> Path:
+        """Write ``grid`` and ``world_to_grid`` to an ``.npz`` atomically; returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, grid=self.grid, world_to_grid=self.world_to_grid)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "VisibilityVolume":
+        """Read a volume written by :meth:`save`, or a TransformerFusion ``occlusion_mask.npy``."""
+        path = Path(path)
+        if path.suffix == ".npy":
+            return cls.from_transformerfusion(path)
+        try:
+            with np.load(path) as z:
+                return cls(z["grid"], z["world_to_grid"])
+        except FileNotFoundError:
+            raise ScanError(f"{path}: visibility volume not found") from None
+        except Exception as e:
+            raise ScanError(f"{path}: not a visibility volume .npz ({type(e).__name__}: {e})") from None
+
+
+def _depth_bounds(depths, Ks, poses) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box (m) of all valid back-projected depth pixels and camera centres."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for d, K, T in zip(depths, Ks, poses):
+        H, W = d.shape
+        v, u = np.mgrid[0:H, 0:W]
+        ok = np.isfinite(d) & (d > 0)
+        T = np.asarray(T, dtype=np.float64)
+        lo = np.minimum(lo, T[:3, 3])
+        hi = np.maximum(hi, T[:3, 3])
+        if not ok.any():
+            continue
+        z = d[ok].astype(np.float64)
+        x = (u[ok] + 0.5 - K[0, 2]) / K[0, 0] * z
+        y = (v[ok] + 0.5 - K[1, 2]) / K[1, 1] * z
+        pw = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
+        lo = np.minimum(lo, pw.min(0))
+        hi = np.maximum(hi, pw.max(0))
+    return lo, hi
