@@ -37,6 +37,7 @@ __all__ = [
     "project_points",
     "reproject_depth",
     "pose_distance",
+    "pairwise_pose_measures",
     "rotation_measure",
     "translation_measure",
     "normals_from_depth",
@@ -192,6 +193,27 @@ def pose_distance(rel_T: ArrayT) -> tuple[ArrayT, ArrayT, ArrayT]:
     t_m = translation_measure(rel_T)
     if isinstance(rel_T, torch.Tensor):
         return torch.sqrt(t_m**2 + R_m**2), R_m, t_m
+    return np.sqrt(t_m**2 + R_m**2), R_m, t_m
+
+
+def pairwise_pose_measures(
+    a_world_T_cam_a44: np.ndarray, b_world_T_cam_b44: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DVMVS pose distance between every pose of ``a`` [A, 4, 4] and every pose of ``b`` [B, 4, 4].
+
+    Poses are rigid ``world_T_cam`` (camera-to-world). Returns (combined, rotation measure,
+    translation measure), each float64 [A, B]; entry (i, j) equals
+    ``pose_distance(relative_pose(a[i], b[j]))`` but is computed without forming the relative
+    poses: ‖t_j − t_i‖ and trace(R_iᵀ R_j) = Σ R_i ∘ R_j, so it costs one [A, 9] × [9, B] product.
+    """
+    a = np.asarray(a_world_T_cam_a44, dtype=np.float64).reshape(-1, 4, 4)
+    b = np.asarray(b_world_T_cam_b44, dtype=np.float64).reshape(-1, 4, 4)
+    ta, tb = a[:, :3, 3], b[:, :3, 3]
+    from scipy.spatial.distance import cdist
+
+    t_m = cdist(ta, tb)  # exact differences (no |a|² + |b|² − 2ab cancellation)
+    tr = a[:, :3, :3].reshape(-1, 9) @ b[:, :3, :3].reshape(-1, 9).T
+    R_m = np.sqrt(np.maximum(2.0 * (1.0 - np.minimum(tr, 3.0) / 3.0), 0.0))
     return np.sqrt(t_m**2 + R_m**2), R_m, t_m
 
 
