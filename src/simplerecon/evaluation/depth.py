@@ -114,7 +114,9 @@ def depth_metrics(pred_hw, gt_hw) -> dict[str, float]:
         has no valid pixel; continuous metrics NaN when no valid pixel has a valid prediction.
     """
     gt = _as_hw(gt_hw, "gt_hw")
-    pred = upsample_nearest(_as_hw(pred_hw, "pred_hw"), gt.shape)
+    pred = _as_hw(pred_hw, "pred_hw")
+    # An empty prediction is treated as invalid everywhere.
+    pred = np.full(gt.shape, np.nan) if pred.size == 0 else upsample_nearest(pred, gt.shape)
     valid = valid_gt_mask(gt)
     n_valid = int(valid.sum())
     if n_valid == 0:
