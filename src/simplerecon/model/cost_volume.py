@@ -1,0 +1,390 @@
+"""Plane-sweep cost volumes of SimpleRecon (official §5).
+
+Both volumes sweep ``num_planes`` fronto-parallel planes, log-spaced between ``min_depth`` and
+``max_depth`` (metres, plane 0 nearest), through the reference camera on the matching grid
+(image/4). For every plane, each reference pixel centre (u + 0.5, v + 0.5) is backprojected with
+the reference ``invK``, moved into each source camera with ``src_cam_T_ref_cam`` and projected
+with the source ``K``; source matching features are sampled there (bilinear, zero padding).
+
+* :class:`DotProductVolume` – sum over sources of the masked feature dot product (``dot_product``).
+* :class:`FeatureVolume` – the metadata volume: per pixel and plane a vector of warped features,
+  reference features, masks, depths, dot products, ray angles, rays and pose distances goes
+  through an MLP to one score (``hero``).
+
+Each has a straightforward per-plane path (as the official code, used as the reference) and a
+fast path (``fast=True``) that processes chunks of planes at once, reuses per-pixel geometry and,
+for the MLP, splits the first linear layer so that channels constant over planes (reference
+features, reference ray, pose metadata) and over pixels (plane depth) are multiplied once.
+The full [B, M, C+..., D, H, W] tensor is never materialised.
+
+State-dict keys match the official ones: ``linear_ramp_1d11``, ``backprojector.pix_coords_13N``,
+``projector.eps`` and (MLP) ``mlp.net.{0,2,4}.{weight,bias}``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from simplerecon import geometry
+
+__all__ = ["BackprojectBuffer", "ProjectBuffer", "DotProductVolume", "FeatureVolume", "mlp_input_width"]
+
+
+class BackprojectBuffer(nn.Module):
+    """Holds the official ``pix_coords_13N`` buffer [1, 3, H*W] (pixel centres, see geometry.pixel_grid)."""
+
+    def __init__(self, height: int, width: int):
+        super().__init__()
+        self.height, self.width = height, width
+        self.register_buffer("pix_coords_13N", geometry.pixel_grid(height, width))
+
+    def set_resolution(self, height: int, width: int) -> None:
+        """Regenerate the pixel grid for a new resolution (buffers are recomputable)."""
+        dev = self.pix_coords_13N.device
+        self.height, self.width = height, width
+        self.pix_coords_13N = geometry.pixel_grid(height, width, device=dev)
+
+    def forward(self, depth_b1hw: torch.Tensor, invK_b44: torch.Tensor) -> torch.Tensor:
+        """Homogeneous camera points [B, 4, H*W] of a depth map (metres)."""
+        rays = invK_b44[:, :3, :3] @ self.pix_coords_13N
+        pts = depth_b1hw.reshape(depth_b1hw.shape[0], 1, -1) * rays
+        return torch.cat([pts, torch.ones_like(pts[:, :1])], 1)
+
+
+class ProjectBuffer(nn.Module):
+    """Holds the official ``eps`` buffer [1, 1, 1] (1e-8) and projects like ``geometry.project_points``."""
+
+    def __init__(self, eps: float = 1e-8):
+        super().__init__()
+        self.register_buffer("eps", torch.full((1, 1, 1), eps))
+
+    def forward(self, points_b4n: torch.Tensor, K_b44: torch.Tensor, cam_T_world_b44: torch.Tensor):
+        """Returns pixel coords [B, 2, N] and depth z + eps [B, 1, N] (metres)."""
+        return geometry.project_points(points_b4n, K_b44, cam_T_world_b44, eps=float(self.eps.flatten()[0]))
+
+
+def mlp_input_width(num_sources: int, matching_dim: int) -> int:
+    """Width of the metadata vector: (M+1)·C visual + (M+1) depths + 3(M+1) rays + 3M (angle, mask, dot) + 3M pose."""
+    M, C = num_sources, matching_dim
+    return (M + 1) * C + (M + 1) + 3 * (M + 1) + 3 * M + 3 * M
+
+
+class _PlaneSweep(nn.Module):
+    """Shared plane-sweep geometry (official ``CostVolumeManager`` buffers)."""
+
+    def __init__(self, height: int, width: int, num_planes: int = 64, min_depth: float = 0.25, max_depth: float = 5.0):
+        super().__init__()
+        if not (0 < min_depth < max_depth):
+            raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+        self.num_planes = num_planes
+        self.min_depth, self.max_depth = float(min_depth), float(max_depth)
+        self.register_buffer("linear_ramp_1d11", torch.linspace(0, 1, num_planes).view(1, num_planes, 1, 1))
+        self.backprojector = BackprojectBuffer(height, width)
+        self.projector = ProjectBuffer()
+        self.chunk_planes = 8
+
+    @property
+    def height(self) -> int:
+        return self.backprojector.height
+
+    @property
+    def width(self) -> int:
+        return self.backprojector.width
+
+    def set_resolution(self, height: int, width: int) -> None:
+        self.backprojector.set_resolution(height, width)
+
+    def depth_planes(self) -> torch.Tensor:
+        """Plane depths [D] (metres), log-spaced, nearest first."""
+        ramp = self.linear_ramp_1d11.flatten().float()
+        return torch.exp(math.log(self.min_depth) + math.log(self.max_depth / self.min_depth) * ramp)
+
+    # ---------------------------------------------------------------- geometry helpers
+    def _grid(self, pix_k2n: torch.Tensor) -> torch.Tensor:
+        """Pixel coords [..., 2, N] -> grid_sample grid [..., N, 2] in [-1, 1] (align_corners=False)."""
+        scale = torch.tensor([self.width, self.height], device=pix_k2n.device, dtype=pix_k2n.dtype)
+        g = pix_k2n.transpose(-1, -2) / scale
+        return (g - 0.5) * 2
+
+    def _bounds_mask(self, pix_bm2n: torch.Tensor) -> torch.Tensor:
+        u, v = pix_bm2n[..., 0, :], pix_bm2n[..., 1, :]
+        return (u > 2) & (u < self.width - 2) & (v > 2) & (v < self.height - 2)
+
+    def _overall_mask(self, pix_bm2n: torch.Tensor, z_bm1n: torch.Tensor) -> torch.Tensor:
+        """Official mask at one plane: any source in front AND any source in the 2-px inset bounds -> [B, H, W]."""
+        B = pix_bm2n.shape[0]
+        front = (z_bm1n[:, :, 0] > 0).any(1)
+        inside = self._bounds_mask(pix_bm2n).any(1)
+        return (front & inside).view(B, self.height, self.width)
+
+    def _check(self, ref_feats_bchw: torch.Tensor, src_feats_bmchw: torch.Tensor) -> None:
+        H, W = ref_feats_bchw.shape[-2:]
+        if (H, W) != (self.height, self.width):
+            raise ValueError(
+                f"matching features are {W}x{H} but the cost volume was built for {self.width}x{self.height}; "
+                "call model.set_image_size(...) or pass images at the model's image size"
+            )
+        if src_feats_bmchw.dim() != 5:
+            raise ValueError(f"source features must be [B, M, C, H, W], got {tuple(src_feats_bmchw.shape)}")
+
+    def _plane_points(self, ref_invK_b44, src_K_bm44, src_T_ref_bm44):
+        """Per-pixel rays and projection terms for the fast path.
+
+        Returns rays_b3n (invK·pix), A_bm3n = (K·T)[:3,:3]·rays, t_bm31 = (K·T)[:3,3].
+        A point on plane d projects to cam = d·A + t.
+        """
+        rays = ref_invK_b44[:, :3, :3] @ self.backprojector.pix_coords_13N  # [B,3,N]
+        P = src_K_bm44 @ src_T_ref_bm44  # [B,M,4,4]
+        A = P[:, :, :3, :3] @ rays[:, None]  # [B,M,3,N]
+        t = P[:, :, :3, 3:]  # [B,M,3,1]
+        return rays, A, t
+
+    def _project_chunk(self, A, t, d_c):
+        """cam coords for a chunk of planes: A [B,M,3,N], t [B,M,3,1], d_c [Dc] -> pix [B,M,2,Dc,N], z [B,M,Dc,N]."""
+        eps = float(self.projector.eps.flatten()[0])
+        cam = A[:, :, :, None, :] * d_c.view(1, 1, 1, -1, 1) + t[:, :, :, :, None]
+        z = cam[:, :, 2]
+        xy = cam[:, :, :2]
+        zc = (z + eps)[:, :, None]
+        pix = torch.where(z.abs()[:, :, None] > eps, xy / zc, xy)
+        return pix, z + eps
+
+    def _warp_chunk(self, src_feats_bmchw, pix_bm2dn):
+        """Sample source features at pix [B,M,2,Dc,N] -> [B, M, C, Dc, N] (float32)."""
+        B, M, C, H, W = src_feats_bmchw.shape
+        Dc, N = pix_bm2dn.shape[-2:]
+        grid = self._grid(pix_bm2dn.reshape(B * M, 2, Dc * N)).reshape(B * M, Dc * H, W, 2)
+        out = F.grid_sample(
+            src_feats_bmchw.reshape(B * M, C, H, W).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
+        return out.view(B, M, C, Dc, N)
+
+    def _plane_slow(self, d, src_feats_bmchw, src_T_ref_bm44, src_K_bm44, ref_invK_b44):
+        """Straightforward warp of one plane: returns X_b4n (ref-frame points), pix [B,M,2,N], z [B,M,1,N], warped [B,M,C,H,W]."""
+        B, M, C, H, W = src_feats_bmchw.shape
+        depth_b1hw = d.view(1, 1, 1, 1).expand(B, 1, H, W)
+        X_b4n = self.backprojector(depth_b1hw, ref_invK_b44)
+        X_k4n = X_b4n[:, None].expand(B, M, 4, H * W).reshape(B * M, 4, H * W)
+        pix, z = self.projector(X_k4n, src_K_bm44.reshape(B * M, 4, 4), src_T_ref_bm44.reshape(B * M, 4, 4))
+        grid = self._grid(pix).reshape(B * M, H, W, 2)
+        warped = F.grid_sample(
+            src_feats_bmchw.reshape(B * M, C, H, W).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
+        return X_b4n, pix.view(B, M, 2, H * W), z.view(B, M, 1, H * W), warped.view(B, M, C, H, W)
+
+    def _finish(self, cost_bdhw: torch.Tensor):
+        with torch.no_grad():
+            idx = cost_bdhw.argmax(1)
+            argmax_depth = self.depth_planes().to(cost_bdhw.device)[idx]
+        return argmax_depth
+
+
+class DotProductVolume(_PlaneSweep):
+    """Dot-product cost volume: C[b, d] = Σ_k mask_k · <f_ref, warp_d(f_k)> (sum, not mean)."""
+
+    def forward(
+        self,
+        ref_feats_bchw: torch.Tensor,
+        src_feats_bmchw: torch.Tensor,
+        src_T_ref_bm44: torch.Tensor,
+        ref_T_src_bm44: torch.Tensor,
+        src_K_bm44: torch.Tensor,
+        ref_invK_b44: torch.Tensor,
+        return_mask: bool = False,
+        fast: bool = True,
+    ):
+        """Cost volume [B, D, H, W], argmax depth [B, H, W] (metres) and ``None`` (no mask).
+
+        Poses: ``src_T_ref`` = src_cam_T_ref_cam, ``ref_T_src`` = ref_cam_T_src_cam (unused here);
+        ``src_K`` / ``ref_invK`` at the matching-grid resolution.
+        """
+        del ref_T_src_bm44, return_mask
+        self._check(ref_feats_bchw, src_feats_bmchw)
+        B, M, C, H, W = src_feats_bmchw.shape
+        planes = self.depth_planes().to(ref_feats_bchw.device)
+        ref = ref_feats_bchw.float()
+        if not fast:
+            out = []
+            for d in planes:
+                _, _, z, warped = self._plane_slow(d, src_feats_bmchw, src_T_ref_bm44, src_K_bm44, ref_invK_b44)
+                dot = (ref[:, None] * warped).sum(2)  # [B,M,H,W]
+                out.append((dot * (z.view(B, M, H, W) > 0).float()).sum(1))
+            cost = torch.stack(out, 1)
+            return cost, self._finish(cost), None
+        _, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
+        ref_b1c1n = ref.reshape(B, 1, C, 1, H * W)
+        chunks = []
+        for s in range(0, self.num_planes, self.chunk_planes):
+            d_c = planes[s : s + self.chunk_planes]
+            pix, z = self._project_chunk(A, t, d_c)
+            warped = self._warp_chunk(src_feats_bmchw, pix)
+            dot = (warped * ref_b1c1n).sum(2)  # [B,M,Dc,N]
+            chunks.append((dot * (z > 0)).sum(1))
+        cost = torch.cat(chunks, 1).view(B, self.num_planes, H, W)
+        return cost, self._finish(cost), None
+
+
+class _MLP(nn.Module):
+    """Official ``MLP``: Linear/LeakyReLU(0.01) stack, no final activation; keys ``net.{0,2,4}``."""
+
+    def __init__(self, channels: list[int]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i in range(len(channels) - 1):
+            layers.append(nn.Linear(channels[i], channels[i + 1]))
+            if i < len(channels) - 2:
+                layers.append(nn.LeakyReLU(0.01))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class FeatureVolume(_PlaneSweep):
+    """Metadata feature volume with an MLP (hero model), official channel layout (§5.3)."""
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        num_planes: int = 64,
+        min_depth: float = 0.25,
+        max_depth: float = 5.0,
+        num_sources: int = 7,
+        matching_dim: int = 16,
+        mlp_hidden: tuple[int, ...] = (128, 128),
+    ):
+        super().__init__(height, width, num_planes, min_depth, max_depth)
+        self.num_sources, self.matching_dim = num_sources, matching_dim
+        self.mlp = _MLP([mlp_input_width(num_sources, matching_dim), *mlp_hidden, 1])
+
+    # ---------------------------------------------------------------- channel layout
+    def _layout(self) -> dict[str, slice]:
+        M, C = self.num_sources, self.matching_dim
+        names = [("warp", M * C), ("ref", C), ("mask", M), ("z", M), ("depth", 1), ("dot", M), ("angle", M),
+                 ("ref_ray", 3), ("src_ray", 3 * M), ("pose", 3 * M)]
+        out, s = {}, 0
+        for n, w in names:
+            out[n] = slice(s, s + w)
+            s += w
+        return out
+
+    def _pose_meta(self, ref_T_src_bm44: torch.Tensor) -> torch.Tensor:
+        """[B, 3M]: combined distance, rotation measure, translation measure of each source."""
+        comb, R_m, t_m = geometry.pose_distance(ref_T_src_bm44)
+        return torch.cat([comb, R_m, t_m], 1)
+
+    def forward(
+        self,
+        ref_feats_bchw: torch.Tensor,
+        src_feats_bmchw: torch.Tensor,
+        src_T_ref_bm44: torch.Tensor,
+        ref_T_src_bm44: torch.Tensor,
+        src_K_bm44: torch.Tensor,
+        ref_invK_b44: torch.Tensor,
+        return_mask: bool = False,
+        fast: bool = True,
+    ):
+        """Cost volume [B, D, H, W] (higher = more likely), argmax depth [B, H, W] (m), mask [B, H, W] | None.
+
+        ``src_T_ref_bm44`` = src_cam_T_ref_cam, ``ref_T_src_bm44`` = ref_cam_T_src_cam (source pose in the
+        reference frame); ``src_K_bm44`` / ``ref_invK_b44`` at the matching-grid resolution.
+        """
+        self._check(ref_feats_bchw, src_feats_bmchw)
+        B, M, C, H, W = src_feats_bmchw.shape
+        if M != self.num_sources or C != self.matching_dim:
+            raise ValueError(
+                f"this feature volume expects {self.num_sources} sources with {self.matching_dim}-dim features, "
+                f"got {M} sources with {C}"
+            )
+        if fast:
+            return self._forward_fast(ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
+                                      ref_invK_b44, return_mask)
+        planes = self.depth_planes().to(ref_feats_bchw.device)
+        ref = ref_feats_bchw.float()
+        N = H * W
+        pose = self._pose_meta(ref_T_src_bm44)[:, :, None, None].expand(B, 3 * M, H, W)
+        centres = ref_T_src_bm44[:, :, :3, 3]  # [B,M,3] source centres in ref frame
+        costs, mask = [], None
+        for i, d in enumerate(planes):
+            X_b4n, pix, z, warped = self._plane_slow(d, src_feats_bmchw, src_T_ref_bm44, src_K_bm44, ref_invK_b44)
+            m = (z > 0).float().view(B, M, H, W)
+            dot = (ref[:, None] * warped).sum(2) * m
+            X = X_b4n[:, :3]  # [B,3,N]
+            ref_ray = F.normalize(X, dim=1)
+            src_ray = F.normalize(X[:, None] - centres[..., None], dim=2)  # [B,M,3,N]
+            angle = F.cosine_similarity(ref_ray[:, None], src_ray, dim=2, eps=1e-5)  # [B,M,N]
+            feats = torch.cat(
+                [
+                    warped.reshape(B, M * C, H, W),
+                    ref,
+                    m,
+                    z.view(B, M, H, W),
+                    d.view(1, 1, 1, 1).expand(B, 1, H, W),
+                    dot,
+                    angle.view(B, M, H, W),
+                    ref_ray.view(B, 3, H, W),
+                    src_ray.reshape(B, 3 * M, H, W),
+                    pose,
+                ],
+                1,
+            )
+            costs.append(self.mlp(feats.permute(0, 2, 3, 1)).squeeze(-1))
+            if return_mask and i == len(planes) - 1:
+                mask = self._overall_mask(pix, z)
+        cost = torch.stack(costs, 1)
+        return cost, self._finish(cost), mask
+
+    def _split_weights(self):
+        """First-layer weight split: (W_var [H1, 4M+MC+3M], W_const [H1, C+3+3M], w_depth [H1], bias [H1])."""
+        L = self._layout()
+        W1 = self.mlp.net[0].weight
+        var = torch.cat([W1[:, L["warp"]], W1[:, L["mask"]], W1[:, L["z"]], W1[:, L["dot"]], W1[:, L["angle"]],
+                         W1[:, L["src_ray"]]], 1)
+        const = torch.cat([W1[:, L["ref"]], W1[:, L["ref_ray"]], W1[:, L["pose"]]], 1)
+        return var, const, W1[:, L["depth"]].squeeze(1), self.mlp.net[0].bias
+
+    def _forward_fast(self, ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
+                      ref_invK_b44, return_mask):
+        B, M, C, H, W = src_feats_bmchw.shape
+        N = H * W
+        dev = ref_feats_bchw.device
+        planes = self.depth_planes().to(dev)
+        ref = ref_feats_bchw.float().reshape(B, C, N)
+        rays, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
+        centres = ref_T_src_bm44[:, :, :3, 3:]  # [B,M,3,1]
+        ref_ray = F.normalize(rays, dim=1)  # [B,3,N] (normalize(d·r) = normalize(r))
+        W_var, W_const, w_depth, b1 = self._split_weights()
+        const_in = torch.cat([ref, ref_ray, self._pose_meta(ref_T_src_bm44)[:, :, None].expand(B, 3 * M, N)], 1)
+        h_const = W_const @ const_in + b1[None, :, None]  # [B,H1,N]
+        ref_b1c1n = ref.view(B, 1, C, 1, N)
+        chunks, mask = [], None
+        for s in range(0, self.num_planes, self.chunk_planes):
+            d_c = planes[s : s + self.chunk_planes]
+            Dc = d_c.numel()
+            pix, z = self._project_chunk(A, t, d_c)  # [B,M,2,Dc,N], [B,M,Dc,N]
+            warped = self._warp_chunk(src_feats_bmchw, pix)  # [B,M,C,Dc,N]
+            m = (z > 0).to(warped.dtype)
+            dot = (warped * ref_b1c1n).sum(2) * m
+            src_ray = F.normalize(rays[:, None, :, None, :] * d_c.view(1, 1, 1, Dc, 1) - centres[..., None], dim=2)
+            angle = (ref_ray[:, None, :, None, :] * src_ray).sum(2)
+            var = torch.cat([warped.reshape(B, M * C, Dc, N), m, z, dot, angle, src_ray.reshape(B, 3 * M, Dc, N)], 1)
+            h = (W_var @ var.view(B, -1, Dc * N)).view(B, -1, Dc, N)
+            h = h + h_const[:, :, None, :] + (w_depth[:, None] * d_c[None, :])[None, :, :, None]
+            h = h.view(B, -1, Dc * N)
+            for layer in list(self.mlp.net)[1:]:
+                if isinstance(layer, nn.Linear):
+                    h = torch.matmul(layer.weight, h) + layer.bias[None, :, None]
+                else:
+                    h = F.leaky_relu(h, layer.negative_slope)
+            out = h  # [B,1,Dc*N]
+            chunks.append(out.view(B, Dc, N).float())
+            if return_mask and s + Dc == self.num_planes:
+                mask = self._overall_mask(pix[:, :, :, -1], z[:, :, -1:])
+        cost = torch.cat(chunks, 1).view(B, self.num_planes, H, W)
+        return cost, self._finish(cost), mask

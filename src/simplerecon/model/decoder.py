@@ -1,0 +1,141 @@
+"""Cost-volume encoder and UNet++-like depth decoder of SimpleRecon (official §6-8).
+
+No normalisation layers; every block is the official ``BasicBlock`` with LeakyReLU(0.2).
+Module names follow the official state dict (``convs.ds_conv_0``, ``convs.in_conv_31``, ...).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+__all__ = ["BasicBlock", "double_basic_block", "CVEncoder", "DepthDecoderPP", "upsample2x"]
+
+
+def upsample2x(x_bchw: torch.Tensor) -> torch.Tensor:
+    """Bilinear ×2 upsampling (align_corners=False)."""
+    return F.interpolate(x_bchw, scale_factor=2, mode="bilinear", align_corners=False)
+
+
+class BasicBlock(nn.Module):
+    """conv3×3(stride) → LeakyReLU(0.2) → conv3×3 → + shortcut → LeakyReLU(0.2); convs with bias.
+
+    The shortcut is the identity when in == out and stride == 1, else ``downsample.0``: a 1×1 conv
+    (stride 1) or a 3×3 conv with padding 1 (stride 2).
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1)
+        self.act = nn.LeakyReLU(0.2, inplace=True)
+        if in_ch != out_ch or stride != 1:
+            conv = nn.Conv2d(in_ch, out_ch, 1) if stride == 1 else nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1)
+            self.downsample = nn.Sequential(conv, nn.Identity())
+        else:
+            self.downsample = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.act(self.conv1(x))
+        out = self.conv2(out)
+        return self.act(out + identity)
+
+
+def double_basic_block(in_ch: int, out_ch: int) -> nn.Sequential:
+    """Two basic blocks, keys ``0.*`` and ``conv_0.*`` (official layout)."""
+    seq = nn.Sequential()
+    seq.add_module("0", BasicBlock(in_ch, out_ch))
+    seq.add_module("conv_0", BasicBlock(out_ch, out_ch))
+    return seq
+
+
+class CVEncoder(nn.Module):
+    """Encodes the cost volume [B, D, H/4, W/4] jointly with image features f1..f4.
+
+    Level i: ``ds_conv_i`` (stride 1 for i = 0, else 2) → concat image feature f_{i+1} → ``conv_i``
+    (two basic blocks, keys ``0.*``/``1.*``). Returns the 4 maps e1..e4 with channels ``out_channels`` at strides 4..32.
+    """
+
+    def __init__(self, num_planes: int, image_channels: Sequence[int], out_channels: Sequence[int] = (64, 128, 256, 384)):
+        super().__init__()
+        if len(image_channels) != 4 or len(out_channels) != 4:
+            raise ValueError("CVEncoder needs 4 image feature widths and 4 output widths")
+        self.out_channels = list(out_channels)
+        self.convs = nn.ModuleDict()
+        prev = num_planes
+        for i in range(4):
+            self.convs[f"ds_conv_{i}"] = BasicBlock(prev, out_channels[i], stride=1 if i == 0 else 2)
+            self.convs[f"conv_{i}"] = nn.Sequential(
+                BasicBlock(out_channels[i] + image_channels[i], out_channels[i]), BasicBlock(out_channels[i], out_channels[i])
+            )
+            prev = out_channels[i]
+
+    def forward(self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        x = cost_volume_bdhw
+        outs = []
+        for i in range(4):
+            x = self.convs[f"ds_conv_{i}"](x)
+            x = torch.cat([x, image_feats[i]], 1)
+            x = self.convs[f"conv_{i}"](x)
+            outs.append(x)
+        return outs
+
+
+class DepthDecoderPP(nn.Module):
+    """UNet++-like decoder producing log depth (metres) at 4 scales (official ``DepthDecoderPP``).
+
+    Inputs X_{i,0}, i = 0..4 with channels ``enc_channels`` (stride 2..32); node
+    X_{i,j} = in_conv_ij(cat[right_conv_i(j-1)(X_{i,j-1}), up(diag_conv_(i+1)(j-1)(X_{i+1,j-1})),
+    up(up_conv_(i+1)j(X_{i+1,j}))]) (the last term only if i + j != 4). Heads ``output_i`` are shared
+    per row; the outputs are those of the last node of each row: s3 ← X31, s2 ← X22, s1 ← X13, s0 ← X04.
+    With ``all_heads=True`` (the official behaviour) the heads of earlier columns are also evaluated
+    (their results are discarded); the default skips them.
+    """
+
+    def __init__(self, enc_channels: Sequence[int], dec_channels: Sequence[int] = (64, 64, 128, 256)):
+        super().__init__()
+        enc, dec = list(enc_channels), list(dec_channels)
+        if len(enc) != 5 or len(dec) != 4:
+            raise ValueError("DepthDecoderPP needs 5 encoder widths and 4 decoder widths")
+        self.enc, self.dec = enc, dec
+        self.convs = nn.ModuleDict()
+        for j in range(1, 5):
+            for i in range(4 - j, -1, -1):
+                n_in = 2
+                right_in = enc[i] if j == 1 else dec[i]
+                self.convs[f"right_conv_{i}{j - 1}"] = BasicBlock(right_in, dec[i])
+                diag_in = enc[i + 1] if j == 1 else dec[i + 1]
+                self.convs[f"diag_conv_{i + 1}{j - 1}"] = BasicBlock(diag_in, dec[i])
+                if i + j != 4:
+                    self.convs[f"up_conv_{i + 1}{j}"] = BasicBlock(dec[i + 1], dec[i])
+                    n_in = 3
+                self.convs[f"in_conv_{i}{j}"] = double_basic_block(n_in * dec[i], dec[i])
+                if f"output_{i}" not in self.convs:
+                    head = nn.Sequential()
+                    head.add_module("0", BasicBlock(dec[i], dec[i]) if i > 0 else nn.Identity())
+                    head.add_module("1", nn.Conv2d(dec[i], 1, 1))
+                    self.convs[f"output_{i}"] = head
+
+    def forward(self, feats: Sequence[torch.Tensor], all_heads: bool = False) -> dict[str, torch.Tensor]:
+        """``feats`` = [X00..X40]; returns {"log_depth_s{i}": [B, 1, H_i, W_i]} for i = 3, 2, 1, 0."""
+        X = {(i, 0): f for i, f in enumerate(feats)}
+        out: dict[str, torch.Tensor] = {}
+        for j in range(1, 5):
+            for i in range(4 - j, -1, -1):
+                parts = [
+                    self.convs[f"right_conv_{i}{j - 1}"](X[(i, j - 1)]),
+                    upsample2x(self.convs[f"diag_conv_{i + 1}{j - 1}"](X[(i + 1, j - 1)])),
+                ]
+                if i + j != 4:
+                    parts.append(upsample2x(self.convs[f"up_conv_{i + 1}{j}"](X[(i + 1, j)])))
+                X[(i, j)] = self.convs[f"in_conv_{i}{j}"](torch.cat(parts, 1))
+                if all_heads or i + j == 4:
+                    out[f"log_depth_s{i}"] = self.convs[f"output_{i}"](X[(i, j)])
+            # free nodes no longer needed (column j-1 is consumed)
+            for i in range(0, 5 - j + 1):
+                X.pop((i, j - 1), None)
+        return {f"log_depth_s{i}": out[f"log_depth_s{i}"] for i in (3, 2, 1, 0)}

@@ -1,0 +1,504 @@
+"""The SimpleRecon depth network: low-level forward contract and the ``predict`` user API.
+
+Low-level forward (see docs/DESIGN.md)::
+
+    out = model(images_bv3hw, K_bv44, world_T_cam_bv44)
+
+* ``images_bv3hw`` float [B, V, 3, H, W], ImageNet-normalised RGB at the model's image size;
+  view 0 is the reference, views 1..V-1 the sources in the order the model expects
+  (ascending DVMVS pose distance to the reference, see :func:`order_sources`).
+* ``K_bv44`` float [B, V, 4, 4] (or [B, V, 3, 3]) intrinsics at the image resolution, pixel
+  centres at (u + 0.5, v + 0.5).
+* ``world_T_cam_bv44`` float [B, V, 4, 4] camera-to-world poses (X_w = world_T_cam @ X_c).
+
+Returns ``log_depth_s0..s3`` ([B, 1, H/2, W/2] ... [B, 1, H/16, W/16], natural log of metres),
+``depth_s0..s3`` (exp of those), ``argmax_depth`` [B, H/4, W/4] (depth of the best plane, metres)
+and ``mask`` [B, H/4, W/4] bool (``None`` for the dot-product volume or ``return_mask=False``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence, Union
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from simplerecon import geometry
+from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
+from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
+from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
+from simplerecon.model.presets import ModelConfig
+
+__all__ = [
+    "DepthModel",
+    "DepthPrediction",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "normalize_images",
+    "prepare_image",
+    "order_sources",
+    "MatchingFeatureCache",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+ImageLike = Union[np.ndarray, torch.Tensor]
+
+
+class _LossBuffers(nn.Module):
+    """Holder of the official loss-module buffers (``backproject.pix_coords_13N``, ``project.eps``)."""
+
+    def __init__(self, height: int, width: int, with_project: bool):
+        super().__init__()
+        self.backproject = BackprojectBuffer(height, width)
+        if with_project:
+            self.project = ProjectBuffer()
+
+
+def normalize_images(images_bchw_01: torch.Tensor) -> torch.Tensor:
+    """ImageNet normalisation of float RGB in [0, 1] with channels at dim -3 (float32 math)."""
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=images_bchw_01.device).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=images_bchw_01.device).view(3, 1, 1)
+    return (images_bchw_01.float() - mean) / std
+
+
+def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch.Tensor:
+    """Any RGB image -> ImageNet-normalised float32 [3, h, w] at ``size`` = (w, h).
+
+    Accepts uint8 [H, W, 3] (NumPy or torch), uint8 [3, H, W] tensors, or float tensors
+    [3, H, W] / [H, W, 3] in [0, 1]. Resizing is bilinear with antialiasing (like PIL's bilinear
+    resize used by the official loader); no resize when the size already matches.
+    """
+    t = torch.as_tensor(np.ascontiguousarray(image) if isinstance(image, np.ndarray) else image)
+    if t.dim() != 3:
+        raise ValueError(f"an image must be [H, W, 3] or [3, H, W], got shape {tuple(t.shape)}")
+    if t.shape[-1] == 3 and t.shape[0] != 3:
+        t = t.permute(2, 0, 1)
+    elif t.shape[0] != 3:
+        raise ValueError(f"an image must have 3 colour channels, got shape {tuple(t.shape)}")
+    if device is not None:
+        t = t.to(device)
+    if t.dtype == torch.uint8:
+        x = t.float() / 255.0
+    elif t.is_floating_point():
+        x = t.float()
+    else:
+        raise ValueError(f"images must be uint8 or float in [0, 1], got {t.dtype}")
+    w, h = size
+    if tuple(x.shape[-2:]) != (h, w):
+        x = F.interpolate(x[None], size=(h, w), mode="bilinear", align_corners=False,
+                          antialias=bool(x.shape[-2] > h or x.shape[-1] > w))[0]
+    return normalize_images(x)
+
+
+def _K44(K: Any) -> torch.Tensor:
+    """[..., 3, 3] or [..., 4, 4] -> float64 [..., 4, 4]."""
+    K = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K).double()
+    if K.shape[-2:] == (4, 4):
+        return K.clone()
+    if K.shape[-2:] != (3, 3):
+        raise ValueError(f"intrinsics must be 3x3 or 4x4, got shape {tuple(K.shape)}")
+    out = torch.zeros(*K.shape[:-2], 4, 4, dtype=torch.float64, device=K.device)
+    out[..., :3, :3] = K
+    out[..., 3, 3] = 1
+    return out
+
+
+def _pose44(T: Any, what: str) -> torch.Tensor:
+    T = torch.as_tensor(np.asarray(T) if not isinstance(T, torch.Tensor) else T).double()
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"{what} must be 4x4 world_T_cam matrices, got shape {tuple(T.shape)}")
+    if not torch.isfinite(T).all():
+        raise ValueError(f"{what} contains non-finite values")
+    return T
+
+
+def order_sources(ref_world_T_cam_44: Any, src_world_T_cam_m44: Any, num_sources: int) -> list[int]:
+    """Source indices in the order the model expects, padded to ``num_sources``.
+
+    Sources are sorted by ascending DVMVS pose distance (``geometry.pose_distance`` of
+    ``relative_pose(ref, src)``). With fewer than ``num_sources`` the best ones are repeated
+    (cyclically, then re-sorted so repeats sit next to each other), as the official loader fills
+    short tuples with repeats of chosen sources. Raises ValueError with no or too many sources.
+    """
+    ref = _pose44(ref_world_T_cam_44, "reference pose")
+    src = _pose44(src_world_T_cam_m44, "source poses")
+    m = src.shape[0]
+    if m < 1:
+        raise ValueError("predict needs at least one source frame")
+    if m > num_sources:
+        raise ValueError(
+            f"got {m} source frames but the model takes {num_sources}; choose them first "
+            "(e.g. with simplerecon.data.tuples / keyframes)"
+        )
+    dist = geometry.pose_distance(geometry.relative_pose(ref[None], src))[0]
+    order = sorted(range(m), key=lambda i: (float(dist[i]), i))
+    filled = [order[i % m] for i in range(num_sources)]
+    return sorted(filled, key=lambda i: (float(dist[i]), order.index(i)))
+
+
+@dataclass
+class DepthPrediction:
+    """Result of :meth:`DepthModel.predict` (CPU tensors; batched fields have a leading B).
+
+    * ``depth``: metric z-depth [B, h, w] (float32, metres) at the output resolution (model image / 2).
+    * ``K``: float64 [B, 3, 3] intrinsics of ``depth`` (pixel centres at +0.5).
+    * ``argmax_depth``: [B, h/2, w/2] depth of the best cost-volume plane; ``K_argmax`` its intrinsics.
+    * ``mask``: [B, h/2, w/2] bool cost-volume validity, or ``None`` (dot-product model).
+    * ``source_order``: per batch element, the input source indices fed to the network.
+    * ``outputs``: the raw forward dict (device tensors).
+    """
+
+    depth: torch.Tensor
+    K: torch.Tensor
+    argmax_depth: torch.Tensor
+    K_argmax: torch.Tensor
+    mask: Optional[torch.Tensor]
+    source_order: list
+    outputs: dict = field(repr=False, default_factory=dict)
+
+    def squeeze(self) -> "DepthPrediction":
+        """Drop the batch dimension of a batch of one."""
+        return DepthPrediction(
+            self.depth[0], self.K[0], self.argmax_depth[0], self.K_argmax[0],
+            None if self.mask is None else self.mask[0], self.source_order[0], self.outputs,
+        )
+
+
+class MatchingFeatureCache:
+    """Per-frame matching features for streaming reuse (a frame is encoded once, reused as a source).
+
+    ``cache.get(key)`` / ``cache.put(key, feats_chw)``; keeps the ``capacity`` most recent keys.
+    """
+
+    def __init__(self, capacity: int = 64):
+        self.capacity = capacity
+        self._d: dict[Any, torch.Tensor] = {}
+
+    def get(self, key: Any) -> Optional[torch.Tensor]:
+        v = self._d.pop(key, None)
+        if v is not None:
+            self._d[key] = v
+        return v
+
+    def put(self, key: Any, feats_chw: torch.Tensor) -> None:
+        self._d.pop(key, None)
+        self._d[key] = feats_chw
+        while len(self._d) > self.capacity:
+            self._d.pop(next(iter(self._d)))
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __contains__(self, key: Any) -> bool:
+        return key in self._d
+
+
+class DepthModel(nn.Module):
+    """SimpleRecon: image prior + matching encoder + cost volume + CV encoder + UNet++ decoder.
+
+    Build with :func:`simplerecon.model.build_model` or load with :func:`simplerecon.load_model`.
+    ``fast`` (default True) selects the fast inference path (batched matching encoder, chunked
+    cost volume, no discarded decoder heads); ``fast=False`` is the straightforward path that
+    mirrors the official computation plane by plane.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        W, H = config.image_width, config.image_height
+        self.encoder = build_image_encoder(config.image_encoder)
+        enc_ch = list(self.encoder.num_ch_enc)
+        self.cost_volume_net = CVEncoder(config.num_planes, enc_ch[1:], config.cv_channels)
+        self.depth_decoder = DepthDecoderPP([enc_ch[0], *config.cv_channels], config.dec_channels)
+        self.mv_depth_loss = _LossBuffers(H // 2, W // 2, with_project=True)
+        self.compute_normals = _LossBuffers(H // 2, W // 2, with_project=False)
+        mh, mw = H // 4, W // 4
+        if config.volume == "mlp":
+            self.cost_volume = FeatureVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth,
+                                             config.num_sources, config.matching_dim, config.mlp_hidden)
+        else:
+            self.cost_volume = DotProductVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth)
+        self.matching_model = MatchingEncoder(config.matching_dim)
+        self.fast = True
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the network input."""
+        return self.config.image_width, self.config.image_height
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def set_image_size(self, width: int, height: int) -> None:
+        """Run at another input size (multiples of 32): regenerates the resolution-dependent buffers."""
+        self.config = self.config.replace(image_width=int(width), image_height=int(height))
+        self.cost_volume.set_resolution(height // 4, width // 4)
+        self.mv_depth_loss.backproject.set_resolution(height // 2, width // 2)
+        self.compute_normals.backproject.set_resolution(height // 2, width // 2)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As ``nn.Module.load_state_dict``, but resolution-dependent ``pix_coords_13N`` buffers of another
+        image size are replaced by this model's (they are recomputable), so a checkpoint trained at
+        512x384 loads into a model of any size."""
+        own = dict(self.named_buffers())
+        sd = dict(state_dict)
+        for k in list(sd):
+            if k.endswith("pix_coords_13N") and k in own and tuple(sd[k].shape) != tuple(own[k].shape):
+                sd[k] = own[k].detach().clone()
+        return super().load_state_dict(sd, strict=strict, assign=assign)
+
+    # ------------------------------------------------------------------ building blocks
+    def matching_features(self, images_b3hw: torch.Tensor, batched: bool = True) -> torch.Tensor:
+        """Matching features [N, C, H/4, W/4] of ImageNet-normalised images [N, 3, H, W].
+
+        Compute once per frame and pass to ``forward(matching_feats_bvchw=...)`` for reuse.
+        """
+        if batched:
+            return self.matching_model(images_b3hw)
+        return torch.cat([self.matching_model(images_b3hw[i : i + 1]) for i in range(images_b3hw.shape[0])], 0)
+
+    def _check_inputs(self, images_bv3hw, K_bv44, world_T_cam_bv44):
+        if images_bv3hw.dim() != 5 or images_bv3hw.shape[2] != 3:
+            raise ValueError(f"images must be [B, V, 3, H, W], got {tuple(images_bv3hw.shape)}")
+        B, V, _, H, W = images_bv3hw.shape
+        if (W, H) != self.image_size:
+            raise ValueError(
+                f"images are {W}x{H} but the model runs at {self.image_size[0]}x{self.image_size[1]}; resize them "
+                "(model.predict does) or call model.set_image_size(W, H)"
+            )
+        if V != self.config.num_views and isinstance(self.cost_volume, FeatureVolume):
+            raise ValueError(f"the {self.config.name} model takes {self.config.num_views} views, got {V}")
+        if V < 2:
+            raise ValueError("need a reference and at least one source view")
+        if K_bv44.shape[:2] != (B, V) or K_bv44.shape[-2:] not in ((4, 4), (3, 3)):
+            raise ValueError(f"K must be [B, V, 4, 4] matching images [B={B}, V={V}], got {tuple(K_bv44.shape)}")
+        if tuple(world_T_cam_bv44.shape) != (B, V, 4, 4):
+            raise ValueError(f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}")
+
+    def forward(
+        self,
+        images_bv3hw: torch.Tensor,
+        K_bv44: torch.Tensor,
+        world_T_cam_bv44: torch.Tensor,
+        *,
+        cam_T_world_bv44: Optional[torch.Tensor] = None,
+        ref_invK_s1_b44: Optional[torch.Tensor] = None,
+        matching_feats_bvchw: Optional[torch.Tensor] = None,
+        fast: Optional[bool] = None,
+        return_mask: bool = True,
+        flip_prior: bool = False,
+        return_cost_volume: bool = False,
+    ) -> dict[str, Optional[torch.Tensor]]:
+        """Low-level forward (module docstring). Optional inputs:
+
+        * ``cam_T_world_bv44``: world-to-camera [B, V, 4, 4] (default: rigid inverse of the poses).
+        * ``ref_invK_s1_b44``: inverse of the reference K at the matching grid (image/4) (default:
+          float64 inverse).
+        * ``matching_feats_bvchw``: precomputed :meth:`matching_features` of all V views
+          [B, V, C, H/4, W/4] (streaming reuse); the images are then only used for the image prior.
+        * ``flip_prior``: training augmentation (official in-model flip): the image-prior path sees
+          horizontally flipped images; outputs are flipped back.
+        """
+        fast = self.fast if fast is None else fast
+        self._check_inputs(images_bv3hw, K_bv44, world_T_cam_bv44)
+        B, V, _, H, W = images_bv3hw.shape
+        dev = images_bv3hw.device
+        with torch.autocast(device_type=dev.type, enabled=False):
+            K = K_bv44.float()
+            if K.shape[-1] == 3:
+                K = _K44(K).to(dev).float()
+            world_T_cam = world_T_cam_bv44.float()
+            if cam_T_world_bv44 is None:
+                cam_T_world = geometry.invert_pose(world_T_cam_bv44.double()).float()
+            else:
+                cam_T_world = cam_T_world_bv44.float()
+            K_s1 = geometry.scale_intrinsics(K, (W, H), (W // 4, H // 4))
+            if ref_invK_s1_b44 is None:
+                ref_invK = torch.linalg.inv(K_s1[:, 0].double()).float()
+            else:
+                ref_invK = ref_invK_s1_b44.float()
+            src_T_ref = cam_T_world[:, 1:] @ world_T_cam[:, :1]  # src_cam_T_ref_cam [B,M,4,4]
+            ref_T_src = cam_T_world[:, :1] @ world_T_cam[:, 1:]  # ref_cam_T_src_cam [B,M,4,4]
+
+        images = images_bv3hw
+        if flip_prior:
+            images = torch.flip(images, dims=[-1])
+        ref_image = images[:, 0]
+        cur_feats = self.encoder(ref_image)
+
+        if matching_feats_bvchw is None:
+            flat = images.reshape(B * V, 3, H, W)
+            feats = self.matching_features(flat, batched=fast)
+            feats = feats.view(B, V, *feats.shape[1:])
+            if flip_prior:
+                feats = torch.flip(feats, dims=[-1])
+        else:
+            feats = matching_feats_bvchw
+            if feats.dim() != 5 or feats.shape[:2] != (B, V):
+                raise ValueError(f"matching_feats_bvchw must be [B={B}, V={V}, C, h, w], got {tuple(feats.shape)}")
+
+        cost, argmax_depth, mask = self.cost_volume(
+            feats[:, 0], feats[:, 1:], src_T_ref, ref_T_src, K_s1[:, 1:], ref_invK, return_mask=return_mask, fast=fast
+        )
+        if flip_prior:
+            cost = torch.flip(cost, dims=[-1])
+        cost_in = cost.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost
+        cv_feats = self.cost_volume_net(cost_in, cur_feats[1:])
+        log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast)
+
+        out: dict[str, Optional[torch.Tensor]] = {}
+        for i in (3, 2, 1, 0):
+            ld = log_depths[f"log_depth_s{i}"].float()
+            if flip_prior:
+                ld = torch.flip(ld, dims=[-1])
+            out[f"log_depth_s{i}"] = ld
+        for i in (3, 2, 1, 0):
+            out[f"depth_s{i}"] = torch.exp(out[f"log_depth_s{i}"])
+        out["argmax_depth"] = argmax_depth
+        out["mask"] = mask if (return_mask and mask is not None) else None
+        if return_cost_volume:
+            out["cost_volume"] = cost
+        return out
+
+    # ------------------------------------------------------------------ user API
+    def _autocast(self, precision: str, device: torch.device):
+        if precision in ("fp32", "float32", None):
+            return contextlib.nullcontext()
+        dtypes = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16}
+        if precision not in dtypes:
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
+        if device.type == "cpu" and dtypes[precision] == torch.float16:
+            raise ValueError("fp16 is only supported on CUDA; use precision='bf16' on CPU")
+        return torch.autocast(device_type=device.type, dtype=dtypes[precision])
+
+    def predict(
+        self,
+        ref_image: ImageLike,
+        ref_K: Any,
+        ref_world_T_cam: Any,
+        src_images: Sequence[ImageLike],
+        src_Ks: Any,
+        src_world_T_cams: Any,
+        *,
+        precision: str = "fp32",
+        fast: bool = True,
+        feature_cache: Optional[MatchingFeatureCache] = None,
+        frame_ids: Optional[Sequence[Any]] = None,
+    ) -> DepthPrediction:
+        """Depth for one reference frame from 1..V-1 source frames (unbatched result).
+
+        Images: uint8 [H, W, 3] (or tensors, see :func:`prepare_image`) at any resolution, each with its
+        intrinsics (3x3 or 4x4, pixels, at that image's resolution) and ``world_T_cam`` pose (4x4,
+        camera-to-world, metres). Returns depth [h, w] at the output resolution (model image / 2) with
+        its K [3, 3], argmax depth, mask and the source order used. ``frame_ids`` (reference first, then
+        sources) with a ``feature_cache`` reuse matching features of frames seen before.
+        """
+        ids = None if frame_ids is None else [list(frame_ids)]
+        res = self.predict_batch([ref_image], [ref_K], [ref_world_T_cam], [list(src_images)], [src_Ks],
+                                 [src_world_T_cams], precision=precision, fast=fast, feature_cache=feature_cache,
+                                 frame_ids=ids)
+        return res.squeeze()
+
+    def predict_batch(
+        self,
+        ref_images: Sequence[ImageLike],
+        ref_Ks: Any,
+        ref_world_T_cams: Any,
+        src_images: Sequence[Sequence[ImageLike]],
+        src_Ks: Any,
+        src_world_T_cams: Any,
+        *,
+        precision: str = "fp32",
+        fast: bool = True,
+        feature_cache: Optional[MatchingFeatureCache] = None,
+        frame_ids: Optional[Sequence[Sequence[Any]]] = None,
+    ) -> DepthPrediction:
+        """Batched :meth:`predict`: B references, each with its own list of sources (B results, leading B)."""
+        B = len(ref_images)
+        if B == 0:
+            raise ValueError("predict_batch needs at least one reference frame")
+        if not (len(ref_Ks) == len(ref_world_T_cams) == len(src_images) == len(src_Ks) == len(src_world_T_cams) == B):
+            raise ValueError("predict_batch: all per-reference arguments must have the same length")
+        dev = self.device
+        Wm, Hm = self.image_size
+        M = self.config.num_sources
+        images, Ks, poses, orders, ids = [], [], [], [], []
+        for b in range(B):
+            srcs = list(src_images[b])
+            sK = _K44(src_Ks[b])
+            sT = _pose44(src_world_T_cams[b], "source poses")
+            if sK.dim() == 2:
+                sK = sK[None]
+            if sT.dim() == 2:
+                sT = sT[None]
+            if not (len(srcs) == sK.shape[0] == sT.shape[0]):
+                raise ValueError(
+                    f"reference {b}: {len(srcs)} source images but {sK.shape[0]} intrinsics and {sT.shape[0]} poses"
+                )
+            rK = _K44(ref_Ks[b])
+            rT = _pose44(ref_world_T_cams[b], "reference pose")
+            order = order_sources(rT, sT, M)
+            orders.append(order)
+            view_imgs = [ref_images[b]] + [srcs[i] for i in order]
+            view_K = [rK] + [sK[i] for i in order]
+            view_T = [rT] + [sT[i] for i in order]
+            if frame_ids is not None:
+                fid = list(frame_ids[b])
+                ids.append([fid[0]] + [fid[1 + i] for i in order])
+            imgs, Kb = [], []
+            for img, K in zip(view_imgs, view_K):
+                t = torch.as_tensor(img) if not isinstance(img, np.ndarray) else None
+                shape = img.shape
+                h, w = (shape[0], shape[1]) if shape[-1] == 3 and shape[0] != 3 else (shape[1], shape[2])
+                imgs.append(prepare_image(img, (Wm, Hm), device=dev))
+                Kb.append(geometry.scale_intrinsics(K, (w, h), (Wm, Hm)))
+            images.append(torch.stack(imgs))
+            Ks.append(torch.stack(Kb))
+            poses.append(torch.stack(view_T))
+        images_bv3hw = torch.stack(images)
+        K_bv44 = torch.stack(Ks)
+        T_bv44 = torch.stack(poses)
+
+        with torch.inference_mode():
+            feats = None
+            if feature_cache is not None and frame_ids is not None:
+                feats = self._cached_features(images_bv3hw, ids, feature_cache, fast)
+            with self._autocast(precision, dev):
+                out = self.forward(images_bv3hw, K_bv44.float().to(dev), T_bv44.float().to(dev),
+                                   cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
+                                   matching_feats_bvchw=feats, fast=fast, return_mask=True)
+        K_out = geometry.scale_intrinsics(K_bv44[:, 0, :3, :3], (Wm, Hm), (Wm // 2, Hm // 2))
+        K_arg = geometry.scale_intrinsics(K_bv44[:, 0, :3, :3], (Wm, Hm), (Wm // 4, Hm // 4))
+        mask = out["mask"]
+        return DepthPrediction(
+            depth=out["depth_s0"][:, 0].float().cpu(),
+            K=K_out,
+            argmax_depth=out["argmax_depth"].float().cpu(),
+            K_argmax=K_arg,
+            mask=None if mask is None else mask.cpu(),
+            source_order=orders,
+            outputs=out,
+        )
+
+    def _cached_features(self, images_bv3hw, ids, cache: MatchingFeatureCache, fast: bool) -> torch.Tensor:
+        B, V = images_bv3hw.shape[:2]
+        todo = {}
+        for b in range(B):
+            for v in range(V):
+                if ids[b][v] not in cache and ids[b][v] not in todo:
+                    todo[ids[b][v]] = images_bv3hw[b, v]
+        if todo:
+            keys = list(todo)
+            f = self.matching_features(torch.stack([todo[k] for k in keys]), batched=fast)
+            for k, fk in zip(keys, f):
+                cache.put(k, fk)
+        return torch.stack([torch.stack([cache.get(ids[b][v]) for v in range(V)]) for b in range(B)])
