@@ -123,7 +123,11 @@ class _DenseTSDF:
             verts, _, _, _ = measure.marching_cubes(t, level=0.0, mask=cube, allow_degenerate=False)
         except (ValueError, RuntimeError):
             return np.zeros((0, 3))
-        return verts * self.voxel + self.origin
+        # Keep only vertices whose edge joins two observed voxels (robust to the mask convention).
+        lo = np.clip(np.floor(verts).astype(np.int64), 0, self.dims - 1)
+        hi = np.clip(np.ceil(verts).astype(np.int64), 0, self.dims - 1)
+        ok = obs[lo[:, 0], lo[:, 1], lo[:, 2]] & obs[hi[:, 0], hi[:, 1], hi[:, 2]]
+        return verts[ok] * self.voxel + self.origin
 
 
 def refuse_mesh(
