@@ -18,7 +18,8 @@ before the reference, then with repeats of chosen sources (``random.Random(seed)
 generator per scan so each scan's tuples do not depend on the others). A reference with no
 candidate at all (the first frame) gives no tuple; in ``default`` a first keyframe (start of the
 scan or after lost tracking) gives none either. Sources are always written in ascending
-combined pose distance to the reference.
+combined pose distance to the reference. The dense/offline buffers ignore tracking gaps (poses
+on both sides of a gap are in the same world frame); only ``default`` restarts after lost tracking.
 
 File format (official): one tuple per line, ``scan_id ref_id src_id_1 ... src_id_7``,
 whitespace separated.
