@@ -138,10 +138,17 @@ def nn_distances(query_n3: np.ndarray, ref_m3: np.ndarray, clamp: float | None =
     if len(r) == 0:
         return np.full(len(q), fill)
     tree = cKDTree(r, balanced_tree=False, compact_nodes=False)
+    # Query in a spatially coherent order (cells of 1/200 of the extent): ~2x faster on
+    # randomly ordered samples thanks to cache locality; results are put back in input order.
+    lo = q.min(0)
+    cell = max(float((q.max(0) - lo).max()) / 200.0, 1e-9)
+    c = np.floor((q - lo) / cell).astype(np.int64)
+    order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
+    d = np.empty(len(q))
     if clamp is None:
-        d, _ = tree.query(q, k=1, workers=-1)
+        d[order], _ = tree.query(q[order], k=1, workers=-1)
         return d
-    d, _ = tree.query(q, k=1, workers=-1, distance_upper_bound=float(clamp) * (1 + 1e-9))
+    d[order], _ = tree.query(q[order], k=1, workers=-1, distance_upper_bound=float(clamp) * (1 + 1e-9))
     return np.minimum(d, float(clamp))
 
 
