@@ -1,0 +1,443 @@
+"""Rendering of a synthetic room: exact z-depth and a realistic-looking colour image.
+
+Two backends share one interface (``Renderer.render(world_T_cam) -> (radiance, depth)``):
+
+* ``"gl"``: OpenGL 3.3 through moderngl on a headless EGL context (Mesa llvmpipe on a CPU-only
+  machine). Lambertian shading with point lights and cube shadow maps (rendered once per room),
+  hemispherical ambient light, emissive lamps/windows, 4× supersampled colour.
+* ``"raycast"``: Open3D ``RaycastingScene`` (CPU) for depth plus the same shading in NumPy,
+  with shadow rays; used when no OpenGL context can be created. Slower, otherwise equivalent.
+
+Depth is the camera-frame z (metres) of the surface seen through each pixel centre
+(u + 0.5, v + 0.5), for OpenCV pinhole intrinsics K. Poses are ``world_T_cam``
+(camera -> world, OpenCV axes: x right, y down, z forward).
+
+:func:`camera_effects` turns linear radiance into a uint8 photo: auto exposure, vignetting,
+tone curve, slight blur, shot/read noise (JPEG compression happens when writing).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from simplerecon.data.synthetic.room import Room
+from simplerecon.geometry import invert_pose
+
+__all__ = ["Renderer", "make_renderer", "camera_effects", "available_backends"]
+
+NEAR, FAR = 0.02, 30.0
+SHADOW_SIZE = 512
+MAX_LIGHTS = 4
+
+_VS = """
+#version 330
+uniform mat4 cam_T_world;
+uniform vec4 intr;      // fx, fy, cx, cy in pixels
+uniform vec2 size;      // width, height in pixels
+in vec3 in_pos; in vec3 in_normal; in vec2 in_uv; in float in_layer; in vec3 in_tint; in float in_emit;
+out vec3 v_world; out vec3 v_normal; out vec2 v_uv; out float v_layer; out vec3 v_tint; out float v_emit; out float v_z;
+void main() {
+    vec4 pc = cam_T_world * vec4(in_pos, 1.0);
+    float z = pc.z;
+    // OpenCV projection u = fx x/z + cx with the pixel-corner origin; NDC y grows with v so that
+    // row 0 of the read-back buffer is the top image row.
+    float xc = (2.0 * intr.x / size.x) * pc.x + (2.0 * intr.z / size.x - 1.0) * z;
+    float yc = (2.0 * intr.y / size.y) * pc.y + (2.0 * intr.w / size.y - 1.0) * z;
+    float zc = (%(FAR)s + %(NEAR)s) / (%(FAR)s - %(NEAR)s) * z - 2.0 * %(FAR)s * %(NEAR)s / (%(FAR)s - %(NEAR)s);
+    gl_Position = vec4(xc, yc, zc, z);
+    v_world = in_pos; v_normal = in_normal; v_uv = in_uv; v_layer = in_layer; v_tint = in_tint; v_emit = in_emit; v_z = z;
+}
+""".replace("%(FAR)s", repr(FAR)).replace("%(NEAR)s", repr(NEAR))
+
+_FS_COLOUR = """
+#version 330
+uniform sampler2DArray tex;
+uniform sampler3D vis;        // per-light visibility (shadows), one channel per light
+uniform vec3 vis_origin;      // world position of texture coordinate 0 (m)
+uniform vec3 vis_extent;      // world size covered by the volume (m)
+uniform float vis_offset;     // lookup offset along the normal (m)
+uniform vec3 light_pos[%(L)s];
+uniform vec3 light_col[%(L)s];
+uniform vec3 cam_pos;
+uniform float ambient;
+in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in float v_layer; in vec3 v_tint; in float v_emit; in float v_z;
+layout(location = 0) out vec4 out_colour;
+layout(location = 1) out float out_depth;
+void main() {
+    vec3 albedo = pow(texture(tex, vec3(v_uv, v_layer)).rgb, vec3(2.2)) * v_tint;
+    vec3 n = normalize(v_normal);
+    if (dot(n, cam_pos - v_world) < 0.0) n = -n;
+    vec4 visible = texture(vis, (v_world + n * vis_offset - vis_origin) / vis_extent);
+    vec3 light = vec3(ambient * (0.75 + 0.25 * n.z));
+    for (int i = 0; i < %(L)s; i++) {
+        vec3 l = light_pos[i] - v_world;
+        float d2 = dot(l, l);
+        light += light_col[i] * (max(dot(n, l) * inversesqrt(d2), 0.0) / (d2 + 0.2) * visible[i]);
+    }
+    out_colour = vec4(albedo * light + albedo * v_emit, 1.0);
+    out_depth = v_z;
+}
+""".replace("%(L)s", str(MAX_LIGHTS))
+
+_FS_DIST = """
+#version 330
+uniform vec3 light_p;
+in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in float v_layer; in vec3 v_tint; in float v_emit; in float v_z;
+out float out_dist;
+void main() { out_dist = v_emit > 0.3 ? 1e4 : length(v_world - light_p); }
+"""
+
+
+def _face_rotations() -> list[np.ndarray]:
+    """cam_T_world rotations [3, 3] of the 6 cube faces (+x, -x, +y, -y, +z, -z forward)."""
+    out = []
+    for axis, sign in ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1)):
+        fwd = np.zeros(3)
+        fwd[axis] = sign
+        helper = np.array([0.0, 0, 1]) if axis != 2 else np.array([0.0, 1, 0])
+        right = np.cross(fwd, helper)
+        right /= np.linalg.norm(right)
+        down = np.cross(fwd, right)
+        out.append(np.stack([right, down, fwd]))  # rows: camera axes in world
+    return out
+
+
+def _gl_context():
+    import moderngl
+
+    return moderngl.create_standalone_context(backend="egl")
+
+
+def available_backends() -> list[str]:
+    """Backends that work in this process, in order of preference."""
+    out = []
+    try:
+        ctx = _gl_context()
+        ctx.release()
+        out.append("gl")
+    except Exception:
+        pass
+    try:
+        import open3d  # noqa: F401
+
+        out.append("raycast")
+    except Exception:
+        pass
+    return out
+
+
+class Renderer:
+    """Base class: ``render(world_T_cam [4, 4]) -> (radiance float32 [H, W, 3], depth float32 [H, W] m)``."""
+
+    backend = ""
+
+    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
+        self.room, self.width, self.height = room, int(width), int(height)
+        self.K = np.asarray(K, np.float64)[:3, :3]
+
+    def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class GLRenderer(Renderer):
+    """moderngl / EGL renderer (see module docstring)."""
+
+    backend = "gl"
+
+    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
+        super().__init__(room, width, height, K)
+        import moderngl
+
+        self.ctx = ctx = _gl_context()
+        m = room.mesh
+        data = np.concatenate([m.pos, m.normal, m.uv, m.layer[:, None], m.tint, m.emit[:, None]], 1).astype("f4")
+        self.vbo = ctx.buffer(data.tobytes())
+        self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS_COLOUR)
+        self.dist_prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS_DIST)
+        names = ["in_pos", "in_normal", "in_uv", "in_layer", "in_tint", "in_emit"]
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 2f 1f 3f 1f", *names)])
+        self.dist_vao = ctx.vertex_array(self.dist_prog, [(self.vbo, "3f 36x 1f", "in_pos", "in_emit")])
+        imgs = room.library.images
+        L, S = imgs.shape[0], imgs.shape[1]
+        self.tex = ctx.texture_array((S, S, L), 3, np.ascontiguousarray(imgs).tobytes())
+        self.tex.build_mipmaps()
+        self.tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.tex.anisotropy = 4.0
+        self.tex.repeat_x = self.tex.repeat_y = True
+        self._shadows()
+        W, H = self.width, self.height
+        self.col_rb = ctx.renderbuffer((W, H), 4, dtype="f4")
+        self.dep_rb = ctx.renderbuffer((W, H), 1, dtype="f4")
+        self.zbuf = ctx.depth_renderbuffer((W, H))
+        self.fbo = ctx.framebuffer([self.col_rb, self.dep_rb], self.zbuf)
+
+    def _shadows(self) -> None:
+        """Cube shadow maps of every light (one GL pass per face), baked into a 3-D visibility
+        texture: Lambertian lighting is view independent, so shadows cost one lookup per pixel."""
+        import moderngl
+
+        ctx, S = self.ctx, SHADOW_SIZE
+        lights = self.room.lights[:MAX_LIGHTS]
+        nl = max(len(lights), 1)
+        atlas = ctx.renderbuffer((6 * S, nl * S), 1, dtype="f4")
+        zb = ctx.depth_renderbuffer((6 * S, nl * S))
+        fbo = ctx.framebuffer([atlas], zb)
+        fbo.use()
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        fbo.clear(1e4, 1e4, 1e4, 1e4, depth=1.0)
+        self.dist_prog["intr"].value = (S / 2, S / 2, S / 2, S / 2)
+        self.dist_prog["size"].value = (S, S)
+        for i, light in enumerate(lights):
+            p = np.asarray(light.position, np.float64)
+            self.dist_prog["light_p"].value = tuple(p)
+            for f, R in enumerate(_face_rotations()):
+                T = np.eye(4)
+                T[:3, :3] = R
+                T[:3, 3] = -R @ p
+                ctx.viewport = (f * S, i * S, S, S)
+                self.dist_prog["cam_T_world"].write(T.T.astype("f4").tobytes())
+                self.dist_vao.render()
+        maps = np.frombuffer(fbo.read(components=1, dtype="f4"), "f4").reshape(nl * S, 6 * S).copy()
+        fbo.release()
+        zb.release()
+        atlas.release()
+
+        def visible(i: int, P: np.ndarray) -> np.ndarray:
+            return _cube_lookup(maps[i * S : (i + 1) * S], np.asarray(lights[i].position, np.float64), P)
+
+        origin, extent, vis = visibility_volume(self.room, visible)
+        Z, Y, X = vis.shape[:3]
+        self.vis_tex = ctx.texture3d((X, Y, Z), 4, np.ascontiguousarray(vis).tobytes())
+        self.vis_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.vis_tex.repeat_x = self.vis_tex.repeat_y = self.vis_tex.repeat_z = False
+        pos = np.zeros((MAX_LIGHTS, 3), "f4")
+        col = np.zeros((MAX_LIGHTS, 3), "f4")
+        for i, l in enumerate(lights):
+            pos[i] = l.position
+            col[i] = np.asarray(l.colour) * l.intensity
+        self.prog["light_pos"].write(pos.tobytes())
+        self.prog["light_col"].write(col.tobytes())
+        self.prog["vis_origin"].value = tuple(float(v) for v in origin)
+        self.prog["vis_extent"].value = tuple(float(v) for v in extent)
+        self.prog["vis_offset"].value = float(0.75 * extent[0] / X)
+        self.prog["ambient"].value = float(self.room.ambient)
+        self.prog["tex"].value = 0
+        self.prog["vis"].value = 1
+
+    def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import moderngl
+
+        ctx, W, H = self.ctx, self.width, self.height
+        world_T_cam = np.asarray(world_T_cam, np.float64)
+        T = invert_pose(world_T_cam)
+        self.fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.prog["cam_T_world"].write(T.T.astype("f4").tobytes())
+        self.prog["intr"].value = (self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2])
+        self.prog["size"].value = (W, H)
+        self.prog["cam_pos"].value = tuple(float(v) for v in world_T_cam[:3, 3])
+        self.tex.use(0)
+        self.vis_tex.use(1)
+        self.vao.render()
+        col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(H, W, 4)[..., :3]
+        dep = np.frombuffer(self.fbo.read(components=1, dtype="f4", attachment=1), "f4").reshape(H, W).copy()
+        dep[dep <= 0] = np.nan  # nothing drawn (cracks)
+        return np.ascontiguousarray(col, dtype=np.float32), dep
+
+    def close(self) -> None:
+        self.ctx.release()
+
+
+def _cube_lookup(maps: np.ndarray, light_pos: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Visibility in {0, 1} of world points P [N, 3] from a point light, given its 6 cube-face
+    distance maps side by side (``maps`` [S, 6 S], GL rows bottom-up, faces as _face_rotations)."""
+    S = maps.shape[0]
+    d = P - light_pos
+    a = np.abs(d)
+    axis = np.argmax(a, 1)
+    sign = np.take_along_axis(d, axis[:, None], 1)[:, 0] > 0
+    face = axis * 2 + (~sign)
+    dist = np.linalg.norm(d, axis=1)
+    out = np.zeros(len(P), np.float32)
+    for f, R in enumerate(_face_rotations()):
+        sel = face == f
+        if not sel.any():
+            continue
+        pc = d[sel] @ R.T
+        u = S / 2 * pc[:, 0] / pc[:, 2] + S / 2
+        v = S / 2 * pc[:, 1] / pc[:, 2] + S / 2  # window y == v (see _VS)
+        x = np.clip(u.astype(np.int64), 0, S - 1)
+        y = np.clip(v.astype(np.int64), 0, S - 1)
+        stored = maps[y, f * S + x]
+        out[sel] = (stored + 0.02 + 0.01 * dist[sel] >= dist[sel]).astype(np.float32)
+    return out
+
+
+def visibility_volume(room: Room, visible, voxel: float | None = None):
+    """Per-light visibility sampled on a voxel grid over the room.
+
+    ``visible(i, P [N, 3]) -> [N]`` in [0, 1] for light i. Returns (origin [3], extent [3], vis
+    uint8 [Z, Y, X, 4]) where texture coordinate (0..1)^3 spans origin .. origin + extent.
+    """
+    W, D, H = room.size
+    if voxel is None:
+        voxel = max(0.05, (W * D * H / 6e5) ** (1 / 3))
+    shape = [max(2, int(math.ceil(s / voxel)) + 2) for s in (W, D, H)]
+    origin = np.array([-voxel, -voxel, -voxel])
+    extent = np.array(shape) * voxel
+    xs, ys, zs = (origin[k] + (np.arange(shape[k]) + 0.5) * voxel for k in range(3))
+    Z, Y, X = np.meshgrid(zs, ys, xs, indexing="ij")
+    P = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+    vis = np.zeros((P.shape[0], 4), np.uint8)
+    for i in range(min(len(room.lights), MAX_LIGHTS)):
+        vis[:, i] = (np.clip(visible(i, P), 0, 1) * 255 + 0.5).astype(np.uint8)
+    return origin, extent, vis.reshape(len(zs), len(ys), len(xs), 4)
+
+
+class RaycastRenderer(Renderer):
+    """Open3D RaycastingScene renderer with NumPy shading (CPU fallback, no OpenGL needed)."""
+
+    backend = "raycast"
+
+    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
+        super().__init__(room, width, height, K)
+        import open3d as o3d
+
+        m = room.mesh
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(m.pos, o3d.core.float32), o3d.core.Tensor(m.faces().astype(np.uint32), o3d.core.uint32))
+        self.o3d = o3d
+        self.images = room.library.images.astype(np.float32) / 255.0
+        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        Kinv = np.linalg.inv(self.K)
+        pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).reshape(-1, 3)
+        self.rays_cam = pix @ Kinv.T  # z = 1: t_hit is z-depth
+
+    def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
+        rays = np.concatenate([origins, dirs], 1).astype(np.float32)
+        return self.scene.cast_rays(self.o3d.core.Tensor(rays))
+
+    def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T = np.asarray(world_T_cam, np.float64)
+        d = self.rays_cam @ T[:3, :3].T
+        o = np.broadcast_to(T[:3, 3], d.shape)
+        hit = self._cast(o, d)
+        t = hit["t_hit"].numpy().astype(np.float64)
+        prim = hit["primitive_ids"].numpy().astype(np.int64)
+        bc = hit["primitive_uvs"].numpy().astype(np.float64)
+        ok = np.isfinite(t) & (prim < 2**31)
+        depth = np.where(ok, t, np.nan).astype(np.float32).reshape(self.height, self.width)
+        m = self.room.mesh
+        prim = np.where(ok, prim, 0)
+        w = np.stack([1 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], 1)
+        idx = prim[:, None] * 3 + np.arange(3)
+        bary = lambda a: (a[idx] * w[..., None]).sum(1)  # noqa: E731
+        uv = bary(m.uv.astype(np.float64))
+        layer = m.layer[idx[:, 0]].astype(np.int64)
+        tint = m.tint[idx[:, 0]]
+        emit = m.emit[idx[:, 0]]
+        n = bary(m.normal.astype(np.float64))
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        n = np.where(((n * d).sum(1) > 0)[:, None], -n, n)
+        S = self.images.shape[1]
+        x = (uv[:, 0] % 1.0) * S - 0.5
+        y = (uv[:, 1] % 1.0) * S - 0.5
+        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+        fx_, fy_ = (x - x0)[:, None], (y - y0)[:, None]
+        img = self.images
+        g = lambda yy, xx: img[layer, yy % S, xx % S]  # noqa: E731
+        albedo = (g(y0, x0) * (1 - fx_) * (1 - fy_) + g(y0, x0 + 1) * fx_ * (1 - fy_) + g(y0 + 1, x0) * (1 - fx_) * fy_ + g(y0 + 1, x0 + 1) * fx_ * fy_)
+        albedo = albedo**2.2 * tint
+        p = o + d * np.where(ok, t, 0)[:, None]
+        light = np.repeat((self.room.ambient * (0.75 + 0.25 * n[:, 2]))[:, None], 3, 1)
+        for L in self.room.lights[:MAX_LIGHTS]:
+            lp = np.asarray(L.position)
+            lv = lp - p
+            d2 = (lv**2).sum(1)
+            dist = np.sqrt(d2)
+            ldir = lv / dist[:, None]
+            ndl = np.maximum((n * ldir).sum(1), 0)
+            sel = ok & (ndl > 0)
+            vis = np.zeros(len(p))
+            if sel.any():
+                sh = self._cast(p[sel] + n[sel] * 2e-3, ldir[sel])
+                th = sh["t_hit"].numpy()
+                pid = sh["primitive_ids"].numpy().astype(np.int64)
+                blocked = (th < dist[sel] - 0.02) & (m.emit[np.minimum(pid, m.n_triangles - 1) * 3] <= 0.3)
+                vis[sel] = 1.0 - blocked
+            light += (np.asarray(L.colour) * L.intensity)[None] * (ndl * vis / (d2 + 0.2))[:, None]
+        col = albedo * light + albedo * emit[:, None]
+        col[~ok] = 0
+        return col.reshape(self.height, self.width, 3).astype(np.float32), depth
+
+
+def make_renderer(room: Room, width: int, height: int, K: np.ndarray, backend: str = "auto") -> Renderer:
+    """A renderer for ``room`` at ``width`` × ``height`` with 3×3 intrinsics ``K`` (pixels).
+
+    ``backend``: "gl", "raycast" or "auto" (GL if an EGL context can be created, else raycast).
+    The environment variable SIMPLERECON_SYNTH_BACKEND overrides "auto".
+    """
+    if backend == "auto":
+        backend = os.environ.get("SIMPLERECON_SYNTH_BACKEND", "auto")
+    if backend in ("auto", "gl"):
+        try:
+            return GLRenderer(room, width, height, K)
+        except Exception as e:
+            if backend == "gl":
+                raise RuntimeError(f"OpenGL (moderngl + EGL) renderer unavailable: {e}") from None
+    if backend in ("auto", "raycast"):
+        try:
+            return RaycastRenderer(room, width, height, K)
+        except ImportError as e:
+            raise RuntimeError(f"no renderer available: install moderngl (EGL) or open3d ({e})") from None
+    raise ValueError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")
+
+
+def _vignette(width: int, height: int, strength: float) -> np.ndarray:
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    r2 = ((u + 0.5 - width / 2) / (width / 2)) ** 2 + ((v + 0.5 - height / 2) / (width / 2)) ** 2
+    return (1.0 - strength * r2 + 0.25 * strength * r2**2).astype(np.float32)
+
+
+def camera_effects(
+    radiance: np.ndarray,
+    rng: np.random.Generator,
+    exposure_bias: float = 1.0,
+    vignetting: float = 0.3,
+    blur_sigma_px: float = 0.6,
+    noise: float = 0.012,
+    white_balance=(1.0, 1.0, 1.0),
+) -> np.ndarray:
+    """Simulate a phone camera: linear radiance [H, W, 3] -> uint8 RGB [H, W, 3].
+
+    Auto exposure (log-average luminance mapped to mid-grey, times ``exposure_bias``),
+    vignetting (relative fall-off at the image corners ≈ ``vignetting``), white balance, a
+    filmic tone curve and sRGB-like gamma, Gaussian blur of ``blur_sigma_px`` pixels, and
+    signal-dependent noise of relative std ``noise`` (from ``rng``: deterministic for a seed).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    H, W, _ = radiance.shape
+    x = radiance * np.asarray(white_balance, np.float32)
+    lum = x @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    key = float(np.exp(np.mean(np.log(lum[::4, ::4] + 1e-4))))
+    x = x * np.float32(0.22 * exposure_bias / max(key, 1e-6))
+    x *= _vignette(W, H, vignetting)[..., None]
+    x = x * (1.0 + x / 16.0) / (1.0 + x)  # Reinhard with white point 4
+    x = np.power(np.clip(x, 0.0, 1.0), 1.0 / 2.2, dtype=np.float32)
+    if blur_sigma_px > 0:
+        x = gaussian_filter(x, sigma=(blur_sigma_px, blur_sigma_px, 0), mode="nearest", truncate=2.5)
+    if noise > 0:
+        sigma = noise * np.sqrt(x + 0.02)
+        x = x + sigma * rng.standard_normal(x.shape, dtype=np.float32)
+    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
