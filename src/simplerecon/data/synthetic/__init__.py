@@ -1,0 +1,251 @@
+"""Procedurally generated, rendered indoor scenes: built-in data for the demo, tests and training.
+
+:func:`generate_scan` builds a random room for a seed (:mod:`.room`, :mod:`.textures`), walks a
+handheld-like camera through it (:mod:`.trajectory`), renders exact z-depth and a camera-like
+colour image for every frame (:mod:`.render`) and writes everything in the official ScanNetv2
+exported layout (:mod:`.writer`), so :func:`simplerecon.load_scan` reads it as real data.
+
+Deterministic: the same seed, frame count, resolution and intrinsics give identical files
+(on the same renderer backend). Poses are ``world_T_cam`` (camera -> world), OpenCV camera
+axes, world z up, metres.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+__all__ = ["generate_scan", "SynthConfig", "scene_name", "scannet_intrinsics", "render_frames"]
+
+SCANNET_FOCAL_640 = 577.870605  # ScanNet depth-camera focal length at 640×480 (pixels)
+
+
+def scene_name(seed: int) -> str:
+    """Folder name of the scene generated from ``seed``: ``synth_<seed:05d>``."""
+    from simplerecon.data.synthetic.writer import scene_name as _name
+
+    return _name(seed)
+
+
+def scannet_intrinsics(width: int, height: int, focal_640: float = SCANNET_FOCAL_640) -> np.ndarray:
+    """ScanNet-like 3×3 pinhole K (pixels) for ``width`` × ``height``: fx = focal·W/640,
+    fy = focal·H/480, principal point at the image centre (pixel-corner origin)."""
+    from simplerecon.geometry import make_K
+
+    return make_K(focal_640 * width / 640.0, focal_640 * height / 480.0, width / 2.0, height / 2.0, size4=False)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Everything that determines one synthetic scan (hashable; used as a worker cache key)."""
+
+    seed: int
+    n_frames: int
+    width: int = 640
+    height: int = 480
+    focal_640: float = SCANNET_FOCAL_640
+    backend: str = "auto"
+    texture_size: int = 256
+    jpeg_quality: int = 90
+
+    def validate(self) -> "SynthConfig":
+        if self.n_frames < 1:
+            raise ValueError(f"n_frames must be >= 1, got {self.n_frames}")
+        if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
+            raise ValueError(f"image size must be 16..4096 pixels, got {self.width}x{self.height}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        return self
+
+
+_ROOMS: dict[tuple[int, int], object] = {}
+
+
+def _room(seed: int, texture_size: int):
+    """make_room with a small per-process cache (the room is needed for mesh, frames, metadata)."""
+    from simplerecon.data.synthetic.room import make_room
+
+    key = (seed, texture_size)
+    if key not in _ROOMS:
+        if len(_ROOMS) >= 2:
+            _ROOMS.pop(next(iter(_ROOMS)))
+        _ROOMS[key] = make_room(seed, texture_size)
+    return _ROOMS[key]
+
+
+class _Scene:
+    """Room, poses, renderer and per-scene camera settings for one config."""
+
+    def __init__(self, cfg: SynthConfig, need_renderer: bool = True):
+        from simplerecon.data.synthetic.trajectory import make_trajectory
+
+        self.cfg = cfg
+        self.room = _room(cfg.seed, cfg.texture_size)
+        self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]))
+        self.K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+        rng = np.random.default_rng([cfg.seed, 4])
+        self.vignetting = float(rng.uniform(0.15, 0.4))
+        self.noise = float(rng.uniform(0.006, 0.02))
+        self.blur = float(rng.uniform(0.4, 0.8))
+        self.wb = tuple(float(v) for v in rng.uniform(0.93, 1.07, 3))
+        self.exposure = float(rng.uniform(0.85, 1.2))
+        from scipy.ndimage import gaussian_filter1d
+
+        drift = gaussian_filter1d(rng.standard_normal(cfg.n_frames + 400), 30.0)
+        self.exposure_t = np.exp(0.12 * drift[: cfg.n_frames] / (drift.std() + 1e-12))
+        self.renderer = None
+        if need_renderer:
+            from simplerecon.data.synthetic.render import make_renderer
+
+            self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend)
+
+    def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(colour uint8 [H, W, 3], depth float32 [H, W] m (NaN invalid), world_T_cam [4, 4])."""
+        from simplerecon.data.synthetic.render import camera_effects
+
+        rad, depth = self.renderer.render(self.poses[i])
+        rng = np.random.default_rng([self.cfg.seed, 5, i])
+        scale = self.cfg.width / 640.0
+        colour = camera_effects(
+            rad,
+            rng,
+            exposure_bias=self.exposure * float(np.clip(self.exposure_t[i], 0.7, 1.4)),
+            vignetting=self.vignetting,
+            blur_sigma_px=self.blur * scale * float(rng.uniform(0.8, 1.3)),
+            noise=self.noise,
+            white_balance=self.wb,
+        )
+        return colour, depth, self.poses[i]
+
+
+_WORKER_SCENE: _Scene | None = None
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker process
+
+
+def render_frames(cfg: SynthConfig, scene_dir: Path, indices: Iterable[int], on_frame: Callable[[int], None] | None = None) -> int:
+    """Render and write the given frames of ``cfg`` into ``scene_dir`` (skipping finished ones).
+
+    Reuses the scene built for the previous call in this process when the config is the same.
+    Returns the number of frames written.
+    """
+    global _WORKER_SCENE
+    from simplerecon.data.synthetic.writer import frame_done, write_frame
+
+    todo = [i for i in indices if not frame_done(scene_dir, i)]
+    if not todo:
+        return 0
+    if _WORKER_SCENE is None or _WORKER_SCENE.cfg != cfg:
+        if _WORKER_SCENE is not None and _WORKER_SCENE.renderer is not None:
+            _WORKER_SCENE.renderer.close()
+        _WORKER_SCENE = _Scene(cfg)
+    sc = _WORKER_SCENE
+    for i in todo:
+        colour, depth, pose = sc.frame(i)
+        write_frame(scene_dir, i, colour, depth, pose, cfg.jpeg_quality)
+        if on_frame is not None:
+            on_frame(i)
+    return len(todo)
+
+
+def _task(args) -> tuple[int, int]:
+    cfg, scene_dir, indices = args
+    return cfg.seed, render_frames(cfg, Path(scene_dir), indices)
+
+
+def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
+    """Create the scene folder and write the parts that do not need rendering (intrinsics, GT
+    mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing)."""
+    from simplerecon.data.synthetic.writer import write_intrinsics, write_mesh
+
+    scene_dir = Path(out_root) / scene_name(cfg.seed)
+    (scene_dir / "sensor_data").mkdir(parents=True, exist_ok=True)
+    K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+    if not (scene_dir / "intrinsic" / "intrinsic_depth.txt").is_file():
+        write_intrinsics(scene_dir, K)
+    if not (scene_dir / f"{scene_dir.name}_vh_clean_2.ply").is_file():
+        write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size).gt_trimesh())
+    return scene_dir
+
+
+def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
+    """Write ``<scene>.txt`` (the completion marker) once every frame exists."""
+    from simplerecon.data.synthetic.writer import frame_done, write_metadata
+
+    missing = [i for i in range(cfg.n_frames) if not frame_done(scene_dir, i)]
+    if missing:
+        raise RuntimeError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
+    K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+    write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
+
+
+def run_jobs(cfgs: list[SynthConfig], out_root: Path, workers: int = 1, progress: Callable[[int], None] | None = None, chunk: int = 40) -> list[Path]:
+    """Generate several scans, frames spread over ``workers`` processes; ``progress(n)`` is
+    called with the number of frames just finished. Finished frames are skipped (resume)."""
+    from simplerecon.data.synthetic.writer import frame_done
+
+    out_root = Path(out_root)
+    dirs = [prepare_scene(c.validate(), out_root) for c in cfgs]
+    tasks = []
+    for c, d in zip(cfgs, dirs):
+        todo = [i for i in range(c.n_frames) if not frame_done(d, i)]
+        if progress is not None and c.n_frames - len(todo):
+            progress(c.n_frames - len(todo))
+        if workers > 1:  # spread one scene's frames over workers when there are few scenes
+            size = max(1, min(chunk, math.ceil(len(todo) / max(1, workers // max(1, len(cfgs))))))
+        else:
+            size = max(1, len(todo))
+        tasks += [(c, str(d), todo[k : k + size]) for k in range(0, len(todo), size)]
+    if workers <= 1 or len(tasks) <= 1:
+        for c, d, idx in tasks:
+            render_frames(c, Path(d), idx, (lambda i: progress(1)) if progress else None)
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            for _seed, n in pool.imap_unordered(_task, tasks):
+                if progress is not None:
+                    progress(n)
+    for c, d in zip(cfgs, dirs):
+        finish_scene(c, d)
+    return dirs
+
+
+def generate_scan(
+    out_root: str | os.PathLike,
+    seed: int,
+    n_frames: int,
+    width: int = 640,
+    height: int = 480,
+    focal_640: float = SCANNET_FOCAL_640,
+    workers: int = 1,
+    backend: str = "auto",
+    jpeg_quality: int = 90,
+    progress: Callable[[int], None] | None = None,
+) -> Path:
+    """Generate one synthetic scan and return its folder ``<out_root>/synth_<seed:05d>``.
+
+    Args:
+        out_root: parent folder (created if needed).
+        seed: scene seed (>= 0); same arguments give identical files.
+        n_frames: number of frames (a 1-3 cm / 1-2° step apart).
+        width, height: image size in pixels (colour and depth are registered, same size).
+        focal_640: focal length in pixels at 640×480, scaled with the image (ScanNet: 577.87).
+        workers: processes to render with (frames are split between them).
+        backend: renderer, "auto" | "gl" (moderngl + EGL) | "raycast" (Open3D).
+        jpeg_quality: JPEG quality of the colour images.
+        progress: called with the number of frames just finished.
+
+    An interrupted call can be repeated: finished frames are kept and not rendered again.
+    """
+    cfg = SynthConfig(int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality)).validate()
+    return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

@@ -1,0 +1,276 @@
+"""Handheld-phone-like camera trajectories through the free space of a synthetic room.
+
+The walk follows shortest paths (on a 5 cm grid, weighted towards open space) between random
+goals, smoothed into a gentle curve, at a varying walking speed of about 1-3 cm per frame, at
+chest-to-eye height with slow bobbing and millimetre hand shake. The camera looks at a point
+that glides between targets on surfaces 0.5-5 m away (objects, walls, floor), which gives
+about 1-2 degrees of rotation between frames, plus a slight roll and rotational jitter.
+
+Poses are ``world_T_cam`` (camera -> world), OpenCV camera axes (x right, y down, z forward),
+world z up, metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from simplerecon.data.synthetic.room import Box3, Room
+from simplerecon.geometry import rotation_matrix
+
+__all__ = ["FreeSpace", "free_space", "make_trajectory", "look_at"]
+
+CELL = 0.05  # m
+
+
+class FreeSpace:
+    """Where the camera may be: grid of clearance (m) to walls and to every placed object."""
+
+    def __init__(self, room: Room, clearance: float, cell: float = CELL):
+        W, D, _ = room.size
+        self.cell = cell
+        nx, ny = int(math.ceil(W / cell)), int(math.ceil(D / cell))
+        xs = (np.arange(nx) + 0.5) * cell
+        ys = (np.arange(ny) + 0.5) * cell
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        occ = np.zeros((nx, ny), bool)
+        for b in room.obstacles:
+            occ |= _inside(b, X, Y)
+        dist = ndimage.distance_transform_edt(~occ) * cell
+        wall = np.minimum.reduce([X, W - X, Y, D - Y])
+        self.clearance = np.minimum(dist, wall)
+        self.free = self.clearance >= clearance
+        lab, n = ndimage.label(self.free)
+        if n == 0:
+            raise ValueError(f"room {room.seed}: no free space for the camera")
+        sizes = ndimage.sum(self.free, lab, range(1, n + 1))
+        self.component = lab == (1 + int(np.argmax(sizes)))
+        self.X, self.Y = X, Y
+
+    def clearance_at(self, xy: np.ndarray) -> np.ndarray:
+        """Clearance (m) at points [N, 2] (nearest cell; 0 outside the room)."""
+        i = np.floor(xy[:, 0] / self.cell).astype(int)
+        j = np.floor(xy[:, 1] / self.cell).astype(int)
+        ok = (i >= 0) & (j >= 0) & (i < self.free.shape[0]) & (j < self.free.shape[1])
+        out = np.zeros(len(xy))
+        out[ok] = self.clearance[i[ok], j[ok]]
+        return out
+
+
+def _inside(b: Box3, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    c, s = math.cos(b.yaw), math.sin(b.yaw)
+    dx, dy = X - b.cx, Y - b.cy
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    return (np.abs(lx) <= b.hx) & (np.abs(ly) <= b.hy)
+
+
+def free_space(room: Room, clearance: float = 0.35) -> FreeSpace:
+    """Free-space grid of ``room`` for a camera keeping ``clearance`` metres from everything."""
+    return FreeSpace(room, clearance)
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
+    """Smooth random signal [n] with unit std and correlation length ``sigma`` samples."""
+    x = ndimage.gaussian_filter1d(rng.standard_normal(n + int(6 * sigma) + 64), sigma, mode="wrap")
+    return x[:n] / (x.std() + 1e-12)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """``world_T_cam`` [4, 4] of a camera at ``eye`` looking at ``target`` (world z up), rolled by
+    ``roll`` radians about the viewing direction."""
+    f = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    R = np.stack([right, down, f], 1)
+    if roll:
+        R = rotation_matrix(f, roll) @ R
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = eye
+    return T
+
+
+def _plan_path(fs: FreeSpace, rng: np.random.Generator, length: float) -> np.ndarray:
+    """Polyline [N, 2] (m) through the free component, at least ``length`` metres long."""
+    comp = fs.component
+    idx = -np.ones(comp.shape, np.int64)
+    cells = np.argwhere(comp)
+    idx[comp] = np.arange(len(cells))
+    rows, cols, w = [], [], []
+    cl = fs.clearance
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        a = cells
+        b = cells + (di, dj)
+        ok = (b[:, 0] >= 0) & (b[:, 1] >= 0) & (b[:, 0] < comp.shape[0]) & (b[:, 1] < comp.shape[1])
+        a, b = a[ok], b[ok]
+        ok = comp[b[:, 0], b[:, 1]]
+        a, b = a[ok], b[ok]
+        c = 0.5 * (cl[a[:, 0], a[:, 1]] + cl[b[:, 0], b[:, 1]])
+        rows.append(idx[a[:, 0], a[:, 1]])
+        cols.append(idx[b[:, 0], b[:, 1]])
+        w.append(math.hypot(di, dj) * fs.cell * (1.0 + 0.4 / np.maximum(c, 0.05)))
+    n = len(cells)
+    G = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    centres = (cells + 0.5) * fs.cell
+    cur = int(rng.integers(n))
+    pts = [centres[cur]]
+    total = 0.0
+    for _ in range(200):
+        if total >= length:
+            break
+        dist, pred = dijkstra(G, directed=False, indices=cur, return_predecessors=True)
+        far = np.flatnonzero(np.isfinite(dist) & (np.linalg.norm(centres - centres[cur], axis=1) > 1.0))
+        if len(far) == 0:
+            far = np.flatnonzero(np.isfinite(dist) & (dist > 0))
+            if len(far) == 0:
+                raise ValueError("the free space for the camera is too small to walk in")
+        goal = int(rng.choice(far))
+        chain = [goal]
+        while chain[-1] != cur:
+            chain.append(int(pred[chain[-1]]))
+        seg = centres[chain[::-1][1:]]
+        total += float(np.linalg.norm(np.diff(np.vstack([pts[-1], seg]), axis=0), axis=1).sum())
+        pts.extend(seg)
+        cur = goal
+    return np.array(pts)
+
+
+def _resample(poly: np.ndarray, step: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.arange(0.0, s[-1], step)
+    return np.stack([np.interp(t, s, poly[:, k]) for k in range(poly.shape[1])], 1)
+
+
+def _surface_points(room: Room, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Area-weighted random points on the room mesh [n, 3]."""
+    tri = room.mesh.pos.reshape(-1, 3, 3).astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    emit = room.mesh.emit[::3] > 0.3
+    area[emit] = 0  # do not stare into lamps
+    k = rng.choice(len(tri), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    return (tri[k] * w[..., None]).sum(1)
+
+
+def make_trajectory(
+    room: Room,
+    n_frames: int,
+    rng: np.random.Generator,
+    step_range: tuple[float, float] = (0.01, 0.03),
+    deg_per_frame: float = 1.4,
+    clearance: float = 0.35,
+    max_deg_per_frame: float = 2.5,
+) -> np.ndarray:
+    """Camera poses ``world_T_cam`` [n_frames, 4, 4] (float64) for a handheld walk in ``room``.
+
+    Steps between frames are within ``step_range`` metres (varying smoothly); look-at targets
+    are surface points 0.5-5 m from the camera, switched at about ``deg_per_frame`` degrees of
+    rotation per frame (the turn rate is capped at ``max_deg_per_frame``). The camera stays ``clearance`` m (minus shake) from walls and objects.
+    """
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    fs = free_space(room, clearance)
+    lo, hi = step_range
+    mean_step = 0.5 * (lo + hi)
+    speed = np.clip(mean_step + (hi - lo) * 0.3 * _smooth_noise(rng, n_frames, 25.0), lo, hi)
+    arc = np.concatenate([[0.0], np.cumsum(speed[:-1])])
+    poly = _plan_path(fs, rng, float(arc[-1]) + 0.5)
+    dense = _resample(poly, 0.01)
+    for sigma in (30.0, 15.0, 6.0, 0.0):  # in 1 cm samples
+        sm = ndimage.gaussian_filter1d(dense, sigma, axis=0, mode="nearest") if sigma > 0 else dense
+        if fs.clearance_at(sm).min() >= 0.8 * clearance:
+            break
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sm, axis=0), axis=1))])
+    if s[-1] < arc[-1]:  # path shorter than needed (tiny rooms): walk back and forth
+        reps = int(math.ceil(arc[-1] / max(s[-1], 1e-3))) + 1
+        sm = np.concatenate([sm if k % 2 == 0 else sm[::-1] for k in range(reps)])
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sm, axis=0), axis=1))])
+    xy = np.stack([np.interp(arc, s, sm[:, 0]), np.interp(arc, s, sm[:, 1])], 1)
+    H = room.size[2]
+    z = np.clip(rng.uniform(1.2, 1.55) + 0.07 * _smooth_noise(rng, n_frames, 60.0), 0.9, H - 0.35)
+    pos = np.concatenate([xy, z[:, None]], 1)
+    pos += 0.002 * np.stack([_smooth_noise(rng, n_frames, 2.0) for _ in range(3)], 1)  # hand shake
+
+    # look-at point gliding between surface targets
+    cand = _surface_points(room, rng, 4000)
+    targets, t_keys = [], []
+    t = 0
+    heading = None
+    while True:
+        p = pos[min(t, n_frames - 1)]
+        v = cand - p
+        d = np.linalg.norm(v, axis=1)
+        pitch = np.degrees(np.arcsin(np.clip(v[:, 2] / np.maximum(d, 1e-9), -1, 1)))
+        ok = (d > 0.5) & (d < 5.0) & (pitch > -60) & (pitch < 20)
+        if heading is not None:
+            cosang = (v @ heading) / np.maximum(d, 1e-9)
+            ok &= (cosang > math.cos(math.radians(110))) & (cosang < math.cos(math.radians(20)))
+        if not ok.any():
+            ok = (d > 0.5) & (d < 5.0)
+        if not ok.any():
+            ok = d > 0.3
+        k = int(rng.choice(np.flatnonzero(ok)))
+        targets.append(cand[k])
+        t_keys.append(t)
+        if t >= n_frames - 1:
+            break
+        heading = (cand[k] - p) / d[k]
+        if len(targets) >= 2:
+            a = targets[-2] - p
+            ang = math.degrees(math.acos(np.clip(a @ heading / max(np.linalg.norm(a), 1e-9), -1, 1)))
+            dur = int(np.clip(ang / deg_per_frame * rng.uniform(0.8, 1.25), 12, 120))
+        else:
+            dur = int(rng.integers(20, 60))
+        t += dur
+    targets = np.array(targets)
+    t_keys = np.array(t_keys, np.float64)
+    frames = np.arange(n_frames, dtype=np.float64)
+    kk = np.clip(np.searchsorted(t_keys, frames, side="right") - 1, 0, len(t_keys) - 2) if len(t_keys) > 1 else np.zeros(n_frames, int)
+    if len(t_keys) > 1:
+        u = np.clip((frames - t_keys[kk]) / np.maximum(t_keys[kk + 1] - t_keys[kk], 1), 0, 1)
+        u = u * u * (3 - 2 * u)
+        look = targets[kk] * (1 - u[:, None]) + targets[kk + 1] * u[:, None]
+    else:
+        look = np.repeat(targets[:1], n_frames, 0)
+    look = ndimage.gaussian_filter1d(look, 3.0, axis=0, mode="nearest")
+    # viewing directions, with the turn rate limited (a hand does not whip round)
+    want = look - pos
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    fwd = np.empty_like(want)
+    fwd[0] = want[0]
+    max_step = math.radians(max_deg_per_frame)
+    for i in range(1, n_frames):
+        c = float(np.clip(fwd[i - 1] @ want[i], -1.0, 1.0))
+        ang = math.acos(c)
+        if ang <= max_step:
+            fwd[i] = want[i]
+        else:
+            axis = np.cross(fwd[i - 1], want[i])
+            if np.linalg.norm(axis) < 1e-9:
+                axis = np.array([0.0, 0.0, 1.0])
+            fwd[i] = rotation_matrix(axis, max_step) @ fwd[i - 1]
+    fwd = ndimage.gaussian_filter1d(fwd, 2.0, axis=0, mode="nearest")
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    horiz = np.abs(fwd[:, 2]) < 0.95
+    fwd[~horiz] = (fwd[~horiz] * [1, 1, 0]) / np.maximum(np.linalg.norm(fwd[~horiz, :2], axis=1, keepdims=True), 1e-9) * 0.3 + [0, 0, -0.95]
+    roll = np.radians(2.0) * _smooth_noise(rng, n_frames, 40.0)
+    jitter = np.radians(0.15) * np.stack([_smooth_noise(rng, n_frames, 1.5) for _ in range(2)], 1)
+    poses = np.zeros((n_frames, 4, 4))
+    for i in range(n_frames):
+        T = look_at(pos[i], pos[i] + fwd[i], roll[i])
+        R = T[:3, :3]
+        R = R @ rotation_matrix([1.0, 0, 0], jitter[i, 0]) @ rotation_matrix([0.0, 1, 0], jitter[i, 1])
+        T[:3, :3] = R
+        poses[i] = T
+    return poses

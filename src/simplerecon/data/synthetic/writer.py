@@ -1,0 +1,142 @@
+"""Write synthetic captures in the official ScanNetv2 exported layout.
+
+::
+
+    <scene>/sensor_data/frame-%06d.color.jpg   colour, JPEG
+    <scene>/sensor_data/frame-%06d.depth.png   uint16 millimetres, 0 = invalid
+    <scene>/sensor_data/frame-%06d.pose.txt    4×4 world_T_cam (camera -> world)
+    <scene>/intrinsic/intrinsic_depth.txt      4×4 K at depthWidth × depthHeight (= colour size)
+    <scene>/intrinsic/intrinsic_color.txt      4×4 K at colorWidth × colorHeight
+    <scene>/intrinsic/extrinsic_{color,depth}.txt  identity
+    <scene>/<scene>_vh_clean_2.ply             ground-truth mesh (world metres, vertex colours)
+    <scene>/<scene>.txt                        ``key = value`` metadata, written last
+
+Every file is written atomically (temporary file in the same folder, then ``os.replace``), so an
+interrupted run never leaves a half-written frame.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+__all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name"]
+
+
+def _umask() -> int:
+    old = os.umask(0)
+    os.umask(old)
+    return old
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
+def scene_name(seed: int) -> str:
+    """Folder name of the scene generated from ``seed``."""
+    return f"synth_{int(seed):05d}"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, _FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def frame_paths(scene_dir: Path, i: int) -> dict[str, Path]:
+    stem = Path(scene_dir) / "sensor_data" / f"frame-{i:06d}"
+    return {"color": Path(f"{stem}.color.jpg"), "depth": Path(f"{stem}.depth.png"), "pose": Path(f"{stem}.pose.txt")}
+
+
+def frame_done(scene_dir: Path, i: int) -> bool:
+    """True if all three files of frame ``i`` exist (each was written atomically)."""
+    return all(p.is_file() for p in frame_paths(scene_dir, i).values())
+
+
+def _matrix_text(M: np.ndarray, fmt: str) -> str:
+    return "".join(" ".join(fmt % v for v in row) + "\n" for row in np.asarray(M, np.float64))
+
+
+def write_frame(scene_dir: Path, i: int, color: np.ndarray, depth_m: np.ndarray, world_T_cam: np.ndarray, jpeg_quality: int = 90) -> None:
+    """Write frame ``i``: colour uint8 [H, W, 3], depth float [H, W] metres (NaN/<=0 invalid ->
+    0), pose 4×4 camera -> world. The pose is written last, so a frame with a pose file is
+    complete."""
+    p = frame_paths(scene_dir, i)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(color)).save(buf, format="JPEG", quality=int(jpeg_quality), subsampling=2, optimize=False)
+    atomic_write_bytes(p["color"], buf.getvalue())
+    d = np.where(np.isfinite(depth_m) & (depth_m > 0), np.round(np.asarray(depth_m, np.float64) * 1000.0), 0)
+    buf = io.BytesIO()
+    Image.fromarray(np.clip(d, 0, 65535).astype(np.uint16)).save(buf, format="PNG", compress_level=3)
+    atomic_write_bytes(p["depth"], buf.getvalue())
+    atomic_write_bytes(p["pose"], _matrix_text(world_T_cam, "%.9f").encode())
+
+
+def write_intrinsics(scene_dir: Path, K: np.ndarray) -> None:
+    """4×4 intrinsics (pixels, pixel-corner origin) for colour and depth, identity extrinsics."""
+    K4 = np.eye(4)
+    K4[:3, :3] = np.asarray(K, np.float64)[:3, :3]
+    d = Path(scene_dir) / "intrinsic"
+    for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
+        atomic_write_bytes(d / name, _matrix_text(K4, "%.6f").encode())
+    for name in ("extrinsic_depth.txt", "extrinsic_color.txt"):
+        atomic_write_bytes(d / name, _matrix_text(np.eye(4), "%.6f").encode())
+
+
+def write_metadata(scene_dir: Path, K: np.ndarray, width: int, height: int, n_frames: int, scene_type: str) -> None:
+    """``<scene>.txt`` in ScanNet's ``key = value`` format."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    eye = " ".join("%g" % v for v in np.eye(4).ravel())
+    lines = [
+        f"axisAlignment = {eye}",
+        f"colorHeight = {height}",
+        f"colorToDepthExtrinsics = {eye}",
+        f"colorWidth = {width}",
+        f"depthHeight = {height}",
+        f"depthWidth = {width}",
+        f"fx_color = {fx:.6f}", f"fx_depth = {fx:.6f}", f"fy_color = {fy:.6f}", f"fy_depth = {fy:.6f}",
+        f"mx_color = {cx:.6f}", f"mx_depth = {cx:.6f}", f"my_color = {cy:.6f}", f"my_depth = {cy:.6f}",
+        f"numColorFrames = {n_frames}",
+        f"numDepthFrames = {n_frames}",
+        "numIMUmeasurements = 0",
+        f"sceneType = {scene_type}",
+        "generator = simplerecon.data.synthetic",
+    ]
+    scene_dir = Path(scene_dir)
+    atomic_write_bytes(scene_dir / f"{scene_dir.name}.txt", ("\n".join(lines) + "\n").encode())
+
+
+def write_mesh(scene_dir: Path, mesh, max_edge: float = 0.1) -> Path:
+    """GT mesh as binary PLY ``<scene>_vh_clean_2.ply``; long edges are subdivided to at most
+    ``max_edge`` metres so that vertex-based metrics see the whole surface."""
+    import trimesh
+
+    scene_dir = Path(scene_dir)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    colours = np.asarray(mesh.visual.vertex_colors)
+    if max_edge:
+        v2, f2, idx = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=12, return_index=True)
+        c2 = colours[f[idx, 0]]  # face colour of the parent face, per new face
+        vc = np.zeros((len(v2), 4), np.uint8)
+        vc[f2.ravel()] = np.repeat(c2, 3, axis=0)
+        mesh = trimesh.Trimesh(v2, f2, vertex_colors=vc, process=False)
+    out = scene_dir / f"{scene_dir.name}_vh_clean_2.ply"
+    atomic_write_bytes(out, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+    return out
