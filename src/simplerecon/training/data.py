@@ -1,0 +1,248 @@
+"""Training data: a torch Dataset of multi-view tuples over :class:`~simplerecon.data.scan.Scan` s.
+
+Each item is one tuple (reference frame + ``num_views - 1`` sources) as a dict of tensors
+(V = num_views, reference first; H x W = network input, s0 = H/2 x W/2 = depth output grid):
+
+================  ==================  ============================================================
+key               shape               meaning
+================  ==================  ============================================================
+images_v3hw       [V, 3, H, W] f32    RGB, ColorJitter per frame (train), ImageNet-normalised
+K_v44             [V, 4, 4] f32       intrinsics at the input resolution (pixels, centres +0.5)
+K_s0_v44          [V, 4, 4] f32       intrinsics at s0
+invK_s0_v44       [V, 4, 4] f32       inverse of K_s0_v44
+world_T_cam_v44   [V, 4, 4] f32       camera -> world poses
+depth_v1hw        [V, 1, H/2, W/2]    GT z-depth at s0 in metres, NaN where invalid
+flipped           [] bool             geometric flip applied
+index             [] int64            position in the dataset
+================  ==================  ============================================================
+
+The geometric flip (train only, p = ``flip_prob`` per tuple, the same for all its frames)
+mirrors the images and depths horizontally and keeps the geometry consistent:
+``world_T_cam <- world_T_cam @ diag(-1, 1, 1, 1)`` and ``cx <- width - cx`` (skew negated).
+
+Resized frames are cached (:class:`FrameCache`): on disk under ``cache_dir`` (shared by
+workers and runs) or in a bounded in-memory LRU per worker.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from simplerecon.data.scan import Frame, Scan, ScanError
+from simplerecon.geometry import pose_distance, relative_pose
+from simplerecon.model.depth_model import normalize_images, order_sources
+
+__all__ = [
+    "TupleSpec",
+    "FrameCache",
+    "TupleDataset",
+    "flip_K",
+    "flip_pose",
+]
+
+#: (scan name, reference frame id, source frame ids)
+TupleSpec = tuple[str, str, Sequence[str]]
+
+FLIP_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def flip_pose(world_T_cam: np.ndarray) -> np.ndarray:
+    """Pose [..., 4, 4] (camera -> world) of the horizontally mirrored camera: ``T @ diag(-1,1,1,1)``."""
+    return np.asarray(world_T_cam) @ FLIP_X
+
+
+def flip_K(K: np.ndarray, width: float) -> np.ndarray:
+    """Intrinsics [..., 3|4, 3|4] of an image mirrored horizontally, ``width`` pixels wide.
+
+    u' = width - u for the pixel-corner origin, so cx' = width - cx and skew' = -skew.
+    """
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, 2] = width - out[..., 0, 2]
+    out[..., 0, 1] = -out[..., 0, 1]
+    return out
+
+
+class FrameCache:
+    """Resized colour / depth frames, cached on disk (``cache_dir``) or in memory (LRU).
+
+    Disk entries are ``.npy`` files keyed by the source path, its modification time and the
+    target size, written atomically, so several workers and processes can share one folder.
+    """
+
+    def __init__(self, cache_dir: str | os.PathLike | None = None, max_items: int = 4096):
+        self.dir = Path(cache_dir) if cache_dir else None
+        if self.dir is not None:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        self.max_items = max_items
+        self._mem: OrderedDict[str, np.ndarray] = OrderedDict()
+
+    def _key(self, kind: str, path: Path, size: tuple[int, int]) -> str:
+        try:
+            mtime = os.stat(path).st_mtime_ns
+        except OSError:
+            mtime = 0
+        h = hashlib.sha1(f"{kind}|{Path(path).resolve()}|{mtime}|{size[0]}x{size[1]}".encode()).hexdigest()
+        return f"{kind}-{h}"
+
+    def _get(self, key: str, make) -> np.ndarray:
+        if self.dir is None:
+            if key in self._mem:
+                self._mem.move_to_end(key)
+                return self._mem[key]
+            arr = make()
+            self._mem[key] = arr
+            if len(self._mem) > self.max_items:
+                self._mem.popitem(last=False)
+            return arr
+        p = self.dir / key[:8] / f"{key}.npy"
+        if p.is_file():
+            try:
+                return np.load(p)
+            except (OSError, ValueError):
+                pass  # damaged entry: rebuild it
+        arr = make()
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=p.parent, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, arr)
+        os.replace(tmp, p)
+        return arr
+
+    def color(self, frame: Frame, size: tuple[int, int]) -> np.ndarray:
+        """uint8 [h, w, 3] colour of ``frame`` at ``size`` = (w, h)."""
+        return self._get(self._key("c", frame.color_path, size), lambda: frame.load_color(size)[0])
+
+    def depth(self, frame: Frame, size: tuple[int, int]) -> np.ndarray:
+        """float32 [h, w] depth (m, NaN invalid) of ``frame`` at ``size`` = (w, h)."""
+        if frame.depth_path is None:
+            raise ScanError(f"frame {frame.frame_id} ({frame.color_path}): no depth, cannot train on it")
+        return self._get(self._key("d", frame.depth_path, size), lambda: frame.load_depth(size)[0].astype(np.float32))
+
+
+class TupleDataset(Dataset):
+    """Multi-view training / validation tuples over scans (see the module docstring for items).
+
+    Args:
+        scans: scan name -> :class:`Scan` (with depth).
+        tuples: (scan name, reference id, source ids) per item (e.g. ``simplerecon.data.tuples.FrameTuple``).
+        image_size: network input (width, height); depth GT is loaded at half of it.
+        num_views: 1 reference + (num_views - 1) sources per item.
+        train: enables colour jitter and the geometric flip.
+        color_jitter: ColorJitter strength (brightness, contrast, saturation, hue), per frame.
+        flip_prob: probability of the geometric flip per tuple.
+        sort_sources: order sources by ascending DVMVS pose distance to the reference (official).
+        cache: :class:`FrameCache` for resized frames (default: in-memory).
+    """
+
+    def __init__(
+        self,
+        scans: dict[str, Scan],
+        tuples: Sequence[TupleSpec],
+        image_size: tuple[int, int],
+        num_views: int = 8,
+        train: bool = True,
+        color_jitter: float = 0.2,
+        flip_prob: float = 0.5,
+        sort_sources: bool = True,
+        cache: FrameCache | None = None,
+    ):
+        w, h = int(image_size[0]), int(image_size[1])
+        if w % 2 or h % 2:
+            raise ValueError(f"image size must be even, got {w}x{h}")
+        self.image_size = (w, h)
+        self.depth_size = (w // 2, h // 2)
+        self.num_views = num_views
+        self.train = train
+        self.flip_prob = flip_prob if train else 0.0
+        self.sort_sources = sort_sources
+        self.cache = cache or FrameCache()
+        self.scans = scans
+        self.items: list[tuple[str, int, list[int]]] = []
+        for n, (scan_name, ref, srcs) in enumerate(tuples):
+            if scan_name not in scans:
+                raise ScanError(f"tuple {n}: scan {scan_name!r} is not among the loaded scans")
+            scan = scans[scan_name]
+            try:
+                idx = [scan.index_of(str(ref))] + [scan.index_of(str(s)) for s in srcs]
+            except KeyError as e:
+                raise ScanError(f"tuple {n}: scan {scan_name} has no (valid) frame {e.args[0]}") from None
+            if len(idx) < 2:
+                raise ScanError(f"tuple {n} ({scan_name} {ref}) has no source frame")
+            self.items.append((scan_name, idx[0], idx[1:]))
+        self._jitter = None
+        if train and color_jitter > 0:
+            import torchvision.transforms as T
+
+            self._jitter = T.ColorJitter(color_jitter, color_jitter, color_jitter, min(color_jitter, 0.5))
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def frames_of(self, i: int) -> list[Frame]:
+        """The frames of item ``i``: reference first, then ``num_views - 1`` sources in model order.
+
+        With ``sort_sources`` the nearest sources (DVMVS pose distance) are kept and ordered by
+        ``simplerecon.model.depth_model.order_sources`` (short tuples repeat their best sources);
+        otherwise the first ``num_views - 1`` sources are used as listed.
+        """
+        scan_name, ref, srcs = self.items[i]
+        scan = self.scans[scan_name]
+        ref_f = scan.frames[ref]
+        src_f = [scan.frames[s] for s in srcs]
+        n = self.num_views - 1
+        if not self.sort_sources:
+            return [ref_f] + [src_f[j % len(src_f)] for j in range(n)]
+        if len(src_f) > n:
+            dist = [float(pose_distance(relative_pose(ref_f.world_T_cam, f.world_T_cam))[0]) for f in src_f]
+            src_f = [src_f[j] for j in sorted(np.argsort(dist, kind="stable")[:n])]
+        order = order_sources(ref_f.world_T_cam, np.stack([f.world_T_cam for f in src_f]), n)
+        return [ref_f] + [src_f[j] for j in order]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        frames = self.frames_of(i)
+        (w, h), (dw, dh) = self.image_size, self.depth_size
+        flip = bool(self.flip_prob > 0 and torch.rand(()).item() < self.flip_prob)
+        images, depths, Ks, Ks0, poses = [], [], [], [], []
+        for f in frames:
+            rgb = self.cache.color(f, (w, h))
+            if self._jitter is not None:  # on PIL images: several times faster than on tensors
+                rgb = np.asarray(self._jitter(Image.fromarray(rgb)))
+            img = torch.from_numpy(np.array(rgb, dtype=np.float32)).permute(2, 0, 1) / 255.0
+            depth = self.cache.depth(f, (dw, dh))
+            K = np.eye(4)
+            K[:3, :3] = f.K_at((w, h))
+            pose = np.asarray(f.world_T_cam, dtype=np.float64)
+            if flip:
+                img = img.flip(-1)
+                depth = depth[:, ::-1]
+                K = flip_K(K, w)
+                pose = flip_pose(pose)
+            Ks0_ = K.copy()
+            Ks0_[:2] *= 0.5
+            images.append(img)
+            depths.append(np.ascontiguousarray(depth))
+            Ks.append(K)
+            Ks0.append(Ks0_)
+            poses.append(pose)
+        images_v3hw = normalize_images(torch.stack(images).clamp(0, 1))
+        Ks0_a = np.stack(Ks0)
+        return {
+            "images_v3hw": images_v3hw,
+            "K_v44": torch.from_numpy(np.stack(Ks)).float(),
+            "K_s0_v44": torch.from_numpy(Ks0_a).float(),
+            "invK_s0_v44": torch.from_numpy(np.linalg.inv(Ks0_a)).float(),
+            "world_T_cam_v44": torch.from_numpy(np.stack(poses)).float(),
+            "depth_v1hw": torch.from_numpy(np.stack(depths))[:, None].float(),
+            "flipped": torch.tensor(flip),
+            "index": torch.tensor(i, dtype=torch.int64),
+        }

@@ -1,0 +1,335 @@
+"""PyTorch Lightning training of SimpleRecon: :class:`DepthTrainingModule` and :class:`DepthDataModule`.
+
+* Optimiser: AdamW (lr, weight decay from :class:`~simplerecon.training.config.TrainConfig`), LR
+  multiplied by ``lr_gamma`` at every step of ``lr_steps`` (``LambdaLR`` stepped per step).
+* Image-prior flip: with probability 0.5 per training batch, the image-prior pathway sees
+  mirrored images (the model's ``flip_prior`` forward argument).
+* Validation: the same losses plus SimpleRecon depth metrics (``simplerecon.evaluation``),
+  logged as ``val/<name>``; the first validation batch's depth maps go to TensorBoard.
+* Checkpoints (:func:`make_callbacks`): ``best.ckpt`` (min ``val/loss``) and ``last.ckpt``; every
+  checkpoint holds the config (``hyper_parameters["config"]``) and the RNG states, so
+  ``fit(ckpt_path=...)`` resumes step, optimizer, schedule and random streams.
+
+Batches are dicts from :class:`~simplerecon.training.data.TupleDataset` (reference = view 0).
+Poses are camera -> world (``world_T_cam``).
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from torch.utils.data import DataLoader
+
+from simplerecon.training.config import TrainConfig, config_from_dict
+from simplerecon.training.losses import LossWeights, compute_losses
+
+__all__ = [
+    "DepthTrainingModule",
+    "DepthDataModule",
+    "RNGStateCallback",
+    "make_callbacks",
+    "build_model_for",
+    "lr_factor",
+    "load_scans",
+]
+
+log = logging.getLogger(__name__)
+
+
+def lr_factor(step: int, lr_steps: list[int], gamma: float) -> float:
+    """LR multiplier at optimisation ``step``: gamma^(number of milestones <= step)."""
+    return float(gamma ** sum(1 for s in lr_steps if step >= s))
+
+
+def build_model_for(cfg: TrainConfig) -> torch.nn.Module:
+    """The DepthModel of ``cfg.preset`` with ``cfg.model_overrides`` (and the data image size)."""
+    from simplerecon.model import build_model
+
+    overrides = dict(cfg.model_overrides)
+    if cfg.data.image_width is not None:
+        overrides.setdefault("image_width", cfg.data.image_width)
+    if cfg.data.image_height is not None:
+        overrides.setdefault("image_height", cfg.data.image_height)
+    overrides.setdefault("num_views", cfg.data.num_views)
+    return build_model(cfg.preset, **overrides)
+
+
+def _image_encoder(model: torch.nn.Module) -> torch.nn.Module | None:
+    for name in ("encoder", "image_encoder"):
+        m = getattr(model, name, None)
+        if isinstance(m, torch.nn.Module):
+            return m
+    return None
+
+
+class DepthTrainingModule(pl.LightningModule):
+    """Lightning wrapper of a DepthModel with the paper's losses.
+
+    Args:
+        config: :meth:`TrainConfig.to_dict` output (stored in every checkpoint).
+        model: optional prebuilt model (default: :func:`build_model_for`).
+    """
+
+    def __init__(self, config: dict[str, Any], model: torch.nn.Module | None = None):
+        super().__init__()
+        self.save_hyperparameters({"config": config})
+        self.cfg: TrainConfig = config_from_dict(config)
+        self.model = model if model is not None else build_model_for(self.cfg)
+        self.model.train()  # build_model returns eval mode; Lightning keeps submodule modes as found
+        if model is None and self.cfg.init_imagenet and self._encoder_name() == "efficientnet_lite0":
+            from simplerecon.training.init import init_from_lite0_imagenet
+
+            enc = _image_encoder(self.model)
+            if enc is not None:
+                init_from_lite0_imagenet(enc)
+        w = {"ms": 1.0, "grad": 1.0, "normals": 1.0, "mv": 0.2, **self.cfg.loss_weights}
+        self.loss_weights = LossWeights(**w)
+        try:
+            self._prior_flip_ok = "flip_prior" in inspect.signature(self.model.forward).parameters
+        except (TypeError, ValueError):
+            self._prior_flip_ok = False
+        if self.cfg.image_prior_flip and not self._prior_flip_ok:
+            log.warning("model forward has no flip_prior argument; image-prior flip disabled")
+        self._val_metrics: list[dict[str, float]] = []
+
+    def _encoder_name(self) -> str | None:
+        c = getattr(self.model, "config", None)
+        return getattr(c, "image_encoder", None)
+
+    # ------------------------------------------------------------------ forward / losses
+    def forward(self, batch: dict[str, torch.Tensor], flip_prior: bool = False) -> dict[str, torch.Tensor]:
+        kw = {"flip_prior": flip_prior} if self._prior_flip_ok else {}
+        return self.model(batch["images_v3hw"], batch["K_v44"], batch["world_T_cam_v44"], **kw)
+
+    def _losses(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        depth = batch["depth_v1hw"]
+        return compute_losses(
+            out,
+            depth[:, 0],
+            batch["invK_s0_v44"][:, 0],
+            batch["world_T_cam_v44"][:, 0],
+            depth[:, 1:],
+            batch["K_s0_v44"][:, 1:],
+            batch["world_T_cam_v44"][:, 1:],
+            weights=self.loss_weights,
+        )
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        flip = bool(self.cfg.image_prior_flip and self._prior_flip_ok and torch.rand(()).item() < 0.5)
+        out = self(batch, flip_prior=flip)
+        losses = self._losses(batch, out)
+        B = batch["images_v3hw"].shape[0]
+        step = self.global_step
+        if step % max(1, self.cfg.log_every) == 0:
+            self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=B, sync_dist=False)
+            self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=B)
+        self.log("train_loss", losses["loss"].detach(), prog_bar=True, batch_size=B, logger=False)
+        if self.cfg.image_log_every > 0 and step % self.cfg.image_log_every == 0:
+            self._log_images("train", batch, out)
+        return losses["loss"]
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        out = self(batch, flip_prior=False)
+        losses = self._losses(batch, out)
+        B = batch["images_v3hw"].shape[0]
+        self.log_dict({f"val/{k}": v for k, v in losses.items()}, batch_size=B, sync_dist=True, on_epoch=True)
+        from simplerecon.evaluation import depth_metrics
+
+        pred = out["depth_s0"].detach().float().cpu().numpy()
+        gt = batch["depth_v1hw"][:, 0].float().cpu().numpy()
+        for b in range(B):
+            self._val_metrics.append(depth_metrics(pred[b, 0], gt[b, 0]))
+        if batch_idx == 0:
+            self._log_images("val", batch, out)
+
+    def on_validation_epoch_end(self) -> None:
+        from simplerecon.evaluation import average_frames
+
+        if not self._val_metrics:
+            return
+        avg = average_frames(self._val_metrics)
+        self._val_metrics = []
+        vals = {f"val_metrics/{k}": float(v) for k, v in avg.items() if k != "n_frames" and math.isfinite(v)}
+        if vals:
+            dev = self.device
+            self.log_dict({k: torch.tensor(v, device=dev) for k, v in vals.items()}, sync_dist=True)
+
+    def _log_images(self, phase: str, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> None:
+        logger = self.logger
+        exp = getattr(logger, "experiment", None) if logger is not None else None
+        if exp is None or not hasattr(exp, "add_image") or self.global_rank != 0:
+            return
+        try:
+            from simplerecon.viz.colormaps import depth_to_rgb, error_to_rgb, hstack
+        except ImportError:
+            return
+        gt = batch["depth_v1hw"][0, 0, 0].float().cpu().numpy()
+        pred = out["depth_s0"][0, 0].detach().float().cpu().numpy()
+        finite = gt[np.isfinite(gt)]
+        vmax = float(np.percentile(finite, 98)) * 1.1 if finite.size else 5.0
+        img = hstack(
+            [depth_to_rgb(pred, 0.0, vmax, bar=False), depth_to_rgb(gt, 0.0, vmax, bar=False), error_to_rgb(pred, gt, bar=False)]
+        )
+        exp.add_image(f"{phase}/depth_pred_gt_error", img, self.global_step, dataformats="HWC")
+
+    # ------------------------------------------------------------------ optimiser
+    def configure_optimizers(self):
+        opt = torch.optim.AdamW(self.parameters(), lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+        steps, gamma = list(self.cfg.lr_steps), float(self.cfg.lr_gamma)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, steps, gamma))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+
+class RNGStateCallback(pl.Callback):
+    """Stores Python / NumPy / torch (CPU and CUDA) RNG states in checkpoints and restores them."""
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        checkpoint["rng_states"] = {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        }
+
+    def on_load_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        st = checkpoint.get("rng_states")
+        if not st:
+            return
+        random.setstate(st["python"])
+        np.random.set_state(st["numpy"])
+        torch.set_rng_state(st["torch"])
+        if st.get("cuda") and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path) -> list[pl.Callback]:
+    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps), RNG states."""
+    from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
+
+    cbs: list[pl.Callback] = [RNGStateCallback()]
+    last = ModelCheckpoint(
+        dirpath=str(ckpt_dir),
+        filename="step-{step}",
+        save_top_k=0,
+        save_last=True,
+        every_n_train_steps=max(1, cfg.checkpoint_every),
+        auto_insert_metric_name=False,
+    )
+    cbs.append(last)
+    if cfg.data.val_root:
+        best = ModelCheckpoint(
+            dirpath=str(ckpt_dir),
+            filename="best",
+            monitor="val/loss",
+            mode="min",
+            save_top_k=1,
+            save_last=False,
+            auto_insert_metric_name=False,
+            enable_version_counter=False,
+        )
+        cbs.append(best)
+    cbs.append(LearningRateMonitor(logging_interval="step"))
+    return cbs
+
+
+# ---------------------------------------------------------------------- data module
+
+
+def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> dict[str, Any]:
+    """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name."""
+    from simplerecon.data.formats import list_scans, load_scan
+    from simplerecon.data.scan import ScanError
+
+    root = Path(root)
+    paths = [root / n for n in names] if names else list_scans(root)
+    if not paths:
+        raise ScanError(f"{root}: no scans found")
+    scans = {}
+    for p in paths:
+        s = load_scan(p, fmt)
+        if not s.has_depth:
+            raise ScanError(f"{p}: scan has no depth maps; training needs ground-truth depth")
+        if s.name in scans:
+            raise ScanError(f"{p}: two scans are named {s.name!r}")
+        scans[s.name] = s
+    return scans
+
+
+class DepthDataModule(pl.LightningDataModule):
+    """Train / validation :class:`TupleDataset` s from a :class:`TrainConfig`.
+
+    Training tuples: the tuple file ``data.train_tuples`` or the DVMVS train crawl of every scan;
+    validation tuples: ``data.val_tuples`` or the default (online keyframe) test tuples, capped
+    at ``data.max_val_tuples`` spread evenly.
+    """
+
+    def __init__(self, config: dict[str, Any] | TrainConfig, image_size: tuple[int, int]):
+        super().__init__()
+        self.cfg = config if isinstance(config, TrainConfig) else config_from_dict(config)
+        self.image_size = image_size
+        self.train_set = None
+        self.val_set = None
+
+    def _tuples(self, scans, path, kind: str):
+        from simplerecon.data.tuples import make_tuples, read_tuples
+
+        n_src = self.cfg.data.num_views - 1
+        if path:
+            tuples = [t for t in read_tuples(path) if t.scan in scans]
+            if not tuples:
+                from simplerecon.data.scan import ScanError
+
+                raise ScanError(f"{path}: no tuple refers to the scans found ({', '.join(list(scans)[:3])}, ...)")
+            return tuples
+        out = []
+        for s in scans.values():
+            out.extend(make_tuples(s, kind, num_sources=n_src, seed=self.cfg.seed))
+        return out
+
+    def setup(self, stage: str | None = None) -> None:
+        from simplerecon.training.data import FrameCache, TupleDataset
+
+        d = self.cfg.data
+        cache = FrameCache(d.cache_dir)
+        if self.train_set is None and stage in (None, "fit"):
+            scans = load_scans(d.train_root, d.train_scans, d.format)
+            tuples = self._tuples(scans, d.train_tuples, "train")
+            if not tuples:
+                from simplerecon.data.scan import ScanError
+
+                raise ScanError(f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)")
+            self.train_set = TupleDataset(
+                scans, tuples, self.image_size, d.num_views, train=True,
+                color_jitter=d.color_jitter, flip_prob=d.flip_prob, cache=cache,
+            )
+        if self.val_set is None and d.val_root and stage in (None, "fit", "validate"):
+            scans = load_scans(d.val_root, d.val_scans, d.format)
+            tuples = self._tuples(scans, d.val_tuples, "default")
+            if len(tuples) > d.max_val_tuples:
+                idx = np.linspace(0, len(tuples) - 1, d.max_val_tuples).round().astype(int)
+                tuples = [tuples[i] for i in idx]
+            self.val_set = TupleDataset(scans, tuples, self.image_size, d.num_views, train=False, cache=cache)
+
+    def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
+        nw = self.cfg.data.num_workers
+        return DataLoader(
+            ds, batch_size=batch_size, shuffle=shuffle, drop_last=drop_last, num_workers=nw,
+            pin_memory=torch.cuda.is_available(), persistent_workers=nw > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        bs = self.cfg.data.batch_size
+        return self._loader(self.train_set, bs, True, len(self.train_set) >= bs)
+
+    def val_dataloader(self) -> DataLoader:
+        if self.val_set is None:
+            return []
+        return self._loader(self.val_set, self.cfg.data.val_batch_size, False, False)

@@ -1,0 +1,150 @@
+"""Run a training job (:func:`train`) and export a checkpoint to the project model format (:func:`export_checkpoint`).
+
+A run folder ``out_dir`` holds ``config.json``, ``checkpoints/{last,best}.ckpt``,
+``tensorboard/`` and, after training, ``model.safetensors`` + ``model.json`` (the best checkpoint,
+or the last one without validation, written by ``simplerecon.model.save_model``).
+Re-running the same command resumes from ``checkpoints/last.ckpt`` (``resume="auto"``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from simplerecon.training.config import TrainConfig, config_from_dict, save_config
+
+__all__ = ["make_trainer", "train", "export_checkpoint", "resolve_precision", "find_resume_checkpoint"]
+
+log = logging.getLogger(__name__)
+
+
+def resolve_precision(cfg: TrainConfig) -> str:
+    """Lightning precision: ``cfg.precision`` or, for "auto", 16-mixed on CUDA and 32-true on CPU."""
+    if cfg.precision != "auto":
+        return cfg.precision
+    use_gpu = cfg.accelerator in ("gpu", "cuda") or (cfg.accelerator == "auto" and torch.cuda.is_available())
+    return "16-mixed" if use_gpu else "32-true"
+
+
+def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: bool = True, **overrides: Any):
+    """A ``pytorch_lightning.Trainer`` for ``cfg`` (step-based, validation every ``val_interval`` steps)."""
+    import pytorch_lightning as pl
+    from pytorch_lightning.loggers import TensorBoardLogger
+
+    from simplerecon.training.module import make_callbacks
+
+    run = Path(cfg.out_dir)
+    has_val = bool(cfg.data.val_root)
+    kwargs: dict[str, Any] = dict(
+        max_steps=cfg.max_steps,
+        max_epochs=-1,
+        accelerator=cfg.accelerator,
+        devices=cfg.devices,
+        num_nodes=cfg.num_nodes,
+        strategy=cfg.strategy,
+        precision=resolve_precision(cfg),
+        callbacks=[*make_callbacks(cfg, run / "checkpoints"), *extra_callbacks],
+        logger=TensorBoardLogger(str(run), name="tensorboard", version="") if logger else False,
+        log_every_n_steps=max(1, cfg.log_every),
+        val_check_interval=cfg.val_interval if has_val else None,
+        check_val_every_n_epoch=None,
+        limit_val_batches=cfg.val_batches if has_val else 0,
+        num_sanity_val_steps=0,
+        enable_progress_bar=bool(os.environ.get("SIMPLERECON_PROGRESS", "")),
+        enable_model_summary=False,
+        default_root_dir=str(run),
+        benchmark=torch.cuda.is_available(),
+    )
+    if not logger:
+        kwargs.pop("callbacks")
+        from simplerecon.training.module import make_callbacks as _mk
+
+        kwargs["callbacks"] = [c for c in _mk(cfg, run / "checkpoints") if type(c).__name__ != "LearningRateMonitor"]
+        kwargs["callbacks"] += list(extra_callbacks)
+    kwargs.update(overrides)
+    return pl.Trainer(**kwargs)
+
+
+def find_resume_checkpoint(cfg: TrainConfig, resume: str | None) -> str | None:
+    """Checkpoint to resume from: None/"none" = fresh, "auto" = ``out_dir/checkpoints/last.ckpt`` if present, else a path."""
+    if resume in (None, "none", ""):
+        return None
+    if resume == "auto":
+        p = Path(cfg.out_dir) / "checkpoints" / "last.ckpt"
+        return str(p) if p.is_file() else None
+    p = Path(resume)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: checkpoint to resume from not found")
+    return str(p)
+
+
+def train(
+    cfg: TrainConfig,
+    resume: str | None = "auto",
+    extra_callbacks: Sequence[Any] = (),
+    logger: bool = True,
+    export: bool = True,
+    **trainer_overrides: Any,
+):
+    """Train ``cfg`` (resuming per :func:`find_resume_checkpoint`); returns the Lightning trainer.
+
+    After training, rank 0 exports the best checkpoint (or the last without validation) to
+    ``out_dir/model.safetensors`` when ``export``.
+    """
+    import pytorch_lightning as pl
+
+    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
+
+    cfg.validate()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    run = Path(cfg.out_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run / "config.json")
+    ckpt = find_resume_checkpoint(cfg, resume)
+    pl.seed_everything(cfg.seed, workers=True, verbose=False)
+    module = DepthTrainingModule(cfg.to_dict())
+    dm = DepthDataModule(cfg, module.model.image_size)
+    trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
+    if ckpt:
+        log.info("resuming from %s", ckpt)
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+    if export and trainer.is_global_zero:
+        best = run / "checkpoints" / "best.ckpt"
+        src = best if best.is_file() else run / "checkpoints" / "last.ckpt"
+        if src.is_file():
+            export_checkpoint(src, run / "model.safetensors")
+    return trainer
+
+
+def _model_from_checkpoint(ckpt_path: str | Path):
+    from simplerecon.training.module import build_model_for
+
+    ckpt_path = Path(ckpt_path)
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"{ckpt_path}: checkpoint not found")
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    hp = ck.get("hyper_parameters", {})
+    if "config" not in hp:
+        raise ValueError(f"{ckpt_path}: not a simplerecon training checkpoint (no config in hyper_parameters)")
+    cfg = config_from_dict(hp["config"])
+    model = build_model_for(cfg)
+    sd = {k[len("model."):]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
+    model.load_state_dict(sd)
+    return model.eval(), cfg, ck
+
+
+def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
+    """Write the model of a training checkpoint in the project format (``simplerecon.model.save_model``).
+
+    ``out_path`` ending in ``.safetensors`` is one file (config in its metadata); otherwise a folder
+    receiving ``model.safetensors`` and ``config.json``. Returns what ``save_model`` wrote.
+    """
+    from simplerecon.model import save_model
+
+    model, _, _ = _model_from_checkpoint(ckpt_path)
+    return Path(save_model(model, out_path))
