@@ -61,7 +61,7 @@ class LiveReconstructor:
     def __init__(self, model, voxel_size: float = 0.04, max_depth: float = 3.0, fuser: str = "torch",
                  device: str = "cpu", mesh_every: int = 10, use_feature_cache: bool = True, color: bool = False):
         from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
-        from simplerecon.fusion.fuser import TSDFFuser
+        from simplerecon.fusion import TSDFFuser
         from simplerecon.model import MatchingFeatureCache
 
         self.model = model

@@ -409,9 +409,14 @@ def reconstruct_scan(
     import torch
     from tqdm import tqdm
 
-    from simplerecon.fusion.fuser import TSDFFuser
+    from simplerecon.fusion import TSDFFuser
 
     t_start = time.perf_counter()
+    if points:
+        import simplerecon.fusion as _fusion
+
+        if not hasattr(_fusion, "fuse_point_cloud"):
+            raise UserError("--points needs simplerecon.fusion.fuse_point_cloud, which this version does not have")
     out = check_output_dir(out_dir)
     depth_dir = out / "depth"
     drop_bad_poses(scan)
@@ -520,7 +525,7 @@ def reconstruct_scan(
 
 def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth: float) -> Path | None:
     """Multi-view consistent point cloud of the predicted depth maps (simplerecon.fusion)."""
-    from simplerecon.fusion import fuse_point_cloud  # type: ignore[attr-defined]
+    from simplerecon.fusion import fuse_point_cloud  # type: ignore[attr-defined]  # noqa: I001
     from simplerecon.fusion.meshing import write_ply
 
     recs = list(predictions.values())

@@ -1,0 +1,181 @@
+"""reconstruct: outputs, scores, resume, bad inputs, damaged frames, many scans."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from PIL import Image
+
+from simplerecon.cli import main
+from simplerecon.data.formats import load_scan
+from simplerecon.data.tuples import make_tuples
+from simplerecon.pipeline.many import expand_scan_args, shard
+from simplerecon.pipeline.reconstruct import load_depth_npz, reconstruct_scan
+
+
+def test_outputs_and_scores_with_exact_depth(tiny_scan_dir, tmp_path, oracle):
+    scan = load_scan(tiny_scan_dir)
+    plan = make_tuples(scan, "default", num_sources=oracle.config.num_sources)
+    res = reconstruct_scan(scan, tmp_path / "out", oracle, mesh_eval_points=20_000, progress=False)
+    out = tmp_path / "out"
+    assert res.n_keyframes == len(plan) >= 8 and res.n_predicted == len(plan)
+    for t in plan:
+        rec = load_depth_npz(out / "depth" / f"{t.ref}.npz")
+        assert rec is not None and rec["depth"].shape == (32, 48)
+        np.testing.assert_allclose(rec["world_T_cam"], scan[scan.index_of(t.ref)].world_T_cam)
+        np.testing.assert_allclose(rec["K"][0, 0], 70.0 * 48 / 96)
+        assert set(rec["source_ids"]) <= set(t.sources) and rec["source_ids"]
+        mm = np.asarray(Image.open(out / "depth" / f"{t.ref}.png"))
+        assert mm.dtype == np.uint16
+        ok = np.isfinite(rec["depth"])
+        np.testing.assert_array_equal(mm[ok], np.round(rec["depth"][ok].astype(np.float64) * 1000).astype(np.uint16))
+        assert (mm[~ok] == 0).all()
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    assert len(mesh.faces) > 500
+    scores = json.loads((out / "scores.json").read_text())
+    d, m = scores["depth"], scores["mesh"]
+    assert d["n_frames"] == len(plan)
+    # Exact depth, only quantised by nearest upsampling to the 96x72 GT: near-perfect scores.
+    assert d["abs_rel"] < 0.03 and d["a25"] > 97.0
+    # The cameras see part of the room: accurate (precision) but incomplete against the whole GT.
+    assert m["acc"] < 0.03 and m["precision"] > 0.85 and 0.1 < m["recall"] < 0.9 and m["comp"] > m["acc"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["latency"]["fusion"]["n"] == len(plan)
+    assert summary["latency"]["depth"]["p95_ms"] >= summary["latency"]["depth"]["p50_ms"] > 0
+
+
+def test_resume_skips_finished_frames(tiny_scan_dir, tmp_path, oracle):
+    scan = load_scan(tiny_scan_dir)
+    out = tmp_path / "out"
+    first = reconstruct_scan(scan, out, oracle, evaluate=False, progress=False)
+    n = first.n_predicted
+    npz = sorted((out / "depth").glob("*.npz"))
+    assert len(npz) == n
+    for p in npz[:2]:  # as if the run had been interrupted before these frames
+        p.unlink()
+    oracle.calls.clear()
+    second = reconstruct_scan(load_scan(tiny_scan_dir), out, oracle, evaluate=False, progress=False)
+    assert len(oracle.calls) == 2
+    assert (second.n_predicted, second.n_resumed) == (2, n - 2)
+    assert len(second.fusion_times) == n  # resumed frames are still fused
+    assert abs(second.mesh_faces - first.mesh_faces) <= 0.01 * first.mesh_faces
+
+
+def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
+    out = tmp_path / "cli"
+    rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
+               "--mesh-eval-points", "5000", "--video", "--color", "--max-depth", "4"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "scene_tiny" in text and "keyframes" in text and "mesh:" in text
+    npz = list((out / "depth").glob("*.npz"))
+    assert len(npz) >= 8 and len(list((out / "depth").glob("*.png"))) == len(npz)
+    rec = load_depth_npz(npz[0])
+    assert rec["depth"].shape == (32, 48)
+    d = rec["depth"][np.isfinite(rec["depth"])]
+    assert d.size and d.min() >= 0.25 - 1e-3 and d.max() <= 5.0 + 1e-3  # the model's depth range
+    assert (out / "mesh.ply").stat().st_size > 0
+    assert (out / "depth.mp4").stat().st_size > 0 or (out / "depth.gif").stat().st_size > 0
+    scores = json.loads((out / "scores.json").read_text())
+    dm = scores["depth"]
+    assert 0 <= dm["a5"] <= dm["a10"] <= dm["a25"] <= dm["a2"] <= dm["a3"] <= 100
+    assert np.isfinite(dm["abs_rel"]) and dm["abs_diff"] > 0
+    mm = scores["mesh"]
+    if mm["fscore"] > 0:
+        assert 0 < mm["acc"] <= 1.0 and 0 < mm["comp"] <= 1.0
+
+
+def _err(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err, "expected an error message"
+    return err[-1]
+
+
+def test_bad_inputs_give_one_clear_message(tiny_scan_dir, scan_copy, tmp_path, tiny_weights, capsys):
+    w = ["--weights", str(tiny_weights)]
+    assert main(["reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o1"), *w]) == 2
+    msg = _err(capsys)
+    assert "nope" in msg and "not found" in msg and "Traceback" not in msg
+
+    for p in (scan_copy / "sensor_data").glob("*.pose.txt"):
+        p.unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["reconstruct", str(scan_copy), "--out", str(tmp_path / "o2"), *w]) == 2
+    assert "pose" in _err(capsys).lower()
+
+    other = tmp_path / "other.pt"
+    torch.save(torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3), torch.nn.Linear(8, 2)).state_dict(), other)
+    assert main(["reconstruct", str(tiny_scan_dir), "--out", str(tmp_path / "o3"), "--weights", str(other)]) == 2
+    msg = _err(capsys)
+    assert "other.pt" in msg and "cannot load weights" in msg
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert main(["reconstruct", str(tiny_scan_dir), "--out", str(blocker / "out"), *w]) == 2
+    msg = _err(capsys)
+    assert "output folder cannot be written" in msg and "a_file" in msg
+
+    assert main(["reconstruct", str(tiny_scan_dir), "--out", str(tmp_path / "o5"), "--tuples", "sparse", *w]) == 2
+    assert "--tuples sparse" in _err(capsys)
+
+
+def test_corrupt_image_and_nan_pose_are_skipped(scan_copy, tmp_path, oracle):
+    refs = {t.ref for t in make_tuples(load_scan(scan_copy), "default", num_sources=3)}
+    assert {"5", "8"} <= refs  # both would be keyframes of the intact scan
+    sd = scan_copy / "sensor_data"
+    (sd / "frame-000005.color.jpg").write_bytes(b"not a jpeg at all")
+    (sd / "frame-000008.pose.txt").write_text("nan nan nan nan\n" * 3 + "0 0 0 1\n")
+    with pytest.warns(UserWarning) as rec:
+        scan = load_scan(scan_copy)
+        res = reconstruct_scan(scan, tmp_path / "out", oracle, mesh_eval_points=5000, progress=False)
+    text = " ".join(str(w.message) for w in rec)
+    assert "5" in text and "8" in text
+    done = {p.stem for p in (tmp_path / "out" / "depth").glob("*.npz")}
+    assert "5" not in done and "8" not in done
+    assert len(done) >= 6 and res.n_predicted == len(done)
+    assert (tmp_path / "out" / "mesh.ply").is_file() and (tmp_path / "out" / "scores.json").is_file()
+    assert any(fid == "5" for fid, _ in res.skipped) and any(fid == "8" for fid, _ in res.skipped)
+
+
+def test_many_scans_one_folder_each_and_combined_table(tiny_scan_dir, tmp_path, tiny_weights, capsys):
+    import shutil
+
+    root = tmp_path / "dataset"
+    for name in ("scene_a", "scene_b"):
+        dst = root / name
+        shutil.copytree(tiny_scan_dir, dst)
+        (dst / "scene_tiny.txt").rename(dst / f"{name}.txt")
+        (dst / "scene_tiny_vh_clean_2.ply").rename(dst / f"{name}_vh_clean_2.ply")
+    assert [p.name for p in expand_scan_args([str(root)])] == ["scene_a", "scene_b"]
+    lst = tmp_path / "list.txt"
+    lst.write_text("dataset/scene_b\n# comment\ndataset/scene_a\n")
+    assert [p.name for p in expand_scan_args([str(lst)])] == ["scene_b", "scene_a"]
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(root), "--out", str(out), "--weights", str(tiny_weights),
+               "--mesh-eval-points", "2000", "--tuples", "offline"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "scene_a" in table and "scene_b" in table and "mean" in table
+    for name in ("scene_a", "scene_b"):
+        assert (out / name / "mesh.ply").is_file() and (out / name / "scores.json").is_file()
+    combined = json.loads((out / "scores.json").read_text())
+    assert set(combined["depth"]["scenes"]) == {"scene_a", "scene_b"}
+    assert combined["depth"]["scene_average"]["n_scenes"] == 2
+    a = combined["depth"]["scenes"]["scene_a"]["abs_rel"]
+    b = combined["depth"]["scenes"]["scene_b"]["abs_rel"]
+    np.testing.assert_allclose(combined["depth"]["scene_average"]["abs_rel"], (a + b) / 2, rtol=1e-9)
+    assert (out / "summary.txt").read_text().count("scene_") == 2
+
+
+def test_shard_covers_every_item_once():
+    items = list(range(11))
+    parts = [shard(items, r, 3) for r in range(3)]
+    assert sorted(sum(parts, [])) == items and parts[0] == [0, 3, 6, 9]
+    with pytest.raises(ValueError):
+        shard(items, 3, 3)
