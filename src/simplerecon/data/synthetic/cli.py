@@ -1,0 +1,60 @@
+"""``simplerecon synth OUT --scenes N --frames M --seed S``: write N synthetic scans to OUT/<scene>/."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "synth",
+        help="generate synthetic indoor RGB-D scans (ScanNet layout)",
+        description="Render procedurally generated rooms into OUT/synth_<seed>/ in the ScanNetv2 exported layout. "
+        "Re-running the same command resumes an interrupted run without redoing finished frames.",
+    )
+    p.add_argument("out", help="output folder (one sub-folder per scene)")
+    p.add_argument("--scenes", type=int, default=1, help="number of scenes (seeds S, S+1, ...; default 1)")
+    p.add_argument("--frames", type=int, default=300, help="frames per scene (default 300)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
+    p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    p.add_argument("--focal", type=float, default=None, help="focal length in pixels at 640x480 (default ScanNet 577.87)")
+    p.add_argument("--workers", type=int, default=0, help="processes (default: number of CPU cores)")
+    p.add_argument("--backend", choices=["auto", "gl", "raycast"], default="auto", help="renderer (default auto)")
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality (default 90)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+    from pathlib import Path
+
+    from simplerecon.cli import UserError
+    from simplerecon.data.synthetic import SCANNET_FOCAL_640, SynthConfig, run_jobs
+
+    if args.scenes < 1:
+        raise UserError(f"--scenes must be >= 1, got {args.scenes}")
+    workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    try:
+        cfgs = [
+            SynthConfig(args.seed + k, args.frames, args.width, args.height, args.focal or SCANNET_FOCAL_640, args.backend, 256, args.jpeg_quality).validate()
+            for k in range(args.scenes)
+        ]
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    total = sum(c.n_frames for c in cfgs)
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="frame", disable=args.no_progress, desc="synth") as bar:
+        try:
+            dirs = run_jobs(cfgs, out, workers=min(workers, total), progress=bar.update)
+        except RuntimeError as e:  # no renderer available
+            raise UserError(str(e)) from None
+    for d in dirs:
+        print(d)
+    return 0
