@@ -54,17 +54,16 @@ def render_depth(mesh: trimesh.Trimesh, K: np.ndarray, world_T_cam: np.ndarray, 
     return depth
 
 
-def make_scene(n_frames: int = 16, W: int = 128, H: int = 96):
+def make_scene(n_frames: int = 16, W: int = 128, H: int = 96, arc: float = 2 * np.pi):
     mesh = room_mesh()
     K = np.array([[0.9 * W, 0, W / 2], [0, 0.9 * W, H / 2], [0, 0, 1.0]])
     frames = []
     for i in range(n_frames):
-        a = 2 * np.pi * i / n_frames
+        a = arc * i / n_frames
         eye = (0.35 * np.cos(a), 0.3 * np.sin(a), 1.3 + 0.1 * np.sin(3 * a))
         target = (eye[0] + np.cos(a + 0.6), eye[1] + np.sin(a + 0.6), 0.9)
         T = look_at(eye, target)
         depth = render_depth(mesh, K, T, W, H)
-        # Colour: a function of world position, so fused colours can be checked.
         frames.append((depth, K, T))
     return mesh, frames
 
@@ -87,3 +86,9 @@ def observed_points(frames, max_depth: float = 2.8, stride: int = 2) -> np.ndarr
 @pytest.fixture(scope="session")
 def room_scene():
     return make_scene()
+
+
+@pytest.fixture(scope="session")
+def sweep_scene():
+    """8 frames over a 60 degree arc: every surface point is seen by several views."""
+    return make_scene(8, arc=np.pi / 3)

@@ -8,5 +8,15 @@ resolution, camera-to-world pose); ``.extract_mesh(single_walled=True) -> trimes
 
 from simplerecon.fusion.fuser import BACKENDS, TSDFFuser
 from simplerecon.fusion.meshing import marching_cubes_volume, save_mesh_ply, write_ply
+from simplerecon.fusion.pointcloud import fuse_point_cloud, save_point_cloud_ply, voxel_downsample
 
-__all__ = ["TSDFFuser", "BACKENDS", "marching_cubes_volume", "save_mesh_ply", "write_ply"]
+__all__ = [
+    "TSDFFuser",
+    "BACKENDS",
+    "marching_cubes_volume",
+    "save_mesh_ply",
+    "write_ply",
+    "fuse_point_cloud",
+    "save_point_cloud_ply",
+    "voxel_downsample",
+]
