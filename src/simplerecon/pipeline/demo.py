@@ -87,6 +87,7 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
     """Write the HTML report of a reconstruction (``res`` from ``reconstruct_scan(keep_predictions=True)``)."""
     import trimesh
 
+    from simplerecon.data.scan import resize_nearest
     from simplerecon.evaluation.mesh import load_mesh
     from simplerecon.pipeline.reconstruct import DEPTH_VMAX, latency_stats
     from simplerecon.viz import (
@@ -115,21 +116,24 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
     rep.images(items, width=320)
     # Depth.
     rep.heading(f"Depth: predicted, ground truth, |error| (fixed scales 0-{DEPTH_VMAX:g} m, 0-0.2 m)")
+    fr0 = scan[scan.index_of(show[0])] if show else None
+    disp = (320, max(32, round(320 * fr0.K_size[1] / fr0.K_size[0]))) if fr0 is not None else (320, 240)
     for fid in show:
         rec = preds[fid]
-        row = [(f"{fid}: predicted", depth_to_rgb(rec["depth"], 0.0, DEPTH_VMAX))]
+        pred = resize_nearest(rec["depth"], disp)  # nearest upsampling for display only
+        row = [(f"{fid}: predicted", depth_to_rgb(pred, 0.0, DEPTH_VMAX))]
         frame = scan[scan.index_of(fid)]
         if frame.depth_path is not None:
             try:
-                h, w = rec["depth"].shape
-                gt, _ = frame.load_depth(size=(w, h))
+                gt, _ = frame.load_depth(size=disp)
                 row.append((f"{fid}: ground truth", depth_to_rgb(gt, 0.0, DEPTH_VMAX)))
-                row.append((f"{fid}: |error|", error_to_rgb(rec["depth"], gt, vmax=0.2)))
+                row.append((f"{fid}: |error|", error_to_rgb(pred, gt, vmax=0.2)))
             except Exception as e:  # GT unreadable: show the prediction only
                 log.warning("frame %s: GT depth not shown: %s", fid, e)
         rep.images(row)
     rep.heading("Normals (from predicted depth, camera frame)")
-    rep.images([(f"{fid}: normals", depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"])) for fid in show])
+    rep.images([(f"{fid}: normals", resize_nearest(depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"]), disp))
+                for fid in show])
     # Meshes.
     rep.heading("Mesh renders")
     centre = np.mean([f.world_T_cam[:3, 3] for f in scan.frames], axis=0)

@@ -167,10 +167,10 @@ def load_pipeline_model(weights: str | os.PathLike | None = None, device: str = 
 
 
 def check_output_dir(out_dir: str | os.PathLike) -> Path:
-    """Create ``out_dir`` (and ``depth/``) and check that files can be written there."""
+    """Create ``out_dir`` and check that files can be written there (:class:`UserError` if not)."""
     out = Path(out_dir)
     try:
-        (out / "depth").mkdir(parents=True, exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=out)
         os.close(fd)
         os.unlink(tmp)
@@ -283,7 +283,8 @@ class _ColorCache:
             return self._d[frame_id]
         frame = self.scan[self.scan.index_of(frame_id)]
         try:
-            item = frame.load_color(self.size)
+            img, K = frame.load_color(self.size)
+            item = (np.array(img), K)  # writable copy (torch.as_tensor warns on read-only arrays)
         except ScanError as e:
             self.bad[frame_id] = str(e)
             _warn(f"scan {self.scan.name}: frame {frame_id} skipped: {e}")
@@ -419,6 +420,7 @@ def reconstruct_scan(
             raise UserError("--points needs simplerecon.fusion.fuse_point_cloud, which this version does not have")
     out = check_output_dir(out_dir)
     depth_dir = out / "depth"
+    depth_dir.mkdir(exist_ok=True)
     drop_bad_poses(scan)
     cfg = model.config
     size = tuple(model.image_size) if hasattr(model, "image_size") else (cfg.image_width, cfg.image_height)

@@ -65,6 +65,9 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
                 n += 1
         if n == 0:
             raise ValueError(f"{path}: no frames to write")
+        from simplerecon.viz.report import _umask
+
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
