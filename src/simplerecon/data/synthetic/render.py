@@ -226,7 +226,7 @@ class GLRenderer(Renderer):
         self.prog["light_col"].write(col.tobytes())
         self.prog["vis_origin"].value = tuple(float(v) for v in origin)
         self.prog["vis_extent"].value = tuple(float(v) for v in extent)
-        self.prog["vis_offset"].value = float(0.75 * extent[0] / X)
+        self.prog["vis_offset"].value = float(1.0 * extent[0] / X)
         self.prog["ambient"].value = float(self.room.ambient)
         self.prog["tex"].value = 0
         self.prog["vis"].value = 1
@@ -258,29 +258,25 @@ class GLRenderer(Renderer):
         self.ctx.release()
 
 
+_FACE_R = np.stack(_face_rotations()).astype(np.float32)  # [6, 3, 3]
+
+
 def _cube_lookup(maps: np.ndarray, light_pos: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Visibility in {0, 1} of world points P [N, 3] from a point light, given its 6 cube-face
     distance maps side by side (``maps`` [S, 6 S], GL rows bottom-up, faces as _face_rotations)."""
     S = maps.shape[0]
-    d = P - light_pos
+    d = (P - light_pos).astype(np.float32)
     a = np.abs(d)
     axis = np.argmax(a, 1)
-    sign = np.take_along_axis(d, axis[:, None], 1)[:, 0] > 0
-    face = axis * 2 + (~sign)
-    dist = np.linalg.norm(d, axis=1)
-    out = np.zeros(len(P), np.float32)
-    for f, R in enumerate(_face_rotations()):
-        sel = face == f
-        if not sel.any():
-            continue
-        pc = d[sel] @ R.T
-        u = S / 2 * pc[:, 0] / pc[:, 2] + S / 2
-        v = S / 2 * pc[:, 1] / pc[:, 2] + S / 2  # window y == v (see _VS)
-        x = np.clip(u.astype(np.int64), 0, S - 1)
-        y = np.clip(v.astype(np.int64), 0, S - 1)
-        stored = maps[y, f * S + x]
-        out[sel] = (stored + 0.02 + 0.01 * dist[sel] >= dist[sel]).astype(np.float32)
-    return out
+    neg = np.take_along_axis(d, axis[:, None], 1)[:, 0] <= 0
+    face = axis * 2 + neg
+    pc = np.einsum("nij,nj->ni", _FACE_R[face], d)
+    z = np.maximum(pc[:, 2], 1e-6)
+    x = np.clip((S / 2 * pc[:, 0] / z + S / 2).astype(np.int64), 0, S - 1)
+    y = np.clip((S / 2 * pc[:, 1] / z + S / 2).astype(np.int64), 0, S - 1)
+    stored = maps[y, face * S + x]
+    dist = np.sqrt((d * d).sum(1))
+    return (stored + 0.02 + 0.01 * dist >= dist).astype(np.float32)
 
 
 def visibility_volume(room: Room, visible, voxel: float | None = None):
@@ -298,6 +294,9 @@ def visibility_volume(room: Room, visible, voxel: float | None = None):
     xs, ys, zs = (origin[k] + (np.arange(shape[k]) + 0.5) * voxel for k in range(3))
     Z, Y, X = np.meshgrid(zs, ys, xs, indexing="ij")
     P = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+    # voxels behind walls / below the floor take the value just inside the room, so surfaces at
+    # the room boundary are not darkened by interpolation with the (shadowed) outside
+    P = np.clip(P, 0.01, np.array([W, D, H]) - 0.01)
     vis = np.zeros((P.shape[0], 4), np.uint8)
     for i in range(min(len(room.lights), MAX_LIGHTS)):
         vis[:, i] = (np.clip(visible(i, P), 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -403,10 +402,38 @@ def make_renderer(room: Room, width: int, height: int, K: np.ndarray, backend: s
     raise ValueError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")
 
 
+_VIGNETTE_CACHE: dict[tuple[int, int, float], np.ndarray] = {}
+
+
 def _vignette(width: int, height: int, strength: float) -> np.ndarray:
-    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-    r2 = ((u + 0.5 - width / 2) / (width / 2)) ** 2 + ((v + 0.5 - height / 2) / (width / 2)) ** 2
-    return (1.0 - strength * r2 + 0.25 * strength * r2**2).astype(np.float32)
+    """Radial fall-off [H, W] float32: 1 at the centre, about 1 - 0.75·strength at the corners."""
+    key = (width, height, round(float(strength), 6))
+    if key not in _VIGNETTE_CACHE:
+        if len(_VIGNETTE_CACHE) > 8:
+            _VIGNETTE_CACHE.clear()
+        v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+        r2 = ((u + 0.5 - width / 2) / (width / 2)) ** 2 + ((v + 0.5 - height / 2) / (width / 2)) ** 2
+        _VIGNETTE_CACHE[key] = (1.0 - strength * r2 + 0.25 * strength * r2**2).astype(np.float32)
+    return _VIGNETTE_CACHE[key]
+
+
+def _blur3(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable 3-tap Gaussian blur of [H, W, C] (edge pixels replicated); sigma in pixels (<~1)."""
+    w = float(np.exp(-1.0 / (2.0 * sigma * sigma)))
+    w = w / (1.0 + 2.0 * w)
+    c = np.float32(1.0 - 2.0 * w)
+    w = np.float32(w)
+    y = x * c
+    y[:, 1:] += w * x[:, :-1]
+    y[:, 0] += w * x[:, 0]
+    y[:, :-1] += w * x[:, 1:]
+    y[:, -1] += w * x[:, -1]
+    z = y * c
+    z[1:] += w * y[:-1]
+    z[0] += w * y[0]
+    z[:-1] += w * y[1:]
+    z[-1] += w * y[-1]
+    return z
 
 
 def camera_effects(
@@ -421,23 +448,25 @@ def camera_effects(
     """Simulate a phone camera: linear radiance [H, W, 3] -> uint8 RGB [H, W, 3].
 
     Auto exposure (log-average luminance mapped to mid-grey, times ``exposure_bias``),
-    vignetting (relative fall-off at the image corners ≈ ``vignetting``), white balance, a
-    filmic tone curve and sRGB-like gamma, Gaussian blur of ``blur_sigma_px`` pixels, and
-    signal-dependent noise of relative std ``noise`` (from ``rng``: deterministic for a seed).
+    vignetting (relative fall-off at the image corners ≈ 0.75·``vignetting``), white balance, a
+    Reinhard tone curve and gamma 2.2, a slight blur of ``blur_sigma_px`` pixels (3-tap
+    Gaussian), and signal-dependent noise of relative std ``noise`` (from ``rng``: deterministic
+    for a seed). JPEG compression happens when the frame is written.
     """
-    from scipy.ndimage import gaussian_filter
-
     H, W, _ = radiance.shape
-    x = radiance * np.asarray(white_balance, np.float32)
-    lum = x @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    key = float(np.exp(np.mean(np.log(lum[::4, ::4] + 1e-4))))
-    x = x * np.float32(0.22 * exposure_bias / max(key, 1e-6))
-    x *= _vignette(W, H, vignetting)[..., None]
+    lum = radiance[::4, ::4] @ (np.array([0.2126, 0.7152, 0.0722], np.float32) * np.asarray(white_balance, np.float32))
+    key = float(np.exp(np.mean(np.log(lum + 1e-4))))
+    gain = np.asarray(white_balance, np.float32) * np.float32(0.22 * exposure_bias / max(key, 1e-6))
+    x = radiance * _vignette(W, H, vignetting)[..., None]
+    x *= gain
     x = x * (1.0 + x / 16.0) / (1.0 + x)  # Reinhard with white point 4
-    x = np.power(np.clip(x, 0.0, 1.0), 1.0 / 2.2, dtype=np.float32)
+    np.clip(x, 0.0, 1.0, out=x)
+    x = np.power(x, np.float32(1.0 / 2.2), dtype=np.float32)
     if blur_sigma_px > 0:
-        x = gaussian_filter(x, sigma=(blur_sigma_px, blur_sigma_px, 0), mode="nearest", truncate=2.5)
+        x = _blur3(x, blur_sigma_px)
     if noise > 0:
-        sigma = noise * np.sqrt(x + 0.02)
-        x = x + sigma * rng.standard_normal(x.shape, dtype=np.float32)
-    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        n = rng.standard_normal(x.shape, dtype=np.float32)
+        n *= np.sqrt(x + np.float32(0.02)) * np.float32(noise)
+        x += n
+    np.clip(x, 0.0, 1.0, out=x)
+    return (x * 255.0 + 0.5).astype(np.uint8)

@@ -609,7 +609,7 @@ def _build_walls(b: MeshBuilder, rng, lib, W, D, H, openings: list[dict], wall_m
                 R[:3, 0], R[:3, 1], R[:3, 2] = a, n, up
                 R[:3, 3] = o + a * (s0 + s1) / 2 + n * base_t / 2 + up * base_h / 2
                 with b.frame(R):
-                    b.box((0, 0, 0), (s1 - s0, base_t, base_h), base_mat, skip=("bottom", "back"))
+                    b.box((0, 0, 0), (s1 - s0, base_t, base_h), base_mat, skip=("bottom", "front"))  # local -y lies on the wall
             cur = ds1
     return boxes
 
