@@ -143,24 +143,21 @@ def test_corrupt_image_and_nan_pose_are_skipped(scan_copy, tmp_path, oracle):
     assert any(fid == "5" for fid, _ in res.skipped) and any(fid == "8" for fid, _ in res.skipped)
 
 
-def test_many_scans_one_folder_each_and_combined_table(tiny_scan_dir, tmp_path, tiny_weights, capsys):
+@pytest.fixture(scope="module")
+def dataset_root(tiny_scan_dir, tmp_path_factory):
+    """A dataset root holding two copies of the tiny scan, scene_a and scene_b."""
     import shutil
 
-    root = tmp_path / "dataset"
+    root = tmp_path_factory.mktemp("dataset")
     for name in ("scene_a", "scene_b"):
         dst = root / name
         shutil.copytree(tiny_scan_dir, dst)
         (dst / "scene_tiny.txt").rename(dst / f"{name}.txt")
         (dst / "scene_tiny_vh_clean_2.ply").rename(dst / f"{name}_vh_clean_2.ply")
-    assert [p.name for p in expand_scan_args([str(root)])] == ["scene_a", "scene_b"]
-    lst = tmp_path / "list.txt"
-    lst.write_text("dataset/scene_b\n# comment\ndataset/scene_a\n")
-    assert [p.name for p in expand_scan_args([str(lst)])] == ["scene_b", "scene_a"]
-    out = tmp_path / "out"
-    rc = main(["reconstruct", str(root), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "2000", "--tuples", "offline"])
-    assert rc == 0
-    table = capsys.readouterr().out
+    return root
+
+
+def _check_combined(out, table):
     assert "scene_a" in table and "scene_b" in table and "mean" in table
     for name in ("scene_a", "scene_b"):
         assert (out / name / "mesh.ply").is_file() and (out / name / "scores.json").is_file()
@@ -170,7 +167,48 @@ def test_many_scans_one_folder_each_and_combined_table(tiny_scan_dir, tmp_path, 
     a = combined["depth"]["scenes"]["scene_a"]["abs_rel"]
     b = combined["depth"]["scenes"]["scene_b"]["abs_rel"]
     np.testing.assert_allclose(combined["depth"]["scene_average"]["abs_rel"], (a + b) / 2, rtol=1e-9)
+    assert set(combined["mesh"]["scenes"]) == {"scene_a", "scene_b"}
     assert (out / "summary.txt").read_text().count("scene_") == 2
+    return combined
+
+
+def test_many_scans_one_folder_each_and_combined_table(dataset_root, tmp_path, tiny_weights, capsys):
+    root = dataset_root
+    assert [p.name for p in expand_scan_args([str(root)])] == ["scene_a", "scene_b"]
+    lst = tmp_path / "list.txt"
+    lst.write_text(f"{root}/scene_b\n# comment\n{root}/scene_a\n")
+    assert [p.name for p in expand_scan_args([str(lst)])] == ["scene_b", "scene_a"]
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(root), "--out", str(out), "--weights", str(tiny_weights),
+               "--mesh-eval-points", "2000", "--tuples", "offline"])
+    assert rc == 0
+    _check_combined(out, capsys.readouterr().out)
+
+
+def test_many_scans_worker_processes(dataset_root, tmp_path, tiny_weights, capsys):
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(dataset_root), "--out", str(out), "--weights", str(tiny_weights),
+               "--mesh-eval-points", "2000", "--workers", "2"])
+    assert rc == 0
+    _check_combined(out, capsys.readouterr().out)
+
+
+def test_many_scans_torchrun_two_ranks(dataset_root, tmp_path, tiny_weights):
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+           "-m", "simplerecon.cli", "reconstruct", str(dataset_root), "--out", str(out),
+           "--weights", str(tiny_weights), "--mesh-eval-points", "2000"]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    combined = _check_combined(out, p.stdout)
+    # Each rank did one scan: both folders exist and each scan was predicted exactly once.
+    rows = {r["scan"]: r for r in combined["rows"]}
+    assert rows["scene_a"]["predicted"] == rows["scene_b"]["predicted"] > 0
 
 
 def test_shard_covers_every_item_once():

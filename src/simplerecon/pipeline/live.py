@@ -91,7 +91,7 @@ class LiveReconstructor:
         h, w = image.shape[:2]
         if (w, h) == self.size:
             return np.array(image, dtype=np.uint8), np.asarray(K_33, np.float64)
-        img = np.asarray(Image.fromarray(np.ascontiguousarray(image)).resize(self.size, Image.Resampling.BILINEAR))
+        img = np.array(Image.fromarray(np.ascontiguousarray(image)).resize(self.size, Image.Resampling.BILINEAR))
         return img, scale_intrinsics(np.asarray(K_33, np.float64), (w, h), self.size)
 
     def add_frame(self, image: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray | None,

@@ -35,6 +35,9 @@ SUMMARY_COLUMNS = ("scan", "frames", "keyframes", "predicted", "resumed", "skipp
                    "faces", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "fscore", "error")
 
 
+_MEAN_COLUMNS = ("depth_fps", "fuse_ms", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "fscore")
+
+
 def expand_scan_args(args: Sequence[str]) -> list[Path]:
     """Scan folders named by the command line: scan folders, dataset roots, or ``.txt`` lists.
 
@@ -113,7 +116,7 @@ def _run_one(scan_path: str, out_root: str, model, kwargs: dict[str, Any]) -> di
 _WORKER_MODEL = None
 
 
-def _worker_init(weights: str | None, devices: list[str], counter) -> None:
+def _worker_init(weights: str | None, devices: list[str], counter, n_workers: int) -> None:
     global _WORKER_MODEL
     import torch
 
@@ -121,7 +124,8 @@ def _worker_init(weights: str | None, devices: list[str], counter) -> None:
         i = counter.value
         counter.value += 1
     dev = devices[i % len(devices)]
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, len(devices))))
+    # Share the CPU cores between the workers (oversubscribed OpenMP threads are very slow).
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // n_workers))
     from simplerecon.pipeline.reconstruct import load_pipeline_model
 
     _WORKER_MODEL = (load_pipeline_model(weights, dev), dev)
@@ -188,8 +192,9 @@ def reconstruct_many(
         counter = ctx.Value("i", 0)
         devs = list(devices or [device])
         jobs = [(p, str(out_root), dict(kwargs, progress=False)) for p in paths]
-        with ctx.Pool(min(workers, len(paths)), initializer=_worker_init,
-                      initargs=(None if weights is None else str(weights), devs, counter)) as pool:
+        n = min(workers, len(paths))
+        with ctx.Pool(n, initializer=_worker_init,
+                      initargs=(None if weights is None else str(weights), devs, counter, n)) as pool:
             rows = pool.map(_worker_task, jobs, chunksize=1)
     errors = {r["scan"]: r["error"] for r in rows if r.get("error")}
     if world > 1:
@@ -254,7 +259,7 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     mean_row: dict[str, Any] = {"scan": "mean"}
     for c in cols[1:]:
         vals = [r[c] for r in rows if isinstance(r.get(c), (int, float)) and r.get(c) is not None]
-        if vals and c != "error":
+        if vals and c in _MEAN_COLUMNS:
             mean_row[c] = float(sum(vals) / len(vals))
     table = format_table(rows + ([mean_row] if len(rows) > 1 else []), cols)
     result["rows"] = rows
