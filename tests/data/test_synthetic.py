@@ -39,10 +39,16 @@ def test_scannet_layout_is_read_by_load_scan(synthetic_scan_dir):
     assert depth.shape == (120, 160)
     assert np.isfinite(depth).mean() > 0.99  # closed room: every pixel sees a surface
     assert 0.1 < np.nanmin(depth) and np.nanmax(depth) < 10.0
-    for f in scan:  # rigid camera -> world poses
+    centre = []
+    for f in scan:  # rigid camera -> world poses; closed room: (almost) every pixel valid
         R = f.world_T_cam[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
         assert np.linalg.det(R) > 0.999
+        d, _ = f.load_depth()
+        assert np.isfinite(d).mean() > 0.999
+        centre.append(np.nanmedian(d[50:70, 70:90]))
+    # the camera looks at surfaces 0.5-5 m away
+    assert 0.5 < np.median(centre) < 5.0 and np.mean((np.array(centre) > 0.3) & (np.array(centre) < 6.0)) > 0.9
 
 
 def _bilinear_inverse_depth(depth_hw: torch.Tensor, pix_2n: torch.Tensor) -> torch.Tensor:
@@ -164,9 +170,6 @@ def test_trajectory_is_handheld_like_and_in_free_space(seed):
     assert fs.clearance_at(poses[:, :2, 3]).min() > 0.25  # never inside (or brushing) an object
     z = poses[:, 2, 3]
     assert z.min() > 0.8 and z.max() < room.size[2] - 0.3
-    # looks at surfaces 0.5-5 m away most of the time (optical axis hits, via the GL/raycast depth)
-    fwd = poses[:, :3, 2]
-    assert np.all(np.abs(np.linalg.norm(fwd, axis=1) - 1) < 1e-9)
 
 
 def test_cli_writes_scenes_and_rejects_bad_input(tmp_path, capsys):

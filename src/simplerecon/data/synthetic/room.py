@@ -566,8 +566,7 @@ def _build_walls(b: MeshBuilder, rng, lib, W, D, H, openings: list[dict], wall_m
             p00 = o + a * s0 + up * z0
             b.quad(p00, -n * e, up * (z1 - z0), jamb)
             b.quad(o + a * s1 + up * z0, up * (z1 - z0), -n * e, jamb)
-            if z0 > 0:
-                b.quad(p00, a * (s1 - s0), -n * e, op.get("sill_mat", jamb))
+            b.quad(p00, a * (s1 - s0), -n * e, op.get("sill_mat", jamb))  # sill / threshold floor
             b.quad(o + a * s0 + up * z1, -n * e, a * (s1 - s0), jamb)
             back = o + a * s0 + up * z0 - n * e
             b.quad(back, a * (s1 - s0), up * (z1 - z0), op["back_mat"], emit=op.get("emit", 0.0))
@@ -655,7 +654,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
 
     door = place_opening(door_wall, float(rng.uniform(0.8, 0.95)), 0.0, float(rng.uniform(2.0, min(2.15, H - 0.2))), "door")
     if door:
-        door.update(depth=float(rng.uniform(0.08, 0.15)), back_mat=_pick(rng, lib.names("wood_") + ["white"]), jamb_mat="white")
+        door.update(depth=float(rng.uniform(0.08, 0.15)), back_mat=_pick(rng, lib.names("wood_") + ["white"]), jamb_mat="white", sill_mat=floor_mat)
         openings.append(door)
     photos = [n for n in lib.names("image_") if n in ("image_rocket", "image_astronaut", "image_coffee", "image_chelsea", "image_camera", "image_motorcycle_left")] or ["white"]
     for _ in range(int(rng.integers(1, 3))):
