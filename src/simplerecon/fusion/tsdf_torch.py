@@ -150,9 +150,17 @@ class TorchTSDFVolume:
         lo -= gmin
         hi -= gmin
         nx, ny, nz = (int(d) for d in hi.amax(0) + 1)
-        # The cube (side 2 trunc < block side) touches at most 2 blocks per axis: 8 corner keys.
-        if nx * ny * nz <= 20_000_000:
-            # Dedupe through a dense count over the frame's bounding box: O(N), no sort.
+        # The cube (side 2 trunc < block side) touches at most 2 blocks per axis: its low block
+        # plus a 3-bit "spills into the next block" mask per axis. Dedupe (low block, mask) pairs
+        # first (few, neighbouring pixels share them), then expand the survivors to 8 corners.
+        ncell = nx * ny * nz
+        if ncell * 8 <= 50_000_000:
+            spill = hi - lo
+            lin = ((lo[:, 0] * ny + lo[:, 1]) * nz + lo[:, 2]) * 8 + spill[:, 0] * 4 + spill[:, 1] * 2 + spill[:, 2]
+            u = torch.nonzero(torch.bincount(lin, minlength=ncell * 8)).squeeze(1)
+            cell, m = u // 8, u % 8
+            lo = torch.stack([cell // (ny * nz), (cell // nz) % ny, cell % nz], 1)
+            hi = lo + torch.stack([(m >> 2) & 1, (m >> 1) & 1, m & 1], 1)
             s = torch.tensor([ny * nz, nz, 1], dtype=torch.int64, device=pts_w.device)
             lo *= s
             hi *= s
@@ -160,7 +168,7 @@ class TorchTSDFVolume:
             hx, hy, hz = hi.unbind(1)
             ab = torch.stack([lx + ly, lx + hy, hx + ly, hx + hy], 1)
             lin = torch.cat([ab + lz[:, None], ab + hz[:, None]], 1).reshape(-1)
-            idx = torch.nonzero(torch.bincount(lin, minlength=nx * ny * nz)).squeeze(1)
+            idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
             x = idx // (ny * nz)
             y = (idx // nz) % ny
             z = idx % nz

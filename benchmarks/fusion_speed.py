@@ -1,0 +1,139 @@
+"""TSDF fusion speed and memory: torch sparse blocks vs Open3D VoxelBlockGrid vs a dense torch grid.
+
+All three run in the same process on the same frames (GT depth of a synthetic scan), for 256x192 and
+640x480 depth at 4 cm and 2 cm voxels. Per-frame integration time is the mean over all frames after
+two warm-up frames; memory is the voxel storage each backend holds at the end; mesh extraction is a
+full (cold) extraction, and an incremental one after one more frame.
+
+    .venv/bin/python benchmarks/fusion_speed.py [--frames 20] [--threads 2] [--device cpu|cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from simplerecon import load_scan
+from simplerecon.data.synthetic import generate_scan
+from simplerecon.fusion import TSDFFuser
+from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
+from simplerecon.geometry import invert_pose
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_frames(integrate, frames, device: str) -> float:
+    """Mean seconds per frame (frames after two warm-up frames)."""
+    for f in frames[:2]:
+        integrate(*f)
+    _sync(device)
+    t0 = time.perf_counter()
+    for f in frames[2:]:
+        integrate(*f)
+    _sync(device)
+    return (time.perf_counter() - t0) / max(len(frames) - 2, 1)
+
+
+def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
+    out = {}
+    # torch sparse
+    fz = TSDFFuser(voxel_size=voxel, backend="torch", device=device)
+    out["torch_ms"] = 1000 * time_frames(fz.integrate, frames[:-1], device)
+    t0 = time.perf_counter()
+    mesh = fz.extract_mesh()
+    out["torch_mesh_ms"] = 1000 * (time.perf_counter() - t0)
+    fz.integrate(*frames[-1])
+    t0 = time.perf_counter()
+    fz.extract_mesh()
+    out["torch_inc_mesh_ms"] = 1000 * (time.perf_counter() - t0)
+    out["torch_MB"] = fz.memory_bytes() / 2**20
+    out["blocks"] = fz.n_blocks
+    out["faces"] = len(mesh.faces)
+    # Open3D
+    fo = TSDFFuser(voxel_size=voxel, backend="open3d", device=o3d_device)
+    out["o3d_ms"] = 1000 * time_frames(fo.integrate, frames[:-1], "cpu")
+    t0 = time.perf_counter()
+    fo.extract_mesh()
+    out["o3d_mesh_ms"] = 1000 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    fo.volume.vbg.extract_triangle_mesh()
+    out["o3d_native_mesh_ms"] = 1000 * (time.perf_counter() - t0)
+    out["o3d_MB"] = fo.memory_bytes() / 2**20
+    # dense reference (official-style: GT bounds +- 3 voxels)
+    dense = DenseTSDFVolume(bounds[0] - 3 * voxel, bounds[1] + 3 * voxel, voxel, device=device)
+    dense_frames = [(d, K, invert_pose(T)) for d, K, T in frames[:-1]]
+    out["dense_ms"] = 1000 * time_frames(dense.integrate, dense_frames, device)
+    t0 = time.perf_counter()
+    dense.extract()
+    out["dense_mesh_ms"] = 1000 * (time.perf_counter() - t0)
+    out["dense_MB"] = dense.memory_bytes() / 2**20
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="torch device for the torch and dense fusers")
+    ap.add_argument("--scan", type=Path, default=None, help="existing ScanNet-layout scan (default: synthesise)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    tmp = None
+    if args.scan is None:
+        tmp = tempfile.TemporaryDirectory()
+        args.scan = generate_scan(tmp.name, seed=0, n_frames=args.frames, width=640, height=480, backend="raycast")
+    scan = load_scan(args.scan)
+    gt = trimesh.load(scan.gt_mesh_path, process=False)
+    bounds = (np.asarray(gt.bounds[0]), np.asarray(gt.bounds[1]))
+    o3d_device = "cuda" if args.device.startswith("cuda") else "cpu"
+    try:
+        from simplerecon.fusion.tsdf_open3d import open3d_cuda_available
+
+        if o3d_device == "cuda" and not open3d_cuda_available():
+            o3d_device = "cpu"
+    except ImportError:
+        o3d_device = "cpu"
+    dev_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} threads"
+    print(f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
+          f"({dev_name}), Open3D on {o3d_device}")
+    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "dense/torch", "torch MB", "o3d MB",
+            "dense MB", "blocks", "mesh torch ms", "inc mesh ms", "mesh o3d-native ms", "mesh dense ms"]
+    rows = []
+    for size in [(256, 192), (640, 480)]:
+        frames = []
+        for fr in scan.frames[: args.frames]:
+            d, K = fr.load_depth(size=size)
+            frames.append((d, K, fr.world_T_cam))
+        for voxel in (0.04, 0.02):
+            r = run(frames, bounds, voxel, args.device, o3d_device)
+            rows.append([
+                f"{size[0]}x{size[1]}", f"{voxel * 100:.0f} cm", f"{r['torch_ms']:.1f}", f"{r['o3d_ms']:.1f}",
+                f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['dense_ms'] / r['torch_ms']:.2f}",
+                f"{r['torch_MB']:.1f}", f"{r['o3d_MB']:.1f}", f"{r['dense_MB']:.1f}", str(r["blocks"]),
+                f"{r['torch_mesh_ms']:.0f}", f"{r['torch_inc_mesh_ms']:.0f}", f"{r['o3d_native_mesh_ms']:.0f}",
+                f"{r['dense_mesh_ms']:.0f}",
+            ])
+            print("  done", rows[-1][:2], file=sys.stderr, flush=True)
+    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(cols)]
+    print("| " + " | ".join(c.ljust(w) for c, w in zip(cols, widths)) + " |")
+    print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    for row in rows:
+        print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |")
+    print("torch MB / o3d MB: allocated voxel storage (capacity); 'inc mesh': extraction after one more frame.")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
