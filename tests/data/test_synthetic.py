@@ -118,7 +118,7 @@ def test_same_seed_gives_identical_files_and_resume_keeps_frames(tmp_path):
     a = generate_scan(tmp_path / "a", seed=7, n_frames=4, width=64, height=48)
     b = generate_scan(tmp_path / "b", seed=7, n_frames=4, width=64, height=48)
     da, db = _digest(a), _digest(b)
-    assert len(da) == 3 * 4 + 6 and da == db  # frames, 4 calibration files, metadata, mesh
+    assert len(da) == 3 * 4 + 7 and da == db  # frames, 4 calibration files, metadata, mesh, settings
     # interrupt: lose frame 2 and the completion marker; frame 0 must not be rewritten
     for p in a.glob("sensor_data/frame-000002.*"):
         p.unlink()
@@ -181,6 +181,13 @@ def test_cli_writes_scenes_and_rejects_bad_input(tmp_path, capsys):
     assert load_scan(out / "synth_00004").frames[1].load_depth()[0].shape == (36, 48)
     assert main(["synth", str(out), "--frames", "0"]) == 2
     assert "n_frames must be >= 1" in capsys.readouterr().err
+    # resuming with other settings would mix resolutions: refused with a one-line error
+    assert main(["synth", str(out), "--frames", "2", "--seed", "3", "--width", "64", "--height", "48", "--no-progress"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    (tmp_path / "foreign" / "synth_00000").mkdir(parents=True)
+    (tmp_path / "foreign" / "synth_00000" / "notes.txt").write_text("mine")
+    assert main(["synth", str(tmp_path / "foreign"), "--frames", "1", "--no-progress"]) == 2
+    assert "not written by this generator" in capsys.readouterr().err
 
 
 def test_raycast_backend_depth_matches_gl():

@@ -167,8 +167,29 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing)."""
     from simplerecon.data.synthetic.writer import write_intrinsics, write_mesh
 
+    import json
+    from dataclasses import asdict
+
+    from simplerecon.data.synthetic.writer import atomic_write_bytes
+
     scene_dir = Path(out_root) / scene_name(cfg.seed)
+    settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}
+    stamp = scene_dir / ".synth_config.json"
+    if stamp.is_file():
+        try:
+            old = json.loads(stamp.read_text())
+        except (OSError, ValueError):
+            old = None
+        if old != settings:
+            raise ValueError(
+                f"{scene_dir} was generated with other settings ({old}); to resume use the same settings, "
+                f"or write to another folder (requested {settings})"
+            )
+    elif scene_dir.exists() and any(scene_dir.iterdir()):
+        raise ValueError(f"{scene_dir} exists and was not written by this generator; choose another output folder")
     (scene_dir / "sensor_data").mkdir(parents=True, exist_ok=True)
+    if not stamp.is_file():
+        atomic_write_bytes(stamp, (json.dumps(settings, sort_keys=True) + "\n").encode())
     K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
     if not (scene_dir / "intrinsic" / "intrinsic_depth.txt").is_file():
         write_intrinsics(scene_dir, K)

@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=total, unit="frame", disable=args.no_progress, desc="synth") as bar:
         try:
             dirs = run_jobs(cfgs, out, workers=min(workers, total), progress=bar.update)
-        except RuntimeError as e:  # no renderer available
+        except (RuntimeError, ValueError) as e:  # no renderer available / settings differ from a previous run
             raise UserError(str(e)) from None
     for d in dirs:
         print(d)
