@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # the test machine is shared; one thread avoids OpenMP oversubscription
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
