@@ -21,7 +21,7 @@ from simplerecon.pipeline.reconstruct import load_depth_npz, reconstruct_scan
 def test_outputs_and_scores_with_exact_depth(tiny_scan_dir, tmp_path, oracle):
     scan = load_scan(tiny_scan_dir)
     plan = make_tuples(scan, "default", num_sources=oracle.config.num_sources)
-    res = reconstruct_scan(scan, tmp_path / "out", oracle, mesh_eval_points=20_000, progress=False)
+    res = reconstruct_scan(scan, tmp_path / "out", oracle, mesh_eval_points=20_000, progress=False, points=True)
     out = tmp_path / "out"
     assert res.n_keyframes == len(plan) >= 8 and res.n_predicted == len(plan)
     for t in plan:
@@ -37,6 +37,11 @@ def test_outputs_and_scores_with_exact_depth(tiny_scan_dir, tmp_path, oracle):
         assert (mm[~ok] == 0).all()
     mesh = trimesh.load(out / "mesh.ply", process=False)
     assert len(mesh.faces) > 500
+    pts = np.asarray(trimesh.load(out / "points.ply", process=False).vertices)
+    # Distance of each fused point to the nearest wall / floor / ceiling of the 4 x 3 x 2.5 m room.
+    dist = np.min(np.abs(np.stack([pts[:, 0] - 2, pts[:, 0] + 2, pts[:, 1] - 1.5, pts[:, 1] + 1.5,
+                                   pts[:, 2], pts[:, 2] - 2.5], 1)), axis=1)
+    assert len(pts) > 200 and np.percentile(dist, 95) < 0.03
     scores = json.loads((out / "scores.json").read_text())
     d, m = scores["depth"], scores["mesh"]
     assert d["n_frames"] == len(plan)
@@ -69,7 +74,7 @@ def test_resume_skips_finished_frames(tiny_scan_dir, tmp_path, oracle):
 def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
     out = tmp_path / "cli"
     rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "5000", "--video", "--color", "--max-depth", "4"])
+               "--mesh-eval-points", "5000", "--video", "--color", "--points", "--max-depth", "4"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "scene_tiny" in text and "keyframes" in text and "mesh:" in text
@@ -79,7 +84,9 @@ def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsy
     assert rec["depth"].shape == (32, 48)
     d = rec["depth"][np.isfinite(rec["depth"])]
     assert d.size and d.min() >= 0.25 - 1e-3 and d.max() <= 5.0 + 1e-3  # the model's depth range
-    assert (out / "mesh.ply").stat().st_size > 0
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    assert len(mesh.faces) > 0 and mesh.visual.kind == "vertex"  # coloured
+    assert (out / "points.ply").is_file()
     assert (out / "depth.mp4").stat().st_size > 0 or (out / "depth.gif").stat().st_size > 0
     scores = json.loads((out / "scores.json").read_text())
     dm = scores["depth"]

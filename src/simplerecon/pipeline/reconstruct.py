@@ -495,6 +495,8 @@ def reconstruct_scan(
 
             video_frames.append(depth_to_rgb(rec["depth"], 0.0, DEPTH_VMAX))
         if keep_predictions or points:
+            if col is not None:
+                rec = dict(rec, color=col)
             predictions[ref_id] = rec
         if progress and res.depth_times:
             bar.set_postfix(depth_fps=f"{len(res.depth_times) / sum(res.depth_times):.2f}")
@@ -525,18 +527,15 @@ def reconstruct_scan(
     return res
 
 
-def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth: float) -> Path | None:
-    """Multi-view consistent point cloud of the predicted depth maps (simplerecon.fusion)."""
-    from simplerecon.fusion import fuse_point_cloud  # type: ignore[attr-defined]  # noqa: I001
-    from simplerecon.fusion.meshing import write_ply
+def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth: float) -> Path:
+    """Multi-view consistent point cloud of the predicted depth maps (:func:`simplerecon.fusion.fuse_point_cloud`)."""
+    from simplerecon.fusion import fuse_point_cloud, save_point_cloud_ply
 
     recs = list(predictions.values())
-    pts = fuse_point_cloud(
-        [r["depth"] for r in recs], [r["K"] for r in recs], [r["world_T_cam"] for r in recs], max_depth=max_depth
-    )
-    xyz = pts[0] if isinstance(pts, tuple) else pts
-    cols = pts[1] if isinstance(pts, tuple) and len(pts) > 1 else None
-    return write_ply(path, np.asarray(xyz), colors=cols)
+    colors = [r["color"] for r in recs] if recs and all("color" in r for r in recs) else None
+    xyz, cols = fuse_point_cloud([r["depth"] for r in recs], [r["K"] for r in recs],
+                                 [r["world_T_cam"] for r in recs], colors=colors, max_depth=max_depth)
+    return save_point_cloud_ply(path, xyz, cols)
 
 
 def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int) -> dict[str, Any]:
