@@ -144,26 +144,6 @@ class _PlaneSweep(nn.Module):
         t = P[:, :, :3, 3:]  # [B,M,3,1]
         return rays, A, t
 
-    def _project_chunk(self, A, t, d_c):
-        """cam coords for a chunk of planes: A [B,M,3,N], t [B,M,3,1], d_c [Dc] -> pix [B,M,2,Dc,N], z [B,M,Dc,N]."""
-        eps = float(self.projector.eps.flatten()[0])
-        cam = A[:, :, :, None, :] * d_c.view(1, 1, 1, -1, 1) + t[:, :, :, :, None]
-        z = cam[:, :, 2]
-        xy = cam[:, :, :2]
-        zc = (z + eps)[:, :, None]
-        pix = torch.where(z.abs()[:, :, None] > eps, xy / zc, xy)
-        return pix, z + eps
-
-    def _warp_chunk(self, src_feats_bmchw, pix_bm2dn):
-        """Sample source features at pix [B,M,2,Dc,N] -> [B, M, C, Dc, N] (float32)."""
-        B, M, C, H, W = src_feats_bmchw.shape
-        Dc, N = pix_bm2dn.shape[-2:]
-        grid = self._grid(pix_bm2dn.reshape(B * M, 2, Dc * N)).reshape(B * M, Dc * H, W, 2)
-        out = F.grid_sample(
-            src_feats_bmchw.reshape(B * M, C, H, W).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
-        )
-        return out.view(B, M, C, Dc, N)
-
     def _plane_slow(self, d, src_feats_bmchw, src_T_ref_bm44, src_K_bm44, ref_invK_b44):
         """Straightforward warp of one plane: returns X_b4n (ref-frame points), pix [B,M,2,N], z [B,M,1,N], warped [B,M,C,H,W]."""
         B, M, C, H, W = src_feats_bmchw.shape
@@ -176,6 +156,36 @@ class _PlaneSweep(nn.Module):
             src_feats_bmchw.reshape(B * M, C, H, W).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
         )
         return X_b4n, pix.view(B, M, 2, H * W), z.view(B, M, 1, H * W), warped.view(B, M, C, H, W)
+
+    def _sample_chunk(self, feats_mchw, A_m3n, t_m31, d_c, out_mcdn=None):
+        """Fast warp of one batch element for a chunk of planes.
+
+        feats [M, C, H, W], A [M, 3, N], t [M, 3, 1], d_c [Dc] -> warped [M, C, Dc, N] (written into
+        ``out_mcdn`` when given), source depth z + eps [M, Dc, N], pixel coords u, v [M, Dc, N].
+        """
+        M, C, H, W = feats_mchw.shape
+        Dc = d_c.numel()
+        N = H * W
+        eps = float(self.projector.eps.flatten()[0])
+        dd = d_c.view(1, Dc, 1)
+        cam = [A_m3n[:, i].view(M, 1, N) * dd + t_m31[:, i].view(M, 1, 1) for i in range(3)]
+        z = cam[2]
+        ze = z + eps
+        safe = z.abs() > eps
+        u = torch.where(safe, cam[0] / ze, cam[0])
+        v = torch.where(safe, cam[1] / ze, cam[1])
+        grid = torch.stack([(u / W - 0.5) * 2, (v / H - 0.5) * 2], -1).view(M, Dc * H, W, 2)
+        warped = F.grid_sample(feats_mchw.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        warped = warped.view(M, C, Dc, N)
+        if out_mcdn is not None:
+            out_mcdn.copy_(warped)
+            warped = out_mcdn
+        return warped, ze, u, v
+
+    def _overall_mask_b(self, u_mn, v_mn, ze_mn) -> torch.Tensor:
+        """Official mask of one batch element at one plane -> [H, W] bool."""
+        inside = ((u_mn > 2) & (u_mn < self.width - 2) & (v_mn > 2) & (v_mn < self.height - 2)).any(0)
+        return ((ze_mn > 0).any(0) & inside).view(self.height, self.width)
 
     def _finish(self, cost_bdhw: torch.Tensor):
         with torch.no_grad():
@@ -217,15 +227,17 @@ class DotProductVolume(_PlaneSweep):
             cost = torch.stack(out, 1)
             return cost, self._finish(cost), None
         _, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
-        ref_b1c1n = ref.reshape(B, 1, C, 1, H * W)
-        chunks = []
-        for s in range(0, self.num_planes, self.chunk_planes):
-            d_c = planes[s : s + self.chunk_planes]
-            pix, z = self._project_chunk(A, t, d_c)
-            warped = self._warp_chunk(src_feats_bmchw, pix)
-            dot = (warped * ref_b1c1n).sum(2)  # [B,M,Dc,N]
-            chunks.append((dot * (z > 0)).sum(1))
-        cost = torch.cat(chunks, 1).view(B, self.num_planes, H, W)
+        costs = []
+        for b in range(B):
+            ref_b = ref[b].reshape(1, C, 1, H * W)
+            chunks = []
+            for s in range(0, self.num_planes, self.chunk_planes):
+                d_c = planes[s : s + self.chunk_planes]
+                warped, ze, _, _ = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c)
+                dot = (warped * ref_b).sum(1)  # [M,Dc,N]
+                chunks.append((dot * (ze > 0)).sum(0))
+            costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
+        cost = torch.stack(costs, 0)
         return cost, self._finish(cost), None
 
 
@@ -341,13 +353,17 @@ class FeatureVolume(_PlaneSweep):
         return cost, self._finish(cost), mask
 
     def _split_weights(self):
-        """First-layer weight split: (W_var [H1, 4M+MC+3M], W_const [H1, C+3+3M], w_depth [H1], bias [H1])."""
+        """First-layer weight split into (W_var [H1, MC + 4M + 3M + 1], W_const [H1, C + 3 + 3M], bias [H1]).
+
+        Variable (per plane) channels in the fast layout: warped features, mask, z, dot, angle,
+        source rays, plane depth; constant over planes: reference features, reference ray, pose.
+        """
         L = self._layout()
         W1 = self.mlp.net[0].weight
         var = torch.cat([W1[:, L["warp"]], W1[:, L["mask"]], W1[:, L["z"]], W1[:, L["dot"]], W1[:, L["angle"]],
-                         W1[:, L["src_ray"]]], 1)
+                         W1[:, L["src_ray"]], W1[:, L["depth"]]], 1)
         const = torch.cat([W1[:, L["ref"]], W1[:, L["ref_ray"]], W1[:, L["pose"]]], 1)
-        return var, const, W1[:, L["depth"]].squeeze(1), self.mlp.net[0].bias
+        return var, const, self.mlp.net[0].bias
 
     def _forward_fast(self, ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
                       ref_invK_b44, return_mask):
@@ -357,34 +373,56 @@ class FeatureVolume(_PlaneSweep):
         planes = self.depth_planes().to(dev)
         ref = ref_feats_bchw.float().reshape(B, C, N)
         rays, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
-        centres = ref_T_src_bm44[:, :, :3, 3:]  # [B,M,3,1]
-        ref_ray = F.normalize(rays, dim=1)  # [B,3,N] (normalize(d·r) = normalize(r))
-        W_var, W_const, w_depth, b1 = self._split_weights()
+        rnorm = rays.norm(dim=1)  # [B,N]
+        ref_ray = F.normalize(rays, dim=1)  # [B,3,N] (normalize(d·r) = normalize(r) for d > 0)
+        centres = ref_T_src_bm44[:, :, :3, 3].float()  # [B,M,3] source centres in the ref frame
+        rdotc = torch.einsum("bkx,bxn->bkn", centres, ref_ray)  # [B,M,N]
+        W_var, W_const, b1 = self._split_weights()
         const_in = torch.cat([ref, ref_ray, self._pose_meta(ref_T_src_bm44)[:, :, None].expand(B, 3 * M, N)], 1)
-        h_const = W_const @ const_in + b1[None, :, None]  # [B,H1,N]
-        ref_b1c1n = ref.view(B, 1, C, 1, N)
-        chunks, mask = [], None
-        for s in range(0, self.num_planes, self.chunk_planes):
-            d_c = planes[s : s + self.chunk_planes]
-            Dc = d_c.numel()
-            pix, z = self._project_chunk(A, t, d_c)  # [B,M,2,Dc,N], [B,M,Dc,N]
-            warped = self._warp_chunk(src_feats_bmchw, pix)  # [B,M,C,Dc,N]
-            m = (z > 0).to(warped.dtype)
-            dot = (warped * ref_b1c1n).sum(2) * m
-            src_ray = F.normalize(rays[:, None, :, None, :] * d_c.view(1, 1, 1, Dc, 1) - centres[..., None], dim=2)
-            angle = (ref_ray[:, None, :, None, :] * src_ray).sum(2)
-            var = torch.cat([warped.reshape(B, M * C, Dc, N), m, z, dot, angle, src_ray.reshape(B, 3 * M, Dc, N)], 1)
-            h = (W_var @ var.view(B, -1, Dc * N)).view(B, -1, Dc, N)
-            h = h + h_const[:, :, None, :] + (w_depth[:, None] * d_c[None, :])[None, :, :, None]
-            h = h.view(B, -1, Dc * N)
-            for layer in list(self.mlp.net)[1:]:
-                if isinstance(layer, nn.Linear):
-                    h = torch.matmul(layer.weight, h) + layer.bias[None, :, None]
-                else:
-                    h = F.leaky_relu(h, layer.negative_slope)
-            out = h  # [B,1,Dc*N]
-            chunks.append(out.view(B, Dc, N).float())
-            if return_mask and s + Dc == self.num_planes:
-                mask = self._overall_mask(pix[:, :, :, -1], z[:, :, -1:])
-        cost = torch.cat(chunks, 1).view(B, self.num_planes, H, W)
+        h_const = torch.matmul(W_const, const_in) + b1[None, :, None]  # [B,H1,N]
+        layers = list(self.mlp.net)[1:]
+        H1 = W_var.shape[0]
+        Fv = W_var.shape[1]
+        o_mask, o_z, o_dot, o_ang, o_ray = M * C, M * C + M, M * C + 2 * M, M * C + 3 * M, M * C + 4 * M
+        costs, masks = [], []
+        for b in range(B):
+            Dmax = min(self.chunk_planes, self.num_planes)
+            hc_rep = h_const[b][:, None, :].expand(H1, Dmax, N).reshape(H1, Dmax * N)
+            chunks = []
+            for s in range(0, self.num_planes, self.chunk_planes):
+                d_c = planes[s : s + self.chunk_planes]
+                Dc = d_c.numel()
+                dd = d_c.view(1, Dc, 1)
+                var = torch.empty(Fv, Dc, N, device=dev)
+                warped, ze, u, v = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c, var[: M * C].view(M, C, Dc, N))
+                m = var[o_mask:o_z]
+                m.copy_(ze > 0)
+                var[o_z:o_dot].copy_(ze)
+                dot = var[o_dot:o_ang]
+                torch.sum(warped * ref[b].view(1, C, 1, N), dim=1, out=dot)
+                dot.mul_(m)
+                dx = rays[b, 0].view(1, 1, N) * dd - centres[b, :, 0].view(M, 1, 1)
+                dy = rays[b, 1].view(1, 1, N) * dd - centres[b, :, 1].view(M, 1, 1)
+                dz = rays[b, 2].view(1, 1, N) * dd - centres[b, :, 2].view(M, 1, 1)
+                invn = (dx * dx + dy * dy + dz * dz).sqrt_().clamp_(min=1e-12).reciprocal_()
+                srays = var[o_ray : o_ray + 3 * M].view(M, 3, Dc, N)
+                torch.mul(dx, invn, out=srays[:, 0])
+                torch.mul(dy, invn, out=srays[:, 1])
+                torch.mul(dz, invn, out=srays[:, 2])
+                ang = var[o_ang:o_ray]
+                torch.mul(dd * rnorm[b].view(1, 1, N) - rdotc[b].view(M, 1, N), invn, out=ang)
+                var[-1].copy_(d_c.view(Dc, 1).expand(Dc, N))
+                hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
+                h = torch.addmm(hc, W_var, var.view(Fv, Dc * N))
+                for layer in layers:
+                    if isinstance(layer, nn.Linear):
+                        h = torch.addmm(layer.bias[:, None], layer.weight, h)
+                    else:
+                        h = F.leaky_relu_(h, layer.negative_slope)
+                chunks.append(h.view(Dc, N).float())
+            costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
+            if return_mask:
+                masks.append(self._overall_mask_b(u[:, -1], v[:, -1], ze[:, -1]))
+        cost = torch.stack(costs, 0)
+        mask = torch.stack(masks, 0) if return_mask else None
         return cost, self._finish(cost), mask

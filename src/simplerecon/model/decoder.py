@@ -105,11 +105,11 @@ class DepthDecoderPP(nn.Module):
         self.convs = nn.ModuleDict()
         for j in range(1, 5):
             for i in range(4 - j, -1, -1):
-                n_in = 2
-                right_in = enc[i] if j == 1 else dec[i]
-                self.convs[f"right_conv_{i}{j - 1}"] = BasicBlock(right_in, dec[i])
+                n_in = 2  # creation order = official state-dict order
                 diag_in = enc[i + 1] if j == 1 else dec[i + 1]
                 self.convs[f"diag_conv_{i + 1}{j - 1}"] = BasicBlock(diag_in, dec[i])
+                right_in = enc[i] if j == 1 else dec[i]
+                self.convs[f"right_conv_{i}{j - 1}"] = BasicBlock(right_in, dec[i])
                 if i + j != 4:
                     self.convs[f"up_conv_{i + 1}{j}"] = BasicBlock(dec[i + 1], dec[i])
                     n_in = 3

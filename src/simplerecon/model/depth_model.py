@@ -256,6 +256,14 @@ class DepthModel(nn.Module):
                 sd[k] = own[k].detach().clone()
         return super().load_state_dict(sd, strict=strict, assign=assign)
 
+    def optimize_for_inference(self) -> "DepthModel":
+        """Store convolution weights channels-last (faster oneDNN convolutions on CPU); values unchanged."""
+        if not getattr(self, "_channels_last", False):
+            for mod in (self.encoder, self.cost_volume_net, self.depth_decoder):
+                mod.to(memory_format=torch.channels_last)
+            self._channels_last = True
+        return self.eval()
+
     # ------------------------------------------------------------------ building blocks
     def matching_features(self, images_b3hw: torch.Tensor, batched: bool = True) -> torch.Tensor:
         """Matching features [N, C, H/4, W/4] of ImageNet-normalised images [N, 3, H, W].
@@ -284,6 +292,39 @@ class DepthModel(nn.Module):
         if tuple(world_T_cam_bv44.shape) != (B, V, 4, 4):
             raise ValueError(f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}")
 
+    def prepare_geometry(
+        self,
+        K_bv44: torch.Tensor,
+        world_T_cam_bv44: torch.Tensor,
+        cam_T_world_bv44: Optional[torch.Tensor] = None,
+        ref_invK_s1_b44: Optional[torch.Tensor] = None,
+    ) -> dict[str, torch.Tensor]:
+        """Cost-volume geometry (float32, autocast off) from intrinsics at the image size and poses.
+
+        Returns ``K_s1_bv44`` (intrinsics at the matching grid, image/4), ``ref_invK_s1_b44``,
+        ``src_T_ref_bm44`` = src_cam_T_ref_cam and ``ref_T_src_bm44`` = ref_cam_T_src_cam (source
+        poses in the reference camera frame), M = V - 1.
+        """
+        W, H = self.image_size
+        dev = K_bv44.device
+        with torch.autocast(device_type=dev.type, enabled=False):
+            K = K_bv44.float()
+            if K.shape[-1] == 3:
+                K = _K44(K).to(dev).float()
+            world_T_cam = world_T_cam_bv44.float()
+            if cam_T_world_bv44 is None:
+                cam_T_world = geometry.invert_pose(world_T_cam_bv44.double()).float()
+            else:
+                cam_T_world = cam_T_world_bv44.float()
+            K_s1 = geometry.scale_intrinsics(K, (W, H), (W // 4, H // 4))
+            if ref_invK_s1_b44 is None:
+                ref_invK = torch.linalg.inv(K_s1[:, 0].double()).float()
+            else:
+                ref_invK = ref_invK_s1_b44.float()
+            src_T_ref = cam_T_world[:, 1:] @ world_T_cam[:, :1]  # src_cam_T_ref_cam [B,M,4,4]
+            ref_T_src = cam_T_world[:, :1] @ world_T_cam[:, 1:]  # ref_cam_T_src_cam [B,M,4,4]
+        return {"K_s1_bv44": K_s1, "ref_invK_s1_b44": ref_invK, "src_T_ref_bm44": src_T_ref, "ref_T_src_bm44": ref_T_src}
+
     def forward(
         self,
         images_bv3hw: torch.Tensor,
@@ -311,28 +352,15 @@ class DepthModel(nn.Module):
         fast = self.fast if fast is None else fast
         self._check_inputs(images_bv3hw, K_bv44, world_T_cam_bv44)
         B, V, _, H, W = images_bv3hw.shape
-        dev = images_bv3hw.device
-        with torch.autocast(device_type=dev.type, enabled=False):
-            K = K_bv44.float()
-            if K.shape[-1] == 3:
-                K = _K44(K).to(dev).float()
-            world_T_cam = world_T_cam_bv44.float()
-            if cam_T_world_bv44 is None:
-                cam_T_world = geometry.invert_pose(world_T_cam_bv44.double()).float()
-            else:
-                cam_T_world = cam_T_world_bv44.float()
-            K_s1 = geometry.scale_intrinsics(K, (W, H), (W // 4, H // 4))
-            if ref_invK_s1_b44 is None:
-                ref_invK = torch.linalg.inv(K_s1[:, 0].double()).float()
-            else:
-                ref_invK = ref_invK_s1_b44.float()
-            src_T_ref = cam_T_world[:, 1:] @ world_T_cam[:, :1]  # src_cam_T_ref_cam [B,M,4,4]
-            ref_T_src = cam_T_world[:, :1] @ world_T_cam[:, 1:]  # ref_cam_T_src_cam [B,M,4,4]
+        geo = self.prepare_geometry(K_bv44, world_T_cam_bv44, cam_T_world_bv44, ref_invK_s1_b44)
+        K_s1, ref_invK, src_T_ref, ref_T_src = geo["K_s1_bv44"], geo["ref_invK_s1_b44"], geo["src_T_ref_bm44"], geo["ref_T_src_bm44"]
 
         images = images_bv3hw
         if flip_prior:
             images = torch.flip(images, dims=[-1])
         ref_image = images[:, 0]
+        if fast and ref_image.device.type == "cpu":
+            ref_image = ref_image.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
         cur_feats = self.encoder(ref_image)
 
         if matching_feats_bvchw is None:
@@ -352,6 +380,8 @@ class DepthModel(nn.Module):
         if flip_prior:
             cost = torch.flip(cost, dims=[-1])
         cost_in = cost.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost
+        if fast and cost_in.device.type == "cpu":
+            cost_in = cost_in.contiguous(memory_format=torch.channels_last)
         cv_feats = self.cost_volume_net(cost_in, cur_feats[1:])
         log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast)
 
@@ -456,7 +486,6 @@ class DepthModel(nn.Module):
                 ids.append([fid[0]] + [fid[1 + i] for i in order])
             imgs, Kb = [], []
             for img, K in zip(view_imgs, view_K):
-                t = torch.as_tensor(img) if not isinstance(img, np.ndarray) else None
                 shape = img.shape
                 h, w = (shape[0], shape[1]) if shape[-1] == 3 and shape[0] != 3 else (shape[1], shape[2])
                 imgs.append(prepare_image(img, (Wm, Hm), device=dev))
@@ -468,6 +497,8 @@ class DepthModel(nn.Module):
         K_bv44 = torch.stack(Ks)
         T_bv44 = torch.stack(poses)
 
+        if fast:
+            self.optimize_for_inference()
         with torch.inference_mode():
             feats = None
             if feature_cache is not None and frame_ids is not None:
