@@ -224,3 +224,19 @@ def test_shard_covers_every_item_once():
     assert sorted(sum(parts, [])) == items and parts[0] == [0, 3, 6, 9]
     with pytest.raises(ValueError):
         shard(items, 3, 3)
+
+
+def test_weights_official_lightning_checkpoint_equals_project_file(tiny_scan_dir, tiny_weights, tmp_path):
+    from simplerecon.pipeline.reconstruct import load_pipeline_model
+
+    a = load_pipeline_model(tiny_weights)
+    ckpt = tmp_path / "epoch=1-step=2.ckpt"  # the official Lightning layout: {"state_dict", "hyper_parameters"}
+    torch.save({"state_dict": a.state_dict(), "hyper_parameters": {}}, ckpt)
+    b = load_pipeline_model(ckpt)
+    assert b.config == a.config
+    scan = load_scan(tiny_scan_dir)
+    (i0, K0), (i1, K1) = scan[3].load_color(a.image_size), scan[1].load_color(a.image_size)
+    with torch.inference_mode():
+        da = a.predict(np.array(i0), K0, scan[3].world_T_cam, [np.array(i1)], K1[None], scan[1].world_T_cam[None])
+        db = b.predict(np.array(i0), K0, scan[3].world_T_cam, [np.array(i1)], K1[None], scan[1].world_T_cam[None])
+    torch.testing.assert_close(da.depth, db.depth)
