@@ -1,0 +1,166 @@
+"""Checkpoint formats: official Lightning ckpt (safe unpickling), state dicts, own safetensors format."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import sys
+import types
+
+import pytest
+import torch
+
+from simplerecon import load_model
+from simplerecon.model import CheckpointError, ModelConfig, build_model, save_model
+from simplerecon.model.checkpoints import OfficialOptions, infer_config
+
+
+@pytest.fixture(scope="module")
+def lite():
+    torch.manual_seed(0)
+    return build_model("lite", image_width=128, image_height=96)
+
+
+def _same_weights(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb)
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+
+
+def _write_official_ckpt(path, state_dict, model_name="lite_model"):
+    """Write a checkpoint like the official strip_checkpoint.py output: its hyper_parameters pickle an
+    ``options.Options`` dataclass; the ``options`` module exists only while writing."""
+    mod = types.ModuleType("options")
+
+    @dataclasses.dataclass
+    class Options:
+        name: str = model_name
+        feature_volume_type: str = "mlp_feature_volume"
+        image_width: int = 128
+        image_height: int = 96
+        min_matching_depth: float = 0.25
+        max_matching_depth: float = 5.0
+        lr_steps: list = dataclasses.field(default_factory=lambda: [70000, 80000])
+
+    Options.__module__ = "options"
+    Options.__qualname__ = "Options"
+    mod.Options = Options
+    sys.modules["options"] = mod
+    try:
+        torch.save({"state_dict": state_dict, "hparams_name": "opts", "hyper_parameters": {"opts": Options()}}, path)
+    finally:
+        del sys.modules["options"]
+
+
+def test_official_lightning_checkpoint_loads_without_options_module(tmp_path, lite):
+    p = tmp_path / "lite_model.ckpt"
+    _write_official_ckpt(p, lite.state_dict())
+    assert "options" not in sys.modules
+    with pytest.raises(Exception):  # the plain weights-only loader refuses it
+        torch.load(p, weights_only=True)
+    model = load_model(p)
+    _same_weights(model, lite)
+    assert model.config.image_encoder == "efficientnet_lite0"
+    assert (model.config.image_width, model.config.image_height) == (128, 96)
+    assert not model.training
+    assert "options" not in sys.modules  # nothing imported or executed
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.getcwd, ())
+
+
+def test_malicious_pickle_is_refused(tmp_path, lite):
+    p = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": lite.state_dict(), "hyper_parameters": {"x": _Evil()}}, p)
+    with pytest.raises(CheckpointError, match=r"evil\.ckpt.*refusing.*getcwd"):
+        load_model(p)
+
+
+def test_plain_and_wrapped_state_dicts(tmp_path, lite):
+    sd = lite.state_dict()
+    _same_weights(load_model(dict(sd)), lite)
+    _same_weights(load_model({"state_dict": sd}), lite)
+    _same_weights(load_model({"state_dict": {"model." + k: v for k, v in sd.items()}}), lite)  # Lightning wrapper
+    p = tmp_path / "plain.pt"
+    torch.save(sd, p)
+    _same_weights(load_model(p), lite)
+
+
+def test_own_format_roundtrip(tmp_path, lite):
+    cfg = lite.config.replace(min_depth=0.3, max_depth=4.0)  # not inferable from keys: stored in metadata
+    model = build_model(cfg)
+    model.load_state_dict(lite.state_dict())
+    f = save_model(model, tmp_path / "m.safetensors")
+    assert f.is_file() and not list(tmp_path.glob("*.tmp"))
+    back = load_model(f)
+    assert back.config == cfg
+    _same_weights(back, model)
+    d = save_model(model, tmp_path / "folder")
+    assert (tmp_path / "folder" / "config.json").is_file()
+    assert load_model(tmp_path / "folder").config == cfg
+    assert d.name == "model.safetensors"
+
+
+def test_other_architecture_lists_missing_and_unexpected_keys(lite):
+    sd = dict(lite.state_dict())
+    sd.pop("cost_volume_net.convs.conv_0.1.conv1.weight")
+    sd["decoder.extra.weight"] = torch.zeros(3)
+    with pytest.raises(CheckpointError, match=r"1 missing keys \(cost_volume_net\.convs\.conv_0\.1\.conv1\.weight\).*"
+                                              r"1 unexpected keys \(decoder\.extra\.weight\)"):
+        load_model(sd)
+    with pytest.raises(CheckpointError, match="missing keys"):
+        load_model({"fc.weight": torch.zeros(2, 2)})
+    resnet_like = {"conv1.weight": torch.zeros(64, 3, 7, 7), "fc.bias": torch.zeros(10)}
+    with pytest.raises(CheckpointError, match="unexpected keys"):
+        load_model({"state_dict": resnet_like})
+
+
+def test_bad_files_give_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_model(tmp_path / "missing.ckpt")
+    bad = tmp_path / "garbage.ckpt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="garbage.ckpt"):
+        load_model(bad)
+    bad2 = tmp_path / "garbage.safetensors"
+    bad2.write_bytes(b"\x00" * 16)
+    with pytest.raises(CheckpointError, match="garbage.safetensors"):
+        load_model(bad2)
+
+
+def test_infer_config_from_keys(lite):
+    cfg = infer_config(lite.state_dict())
+    assert cfg.image_encoder == "efficientnet_lite0" and cfg.volume == "mlp"
+    assert cfg.num_planes == 32 and cfg.num_views == 8 and cfg.mlp_hidden == (64, 64)
+    assert cfg.cv_channels == (32, 64, 128, 192) and cfg.dec_channels == (32, 32, 64, 128)
+    assert (cfg.image_width, cfg.image_height) == (128, 96)
+
+
+def test_dot_product_preset_keys_and_inference():
+    """The dot-product model has the hero key list minus the six MLP keys (official §9)."""
+    with torch.device("meta"):
+        from simplerecon.model import DepthModel, get_preset
+
+        hero = DepthModel(get_preset("hero"))
+        dot = DepthModel(get_preset("dot_product"))
+    hk, dk = list(hero.state_dict()), list(dot.state_dict())
+    assert len(hk) == 1127 and len(dk) == 1121
+    assert [k for k in hk if k not in dk] == [f"cost_volume.mlp.net.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")]
+    cfg = infer_config({k: torch.empty(v.shape, device="meta") for k, v in dot.state_dict().items()})
+    assert cfg.volume == "dot_product" and cfg.name == "dot_product"
+
+
+def test_model_config_validation():
+    with pytest.raises(ValueError, match="multiples of 32"):
+        ModelConfig(image_width=500)
+    with pytest.raises(ValueError, match="volume"):
+        ModelConfig(volume="cnn")
+    with pytest.raises(ValueError, match="unknown ModelConfig fields"):
+        ModelConfig.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match="unknown model preset"):
+        build_model("resnet")
+    assert OfficialOptions(a=1).a == 1
