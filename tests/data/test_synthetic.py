@@ -213,3 +213,21 @@ def test_raycast_backend_depth_matches_gl():
         ratio = np.median(col_g[ok].mean(-1)) / np.median(col_r[ok].mean(-1))
         assert 0.6 < ratio < 1.6
     assert math.isfinite(float(col_r.sum()))
+
+
+def test_gpu_camera_effects_match_numpy_reference():
+    from simplerecon.data.synthetic.render import available_backends, camera_effects, make_renderer
+
+    room = make_room(1)
+    backend = "gl" if "gl" in available_backends() else "raycast"  # raycast: photo() is the numpy path itself
+    r = make_renderer(room, 80, 60, scannet_intrinsics(80, 60), backend)
+    pose = make_trajectory(room, 3, np.random.default_rng(1))[1]
+    fx = dict(exposure_bias=1.1, vignetting=0.3, blur_sigma_px=0.6, noise=0.01, white_balance=(1.0, 0.95, 1.05))
+    img, depth = r.photo(pose, np.random.default_rng(5), **fx)
+    rad, depth2 = r.render(pose)
+    ref = camera_effects(rad, np.random.default_rng(5), **fx)
+    r.close()
+    assert img.shape == ref.shape == (60, 80, 3) and img.dtype == np.uint8
+    np.testing.assert_array_equal(np.isfinite(depth), np.isfinite(depth2))
+    assert np.abs(img.astype(int) - ref).mean() < 6.0  # same exposure, tone curve, vignetting; noise differs
+    assert 40 < img.mean() < 200 and img.std() > 10  # auto exposure gives a usable photo

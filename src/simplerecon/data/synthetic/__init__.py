@@ -108,13 +108,10 @@ class _Scene:
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(colour uint8 [H, W, 3], depth float32 [H, W] m (NaN invalid), world_T_cam [4, 4])."""
-        from simplerecon.data.synthetic.render import camera_effects
-
-        rad, depth = self.renderer.render(self.poses[i])
         rng = np.random.default_rng([self.cfg.seed, 5, i])
         scale = self.cfg.width / 640.0
-        colour = camera_effects(
-            rad,
+        colour, depth = self.renderer.photo(
+            self.poses[i],
             rng,
             exposure_bias=self.exposure * float(np.clip(self.exposure_t[i], 0.7, 1.4)),
             vignetting=self.vignetting,

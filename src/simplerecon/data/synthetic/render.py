@@ -77,7 +77,8 @@ void main() {
         float d2 = dot(l, l);
         light += light_col[i] * (max(dot(n, l) * inversesqrt(d2), 0.0) / (d2 + 0.2) * visible[i]);
     }
-    out_colour = vec4(albedo * light + albedo * v_emit, 1.0);
+    vec3 rgb = albedo * light + albedo * v_emit;
+    out_colour = vec4(rgb, log(dot(rgb, vec3(0.2126, 0.7152, 0.0722)) + 1e-4));  // alpha: for auto exposure
     out_depth = v_z;
 }
 """.replace("%(L)s", str(MAX_LIGHTS))
@@ -89,6 +90,58 @@ in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in float v_layer; in vec3 v_tin
 out float out_dist;
 void main() { out_dist = v_emit > 0.3 ? 1e4 : length(v_world - light_p); }
 """
+
+
+_VS_QUAD = """
+#version 330
+in vec2 in_xy;
+void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
+"""
+
+_FS_POST = """
+#version 330
+uniform sampler2D rad;
+uniform vec3 gain;       // white balance x exposure
+uniform float vig;       // vignetting strength
+uniform float blur_w;    // weight of each neighbour of the 3-tap blur
+uniform float noise;     // relative noise std
+uniform uvec2 seed;
+out vec4 out_rgb;
+uint hash(uint x) { x ^= x >> 16; x *= 0x7feb352du; x ^= x >> 15; x *= 0x846ca68bu; x ^= x >> 16; return x; }
+float gauss(uint h) {
+    uint a = hash(h), b = hash(h ^ 0x9e3779b9u);
+    float u1 = (float(a >> 8) + 0.5) / 16777216.0;
+    float u2 = float(b >> 8) / 16777216.0;
+    return sqrt(-2.0 * log(u1)) * cos(6.28318530718 * u2);
+}
+void main() {
+    ivec2 p = ivec2(gl_FragCoord.xy);
+    ivec2 sz = textureSize(rad, 0);
+    float w[3] = float[3](blur_w, 1.0 - 2.0 * blur_w, blur_w);
+    vec3 c = vec3(0.0);
+    for (int dy = -1; dy <= 1; dy++) for (int dx = -1; dx <= 1; dx++) {
+        ivec2 q = clamp(p + ivec2(dx, dy), ivec2(0), sz - 1);
+        c += w[dx + 1] * w[dy + 1] * texelFetch(rad, q, 0).rgb;
+    }
+    vec2 d = (gl_FragCoord.xy - 0.5 * vec2(sz)) / (0.5 * float(sz.x));
+    float r2 = dot(d, d);
+    vec3 x = c * gain * (1.0 - vig * r2 + 0.25 * vig * r2 * r2);
+    x = x * (1.0 + x / 16.0) / (1.0 + x);
+    x = pow(clamp(x, 0.0, 1.0), vec3(1.0 / 2.2));
+    uint k = (uint(p.y) * uint(sz.x) + uint(p.x)) * 3u;
+    for (int ch = 0; ch < 3; ch++)
+        x[ch] += noise * sqrt(x[ch] + 0.02) * gauss(hash(k + uint(ch) + seed.x) ^ seed.y);
+    out_rgb = vec4(clamp(x, 0.0, 1.0), 1.0);
+}
+"""
+
+
+def _blur_weight(sigma: float) -> float:
+    """Neighbour weight of a normalised 3-tap Gaussian of ``sigma`` pixels."""
+    if sigma <= 0:
+        return 0.0
+    w = math.exp(-1.0 / (2.0 * sigma * sigma))
+    return w / (1.0 + 2.0 * w)
 
 
 def _face_rotations() -> list[np.ndarray]:
@@ -141,6 +194,11 @@ class Renderer:
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    def photo(self, world_T_cam: np.ndarray, rng: np.random.Generator, **effects) -> tuple[np.ndarray, np.ndarray]:
+        """(uint8 RGB [H, W, 3] with :func:`camera_effects` ``effects``, depth float32 [H, W] m)."""
+        rad, depth = self.render(world_T_cam)
+        return camera_effects(rad, rng, **effects), depth
+
     def close(self) -> None:
         pass
 
@@ -172,10 +230,17 @@ class GLRenderer(Renderer):
         self.tex.repeat_x = self.tex.repeat_y = True
         self._shadows()
         W, H = self.width, self.height
-        self.col_rb = ctx.renderbuffer((W, H), 4, dtype="f4")
+        self.col_tex = ctx.texture((W, H), 4, dtype="f4")
+        self.col_tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.NEAREST)
         self.dep_rb = ctx.renderbuffer((W, H), 1, dtype="f4")
         self.zbuf = ctx.depth_renderbuffer((W, H))
-        self.fbo = ctx.framebuffer([self.col_rb, self.dep_rb], self.zbuf)
+        self.fbo = ctx.framebuffer([self.col_tex, self.dep_rb], self.zbuf)
+        self.post_prog = ctx.program(vertex_shader=_VS_QUAD, fragment_shader=_FS_POST)
+        tri = np.array([[-1.0, -1.0], [3.0, -1.0], [-1.0, 3.0]], "f4")
+        self.post_vao = ctx.vertex_array(self.post_prog, [(ctx.buffer(tri.tobytes()), "2f", "in_xy")])
+        self.out_rb = ctx.renderbuffer((W, H), 4)
+        self.post_fbo = ctx.framebuffer([self.out_rb])
+        self.top_level = int(math.floor(math.log2(max(W, H))))
 
     def _shadows(self) -> None:
         """Cube shadow maps of every light (one GL pass per face), baked into a 3-D visibility
@@ -232,27 +297,68 @@ class GLRenderer(Renderer):
         self.prog["vis"].value = 1
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._draw(world_T_cam)
+        col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(self.height, self.width, 4)[..., :3]
+        return np.ascontiguousarray(col, dtype=np.float32), self._depth()
+
+    def _draw(self, world_T_cam: np.ndarray) -> None:
         import moderngl
 
         ctx, W, H = self.ctx, self.width, self.height
         world_T_cam = np.asarray(world_T_cam, np.float64)
-        T = invert_pose(world_T_cam)
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        self.prog["cam_T_world"].write(T.T.astype("f4").tobytes())
+        self.prog["cam_T_world"].write(invert_pose(world_T_cam).T.astype("f4").tobytes())
         self.prog["intr"].value = (self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2])
         self.prog["size"].value = (W, H)
         self.prog["cam_pos"].value = tuple(float(v) for v in world_T_cam[:3, 3])
         self.tex.use(0)
         self.vis_tex.use(1)
         self.vao.render()
-        col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(H, W, 4)[..., :3]
-        dep = np.frombuffer(self.fbo.read(components=1, dtype="f4", attachment=1), "f4").reshape(H, W).copy()
-        dep[dep <= 0] = np.nan  # nothing drawn (cracks)
-        return np.ascontiguousarray(col, dtype=np.float32), dep
+
+    def _depth(self) -> np.ndarray:
+        dep = np.frombuffer(self.fbo.read(components=1, dtype="f4", attachment=1), "f4").reshape(self.height, self.width).copy()
+        dep[dep <= 0] = np.nan  # nothing drawn
+        return dep
+
+    def photo(
+        self,
+        world_T_cam: np.ndarray,
+        rng: np.random.Generator,
+        exposure_bias: float = 1.0,
+        vignetting: float = 0.3,
+        blur_sigma_px: float = 0.6,
+        noise: float = 0.012,
+        white_balance=(1.0, 1.0, 1.0),
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The camera effects of :func:`camera_effects` done on the GPU (auto exposure from the
+        mip-mapped log luminance, blur, vignetting, tone curve, hashed Gaussian noise)."""
+        import moderngl
+
+        self._draw(world_T_cam)
+        depth = self._depth()
+        self.col_tex.build_mipmaps()
+        # mean log luminance from a ~20-texel-wide mip level (the last NPOT levels drop rows)
+        small = np.frombuffer(self.col_tex.read(level=max(0, self.top_level - 4)), "f4").reshape(-1, 4)
+        key = float(np.exp(small[:, 3].mean()))
+        gain = np.asarray(white_balance, np.float64) * (0.22 * exposure_bias / max(key, 1e-6))
+        p = self.post_prog
+        p["gain"].value = tuple(float(v) for v in gain)
+        p["vig"].value = float(vignetting)
+        p["blur_w"].value = float(_blur_weight(blur_sigma_px))
+        p["noise"].value = float(noise)
+        p["seed"].value = tuple(int(v) for v in rng.integers(0, 2**32, 2, dtype=np.uint64))
+        p["rad"].value = 0
+        self.post_fbo.use()
+        self.ctx.viewport = (0, 0, self.width, self.height)
+        self.ctx.disable(moderngl.DEPTH_TEST)
+        self.col_tex.use(0)
+        self.post_vao.render()
+        img = np.frombuffer(self.post_fbo.read(components=3), np.uint8).reshape(self.height, self.width, 3).copy()
+        return img, depth
 
     def close(self) -> None:
         self.ctx.release()
