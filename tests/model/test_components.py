@@ -1,0 +1,173 @@
+"""Building blocks: blur pool, cost volumes (fast vs straightforward, hand-computed values), decoder, presets."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from simplerecon import geometry
+from simplerecon.model import build_model
+from simplerecon.model.cost_volume import DotProductVolume, FeatureVolume, mlp_input_width
+from simplerecon.model.encoders import BlurPool, MatchingEncoder
+
+torch.set_num_threads(2)
+H, W, M, C = 24, 32, 7, 16
+
+
+def _geometry(B=2, M=M, seed=0):
+    K = torch.eye(4).repeat(B, M, 1, 1)
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2] = 29.0, 29.5, 16.2, 11.9
+    Tw = torch.eye(4, dtype=torch.float64).repeat(B, M + 1, 1, 1)
+    g = torch.Generator().manual_seed(seed)
+    for b in range(B):
+        for k in range(1, M + 1):
+            axis = torch.randn(3, generator=g).tolist()
+            Tw[b, k, :3, :3] = torch.from_numpy(geometry.rotation_matrix(axis, 0.08 * float(torch.rand(1, generator=g))))
+            Tw[b, k, :3, 3] = 0.15 * torch.randn(3, generator=g, dtype=torch.float64)
+    cT = geometry.invert_pose(Tw)
+    src_T_ref = (cT[:, 1:] @ Tw[:, :1]).float()
+    ref_T_src = (cT[:, :1] @ Tw[:, 1:]).float()
+    return src_T_ref, ref_T_src, K, torch.linalg.inv(K[:, 0])
+
+
+def test_blurpool_filter_and_shape():
+    bp = BlurPool(2, 4, 2)
+    assert bp.filt.shape == (2, 1, 4, 4)
+    expected = torch.tensor([1.0, 3.0, 3.0, 1.0])
+    assert torch.allclose(bp.filt[0, 0], torch.outer(expected, expected) / 64)
+    x = torch.full((1, 2, 191, 255), 3.0)
+    y = bp(x)
+    assert y.shape == (1, 2, 96, 128)
+    assert torch.allclose(y, torch.full_like(y, 3.0))  # constant stays constant (reflect padding)
+    imp = torch.zeros(1, 2, 8, 8)
+    imp[0, :, 3, 3] = 64.0
+    out = bp(imp)  # pad (1,2) -> output (i, j) covers padded rows 2i..2i+3 = input rows 2i-1..2i+2
+    assert out[0, 0, 1, 1].item() == pytest.approx(9.0)  # centre taps 3*3
+    assert out[0, 0, 2, 2].item() == pytest.approx(1.0)  # corner taps 1*1
+    assert out[0, 0, 0, 0].item() == pytest.approx(0.0)
+
+
+def test_matching_encoder_shapes_and_normalisation():
+    enc = MatchingEncoder(16).eval()
+    with torch.no_grad():
+        f = enc(torch.randn(2, 3, 96, 128))
+    assert f.shape == (2, 16, 24, 32)
+    assert f.mean(dim=(2, 3)).abs().max().item() < 1e-4  # final InstanceNorm
+    assert (f.var(dim=(2, 3), unbiased=False) - 1).abs().max().item() < 1e-2
+
+
+def test_dot_product_identity_pose_hand_value():
+    """Sources identical to the reference under the identity pose: every plane scores M·|f|²."""
+    vol = DotProductVolume(H, W, 16, 0.25, 5.0)
+    ref = torch.randn(1, C, H, W)
+    src = ref[:, None].repeat(1, 3, 1, 1, 1)
+    K = torch.eye(4).repeat(1, 3, 1, 1)
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2] = 30.0, 30.0, 16.0, 12.0
+    I = torch.eye(4).repeat(1, 3, 1, 1)
+    expected = 3 * (ref**2).sum(1)  # [1, H, W]
+    for fast in (False, True):
+        cost, argmax_depth, mask = vol(ref, src, I, I, K, torch.linalg.inv(K[:, 0]), fast=fast)
+        assert mask is None
+        assert torch.allclose(cost, expected[:, None].expand_as(cost), atol=1e-4)
+        planes = vol.depth_planes()
+        assert torch.isin(argmax_depth, planes).all()  # argmax depth is one of the plane depths
+
+
+def test_depth_planes_log_spaced():
+    vol = DotProductVolume(H, W, 64, 0.25, 5.0)
+    d = vol.depth_planes()
+    assert d[0].item() == pytest.approx(0.25) and d[-1].item() == pytest.approx(5.0, rel=1e-6)
+    assert torch.allclose(d, 0.25 * 20 ** (torch.arange(64) / 63.0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("volume_cls", [DotProductVolume, FeatureVolume])
+def test_fast_cost_volume_matches_straightforward(volume_cls):
+    torch.manual_seed(1)
+    kw = dict(num_sources=M, matching_dim=C) if volume_cls is FeatureVolume else {}
+    vol = volume_cls(H, W, 20, 0.25, 5.0, **kw).eval()
+    vol.chunk_planes = 6  # a partial last chunk too
+    ref = torch.randn(2, C, H, W)
+    src = torch.randn(2, M, C, H, W)
+    geo = _geometry()
+    with torch.no_grad():
+        c0, a0, m0 = vol(ref, src, *geo, return_mask=True, fast=False)
+        c1, a1, m1 = vol(ref, src, *geo, return_mask=True, fast=True)
+    assert c0.shape == c1.shape == (2, 20, H, W)
+    assert (c0 - c1).abs().max().item() <= 1e-4 * max(1.0, c0.abs().max().item())
+    assert (a0 == a1).float().mean().item() >= 0.999
+    if volume_cls is FeatureVolume:
+        assert torch.equal(m0, m1) and 0.0 < m0.float().mean().item() < 1.0
+    else:
+        assert m0 is None and m1 is None
+
+
+def test_feature_volume_width_and_mask_semantics():
+    assert mlp_input_width(7, 16) == 202
+    assert mlp_input_width(2, 8) == 3 * 8 + 3 + 9 + 6 + 6
+    vol = FeatureVolume(H, W, 4, 0.25, 5.0, num_sources=1, matching_dim=C).eval()
+    K = torch.eye(4)[None, None].clone()
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2] = 30.0, 30.0, 16.0, 12.0
+    behind = torch.eye(4)[None, None].clone()
+    behind[..., 2, 3] = 10.0  # src_T_ref: z_src = z_ref + 10 (source 10 m behind): all in front, near the centre
+    with torch.no_grad():
+        _, _, m_ok = vol(torch.randn(1, C, H, W), torch.randn(1, 1, C, H, W), behind, torch.linalg.inv(behind), K,
+                         torch.linalg.inv(K[:, 0]), return_mask=True)
+    assert m_ok.all()
+    flipped = torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0]))[None, None]  # source looks backwards: z_src < 0
+    with torch.no_grad():
+        _, _, m_bad = vol(torch.randn(1, C, H, W), torch.randn(1, 1, C, H, W), flipped, flipped, K,
+                          torch.linalg.inv(K[:, 0]), return_mask=True)
+    assert not m_bad.any()
+
+
+def test_decoder_skipping_discarded_heads_is_exact():
+    model = build_model("lite", image_width=128, image_height=96)
+    enc_ch = model.encoder.num_ch_enc
+    feats = [torch.randn(1, enc_ch[0], 48, 64)] + [torch.randn(1, c, 24 >> i, 32 >> i) for i, c in enumerate(model.config.cv_channels)]
+    with torch.no_grad():
+        a = model.depth_decoder(feats, all_heads=True)
+        b = model.depth_decoder(feats, all_heads=False)
+    assert list(a) == ["log_depth_s3", "log_depth_s2", "log_depth_s1", "log_depth_s0"]
+    for k in a:
+        assert torch.equal(a[k], b[k])
+    assert a["log_depth_s0"].shape == (1, 1, 48, 64) and a["log_depth_s3"].shape == (1, 1, 6, 8)
+
+
+def _views(B=1, V=8, Hi=96, Wi=128, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randn(B, V, 3, Hi, Wi, generator=g)
+    K = torch.eye(4).repeat(B, V, 1, 1)
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2] = 115.0, 115.0, 64.0, 48.0
+    src_T_ref, ref_T_src, _, _ = _geometry(B, V - 1, seed)
+    T = torch.eye(4).repeat(B, V, 1, 1)
+    T[:, 1:] = ref_T_src  # reference at the world origin
+    return images, K, T
+
+
+@pytest.mark.parametrize("preset", ["dot_product", "lite"])
+def test_presets_build_and_run(preset):
+    torch.manual_seed(0)
+    model = build_model(preset, image_width=128, image_height=96)
+    images, K, T = _views()
+    with torch.inference_mode():
+        slow = model(images, K, T, fast=False)
+        fast = model(images, K, T, fast=True)
+    assert fast["log_depth_s0"].shape == (1, 1, 48, 64) and fast["argmax_depth"].shape == (1, 24, 32)
+    if preset == "dot_product":
+        assert fast["mask"] is None
+    else:
+        assert fast["mask"].dtype == torch.bool
+    for i in range(4):
+        assert (slow[f"log_depth_s{i}"] - fast[f"log_depth_s{i}"]).abs().max().item() <= 1e-4
+        assert torch.isfinite(fast[f"depth_s{i}"]).all()
+
+
+def test_forward_input_errors():
+    model = build_model("lite", image_width=128, image_height=96)
+    images, K, T = _views()
+    with pytest.raises(ValueError, match="model runs at 128x96"):
+        model(images[..., :64], K, T)
+    with pytest.raises(ValueError, match="takes 8 views"):
+        model(images[:, :5], K[:, :5], T[:, :5])
+    with pytest.raises(ValueError, match="world_T_cam must be"):
+        model(images, K, T[:, :, :3])
