@@ -95,6 +95,7 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
         depth_normals_rgb,
         depth_to_rgb,
         error_to_rgb,
+        orbit_cameras,
         render_mesh_views,
     )
 
@@ -135,25 +136,25 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
     rep.images([(f"{fid}: normals", resize_nearest(depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"]), disp))
                 for fid in show])
     # Meshes.
-    rep.heading("Mesh renders")
+    rep.heading("Mesh renders (same cameras for prediction and ground truth)")
     centre = np.mean([f.world_T_cam[:3, 3] for f in scan.frames], axis=0)
     mesh = load_mesh(res.mesh_path)
-    if len(mesh.faces):
-        rep.images([(f"prediction, view {i + 1}", im) for i, im in
-                     enumerate(render_mesh_views(mesh, 3, (320, 240), inside_point=centre, elevation_deg=55))])
-    else:
-        rep.text("The fused mesh is empty.")
+    gt_mesh = None
     if scan.gt_mesh_path is not None and Path(scan.gt_mesh_path).is_file():
         gt_mesh = load_mesh(scan.gt_mesh_path)
-        if isinstance(gt_mesh, trimesh.Trimesh) and len(gt_mesh.faces):
-            cams = None
-            if len(mesh.faces):
-                from simplerecon.viz import orbit_cameras
-
-                cams = orbit_cameras(mesh.vertices, 3, (320, 240), elevation_deg=55)
-            rep.images([(f"ground truth, view {i + 1}", im) for i, im in
-                         enumerate(render_mesh_views(gt_mesh, 3, (320, 240), cameras=cams, inside_point=centre,
-                                                     elevation_deg=55))])
+        if not (isinstance(gt_mesh, trimesh.Trimesh) and len(gt_mesh.faces)):
+            gt_mesh = None
+    ref = gt_mesh if gt_mesh is not None else (mesh if len(mesh.faces) else None)
+    if ref is None:
+        rep.text("The fused mesh is empty.")
+    else:
+        cams = orbit_cameras(ref.vertices, 3, (320, 240), elevation_deg=55)
+        for label, m in (("prediction", mesh), ("ground truth", gt_mesh)):
+            if m is not None and len(m.faces):
+                rep.images([(f"{label}, view {i + 1}", im) for i, im in
+                            enumerate(render_mesh_views(m, cameras=cams, inside_point=centre))])
+            elif m is not None:
+                rep.text(f"The {label} mesh is empty.")
     # Metrics.
     rep.heading("Metrics")
     s = res.scores or {}
