@@ -240,3 +240,18 @@ def test_weights_official_lightning_checkpoint_equals_project_file(tiny_scan_dir
         da = a.predict(np.array(i0), K0, scan[3].world_T_cam, [np.array(i1)], K1[None], scan[1].world_T_cam[None])
         db = b.predict(np.array(i0), K0, scan[3].world_T_cam, [np.array(i1)], K1[None], scan[1].world_T_cam[None])
     torch.testing.assert_close(da.depth, db.depth)
+
+
+def test_tuple_file(tiny_scan_dir, tmp_path, oracle):
+    from simplerecon.data.tuples import FrameTuple, write_tuples
+
+    scan = load_scan(tiny_scan_dir)
+    rows = [FrameTuple("scene_tiny", "6", ("5", "4", "3")), FrameTuple("scene_tiny", "9", ("8", "7", "6")),
+            FrameTuple("scene_tiny", "99", ("8", "7", "6")),  # frame not in the scan: skipped
+            FrameTuple("scene_other", "2", ("1", "0", "3"))]  # another scan: ignored
+    tf = write_tuples(tmp_path / "test_tuples.txt", rows)
+    with pytest.warns(UserWarning, match="1 tuples"):
+        res = reconstruct_scan(scan, tmp_path / "out", oracle, tuples=tf, evaluate=False, progress=False)
+    assert res.n_predicted == 2
+    assert sorted(p.stem for p in (tmp_path / "out" / "depth").glob("*.npz")) == ["6", "9"]
+    assert load_depth_npz(tmp_path / "out" / "depth" / "9.npz")["source_ids"] == ["8", "7", "6"]

@@ -192,3 +192,17 @@ def test_html_report_self_contained(tmp_path):
 
     back = np.asarray(Image.open(BytesIO(base64.b64decode(b64))))
     np.testing.assert_array_equal(back, img)
+
+
+def test_video_falls_back_to_gif_without_ffmpeg(tmp_path, monkeypatch):
+    import imageio.v2 as imageio
+
+    import simplerecon.viz.video as video
+
+    monkeypatch.setattr(video, "has_mp4_writer", lambda: False)
+    frames = [np.full((20, 30, 3), 40 * i, np.uint8) for i in range(5)]
+    out = video.write_video(frames, tmp_path / "depth.mp4", fps=5)
+    assert out == tmp_path / "depth.gif"
+    back = imageio.mimread(out)
+    assert len(back) == 5 and back[3].shape[:2] == (20, 30)
+    assert abs(int(back[3][..., :3].mean()) - 120) <= 2
