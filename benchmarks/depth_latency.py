@@ -1,0 +1,151 @@
+"""Per-keyframe latency and peak memory of the SimpleRecon depth network.
+
+hero and dot_product at 512x384, 8 views, batch 1: straightforward path (official-like: one image
+at a time through the matching encoder, per-plane cost volume, all decoder heads) vs fast path
+(batched matching encoder, chunked cost volume with split first MLP layer, channels-last, no
+discarded heads) vs reduced precision (bf16 autocast on CPU; fp16 / bf16 on CUDA), plus the
+streaming case (7 source features cached, only the new frame is encoded). Every configuration
+runs in a fresh subprocess so that peak memory (CPU: max RSS of the process; CUDA:
+max_memory_allocated) is its own. Accuracy: max |Δ log depth| (s0) against the fp32
+straightforward output on the official fixture inputs (hero: the official random weights).
+
+    python benchmarks/depth_latency.py                # CPU, 2 threads
+    python benchmarks/depth_latency.py --device cuda  # GPU rows (and CPU baseline row)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "model"))
+
+REFERENCE_CPU = {"hero": 13.9, "hero_fast_official": 11.8, "dot_product": 3.1}  # official code, this 2-core machine (s)
+
+
+def _load(preset: str, device: str):
+    import torch
+
+    from fixture_weights import load_fixture, normalised_images, official_state_dict
+    from simplerecon.model import build_model, load_model
+
+    fx = load_fixture()
+    sd = official_state_dict(fx["weights"])
+    if preset == "hero":
+        model = load_model(sd, device=device)
+    else:
+        model = build_model("dot_product", device=device)
+        model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("cost_volume.mlp")})
+    I = fx["inputs"]
+    inputs = (normalised_images(I["images_u8"])[None].to(device), I["K_full"][None].to(device), I["world_T_cam"][None].to(device))
+    return model, inputs
+
+
+def run_one(preset: str, path: str, precision: str, device: str, repeats: int, threads: int) -> dict:
+    import contextlib
+
+    import torch
+
+    torch.set_num_threads(threads)
+    model, (images, K, T) = _load(preset, device)
+    fast = path in ("fast", "streaming")
+    if fast:
+        model.optimize_for_inference()
+    dt = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+    ctx = (lambda: torch.autocast(device_type=device, dtype=dt)) if dt else contextlib.nullcontext
+    cached = None
+    if path == "streaming":
+        with torch.inference_mode():
+            cached = model.matching_features(images[0]).unsqueeze(0)
+
+    def step():
+        with torch.inference_mode(), ctx():
+            if cached is not None:
+                new = model.matching_features(images[0, :1])  # the new keyframe's features
+                feats = torch.cat([new[None], cached[:, 1:]], 1)
+                out = model(images, K, T, matching_feats_bvchw=feats, fast=True)
+            else:
+                out = model(images, K, T, fast=fast)
+        return out
+
+    if device == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    out = step()  # warm-up
+    times = []
+    for _ in range(repeats):
+        if device == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = step()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    peak = (torch.cuda.max_memory_allocated() / 1024**3) if device == "cuda" else (
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2)
+    with torch.inference_mode():
+        ref = model(images, K, T, fast=False)
+    err = (out["log_depth_s0"].float() - ref["log_depth_s0"]).abs().max().item()
+    arg = (out["argmax_depth"] == ref["argmax_depth"]).float().mean().item()
+    return {"preset": preset, "path": path, "precision": precision, "device": device, "latency_s": sorted(times)[len(times) // 2],
+            "peak_gb": peak, "rss_before_gb": rss0, "max_abs_dlogdepth": err, "argmax_equal": arg}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--presets", default="hero,dot_product")
+    ap.add_argument("--skip-straightforward", action="store_true", help="omit the slow baseline rows")
+    ap.add_argument("--one", nargs=3, metavar=("PRESET", "PATH", "PRECISION"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        print(json.dumps(run_one(*args.one, device=args.device, repeats=args.repeats, threads=args.threads)))
+        return 0
+    if args.device == "cpu":
+        paths = [("straightforward", "fp32"), ("fast", "fp32"), ("fast", "bf16"), ("streaming", "fp32")]
+    else:
+        paths = [("straightforward", "fp32"), ("fast", "fp32"), ("fast", "fp16"), ("fast", "bf16"), ("streaming", "fp16")]
+    if args.skip_straightforward:
+        paths = [p for p in paths if p[0] != "straightforward"]
+    rows = []
+    for preset in args.presets.split(","):
+        for path, prec in paths:
+            cmd = [sys.executable, __file__, "--device", args.device, "--threads", str(args.threads),
+                   "--repeats", str(args.repeats), "--one", preset, path, prec]
+            res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+            if res.returncode != 0:
+                print(f"{preset} {path} {prec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+                continue
+            rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+            r = rows[-1]
+            print(f"  measured {preset} {path} {prec}: {r['latency_s']:.3f} s", file=sys.stderr, flush=True)
+    import torch
+
+    dev_name = torch.cuda.get_device_name(0) if args.device == "cuda" else f"CPU, {args.threads} threads"
+    print(f"\nSimpleRecon depth latency, 512x384, 8 views, batch 1, {dev_name}, median of {args.repeats}\n")
+    print("| model | path | precision | latency (s) | vs straightforward | peak mem (GB) | max abs Δ log depth vs fp32 | argmax equal |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        base = next((b for b in rows if b["preset"] == r["preset"] and b["path"] == "straightforward"), None)
+        ratio = f"{base['latency_s'] / r['latency_s']:.2f}x faster" if base else "-"
+        mem_kind = "GPU alloc" if r["device"] == "cuda" else "RSS"
+        print(f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['peak_gb']:.2f} ({mem_kind}) "
+              f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |")
+    if args.device == "cpu":
+        print(f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "
+              f"its fast path {REFERENCE_CPU['hero_fast_official']} s, dot-product {REFERENCE_CPU['dot_product']} s.")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
