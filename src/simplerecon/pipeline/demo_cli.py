@@ -16,6 +16,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, metavar="N", help="frames of the synthetic scan (60)")
     p.add_argument("--size", default=None, metavar="WxH", help="rendered resolution (default 320x240)")
     p.add_argument("--weights", default=None, metavar="PATH", help="model weights (default: the shipped model)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.set_defaults(func=run)
     return p
@@ -24,8 +26,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from simplerecon.cli import UserError
     from simplerecon.pipeline.demo import DEMO_FRAMES, DEMO_SIZE, run_demo
-    from simplerecon.pipeline.reconstruct import format_table
+    from simplerecon.pipeline.reconstruct import configure_threads, format_table
 
+    configure_threads(args.threads)
     size = DEMO_SIZE
     if args.size:
         try:

@@ -16,6 +16,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default outputs/live/<scan>)")
     p.add_argument("--every", type=int, default=10, metavar="N", help="update the mesh every N keyframes (10)")
     p.add_argument("--weights", default=None, metavar="PATH", help="model weights (default: the shipped model)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.add_argument("--fuser", choices=("torch", "open3d"), default="torch")
     p.add_argument("--voxel-size", type=float, default=0.04, metavar="M")
@@ -36,12 +38,14 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.live import LiveReconstructor
     from simplerecon.pipeline.reconstruct import (
         check_output_dir,
+        configure_threads,
         depth_file_stem,
         drop_bad_poses,
         format_table,
         load_pipeline_model,
     )
 
+    configure_threads(args.threads)
     if args.every < 0:
         raise UserError(f"--every must be >= 0, got {args.every}")
     scan = drop_bad_poses(load_scan(args.scan))

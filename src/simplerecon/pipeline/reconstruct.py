@@ -54,6 +54,7 @@ __all__ = [
     "reconstruct_scan",
     "format_table",
     "atomic_write_json",
+    "configure_threads",
 ]
 
 TUPLE_CHOICES = ("default", "dense", "offline", "dense_offline")
@@ -110,6 +111,31 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None =
     sep = "  ".join("-" * w for w in widths)
     body = ["  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths))) for row in cells]
     return "\n".join([line, sep, *body])
+
+
+def configure_threads(threads: int | None = None) -> int:
+    """Set torch's CPU thread count; returns it.
+
+    ``threads`` given: used as is. None: torch's default, except on a machine already busy
+    (1-minute load average >= the usable cores), where OpenMP threads that wait for each other
+    are many times slower than one thread; then 1 thread is used.
+    """
+    import torch
+
+    if threads is not None:
+        if threads < 1:
+            raise UserError(f"--threads must be >= 1, got {threads}")
+        torch.set_num_threads(int(threads))
+        return int(threads)
+    try:
+        cores = len(os.sched_getaffinity(0))
+        busy = os.getloadavg()[0] >= cores
+    except (AttributeError, OSError):
+        busy = False
+    if busy and torch.get_num_threads() > 1:
+        log.info("machine busy (load average >= %d cores): using 1 CPU thread (set --threads to override)", cores)
+        torch.set_num_threads(1)
+    return torch.get_num_threads()
 
 
 def default_weights_path() -> Path | None:

@@ -46,6 +46,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="recompute depth maps even if present")
     p.add_argument("--mesh-eval-points", type=int, default=200_000, metavar="N",
                    help="points sampled on the mesh for mesh metrics (200000)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
     p.add_argument("--gpus", default=None, metavar="LIST",
                    help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)")
@@ -55,8 +57,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
-    from simplerecon.pipeline.reconstruct import format_table, load_pipeline_model, reconstruct_scan
+    from simplerecon.pipeline.reconstruct import (
+        configure_threads,
+        format_table,
+        load_pipeline_model,
+        reconstruct_scan,
+    )
 
+    if args.workers == 1:
+        configure_threads(args.threads)
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     devices = None
