@@ -106,8 +106,15 @@ class DepthTrainingModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ forward / losses
     def forward(self, batch: dict[str, torch.Tensor], flip_prior: bool = False) -> dict[str, torch.Tensor]:
-        kw = {"flip_prior": flip_prior} if self._prior_flip_ok else {}
-        return self.model(batch["images_v3hw"], batch["K_v44"], batch["world_T_cam_v44"], **kw)
+        """Model outputs for a batch. With gradients enabled the differentiable (non-fast) cost volume
+        is used, with the matching encoder run once over all B·V images (as the official training)."""
+        images = batch["images_v3hw"]
+        kw: dict[str, Any] = {"flip_prior": flip_prior} if self._prior_flip_ok else {}
+        if torch.is_grad_enabled() and hasattr(self.model, "matching_features"):
+            B, V = images.shape[:2]
+            feats = self.model.matching_features(images.flatten(0, 1), batched=True)
+            kw.update(matching_feats_bvchw=feats.view(B, V, *feats.shape[1:]), fast=False)
+        return self.model(images, batch["K_v44"], batch["world_T_cam_v44"], **kw)
 
     def _losses(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         depth = batch["depth_v1hw"]
@@ -192,9 +199,11 @@ class RNGStateCallback(pl.Callback):
     """Stores Python / NumPy / torch (CPU and CUDA) RNG states in checkpoints and restores them."""
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        # only tensors and plain Python values, so checkpoints load with torch.load(weights_only=True)
+        name, keys, pos, has_gauss, gauss = np.random.get_state()
         checkpoint["rng_states"] = {
             "python": random.getstate(),
-            "numpy": np.random.get_state(),
+            "numpy": [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)],
             "torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
         }
@@ -204,7 +213,8 @@ class RNGStateCallback(pl.Callback):
         if not st:
             return
         random.setstate(st["python"])
-        np.random.set_state(st["numpy"])
+        name, keys, pos, has_gauss, gauss = st["numpy"]
+        np.random.set_state((name, np.asarray(keys, dtype=np.int64).astype(np.uint32), pos, has_gauss, gauss))
         torch.set_rng_state(st["torch"])
         if st.get("cuda") and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(st["cuda"])

@@ -1,0 +1,129 @@
+"""TupleDataset: item layout, the geometric flip keeps geometry consistent, jitter, cache, errors."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from simplerecon.data.formats import load_scan
+from simplerecon.data.scan import ScanError
+from simplerecon.data.tuples import FrameTuple
+from simplerecon.geometry import backproject_depth, reproject_depth
+from simplerecon.training.data import FrameCache, TupleDataset, flip_K, flip_pose
+
+SIZE = (96, 64)
+
+
+@pytest.fixture(scope="module")
+def scan(room_root):
+    return load_scan(room_root / "scene0000_00")
+
+
+def _tuple(scan, ref=4, srcs=(2, 6)):
+    ids = scan.frame_ids
+    return FrameTuple(scan.name, ids[ref], tuple(ids[s] for s in srcs))
+
+
+def _ds(scan, tuples, **kw):
+    kw.setdefault("color_jitter", 0.0)
+    return TupleDataset({scan.name: scan}, tuples, SIZE, num_views=3, **kw)
+
+
+def test_item_layout(scan):
+    item = _ds(scan, [_tuple(scan)], train=False)[0]
+    assert item["images_v3hw"].shape == (3, 3, 64, 96)
+    assert item["depth_v1hw"].shape == (3, 1, 32, 48)
+    for k in ("K_v44", "K_s0_v44", "invK_s0_v44", "world_T_cam_v44"):
+        assert item[k].shape == (3, 4, 4) and item[k].dtype == torch.float32
+    assert torch.allclose(item["K_s0_v44"][:, :2], item["K_v44"][:, :2] * 0.5)
+    assert torch.allclose(item["K_s0_v44"] @ item["invK_s0_v44"], torch.eye(4).expand(3, 4, 4), atol=1e-5)
+    # ImageNet normalisation: the mean is roughly centred, not [0, 1] data
+    assert -1.5 < item["images_v3hw"].mean().item() < 1.5 and item["images_v3hw"].min() < 0
+    assert not item["flipped"]
+    # sources ordered by ascending pose distance (frame 6 and 2 are equally far here, both present)
+    d = item["depth_v1hw"]
+    assert torch.isfinite(d).all() and (d > 0.5).all()
+
+
+def _consistency(item, K_key="K_s0_v44", poses=None):
+    """Fraction of in-view reference pixels whose depth, moved into source 1, matches its depth map."""
+    depth = item["depth_v1hw"]
+    K = item[K_key]
+    poses = item["world_T_cam_v44"] if poses is None else poses
+    invK = torch.linalg.inv(K[:1])
+    pix, z = reproject_depth(depth[:1], invK, poses[:1], K[1:2], poses[1:2])
+    H, W = depth.shape[-2:]
+    grid = torch.stack([2 * pix[:, 0] / W - 1, 2 * pix[:, 1] / H - 1], -1)[:, None]
+    sampled = F.grid_sample(depth[1:2], grid, mode="nearest", padding_mode="zeros", align_corners=False)[0, 0, 0]
+    z = z[0, 0]
+    inview = sampled > 0
+    good = inview & ((z - sampled).abs() < 0.03 * sampled)
+    return good.sum().item() / max(1, inview.sum().item()), inview.float().mean().item()
+
+
+def test_geometric_flip_keeps_geometry_consistent(scan):
+    t = [_tuple(scan)]
+    a = _ds(scan, t, train=True, flip_prob=0.0)[0]
+    b = _ds(scan, t, train=True, flip_prob=1.0)[0]
+    assert b["flipped"] and not a["flipped"]
+    assert torch.equal(b["depth_v1hw"], a["depth_v1hw"].flip(-1))
+    assert torch.allclose(b["images_v3hw"], a["images_v3hw"].flip(-1))
+    assert torch.allclose(b["K_v44"][:, 0, 2], SIZE[0] - a["K_v44"][:, 0, 2])
+    assert np.allclose(np.linalg.det(b["world_T_cam_v44"][:, :3, :3].double().numpy()), -1.0, atol=1e-5)
+    # the flipped camera sees the very same world points, in mirrored pixel order
+    pa = (a["world_T_cam_v44"][:1] @ backproject_depth(a["depth_v1hw"][:1], a["invK_s0_v44"][:1]))[0, :3].view(3, 32, 48)
+    pb = (b["world_T_cam_v44"][:1] @ backproject_depth(b["depth_v1hw"][:1], b["invK_s0_v44"][:1]))[0, :3].view(3, 32, 48)
+    assert torch.allclose(pb, pa.flip(-1), atol=1e-4)
+    # depth warped into a source with the flipped poses and intrinsics agrees with that source's depth
+    ca, va = _consistency(a)
+    cb, vb = _consistency(b)
+    assert va > 0.5 and vb > 0.5
+    assert ca > 0.9 and cb > 0.9 and abs(ca - cb) < 0.03
+    # control: flipped depth with unflipped poses does not agree (the check can fail)
+    wrong = dict(b, world_T_cam_v44=a["world_T_cam_v44"], K_s0_v44=a["K_s0_v44"])
+    assert _consistency(wrong)[0] < 0.6
+
+
+def test_flip_helpers_are_involutions():
+    K = np.array([[100.0, 1.0, 30.0], [0.0, 90.0, 20.0], [0.0, 0.0, 1.0]])
+    assert np.allclose(flip_K(flip_K(K, 64), 64), K)
+    assert flip_K(K, 64)[0, 2] == 34.0 and flip_K(K, 64)[0, 1] == -1.0
+    T = np.eye(4)
+    T[:3, 3] = [1, 2, 3]
+    assert np.allclose(flip_pose(flip_pose(T)), T)
+    assert np.allclose(flip_pose(T)[:3, 0], [-1, 0, 0]) and np.allclose(flip_pose(T)[:3, 3], [1, 2, 3])
+
+
+def test_color_jitter_is_drawn_per_frame(scan):
+    ref = scan.frame_ids[3]
+    t = [FrameTuple(scan.name, ref, (ref, ref))]  # the same image three times
+    torch.manual_seed(0)
+    plain = _ds(scan, t, train=True, flip_prob=0.0)[0]["images_v3hw"]
+    jit = _ds(scan, t, train=True, flip_prob=0.0, color_jitter=0.2)[0]["images_v3hw"]
+    assert torch.equal(plain[0], plain[1])
+    assert (jit[0] - jit[1]).abs().mean() > 0.01 and (jit[1] - jit[2]).abs().mean() > 0.01
+    assert (jit[0] - plain[0]).abs().mean() > 0.01
+    val = _ds(scan, t, train=False, color_jitter=0.2, flip_prob=1.0)[0]
+    assert torch.equal(val["images_v3hw"], plain) and not val["flipped"]  # no augmentation at validation
+
+
+def test_disk_cache_roundtrip(scan, tmp_path):
+    cache = FrameCache(tmp_path / "cache")
+    f = scan.frames[0]
+    c1 = cache.color(f, SIZE)
+    d1 = cache.depth(f, (48, 32))
+    files = sorted(p.name for p in (tmp_path / "cache").rglob("*.npy"))
+    assert len(files) == 2
+    c2 = FrameCache(tmp_path / "cache").color(f, SIZE)
+    assert np.array_equal(c1, c2) and c1.shape == (64, 96, 3) and c1.dtype == np.uint8
+    assert d1.shape == (32, 48) and np.allclose(d1, f.load_depth((48, 32))[0], equal_nan=True)
+
+
+def test_bad_tuples_give_clear_errors(scan):
+    with pytest.raises(ScanError, match="no \\(valid\\) frame 999"):
+        _ds(scan, [FrameTuple(scan.name, "999", ("1",))])
+    with pytest.raises(ScanError, match="not among the loaded scans"):
+        _ds(scan, [FrameTuple("nope", "1", ("2",))])
+    short = _ds(scan, [FrameTuple(scan.name, scan.frame_ids[4], (scan.frame_ids[5],))], train=False)[0]
+    assert short["images_v3hw"].shape[0] == 3  # one source is repeated to fill the tuple
+    assert torch.equal(short["images_v3hw"][1], short["images_v3hw"][2])

@@ -1,0 +1,142 @@
+"""Training loop: a tiny model overfits one tuple, resume continues exactly, DDP ranks stay identical."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import pytorch_lightning as pl
+import torch
+
+from simplerecon.data.formats import load_scan
+from simplerecon.data.tuples import FrameTuple, write_tuples
+from simplerecon.training.config import DataConfig, TrainConfig
+from simplerecon.training.module import DepthDataModule, DepthTrainingModule, lr_factor
+from simplerecon.training.train import export_checkpoint, train
+
+TINY = {"num_planes": 8, "cv_channels": [16, 32, 48, 64], "dec_channels": [16, 16, 32, 48], "mlp_hidden": [16, 16]}
+
+
+def tiny_config(room_root: Path, out: Path, **kw) -> TrainConfig:
+    data = dict(train_root=str(room_root), num_views=3, image_width=64, image_height=64, batch_size=1,
+                num_workers=0, color_jitter=0.0, flip_prob=0.0)
+    data.update(kw.pop("data", {}))
+    base = dict(model_overrides=dict(TINY), init_imagenet=False, image_prior_flip=False, lr=1e-3,
+                log_every=1, image_log_every=0, checkpoint_every=1000, val_interval=1000, out_dir=str(out),
+                threads=1, accelerator="cpu", devices=1)
+    base.update(kw)
+    return TrainConfig(data=DataConfig(**data), **base)
+
+
+@pytest.fixture(scope="module")
+def tuple_file(room_root, tmp_path_factory) -> Path:
+    scan = load_scan(room_root / "scene0000_00")
+    ids = scan.frame_ids
+    tuples = [FrameTuple(scan.name, ids[r], (ids[r - 2], ids[r + 2])) for r in (3, 5, 7, 9)]
+    return write_tuples(tmp_path_factory.mktemp("tuples") / "train.txt", tuples)
+
+
+def test_lr_schedule_steps():
+    assert [lr_factor(s, [10, 20], 0.1) for s in (0, 9, 10, 19, 20, 99)] == pytest.approx([1, 1, 0.1, 0.1, 0.01, 0.01])
+
+
+def test_tiny_model_overfits_one_tuple(room_root, tuple_file, tmp_path):
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = tiny_config(room_root, tmp_path, data={"train_tuples": str(tuple_file)}, lr=2e-3)
+    module = DepthTrainingModule(cfg.to_dict())
+    dm = DepthDataModule(cfg, (64, 64))
+    dm.setup("fit")
+    batch = {k: v[None] for k, v in dm.train_set[0].items()}
+    opt = module.configure_optimizers()["optimizer"]
+    module.model.train()
+    losses = []
+    for _ in range(150):
+        out = module(batch)
+        loss = module._losses(batch, out)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = losses[0], min(losses[-10:])
+    assert first / last >= 5.0, (first, last)
+
+
+class _StopAt(pl.Callback):
+    def __init__(self, step):
+        self.step = step
+
+    def on_train_batch_end(self, trainer, *a):
+        if trainer.global_step >= self.step:
+            trainer.should_stop = True
+
+
+def _weights(trainer):
+    return {k: v.detach().clone() for k, v in trainer.lightning_module.state_dict().items()}
+
+
+def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
+    torch.set_num_threads(1)
+    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+                  image_prior_flip=True, max_steps=8, lr_steps=[6], checkpoint_every=4)
+    # uninterrupted reference run
+    ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
+    assert ref.global_step == 8
+    # the same run killed after 4 steps (a checkpoint every 4), then resumed with the same command
+    cfg = tiny_config(room_root, tmp_path / "run", **common)
+    first = train(cfg, resume="auto", extra_callbacks=[_StopAt(4)], logger=False, export=False)
+    assert first.global_step == 4
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    ck = torch.load(last, map_location="cpu", weights_only=False)
+    assert ck["global_step"] == 4 and "rng_states" in ck and ck["hyper_parameters"]["config"]["max_steps"] == 8
+    assert ck["optimizer_states"][0]["state"]  # Adam moments saved
+    resumed = train(cfg, resume="auto", logger=False, export=True)
+    assert resumed.global_step == 8
+    opt_state = resumed.optimizers[0].state_dict()["state"]
+    assert all(int(s["step"]) == 8 for s in opt_state.values())  # optimizer continued, not restarted
+    assert resumed.lr_scheduler_configs[0].scheduler.get_last_lr()[0] == pytest.approx(1e-4)  # past the step at 6
+    w_ref, w_res = _weights(ref), _weights(resumed)
+    for k in w_ref:
+        assert torch.allclose(w_ref[k].float(), w_res[k].float(), atol=1e-5), k
+    # export of the finished run loads as a model
+    from simplerecon.model import load_model
+
+    exported = tmp_path / "run" / "model.safetensors"
+    assert exported.is_file()
+    m = load_model(exported)
+    assert m.config.num_planes == 8 and m.image_size == (64, 64)
+    sd = m.state_dict()
+    k = next(k for k in sd if k.endswith("weight"))
+    assert torch.allclose(sd[k], w_res["model." + k])
+    export_checkpoint(last, tmp_path / "exported_dir")
+    assert (tmp_path / "exported_dir" / "model.safetensors").is_file()
+
+
+class SaveRankWeights(pl.Callback):
+    """Writes each rank's final weights (for the DDP test)."""
+
+    def __init__(self, folder: str):
+        self.folder = folder
+
+    def on_train_end(self, trainer, pl_module):
+        sd = {k: v.detach().cpu() for k, v in pl_module.state_dict().items()}
+        torch.save({"sd": sd, "step": trainer.global_step}, Path(self.folder) / f"rank{trainer.global_rank}.pt")
+
+
+def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
+    cfg = tiny_config(
+        room_root, tmp_path / "ddp", data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+        max_steps=3, devices=2, strategy="ddp_spawn", image_prior_flip=True,
+    )
+    train(cfg, resume=None, extra_callbacks=[SaveRankWeights(str(tmp_path))], logger=False, export=False)
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=False)
+    r1 = torch.load(tmp_path / "rank1.pt", weights_only=False)
+    assert r0["step"] == r1["step"] == 3
+    pl.seed_everything(cfg.seed, verbose=False)
+    init = DepthTrainingModule(cfg.to_dict())  # same seed -> the starting weights
+    moved = 0
+    for k, v in r0["sd"].items():
+        assert torch.equal(v, r1["sd"][k]), k
+        if v.is_floating_point() and not torch.equal(v, init.state_dict()[k]):
+            moved += 1
+    assert moved > 10  # the weights did train
