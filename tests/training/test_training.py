@@ -113,13 +113,17 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
 
 
 class SaveRankWeights(pl.Callback):
-    """Writes each rank's final weights (for the DDP test)."""
+    """Writes each rank's final parameters (for the DDP test).
+
+    BatchNorm running statistics are not parameters: DDP broadcasts them from rank 0 before each
+    forward, so after the last step they hold each rank's own batch statistics (as officially,
+    without sync_batchnorm)."""
 
     def __init__(self, folder: str):
         self.folder = folder
 
     def on_train_end(self, trainer, pl_module):
-        sd = {k: v.detach().cpu() for k, v in pl_module.state_dict().items()}
+        sd = {k: v.detach().cpu() for k, v in pl_module.named_parameters()}
         torch.save({"sd": sd, "step": trainer.global_step}, Path(self.folder) / f"rank{trainer.global_rank}.pt")
 
 
@@ -133,10 +137,11 @@ def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
     r1 = torch.load(tmp_path / "rank1.pt", weights_only=False)
     assert r0["step"] == r1["step"] == 3
     pl.seed_everything(cfg.seed, verbose=False)
-    init = DepthTrainingModule(cfg.to_dict())  # same seed -> the starting weights
+    init = dict(DepthTrainingModule(cfg.to_dict()).named_parameters())  # same seed -> the starting weights
+    assert set(r0["sd"]) == set(init)
     moved = 0
     for k, v in r0["sd"].items():
         assert torch.equal(v, r1["sd"][k]), k
-        if v.is_floating_point() and not torch.equal(v, init.state_dict()[k]):
+        if not torch.equal(v, init[k].detach()):
             moved += 1
     assert moved > 10  # the weights did train
