@@ -404,6 +404,7 @@ def reconstruct_scan(
     video: bool = False,
     evaluate: bool = True,
     mesh_eval_points: int = 200_000,
+    mesh_protocol: str = "transformerfusion",
     progress: bool = True,
     resume: bool = True,
     keep_predictions: bool = False,
@@ -425,6 +426,9 @@ def reconstruct_scan(
         video: also write ``depth.mp4``.
         evaluate: write ``scores.json`` when GT depth or a GT mesh exists.
         mesh_eval_points: points sampled on the predicted mesh for the mesh metrics.
+        mesh_protocol: "transformerfusion" (no visibility mask), "doubletake" (visibility volume
+            built from the scan's GT depth) or "atlas" (re-fusion into the GT cameras); see
+            :func:`simplerecon.evaluation.evaluate_mesh`.
         progress: show a tqdm progress bar (frames per second).
         resume: reuse depth ``.npz`` files already in ``out_dir/depth``.
         keep_predictions: keep the depth maps in memory (``result.predictions``: frame id ->
@@ -444,6 +448,10 @@ def reconstruct_scan(
 
         if not hasattr(_fusion, "fuse_point_cloud"):
             raise UserError("--points needs simplerecon.fusion.fuse_point_cloud, which this version does not have")
+    from simplerecon.evaluation.mesh import PROTOCOLS
+
+    if mesh_protocol not in PROTOCOLS:
+        raise UserError(f"unknown mesh protocol {mesh_protocol!r}; use one of {', '.join(PROTOCOLS)}")
     out = check_output_dir(out_dir)
     depth_dir = out / "depth"
     depth_dir.mkdir(exist_ok=True)
@@ -544,7 +552,7 @@ def reconstruct_scan(
         res.video_path = write_video(video_frames, out / "depth.mp4", fps=10)
 
     if evaluate and (depth_scores or scan.gt_mesh_path is not None):
-        res.scores = _scores(scan, mesh, depth_scores, mesh_eval_points)
+        res.scores = _scores(scan, mesh, depth_scores, mesh_eval_points, mesh_protocol)
         atomic_write_json(out / "scores.json", res.scores)
     res.total_time = time.perf_counter() - t_start
     atomic_write_json(out / "summary.json", res.to_json())
@@ -564,7 +572,8 @@ def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth:
     return save_point_cloud_ply(path, xyz, cols)
 
 
-def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int) -> dict[str, Any]:
+def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int,
+            protocol: str = "transformerfusion") -> dict[str, Any]:
     from simplerecon.evaluation import average_frames
 
     scores: dict[str, Any] = {"scan": scan.name, "depth": None, "mesh": None}
@@ -572,10 +581,12 @@ def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_point
         scores["depth"] = average_frames(depth_scores.values())
         scores["depth_per_frame"] = depth_scores
     if scan.gt_mesh_path is not None and Path(scan.gt_mesh_path).is_file():
-        from simplerecon.evaluation import mesh_metrics
+        from simplerecon.evaluation import evaluate_mesh
 
+        scores["mesh_protocol"] = protocol
         try:
-            scores["mesh"] = mesh_metrics(mesh, scan.gt_mesh_path, n_points=n_points)
+            scores["mesh"] = evaluate_mesh(mesh, scan.gt_mesh_path, protocol=protocol,
+                                           scan=None if protocol == "transformerfusion" else scan, n_points=n_points)
         except ScanError as e:
             _warn(f"scan {scan.name}: mesh not scored: {e}")
     return scores
