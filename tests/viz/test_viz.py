@@ -206,3 +206,14 @@ def test_video_falls_back_to_gif_without_ffmpeg(tmp_path, monkeypatch):
     back = imageio.mimread(out)
     assert len(back) == 5 and back[3].shape[:2] == (20, 30)
     assert abs(int(back[3][..., :3].mean()) - 120) <= 2
+
+
+def test_label_image_draws_text_box():
+    from simplerecon.viz import label_image
+
+    img = np.full((60, 120, 3), 90, np.uint8)
+    out = label_image(img, "frame 12")
+    assert out.shape == img.shape and (img == 90).all()  # input untouched
+    box = out[:20, :70]
+    assert (box == 255).all(axis=2).sum() > 100 and (box < 60).all(axis=2).sum() > 20
+    np.testing.assert_array_equal(out[40:, 80:], img[40:, 80:])
