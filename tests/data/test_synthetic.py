@@ -165,7 +165,7 @@ def test_trajectory_is_handheld_like_and_in_free_space(seed):
     step = np.linalg.norm(rel[:, :3, 3], axis=1)
     ang = np.degrees(np.arccos(np.clip((np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert 0.01 <= np.median(step) <= 0.03 and step.max() < 0.04
-    assert 0.5 <= np.median(ang) <= 2.5 and ang.max() < 8.0
+    assert 0.5 <= np.median(ang) <= 2.5 and ang.max() < 4.0
     fs = free_space(room, 0.0)
     assert fs.clearance_at(poses[:, :2, 3]).min() > 0.25  # never inside (or brushing) an object
     z = poses[:, 2, 3]

@@ -247,6 +247,7 @@ class Room:
     obstacles: list[Box3]
     ambient: float
     openings: list[dict] = field(default_factory=list)
+    n_structure: int = 0  # the first n_structure mesh vertices are room structure (not objects)
 
     def gt_trimesh(self):
         """The ground-truth mesh as a ``trimesh.Trimesh`` (world metres, vertex colours, merged
@@ -674,6 +675,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
         keepout.append(Box3(float(c[0]), float(c[1]), w2 + 0.1, depth / 2, yaw, op["z0"] - (0.0 if op["kind"] == "door" else 0.05), op["z1"], "keepout"))
 
     _build_walls(b, rng, lib, W, D, H, openings, wall_mats)
+    n_structure = sum(len(c[0]) for c in b._chunks)  # vertices of floor, ceiling, walls, openings
 
     placed: list[Box3] = []  # furniture boxes (camera obstacles)
     blockers: list[Box3] = list(keepout)
@@ -824,4 +826,4 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
             lights.append(Light(tuple(float(v) for v in p), (0.85, 0.92, 1.0), float(rng.uniform(0.8, 2.0))))
 
     obstacles = placed + clutter_boxes
-    return Room(seed, (W, D, H), scene_type, b.build(), lib, lights, obstacles, float(rng.uniform(0.12, 0.25)), openings)
+    return Room(seed, (W, D, H), scene_type, b.build(), lib, lights, obstacles, float(rng.uniform(0.12, 0.25)), openings, n_structure)

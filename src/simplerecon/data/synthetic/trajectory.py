@@ -150,12 +150,17 @@ def _resample(poly: np.ndarray, step: float) -> np.ndarray:
     return np.stack([np.interp(t, s, poly[:, k]) for k in range(poly.shape[1])], 1)
 
 
-def _surface_points(room: Room, rng: np.random.Generator, n: int) -> np.ndarray:
-    """Area-weighted random points on the room mesh [n, 3]."""
+def _surface_points(room: Room, rng: np.random.Generator, n: int, object_share: float = 0.75) -> np.ndarray:
+    """Random points on the room mesh [n, 3], area-weighted within objects and within the room
+    structure (floor, walls, ceiling), with ``object_share`` of them on objects: people film things."""
     tri = room.mesh.pos.reshape(-1, 3, 3).astype(np.float64)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     emit = room.mesh.emit[::3] > 0.3
     area[emit] = 0  # do not stare into lamps
+    struct = np.arange(len(tri)) < room.n_structure // 3
+    a_s, a_o = area[struct].sum(), area[~struct].sum()
+    if a_s > 0 and a_o > 0:
+        area = np.where(struct, area * (1 - object_share) / a_s, area * object_share / a_o)
     k = rng.choice(len(tri), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
@@ -244,26 +249,25 @@ def make_trajectory(
     else:
         look = np.repeat(targets[:1], n_frames, 0)
     look = ndimage.gaussian_filter1d(look, 3.0, axis=0, mode="nearest")
-    # viewing directions, with the turn rate limited (a hand does not whip round)
+    # viewing directions as (yaw, pitch), pitch within +-60 degrees; the turn rate is capped in
+    # this space, which bounds the camera rotation between frames (the camera is kept upright)
     want = look - pos
-    want /= np.linalg.norm(want, axis=1, keepdims=True)
-    fwd = np.empty_like(want)
-    fwd[0] = want[0]
+    yaw_w = np.arctan2(want[:, 1], want[:, 0])
+    pitch_w = np.clip(np.arctan2(want[:, 2], np.linalg.norm(want[:, :2], axis=1)), -math.radians(60), math.radians(60))
+    yaw = np.empty(n_frames)
+    pitch = np.empty(n_frames)
+    yaw[0], pitch[0] = yaw_w[0], pitch_w[0]
     max_step = math.radians(max_deg_per_frame)
     for i in range(1, n_frames):
-        c = float(np.clip(fwd[i - 1] @ want[i], -1.0, 1.0))
-        ang = math.acos(c)
-        if ang <= max_step:
-            fwd[i] = want[i]
-        else:
-            axis = np.cross(fwd[i - 1], want[i])
-            if np.linalg.norm(axis) < 1e-9:
-                axis = np.array([0.0, 0.0, 1.0])
-            fwd[i] = rotation_matrix(axis, max_step) @ fwd[i - 1]
-    fwd = ndimage.gaussian_filter1d(fwd, 2.0, axis=0, mode="nearest")
-    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
-    horiz = np.abs(fwd[:, 2]) < 0.95
-    fwd[~horiz] = (fwd[~horiz] * [1, 1, 0]) / np.maximum(np.linalg.norm(fwd[~horiz, :2], axis=1, keepdims=True), 1e-9) * 0.3 + [0, 0, -0.95]
+        dy = (yaw_w[i] - yaw[i - 1] + math.pi) % (2 * math.pi) - math.pi
+        dp = pitch_w[i] - pitch[i - 1]
+        n = math.hypot(dy, dp)
+        if n > max_step:
+            dy, dp = dy * max_step / n, dp * max_step / n
+        yaw[i], pitch[i] = yaw[i - 1] + dy, pitch[i - 1] + dp
+    yaw = ndimage.gaussian_filter1d(yaw, 2.0, mode="nearest")
+    pitch = ndimage.gaussian_filter1d(pitch, 2.0, mode="nearest")
+    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
     roll = np.radians(2.0) * _smooth_noise(rng, n_frames, 40.0)
     jitter = np.radians(0.15) * np.stack([_smooth_noise(rng, n_frames, 1.5) for _ in range(2)], 1)
     poses = np.zeros((n_frames, 4, 4))
