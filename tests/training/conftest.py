@@ -67,7 +67,7 @@ def make_room_scan(root: Path, name: str = "scene0000_00", n_frames: int = 12, s
     """A scan of ``n_frames`` moving cameras in the box room, ScanNet layout; returns its folder."""
     rng = np.random.default_rng(seed)
     w, h = size
-    K = make_K(0.9 * w, 0.9 * w, w / 2, h / 2, size4=False)
+    K = make_K(0.9 * w, 0.9 * w, 0.44 * w, 0.53 * h, size4=False)  # off-centre: the flip moves cx
     colors, depths, poses = [], [], []
     phase = rng.uniform(0, 2 * np.pi)
     for i in range(n_frames):

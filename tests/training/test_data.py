@@ -62,7 +62,7 @@ def _consistency(item, K_key="K_s0_v44", poses=None):
 
 
 def test_geometric_flip_keeps_geometry_consistent(scan):
-    t = [_tuple(scan)]
+    t = [_tuple(scan, 4, (0, 8))]
     a = _ds(scan, t, train=True, flip_prob=0.0)[0]
     b = _ds(scan, t, train=True, flip_prob=1.0)[0]
     assert b["flipped"] and not a["flipped"]
@@ -79,9 +79,8 @@ def test_geometric_flip_keeps_geometry_consistent(scan):
     cb, vb = _consistency(b)
     assert va > 0.5 and vb > 0.5
     assert ca > 0.9 and cb > 0.9 and abs(ca - cb) < 0.03
-    # control: flipped depth with unflipped poses does not agree (the check can fail)
-    wrong = dict(b, world_T_cam_v44=a["world_T_cam_v44"], K_s0_v44=a["K_s0_v44"])
-    assert _consistency(wrong)[0] < 0.6
+    # control (the check can fail): flipped images and depths with the unflipped poses disagree
+    assert _consistency(dict(b, world_T_cam_v44=a["world_T_cam_v44"]))[0] < 0.5
 
 
 def test_flip_helpers_are_involutions():
