@@ -7,6 +7,12 @@ heavy imports inside ``func`` so ``simplerecon --help`` is instant.
 
 from __future__ import annotations
 
+import os
+
+# Before torch is imported: with busy-waiting OpenMP threads a shared or oversubscribed CPU runs the
+# network 10-30x slower; passive waiting costs nothing measurable on an idle machine.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import importlib
 import logging
