@@ -380,45 +380,75 @@ class FeatureVolume(_PlaneSweep):
         W_var, W_const, b1 = self._split_weights()
         const_in = torch.cat([ref, ref_ray, self._pose_meta(ref_T_src_bm44)[:, :, None].expand(B, 3 * M, N)], 1)
         h_const = torch.matmul(W_const, const_in) + b1[None, :, None]  # [B,H1,N]
-        layers = list(self.mlp.net)[1:]
-        H1 = W_var.shape[0]
-        Fv = W_var.shape[1]
+        # compute dtype: float32, or the autocast dtype (the GEMMs below use out= buffers, which
+        # autocast does not cast, so cast explicitly)
+        cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else torch.float32
+        H1, Fv = W_var.shape
+        W_var_c = W_var.to(cdt)
+        # deeper layers: bias folded into the GEMM through a constant row of ones in the input buffer
+        later = []
+        for layer in list(self.mlp.net)[1:]:
+            if isinstance(layer, nn.Linear):
+                later.append(("lin", torch.cat([layer.weight, layer.bias[:, None]], 1).to(cdt)))
+            else:
+                later.append(("act", layer.negative_slope))
         o_mask, o_z, o_dot, o_ang, o_ray = M * C, M * C + M, M * C + 2 * M, M * C + 3 * M, M * C + 4 * M
+        bufs: dict[int, list[torch.Tensor]] = {}
+
+        def buffers(Dc: int) -> list[torch.Tensor]:
+            if Dc not in bufs:
+                widths = [H1] + [w.shape[0] for kind, w in later if kind == "lin"][:-1]
+                bl = []
+                for wdt in widths:
+                    buf = torch.empty(wdt + 1, Dc * N, device=dev, dtype=cdt)
+                    buf[-1] = 1
+                    bl.append(buf)
+                bufs[Dc] = bl
+            return bufs[Dc]
+
         costs, masks = [], []
         for b in range(B):
             Dmax = min(self.chunk_planes, self.num_planes)
-            hc_rep = h_const[b][:, None, :].expand(H1, Dmax, N).reshape(H1, Dmax * N)
+            hc_rep = h_const[b][:, None, :].expand(H1, Dmax, N).reshape(H1, Dmax * N).to(cdt)
             chunks = []
             for s in range(0, self.num_planes, self.chunk_planes):
                 d_c = planes[s : s + self.chunk_planes]
                 Dc = d_c.numel()
                 dd = d_c.view(1, Dc, 1)
-                var = torch.empty(Fv, Dc, N, device=dev)
-                warped, ze, u, v = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c, var[: M * C].view(M, C, Dc, N))
-                m = var[o_mask:o_z]
-                m.copy_(ze > 0)
+                var = torch.empty(Fv, Dc, N, device=dev, dtype=cdt)
+                warped, ze, u, v = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c)
+                var[: M * C].view(M, C, Dc, N).copy_(warped)
+                m = ze > 0
+                var[o_mask:o_z].copy_(m)
                 var[o_z:o_dot].copy_(ze)
-                dot = var[o_dot:o_ang]
-                torch.sum(warped * ref[b].view(1, C, 1, N), dim=1, out=dot)
-                dot.mul_(m)
+                dot = torch.sum(warped * ref[b].view(1, C, 1, N), dim=1)
+                var[o_dot:o_ang].copy_(dot.mul_(m))
                 dx = rays[b, 0].view(1, 1, N) * dd - centres[b, :, 0].view(M, 1, 1)
                 dy = rays[b, 1].view(1, 1, N) * dd - centres[b, :, 1].view(M, 1, 1)
                 dz = rays[b, 2].view(1, 1, N) * dd - centres[b, :, 2].view(M, 1, 1)
                 invn = (dx * dx + dy * dy + dz * dz).sqrt_().clamp_(min=1e-12).reciprocal_()
                 srays = var[o_ray : o_ray + 3 * M].view(M, 3, Dc, N)
-                torch.mul(dx, invn, out=srays[:, 0])
-                torch.mul(dy, invn, out=srays[:, 1])
-                torch.mul(dz, invn, out=srays[:, 2])
-                ang = var[o_ang:o_ray]
-                torch.mul(dd * rnorm[b].view(1, 1, N) - rdotc[b].view(M, 1, N), invn, out=ang)
+                srays[:, 0].copy_(dx.mul_(invn))
+                srays[:, 1].copy_(dy.mul_(invn))
+                srays[:, 2].copy_(dz.mul_(invn))
+                var[o_ang:o_ray].copy_((dd * rnorm[b].view(1, 1, N) - rdotc[b].view(M, 1, N)).mul_(invn))
                 var[-1].copy_(d_c.view(Dc, 1).expand(Dc, N))
                 hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
-                h = torch.addmm(hc, W_var, var.view(Fv, Dc * N))
-                for layer in layers:
-                    if isinstance(layer, nn.Linear):
-                        h = torch.addmm(layer.bias[:, None], layer.weight, h)
+                bl = buffers(Dc)
+                h = bl[0][:H1]
+                torch.addmm(hc, W_var_c, var.view(Fv, Dc * N), out=h)
+                li = 0
+                for kind, w in later:
+                    if kind == "act":
+                        F.leaky_relu_(h, w)
+                        continue
+                    li += 1
+                    src_buf = bl[li - 1]
+                    if li < len(bl):
+                        h = bl[li][: w.shape[0]]
+                        torch.mm(w, src_buf, out=h)
                     else:
-                        h = F.leaky_relu_(h, layer.negative_slope)
+                        h = torch.mm(w, src_buf)
                 chunks.append(h.view(Dc, N).float())
             costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
             if return_mask:

@@ -259,7 +259,7 @@ class DepthModel(nn.Module):
     def optimize_for_inference(self) -> "DepthModel":
         """Store convolution weights channels-last (faster oneDNN convolutions on CPU); values unchanged."""
         if not getattr(self, "_channels_last", False):
-            for mod in (self.encoder, self.cost_volume_net, self.depth_decoder):
+            for mod in (self.encoder, self.matching_model, self.cost_volume_net, self.depth_decoder):
                 mod.to(memory_format=torch.channels_last)
             self._channels_last = True
         return self.eval()
@@ -271,7 +271,10 @@ class DepthModel(nn.Module):
         Compute once per frame and pass to ``forward(matching_feats_bvchw=...)`` for reuse.
         """
         if batched:
-            return self.matching_model(images_b3hw)
+            x = images_b3hw
+            if x.device.type == "cpu":
+                x = x.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
+            return self.matching_model(x).contiguous()
         return torch.cat([self.matching_model(images_b3hw[i : i + 1]) for i in range(images_b3hw.shape[0])], 0)
 
     def _check_inputs(self, images_bv3hw, K_bv44, world_T_cam_bv44):
