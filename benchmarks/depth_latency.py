@@ -91,10 +91,17 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
         times.append(time.perf_counter() - t0)
     peak = (torch.cuda.max_memory_allocated() / 1024**3) if device == "cuda" else (
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2)
-    with torch.inference_mode():
-        ref = model(images, K, T, fast=False)
-    err = (out["log_depth_s0"].float() - ref["log_depth_s0"]).abs().max().item()
-    arg = (out["argmax_depth"] == ref["argmax_depth"]).float().mean().item()
+    cache = Path(os.environ.get("SR_BENCH_CACHE", "/tmp")) / f"sr_bench_ref_{preset}_{device}.pt"
+    if path == "straightforward" and precision == "fp32":
+        ref = {k: out[k].float().cpu() for k in ("log_depth_s0", "argmax_depth")}
+        torch.save(ref, cache)
+    elif cache.is_file():
+        ref = torch.load(cache, weights_only=True)
+    else:
+        with torch.inference_mode():
+            ref = model(images, K, T, fast=False)
+    err = (out["log_depth_s0"].float().cpu() - ref["log_depth_s0"].cpu()).abs().max().item()
+    arg = (out["argmax_depth"].cpu() == ref["argmax_depth"].cpu()).float().mean().item()
     return {"preset": preset, "path": path, "precision": precision, "device": device, "latency_s": sorted(times)[len(times) // 2],
             "peak_gb": peak, "rss_before_gb": rss0, "max_abs_dlogdepth": err, "argmax_equal": arg}
 
