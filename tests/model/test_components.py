@@ -171,3 +171,19 @@ def test_forward_input_errors():
         model(images[:, :5], K[:, :5], T[:, :5])
     with pytest.raises(ValueError, match="world_T_cam must be"):
         model(images, K, T[:, :, :3])
+
+
+def test_feature_volume_trains_with_autograd():
+    """With autograd on, the volume falls back to the differentiable path; gradients reach the MLP and features."""
+    torch.manual_seed(2)
+    vol = FeatureVolume(H, W, 4, 0.25, 5.0, num_sources=M, matching_dim=C)
+    ref = torch.randn(1, C, H, W, requires_grad=True)
+    src = torch.randn(1, M, C, H, W, requires_grad=True)
+    geo = _geometry(B=1)
+    cost, _, _ = vol(ref, src, *geo, fast=True)
+    cost.square().mean().backward()
+    assert vol.mlp.net[0].weight.grad.abs().sum().item() > 0
+    assert src.grad.abs().sum().item() > 0 and ref.grad.abs().sum().item() > 0
+    with torch.no_grad():
+        fast, _, _ = vol(ref, src, *geo, fast=True)
+    assert (fast - cost.detach()).abs().max().item() <= 1e-4 * max(1.0, fast.abs().max().item())

@@ -314,6 +314,10 @@ class FeatureVolume(_PlaneSweep):
                 f"this feature volume expects {self.num_sources} sources with {self.matching_dim}-dim features, "
                 f"got {M} sources with {C}"
             )
+        if fast and torch.is_grad_enabled() and (
+            any(p.requires_grad for p in self.mlp.parameters()) or src_feats_bmchw.requires_grad
+        ):
+            fast = False  # the fast path writes into buffers (no autograd): train with the straightforward path
         if fast:
             return self._forward_fast(ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
                                       ref_invK_b44, return_mask)
