@@ -110,6 +110,13 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert torch.allclose(sd[k], w_res["model." + k])
     export_checkpoint(last, tmp_path / "exported_dir")
     assert (tmp_path / "exported_dir" / "model.safetensors").is_file()
+    half = export_checkpoint(last, tmp_path / "half.safetensors", half=True)
+    assert half.stat().st_size < 0.6 * (tmp_path / "exported_dir" / "model.safetensors").stat().st_size
+    mh = load_model(half)
+    ph = dict(mh.named_parameters())
+    full = dict(load_model(tmp_path / "exported_dir").named_parameters())
+    assert all(p.dtype == torch.float32 for p in ph.values())
+    assert all(torch.allclose(ph[k], full[k], rtol=2e-3, atol=1e-4) for k in full)
 
 
 class SaveRankWeights(pl.Callback):

@@ -55,6 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--resume", help="checkpoint to resume from (default: OUT/checkpoints/last.ckpt if present)")
     p.add_argument("--export", metavar="CKPT", help="only export this checkpoint in the project format")
     p.add_argument("--to", help="with --export: output .safetensors file or folder")
+    p.add_argument("--half", action="store_true", help="with --export: store float16 weights (half the size)")
     p.set_defaults(func=run)
     return p
 
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.to:
             raise UserError("--export needs --to (output .safetensors file or folder)")
         try:
-            out = export_checkpoint(args.export, args.to)
+            out = export_checkpoint(args.export, args.to, half=args.half)
         except ValueError as e:
             raise UserError(str(e)) from None
         print(f"wrote {out}")

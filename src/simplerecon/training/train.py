@@ -138,13 +138,17 @@ def _model_from_checkpoint(ckpt_path: str | Path):
     return model.eval(), cfg, ck
 
 
-def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
+def export_checkpoint(ckpt_path: str | Path, out_path: str | Path, half: bool = False) -> Path:
     """Write the model of a training checkpoint in the project format (``simplerecon.model.save_model``).
 
     ``out_path`` ending in ``.safetensors`` is one file (config in its metadata); otherwise a folder
-    receiving ``model.safetensors`` and ``config.json``. Returns what ``save_model`` wrote.
+    receiving ``model.safetensors`` and ``config.json``. ``half`` stores floating-point tensors as
+    float16 (half the size; ``load_model`` casts them back to the model's float32). Returns what
+    ``save_model`` wrote.
     """
     from simplerecon.model import save_model
 
     model, _, _ = _model_from_checkpoint(ckpt_path)
+    if half:
+        model = model.half()
     return Path(save_model(model, out_path))
