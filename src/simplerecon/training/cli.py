@@ -55,6 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--resume", help="checkpoint to resume from (default: OUT/checkpoints/last.ckpt if present)")
     p.add_argument("--export", metavar="CKPT", help="only export this checkpoint in the project format")
     p.add_argument("--to", help="with --export: output .safetensors file or folder")
+    p.add_argument("--validate", metavar="CKPT", help="only report validation losses and depth metrics of CKPT on --val-data")
     p.add_argument("--half", action="store_true", help="with --export: store float16 weights (half the size)")
     p.set_defaults(func=run)
     return p
@@ -147,6 +148,18 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise UserError(str(e)) from None
         print(f"wrote {out}")
+        return 0
+    if args.validate:
+        from simplerecon.training.train import validate
+
+        if not args.out:
+            args.out = str(Path(args.validate).parent)
+        cfg = build_config(args)
+        try:
+            metrics = validate(cfg, args.validate)
+        except ValueError as e:
+            raise UserError(str(e)) from None
+        print(json.dumps(metrics, indent=2, sort_keys=True))
         return 0
     cfg = build_config(args)
     from simplerecon.training.train import train

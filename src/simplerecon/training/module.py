@@ -138,7 +138,7 @@ class DepthTrainingModule(pl.LightningModule):
         if step % max(1, self.cfg.log_every) == 0:
             if self.global_rank == 0:
                 log.info("step %d  loss %.4f  (ms %.4f grad %.4f normals %.4f mv %.4f)", step,
-                         *(float(losses[k]) for k in ("loss", "ms_loss", "grad_loss", "normals_loss", "mv_loss")))
+                         *(float(losses[k].detach()) for k in ("loss", "ms_loss", "grad_loss", "normals_loss", "mv_loss")))
             self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=B, sync_dist=False)
             self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=B)
         self.log("train_loss", losses["loss"].detach(), prog_bar=True, batch_size=B, logger=False)

@@ -17,7 +17,7 @@ import torch
 
 from simplerecon.training.config import TrainConfig, config_from_dict, save_config
 
-__all__ = ["make_trainer", "train", "export_checkpoint", "resolve_precision", "find_resume_checkpoint"]
+__all__ = ["make_trainer", "train", "validate", "export_checkpoint", "resolve_precision", "find_resume_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +119,34 @@ def train(
         if src.is_file():
             export_checkpoint(src, run / "model.safetensors")
     return trainer
+
+
+def validate(cfg: TrainConfig, ckpt_path: str | Path) -> dict[str, float]:
+    """Validation losses and depth metrics (``val/*``, ``val_metrics/*``) of a checkpoint on ``cfg.data.val_root``.
+
+    The model architecture comes from the checkpoint's stored config; data settings from ``cfg``.
+    """
+    import pytorch_lightning as pl
+
+    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
+
+    if not cfg.data.val_root:
+        raise ValueError("validation needs data.val_root (--val-data)")
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    model, ck_cfg, ck = _model_from_checkpoint(ckpt_path)
+    ck_cfg.data = cfg.data
+    ck_cfg.val_batches = cfg.val_batches
+    module = DepthTrainingModule(ck_cfg.to_dict(), model=model)
+    dm = DepthDataModule(ck_cfg, model.image_size)
+    trainer = pl.Trainer(
+        accelerator=cfg.accelerator, devices=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
+        limit_val_batches=cfg.val_batches, precision=resolve_precision(cfg),
+    )
+    trainer.validate(module, datamodule=dm, verbose=False)
+    out = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    out["global_step"] = int(ck.get("global_step", 0))
+    return out
 
 
 def _model_from_checkpoint(ckpt_path: str | Path):
