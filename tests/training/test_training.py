@@ -12,7 +12,7 @@ from simplerecon.data.formats import load_scan
 from simplerecon.data.tuples import FrameTuple, write_tuples
 from simplerecon.training.config import DataConfig, TrainConfig
 from simplerecon.training.module import DepthDataModule, DepthTrainingModule, lr_factor
-from simplerecon.training.train import export_checkpoint, train
+from simplerecon.training.train import export_checkpoint, train, validate
 
 TINY = {"num_planes": 8, "cv_channels": [16, 32, 48, 64], "dec_channels": [16, 16, 32, 48], "mlp_hidden": [16, 16]}
 
@@ -110,6 +110,12 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert torch.allclose(sd[k], w_res["model." + k])
     export_checkpoint(last, tmp_path / "exported_dir")
     assert (tmp_path / "exported_dir" / "model.safetensors").is_file()
+    vcfg = tiny_config(room_root, tmp_path / "val", data={"val_root": str(room_root), "max_val_tuples": 2,
+                                                            "val_batch_size": 1})
+    metrics = validate(vcfg, last)
+    assert metrics["global_step"] == 8  # last.ckpt of the finished run
+    assert 0 < metrics["val/loss"] < 100 and 0 <= metrics["val_metrics/abs_rel"] < 10
+    assert 0 <= metrics["val_metrics/a25"] <= 100
     half = export_checkpoint(last, tmp_path / "half.safetensors", half=True)
     assert half.stat().st_size < 0.6 * (tmp_path / "exported_dir" / "model.safetensors").stat().st_size
     mh = load_model(half)
