@@ -14,7 +14,7 @@ from simplerecon.fusion.meshing import cube_mask_observed, marching_cubes_volume
 from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
 from simplerecon.geometry import invert_pose
 
-from conftest import look_at, observed_points
+from fusion_scene import look_at, observed_points
 
 
 def sample(mesh: trimesh.Trimesh, n: int = 100_000) -> np.ndarray:
@@ -312,3 +312,202 @@ def test_keys_roundtrip():
     np.testing.assert_array_equal(decode_keys(encode_keys(c)), c)
     t = torch.as_tensor(c)
     assert torch.equal(decode_keys(encode_keys(t)), t)
+
+
+def _sorted_dump(f: TSDFFuser):
+    d = f.volume.dump()
+    order = np.argsort(encode_keys(d.block_coords))
+    return d.block_coords[order], d.tsdf[order], d.weight[order], None if d.color is None else d.color[order]
+
+
+def _assert_equals_dense(f: TSDFFuser, dense: DenseTSDFVolume, min_observed: int, only=None) -> None:
+    coords, t, w, _ = _sorted_dump(f)
+    if only is not None:  # restrict to these block keys
+        keep = np.isin(encode_keys(coords), only)
+        coords, t, w = coords[keep], t[keep], w[keep]
+    r = f.block_resolution
+    ar = np.arange(r)
+    local = np.stack(np.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
+    vox = (coords[:, None, :] * r + local[None]).reshape(-1, 3)
+    t_ref, w_ref = dense.values_at(vox)
+    t, w = t.reshape(-1), w.reshape(-1)
+    assert (w > 0).sum() > min_observed
+    np.testing.assert_allclose(w, w_ref, atol=1e-6)
+    np.testing.assert_allclose(t, t_ref, atol=1e-5)
+    if only is None:
+        band_dense = int(((dense.weight > 0) & (dense.tsdf < 1)).sum())
+        assert band_dense == int(((w > 0) & (t < 1)).sum())
+
+
+def test_torch_equals_dense_reference_many_frames(room_scene):
+    """Six nearby frames (running averages, both update rates): in the blocks that every frame
+    touched (the sparse volume carves free space only in blocks a frame touches) the values equal
+    the dense reference's."""
+    _, frames = room_scene
+    sel = frames[:3] * 2
+    f = fuse(sel)
+    common = None
+    for fr in sel:
+        keys = fuse([fr]).volume.all_keys()
+        common = keys if common is None else np.intersect1d(common, keys)
+    assert len(common) >= 30
+    _assert_equals_dense(f, _dense(sel), 5_000, only=common)
+    # weights took both rates: some voxels saw conf < w_old (2 %), the first observations took 5 %
+    _, _, w, _ = _sorted_dump(f)
+    assert w.max() > 0.06 and 0 < w[w > 0].min() < 0.05
+
+
+NEAR_VIEWS = [((1.35, 0.2, 1.0), (1.8, 0.3, 1.0)), ((1.3, -1.0, 1.2), (1.8, -1.3, 1.0)),
+              ((0.0, 0.0, 1.2), (1.0, 0.6, 0.9))]
+
+
+def test_torch_equals_dense_reference_near_camera_and_far_cut(room_scene):
+    """Blocks straddling the camera plane (z <= 0), the max-depth cut and the image border take the
+    per-voxel mask path; still equal to the dense reference (one frame per volume)."""
+    mesh, _ = room_scene
+    from fusion_scene import render_depth
+
+    W, H = 64, 48
+    K = np.array([[0.9 * W, 0, W / 2], [0, 0.9 * W, H / 2], [0, 0, 1.0]])
+    frames = []
+    for eye, target in NEAR_VIEWS[:2]:
+        T = look_at(eye, target)  # walls 0.25 m / 0.3 m away
+        frames.append((render_depth(mesh, K, T, W, H), K, T))
+    assert np.nanmin(frames[0][0]) < 0.3
+    for max_depth in (1.2, 3.0):
+        for d, K_, T in frames:
+            f = TSDFFuser(max_depth=max_depth)
+            dense = DenseTSDFVolume((-2.2, -2.0, -0.7), (2.2, 2.0, 3.2), 0.04, max_depth=max_depth)
+            f.integrate(d, K_, T)
+            dense.integrate(d, K_, invert_pose(T))
+            _assert_equals_dense(f, dense, 100)
+
+
+def test_block_index_growth_sorted_fallback_and_chunking_give_identical_volumes(room_scene, monkeypatch):
+    """The dense block-index grid grows as the camera moves away (here: the views repeated
+    20.48 m further along x); a volume forced onto the sorted-key index, and one updated in tiny block chunks, hold
+    bit-identical blocks; lookups outside the grid read as unobserved."""
+    from simplerecon.fusion import tsdf_torch
+
+    _, frames = room_scene
+    shifted = []
+    for i, (d, K, T) in enumerate(frames[:4] + frames[:4]):
+        T = T.copy()
+        T[0, 3] += 20.48 * (i // 4)  # frames 4..7: the same views, 20 m further along x
+        shifted.append((d, K, T))
+    color = np.full(frames[0][0].shape + (3,), 200, np.uint8)
+
+    def run(**attrs):
+        f = TSDFFuser()
+        for k, v in attrs.items():
+            setattr(f.volume, k, v)
+        for d, K, T in shifted:
+            f.integrate(d, K, T, color_hw3=color)
+        return f
+
+    ref = run()
+    assert ref.volume.grid is not None and ref.volume.grid_dims[0] * ref.volume.block_size > 20.0
+    chunked = run(chunk_blocks=7)
+    monkeypatch.setattr(tsdf_torch, "GRID_MAX_CELLS", 1000)
+    sorted_keys = run()
+    assert sorted_keys.volume.grid is None and sorted_keys.volume.keys.numel() == sorted_keys.n_blocks
+    a = _sorted_dump(ref)
+    for other in (chunked, sorted_keys):
+        b = _sorted_dump(other)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    assert abs(ref.n_blocks - 2 * fuse(frames[:4]).n_blocks) <= 4  # 20.48 m = 64 blocks
+    far = np.array([[10_000, 0, 0], [-3, -3, -3]])  # outside the grid / not allocated
+    for f in (ref, sorted_keys):
+        t, w, c = f.volume.gather(far)
+        assert (t == -1).all() and (w == 0).all() and (c == 0).all()
+    # the same room 20 m further meshes the same (up to the shift)
+    m = ref.extract_mesh()
+    v = np.asarray(m.vertices)
+    near, farv = v[v[:, 0] < 10], v[v[:, 0] >= 10] - np.array([20.48, 0, 0])
+    assert len(near) > 1000 and len(farv) > 1000
+    d, _ = cKDTree(near).query(farv)
+    assert np.median(d) < 0.02
+
+
+@torch.no_grad()
+def _plain_integrate(vol, depth, K, cam_T_world, color=None):
+    """Reference: the straightforward masked formulation of the official update (boolean masks,
+    ``torch.where``), on the same blocks and voxel projection as ``TorchTSDFVolume.integrate``."""
+    d = torch.nan_to_num(torch.as_tensor(depth, dtype=torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    d = torch.where(d < vol.max_depth, d, torch.zeros_like(d)).clamp_(min=0.0)
+    H, W = d.shape
+    d = d.reshape(-1)
+    valid = (d > 0).float()
+    if not bool(valid.any()):
+        return
+    coords, lo, hi = vol._touched_blocks(d.clone(), valid, vol._pixel_rays(K, H, W), invert_pose(cam_T_world))
+    slots = vol._allocate(coords, lo, hi)
+    P = torch.as_tensor(K @ cam_T_world[:3, :]).to(torch.float32)
+    Pr, Pt = P[:, :3], P[:, 3]
+    base = (coords.to(torch.float32) * vol.block_size) @ Pr.T + Pt
+    off = (vol.local_offsets * vol.voxel_size) @ Pr.T
+    uz, vz, z = (base[:, i : i + 1] + off[:, i] for i in range(3))
+    inv_z = 1.0 / z
+    ui, vi = torch.floor(uz * inv_z), torch.floor(vz * inv_z)
+    inb = (z > 0) & (z < vol.max_depth) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    pix = torch.where(inb, vi * W + ui, torch.zeros_like(ui)).to(torch.int64)
+    dv = d[pix]
+    sdf = dv - z
+    conf = (1.0 - (dv - 0.5) / (vol.max_depth - 0.5)).clamp_(0.0, 1.0).square_()
+    upd = inb & (dv > 0) & (sdf > -vol.trunc) & (conf > 0)
+    tsdf_new = (sdf / vol.trunc).clamp_(-1.0, 1.0)
+    w_old, t_old = vol.weight[slots], vol.tsdf[slots]
+    w_new = torch.where(upd, conf * torch.where(conf < w_old, 0.02, 0.05), torch.zeros_like(conf))
+    w_sum = w_old + w_new
+    safe = torch.where(upd, w_sum, torch.ones_like(w_sum))
+    vol.tsdf[slots] = torch.where(upd, (t_old * w_old + tsdf_new * w_new) / safe, t_old)
+    vol.weight[slots] = torch.where(upd, w_sum.clamp(max=1.0), w_old)
+    if color is not None:
+        vol._ensure_color()
+        c_old = vol.color[slots]
+        c_new = torch.as_tensor(color, dtype=torch.float32).reshape(-1, 3)[pix]
+        a, b = (w_old / safe)[..., None], (w_new / safe)[..., None]
+        vol.color[slots] = torch.where(upd[..., None], c_old * a + c_new * b, c_old)
+
+
+def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene):
+    """The mask-free update (border-padded maps, 0/1 float masks, lerp selections, work buffers,
+    block chunks) gives exactly the values of the plain masked formulation: many frames (running
+    averages, both rates, colour), near-camera views, a max-depth cut, NaN / inf / negative depth."""
+    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume
+
+    mesh, frames = room_scene
+    from fusion_scene import render_depth
+
+    W, H = 128, 96
+    K = frames[0][1]
+    seq = [(d, T) for d, _, T in frames[:10]]
+    for eye, target in NEAR_VIEWS:
+        T = look_at(eye, target)
+        seq.append((render_depth(mesh, K, T, W, H), T))
+    d, T = seq[1]
+    d = d.copy()
+    d[:10] = np.inf
+    d[10:20] = -1.0
+    d[20:30, :40] = 0.0
+    seq.append((d, T))
+    rng = np.random.default_rng(0)
+    for max_depth in (3.0, 1.5):
+        fast = TorchTSDFVolume(max_depth=max_depth)
+        fast.chunk_blocks = 50  # several chunks per frame
+        plain = TorchTSDFVolume(max_depth=max_depth)
+        for i, (d, T) in enumerate(seq):
+            col = rng.uniform(0, 255, (H, W, 3)).astype(np.float32) if i % 3 == 0 else None
+            cTw = invert_pose(T)
+            fast.integrate(d, K, cTw, None if col is None else torch.from_numpy(col))
+            _plain_integrate(plain, d, K, cTw, col)
+            assert fast.n_blocks == plain.n_blocks
+            n = fast.n_blocks
+            assert torch.equal(fast.slot_coords[:n], plain.slot_coords[:n])
+            assert torch.equal(fast.tsdf[:n], plain.tsdf[:n]), i
+            assert torch.equal(fast.weight[:n], plain.weight[:n]), i
+            if col is not None or fast.color is not None:
+                assert torch.equal(fast.color[:n], plain.color[:n]), i
+        w = fast.weight[:n]
+        assert (w > 0).sum() > 20_000 and w.max() > 0.06  # both rates were exercised

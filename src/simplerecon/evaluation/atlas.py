@@ -12,10 +12,11 @@
    ``acc`` = mean pred -> GT ("dist1"), ``comp`` = mean GT -> pred ("dist2"),
    ``chamfer`` = (acc + comp) / 2, precision / recall / fscore as usual.
 
-The TSDF used here is a small dense one internal to evaluation (:class:`_DenseTSDF`): weight 1
-per observation, running average, marching cubes only on cubes whose 8 corners were observed
-(as Open3D does), which can give double-walled surfaces for thin structures, the known bias of
-this protocol (Atlas#24).
+The TSDF used here is :class:`simplerecon.fusion.TSDFFuser` with the Open3D ``VoxelBlockGrid``
+backend (sparse blocks, no bounds needed; weight 1 per observation, running average, as ATLAS /
+NeuralRecon fuse with Open3D), meshed single-walled: marching cubes only on cubes whose 8 corners
+were observed. Thin structures can still come out double-walled, the known bias of this protocol
+(Atlas#24).
 
 Poses are ``world_T_cam`` (camera -> world), metres.
 """
@@ -29,7 +30,6 @@ import numpy as np
 from simplerecon.data.scan import ScanError
 from simplerecon.evaluation.mesh import empty_prediction_metrics, load_mesh, point_metrics
 from simplerecon.evaluation.raycast import MeshRaycaster
-from simplerecon.geometry import invert_pose
 
 log = logging.getLogger(__name__)
 
@@ -54,82 +54,6 @@ def voxel_downsample(points_n3: np.ndarray, voxel_size: float = 0.02) -> np.ndar
     return out / cnt[:, None]
 
 
-class _DenseTSDF:
-    """Minimal dense TSDF (internal to evaluation). Voxel centres at origin + voxel * (i, j, k)."""
-
-    def __init__(self, lo: np.ndarray, hi: np.ndarray, voxel_size: float, trunc: float, max_depth: float):
-        import torch
-
-        self.voxel = float(voxel_size)
-        self.trunc = float(trunc)
-        self.max_depth = float(max_depth)
-        self.origin = np.asarray(lo, dtype=np.float64)
-        self.dims = np.maximum(np.ceil((np.asarray(hi) - self.origin) / voxel_size).astype(np.int64) + 1, 2)
-        n = int(np.prod(self.dims))
-        if n > 200_000_000:
-            raise ScanError(f"re-fusion grid too large ({self.dims.tolist()} voxels of {voxel_size} m)")
-        ii, jj, kk = np.meshgrid(*(np.arange(d) for d in self.dims), indexing="ij")
-        pts = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], 1) * self.voxel + self.origin
-        self._pts = torch.from_numpy(pts.astype(np.float32))
-        self.tsdf = torch.ones(n, dtype=torch.float32)
-        self.weight = torch.zeros(n, dtype=torch.float32)
-
-    def integrate(self, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray) -> None:
-        import torch
-
-        d = np.asarray(depth_hw, dtype=np.float32)
-        d = np.where(np.isfinite(d) & (d > 0) & (d <= self.max_depth), d, np.nan).astype(np.float32)
-        H, W = d.shape
-        P = np.asarray(K_33, dtype=np.float64)[:3, :3] @ invert_pose(np.asarray(world_T_cam, dtype=np.float64))[:3]
-        P = torch.from_numpy(P.astype(np.float32))
-        cam = self._pts @ P[:, :3].T + P[:, 3]
-        z = cam[:, 2]
-        front = z > 1e-6
-        zs = torch.where(front, z, torch.ones_like(z))
-        u = torch.floor(cam[:, 0] / zs)
-        v = torch.floor(cam[:, 1] / zs)
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        pix = (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)).to(torch.int64)
-        ds = torch.from_numpy(d.reshape(-1))[pix]
-        sdf = ds - z
-        upd = inside & torch.isfinite(ds) & (sdf >= -self.trunc)
-        if not bool(upd.any()):
-            return
-        t_new = torch.clamp(sdf[upd] / self.trunc, max=1.0)
-        w_old = self.weight[upd]
-        self.tsdf[upd] = (self.tsdf[upd] * w_old + t_new) / (w_old + 1.0)
-        self.weight[upd] = w_old + 1.0
-
-    def extract_vertices(self) -> np.ndarray:
-        """Marching-cubes vertices (world m) on cubes whose 8 corners were observed."""
-        from skimage import measure
-
-        X, Y, Z = (int(x) for x in self.dims)
-        t = self.tsdf.numpy().reshape(X, Y, Z)
-        obs = self.weight.numpy().reshape(X, Y, Z) > 0
-        cube = np.zeros_like(obs)
-        c = obs[:-1, :-1, :-1].copy()
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    c &= obs[dx : X - 1 + dx, dy : Y - 1 + dy, dz : Z - 1 + dz]
-        cube[:-1, :-1, :-1] = c
-        if not cube.any():
-            return np.zeros((0, 3))
-        tv = t[cube]
-        if not (tv.min() < 0 < tv.max()):
-            return np.zeros((0, 3))
-        try:
-            verts, _, _, _ = measure.marching_cubes(t, level=0.0, mask=cube, allow_degenerate=False)
-        except (ValueError, RuntimeError):
-            return np.zeros((0, 3))
-        # Keep only vertices whose edge joins two observed voxels (robust to the mask convention).
-        lo = np.clip(np.floor(verts).astype(np.int64), 0, self.dims - 1)
-        hi = np.clip(np.ceil(verts).astype(np.int64), 0, self.dims - 1)
-        ok = obs[lo[:, 0], lo[:, 1], lo[:, 2]] & obs[hi[:, 0], hi[:, 1], hi[:, 2]]
-        return verts[ok] * self.voxel + self.origin
-
-
 def refuse_mesh(
     mesh,
     cameras,
@@ -144,16 +68,17 @@ def refuse_mesh(
         cameras: iterable of (K_33, world_T_cam_44, (width, height)).
         voxel_size, trunc, max_depth: TSDF settings (m); NeuralRecon uses 0.04, 0.12, 5.0.
     """
+    from simplerecon.fusion import TSDFFuser
+
     cameras = list(cameras)
     if len(mesh.faces) == 0 or not cameras:
         return np.zeros((0, 3))
-    lo = mesh.bounds[0] - 2 * trunc
-    hi = mesh.bounds[1] + 2 * trunc
-    tsdf = _DenseTSDF(lo, hi, voxel_size, trunc, max_depth)
+    fuser = TSDFFuser(voxel_size=voxel_size, max_depth=max_depth, backend="open3d", trunc_voxels=trunc / voxel_size)
     caster = MeshRaycaster(mesh)
     for K, T, size in cameras:
-        tsdf.integrate(caster.render_depth(K, T, size), K, T)
-    return tsdf.extract_vertices()
+        fuser.integrate(caster.render_depth(K, T, size), K, T)
+    verts = np.asarray(fuser.extract_mesh(single_walled=True).vertices, dtype=np.float64)
+    return verts.reshape(-1, 3)
 
 
 def scan_cameras(scan, frame_stride: int = 1):

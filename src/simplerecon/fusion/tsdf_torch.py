@@ -2,8 +2,10 @@
 
 Blocks of ``res``³ voxels (default 8³) are allocated only where depth lands (each valid depth
 point ± the truncation distance), so memory follows the observed surface and no scene bounds are
-needed. Block coordinates map to slots of preallocated, growable tensors through a sorted int64
-key table searched with ``torch.searchsorted`` (vectorised, works on any device).
+needed. Block coordinates map to slots of preallocated, growable tensors through a dense int32
+index grid over the bounding box of the allocated blocks (grown with padding when new blocks fall
+outside; O(1) vectorised lookups). Should that box become huge (very far-apart blocks), the index
+switches to a sorted int64 key table searched with ``torch.searchsorted``.
 
 Per frame, every voxel of every touched block is projected into the camera, the depth map is
 sampled at the nearest pixel and the official update (``official_architecture.md`` §15) is applied:
@@ -13,6 +15,13 @@ sampled at the nearest pixel and the official update (``official_architecture.md
   the InfiniTAM-style confidence ``clamp(1 - (d - 0.5) / (max_depth - 0.5), 0, 1)²``;
 * ``rate = 2 if conf < w_old else 5``, ``w_new = conf * rate / 100``, running weighted average of
   tsdf (and colour), ``weight = min(w_old + w_new, 1)``. Unobserved voxels keep tsdf -1, weight 0.
+
+Speed (CPU): the update is written without boolean masks, ``torch.where`` or compaction, which are
+slow on CPU: the depth and confidence maps get a one-pixel border of "no depth" (confidence 0),
+projected pixel coordinates are clamped onto that border instead of being bounds-checked, masks
+are 0/1 floats (``sign(x).clamp(min=0)`` is exactly ``x > 0``), and selections are ``lerp`` with a
+0/1 weight (exactly ``a`` or ``b``). The arithmetic of every updated voxel is the same as the
+plain masked formulation (``tsdf_dense.DenseTSDFVolume``), so results are bit-identical to it.
 """
 
 from __future__ import annotations
@@ -21,9 +30,17 @@ import numpy as np
 import torch
 
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
-from simplerecon.geometry import invert_pose, pixel_grid
 
 __all__ = ["TorchTSDFVolume"]
+
+_TINY = float(torch.finfo(torch.float32).tiny)
+_F32_EXACT = 1 << 24  # integers below this are exact in float32
+GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
+
+
+def _pos(x: torch.Tensor) -> torch.Tensor:
+    """1.0 where ``x > 0``, else 0.0 (exact, NaN -> 0), without a boolean tensor."""
+    return torch.sign(x).clamp_(min=0.0)
 
 
 class TorchTSDFVolume:
@@ -59,8 +76,6 @@ class TorchTSDFVolume:
         cap = max(int(initial_blocks), 1)
         dev = self.device
         self.n_blocks = 0
-        self.keys = torch.empty(0, dtype=torch.int64, device=dev)  # sorted
-        self.key_slots = torch.empty(0, dtype=torch.int64, device=dev)
         self.slot_coords = torch.zeros((cap, 3), dtype=torch.int64, device=dev)
         self.tsdf = torch.full((cap, n), -1.0, dtype=torch.float32, device=dev)
         self.weight = torch.zeros((cap, n), dtype=torch.float32, device=dev)
@@ -69,6 +84,16 @@ class TorchTSDFVolume:
         ar = torch.arange(r, device=dev)
         gx, gy, gz = torch.meshgrid(ar, ar, ar, indexing="ij")  # flat index = x*r*r + y*r + z
         self.local_offsets = torch.stack([gx, gy, gz], -1).reshape(n, 3).to(torch.float32)
+        # Block index: dense grid (slot or -1) over block coords [grid_lo, grid_lo + grid_dims),
+        # or, past GRID_MAX_CELLS, a sorted key table (keys, key_slots).
+        self.grid: torch.Tensor | None = torch.empty(0, dtype=torch.int32, device=dev)
+        self.grid_lo = (0, 0, 0)
+        self.grid_dims = (0, 0, 0)
+        self.keys = torch.empty(0, dtype=torch.int64, device=dev)  # sorted (key-table mode only)
+        self.key_slots = torch.empty(0, dtype=torch.int64, device=dev)
+        self._pads: dict = {}
+        self._work: dict = {}
+        self.chunk_blocks = 128  # voxels are updated this many blocks at a time (cache-sized)
 
     # ------------------------------------------------------------------ storage
     @property
@@ -76,10 +101,12 @@ class TorchTSDFVolume:
         return self.tsdf.shape[0]
 
     def memory_bytes(self) -> int:
-        """Bytes held by the voxel storage (allocated capacity, not just used blocks)."""
+        """Bytes held by the voxel storage and block index (allocated capacity, not just used blocks)."""
         total = self.tsdf.numel() * 4 + self.weight.numel() * 4 + self.slot_coords.numel() * 8
         if self.color is not None:
             total += self.color.numel() * 4
+        if self.grid is not None:
+            total += self.grid.numel() * 4
         return total + self.keys.numel() * 16
 
     def _grow(self, needed: int) -> None:
@@ -107,89 +134,200 @@ class TorchTSDFVolume:
         if self.color is None:
             self.color = torch.zeros((self.capacity, self.res**3, 3), dtype=torch.float32, device=self.device)
 
-    def lookup(self, keys: torch.Tensor) -> torch.Tensor:
-        """Slots [N] of block keys [N] (int64 tensor); -1 where the block is not allocated."""
-        if self.keys.numel() == 0:
-            return torch.full_like(keys, -1)
+    # --------------------------------------------------------------- block index
+    def _grid_index(self, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat grid cell [N] of block coords [N, 3] and whether each lies inside the grid."""
+        lo = torch.as_tensor(self.grid_lo, dtype=torch.int64, device=coords.device)
+        dims = torch.as_tensor(self.grid_dims, dtype=torch.int64, device=coords.device)
+        rel = coords - lo
+        inside = ((rel >= 0) & (rel < dims)).all(1)
+        rel = rel.clamp(min=0)
+        rel = torch.minimum(rel, (dims - 1).clamp(min=0))
+        flat = (rel[:, 0] * self.grid_dims[1] + rel[:, 1]) * self.grid_dims[2] + rel[:, 2]
+        return flat, inside
+
+    def _lookup_coords(self, coords: torch.Tensor) -> torch.Tensor:
+        """Slots [N] (int64) of block coords [N, 3]; -1 where the block is not allocated."""
+        if coords.shape[0] == 0 or self.n_blocks == 0:
+            return torch.full((coords.shape[0],), -1, dtype=torch.int64, device=self.device)
+        if self.grid is None:
+            return self._lookup_keys(encode_keys(coords))
+        flat, inside = self._grid_index(coords)
+        s = self.grid.index_select(0, flat).to(torch.int64)
+        return torch.where(inside, s, torch.full_like(s, -1))
+
+    def _lookup_keys(self, keys: torch.Tensor) -> torch.Tensor:
         pos = torch.searchsorted(self.keys, keys).clamp_(max=self.keys.numel() - 1)
         found = self.keys[pos] == keys
         return torch.where(found, self.key_slots[pos], torch.full_like(keys, -1))
 
-    def _allocate(self, coords: torch.Tensor) -> torch.Tensor:
-        """Slots of unique block coords [M, 3], allocating the missing ones."""
-        if coords.numel() and int(coords.abs().max()) >= MAX_BLOCK_COORD:
+    def lookup(self, keys: torch.Tensor) -> torch.Tensor:
+        """Slots [N] of block keys [N] (int64 tensor); -1 where the block is not allocated."""
+        return self._lookup_coords(decode_keys(keys))
+
+    def _fit_grid(self, lo: list[int], hi: list[int]) -> None:
+        """Make the dense grid cover block coords [lo, hi] (inclusive), or switch to sorted keys."""
+        if self.grid is None:
+            return
+        glo, gd = self.grid_lo, self.grid_dims
+        if gd[0] and all(lo[i] >= glo[i] and hi[i] < glo[i] + gd[i] for i in range(3)):
+            return
+        if gd[0]:
+            lo = [min(lo[i], glo[i]) for i in range(3)]
+            hi = [max(hi[i], glo[i] + gd[i] - 1) for i in range(3)]
+        # Pad by half the extent (at least 4 blocks) on each side so growth is rare.
+        pad = [max(4, (hi[i] - lo[i] + 1) // 2) for i in range(3)]
+        new_lo = tuple(lo[i] - pad[i] for i in range(3))
+        new_dims = tuple(hi[i] - lo[i] + 1 + 2 * pad[i] for i in range(3))
+        cells = new_dims[0] * new_dims[1] * new_dims[2]
+        n = self.n_blocks
+        if cells > GRID_MAX_CELLS:
+            # Too sparse for a dense index: sorted key table from here on.
+            keys = encode_keys(self.slot_coords[:n])
+            order = torch.argsort(keys)
+            self.keys, self.key_slots = keys[order], order
+            self.grid = None
+            return
+        self.grid = torch.full((cells,), -1, dtype=torch.int32, device=self.device)
+        self.grid_lo, self.grid_dims = new_lo, new_dims
+        if n:
+            flat, _ = self._grid_index(self.slot_coords[:n])
+            self.grid[flat] = torch.arange(n, dtype=torch.int32, device=self.device)
+
+    def _allocate(self, coords: torch.Tensor, lo: list[int] | None = None, hi: list[int] | None = None) -> torch.Tensor:
+        """Slots (int64) of unique block coords [M, 3], allocating the missing ones.
+
+        ``lo`` / ``hi``: known per-axis bounds of ``coords`` (avoids a device sync).
+        """
+        if coords.shape[0] == 0:
+            return torch.empty(0, dtype=torch.int64, device=self.device)
+        if lo is None:
+            lo, hi = coords.amin(0).tolist(), coords.amax(0).tolist()
+        if max(max(abs(v) for v in lo), max(abs(v) for v in hi)) >= MAX_BLOCK_COORD:
             raise ValueError("TSDF block coordinates out of range: points are too far from the world origin")
-        keys = encode_keys(coords)
-        slots = self.lookup(keys)
-        missing = slots < 0
-        n_new = int(missing.sum())
+        self._fit_grid(lo, hi)
+        slots = self._lookup_coords(coords)
+        missing = torch.nonzero(slots < 0).squeeze(1)
+        n_new = int(missing.numel())
         if n_new:
-            new_keys = keys[missing]
             new_slots = torch.arange(self.n_blocks, self.n_blocks + n_new, device=self.device)
             self._grow(self.n_blocks + n_new)
-            self.slot_coords[new_slots] = coords[missing]
+            new_coords = coords[missing]
+            self.slot_coords[new_slots] = new_coords
             self.n_blocks += n_new
-            all_keys = torch.cat([self.keys, new_keys])
-            all_slots = torch.cat([self.key_slots, new_slots])
-            order = torch.argsort(all_keys)
-            self.keys = all_keys[order]
-            self.key_slots = all_slots[order]
+            if self.grid is not None:
+                flat, _ = self._grid_index(new_coords)
+                self.grid[flat] = new_slots.to(torch.int32)
+            else:
+                all_keys = torch.cat([self.keys, encode_keys(new_coords)])
+                all_slots = torch.cat([self.key_slots, new_slots])
+                order = torch.argsort(all_keys)
+                self.keys = all_keys[order]
+                self.key_slots = all_slots[order]
             slots = slots.clone()
             slots[missing] = new_slots
         return slots
 
     # -------------------------------------------------------------- integration
-    def _touched_blocks(self, pts_w: torch.Tensor) -> torch.Tensor:
-        """Unique block coords [M, 3] touched by points [N, 3] ± truncation (axis-aligned cube)."""
-        inv = 1.0 / self.block_size
-        q = pts_w * inv
-        tq = self.trunc * inv
-        lo = torch.floor(q - tq).to(torch.int64)
-        hi = torch.floor(q + tq).to(torch.int64)
-        gmin = lo.amin(0)
-        lo -= gmin
-        hi -= gmin
-        nx, ny, nz = (int(d) for d in hi.amax(0) + 1)
-        # The cube (side 2 trunc < block side) touches at most 2 blocks per axis: its low block
-        # plus a 3-bit "spills into the next block" mask per axis. Dedupe (low block, mask) pairs
-        # first (few, neighbouring pixels share them), then expand the survivors to 8 corners.
-        ncell = nx * ny * nz
-        if ncell * 8 <= 50_000_000:
-            spill = hi - lo
-            lin = ((lo[:, 0] * ny + lo[:, 1]) * nz + lo[:, 2]) * 8 + spill[:, 0] * 4 + spill[:, 1] * 2 + spill[:, 2]
-            u = torch.nonzero(torch.bincount(lin, minlength=ncell * 8)).squeeze(1)
-            cell, m = u // 8, u % 8
-            lo = torch.stack([cell // (ny * nz), (cell // nz) % ny, cell % nz], 1)
-            hi = lo + torch.stack([(m >> 2) & 1, (m >> 1) & 1, m & 1], 1)
-            s = torch.tensor([ny * nz, nz, 1], dtype=torch.int64, device=pts_w.device)
-            lo *= s
-            hi *= s
-            lx, ly, lz = lo.unbind(1)
-            hx, hy, hz = hi.unbind(1)
-            ab = torch.stack([lx + ly, lx + hy, hx + ly, hx + hy], 1)
-            lin = torch.cat([ab + lz[:, None], ab + hz[:, None]], 1).reshape(-1)
-            idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
-            x = idx // (ny * nz)
-            y = (idx // nz) % ny
-            z = idx % nz
-            return torch.stack([x, y, z], 1) + gmin
-        corners = [
-            torch.stack([cx, cy, cz], 1)
-            for cx in (lo[:, 0], hi[:, 0])
-            for cy in (lo[:, 1], hi[:, 1])
-            for cz in (lo[:, 2], hi[:, 2])
-        ]
-        return decode_keys(torch.unique(encode_keys(torch.cat(corners)))) + gmin
-
     def _pixel_rays(self, K: np.ndarray, H: int, W: int) -> torch.Tensor:
-        """Camera rays K⁻¹ (u + 0.5, v + 0.5, 1) as float32 [H*W, 3] (cached per K and size)."""
+        """Camera rays K⁻¹ (u + 0.5, v + 0.5, 1) as float32 [3, H*W] (cached per K and size)."""
         key = (H, W, tuple(np.round(K.reshape(-1), 9)))
         if getattr(self, "_rays_key", None) != key:
-            pix = pixel_grid(H, W, self.device, torch.float64)[0]  # [3, H*W]
+            v, u = torch.meshgrid(
+                torch.arange(H, dtype=torch.float64, device=self.device) + 0.5,
+                torch.arange(W, dtype=torch.float64, device=self.device) + 0.5,
+                indexing="ij",
+            )
+            pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])  # [3, H*W]
             Kinv = torch.as_tensor(np.linalg.inv(K), device=self.device)
-            self._rays = (Kinv @ pix).T.to(torch.float32).contiguous()
+            self._rays = (Kinv @ pix).to(torch.float32).contiguous()
             self._rays_key = key
         return self._rays
+
+    def _padded(self, name: str, H: int, W: int, channels: int = 0) -> torch.Tensor:
+        """A reusable zero-bordered [(H + 2), (W + 2)(, C)] buffer (border stays 0)."""
+        key = (name, H, W, channels)
+        buf = self._pads.get(key)
+        if buf is None:
+            shape = (H + 2, W + 2) + ((channels,) if channels else ())
+            buf = torch.zeros(shape, dtype=torch.float32, device=self.device)
+            self._pads[key] = buf
+        return buf
+
+    def _ws(self, name: str, shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Reusable work buffer of ``shape`` (grown on demand, never shrunk).
+
+        Fresh large temporaries are slow on CPU (every allocation above the allocator's mmap
+        threshold page-faults anew), so the per-frame pipeline writes into these with ``out=``.
+        """
+        numel = 1
+        for d in shape:
+            numel *= int(d)
+        buf = self._work.get(name)
+        if buf is None or buf.numel() < numel or buf.dtype != dtype:
+            buf = torch.empty(max(numel, 1), dtype=dtype, device=self.device)
+            self._work[name] = buf
+        return buf[:numel].view(shape)
+
+    def _touched_blocks(self, depth: torch.Tensor, valid: torch.Tensor, rays: torch.Tensor, wTc: np.ndarray):
+        """Unique block coords [M, 3] touched by the valid depth points ± truncation (axis-aligned
+        cube), with their per-axis bounds (python lists).
+
+        ``depth``: [H*W] metres, 0 where invalid; ``valid``: [H*W] 0/1 float.
+        """
+        dev = self.device
+        HW = depth.shape[0]
+        inv = 1.0 / self.block_size
+        A = torch.as_tensor(wTc[:3, :3] * inv, dtype=torch.float32, device=dev)
+        c = torch.as_tensor(wTc[:3, 3] * inv, dtype=torch.float32, device=dev)
+        # Point in block units: q = (R ray d + t) / block_size, laid out [3, H*W].
+        q = torch.mm(A, rays, out=self._ws("q", (3, HW)))
+        q.mul_(depth).add_(c[:, None])
+        tq = self.trunc * inv
+        lo = torch.sub(q, tq, out=self._ws("lo", (3, HW))).floor_()
+        hi = q.add_(tq).floor_()
+        # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
+        # sent to a dump bin below.
+        gmin = [int(v) for v in lo.amin(1).tolist()]
+        gmax = [int(v) for v in hi.amax(1).tolist()]
+        nx, ny, nz = (gmax[i] - gmin[i] + 1 for i in range(3))
+        ncell = nx * ny * nz
+        # The cube (side 2 trunc < block side) touches at most 2 blocks per axis: its low block and
+        # a "spills into the next block" bit per axis. a = 2 (lo - gmin) + spill = lo + hi - 2 gmin
+        # packs both; dedupe the (low block, spill) codes with one bincount, then expand the few
+        # survivors to their corner blocks.
+        g2 = torch.as_tensor([2.0 * v for v in gmin], dtype=torch.float32, device=dev)
+        a = lo.add_(hi).sub_(g2[:, None])  # [3, H*W] integers in [0, 2 n)
+        dump = 8 * ncell
+        if dump + 1 < _F32_EXACT:
+            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], device=dev)
+            code = torch.mm(s, a, out=self._ws("code", (1, HW)))[0]
+            # invalid -> dump bin: code * valid + dump * (1 - valid)
+            code.mul_(valid).add_(torch.mul(valid, -float(dump), out=self._ws("hw", (HW,))).add_(float(dump)))
+        else:
+            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], dtype=torch.float64, device=dev)
+            code = torch.mm(s, a.double())[0]
+            code.mul_(valid).add_(valid.double().mul(-float(dump)).add_(float(dump)))
+        code_i = self._ws("code_i", (HW,), torch.int64)
+        code_i.copy_(code)
+        cnt = torch.bincount(code_i, minlength=dump + 1)[:dump]
+        u = torch.nonzero(cnt).squeeze(1)
+        ax = u // (4 * ny * nz)
+        ay = (u // (2 * nz)) % (2 * ny)
+        az = u % (2 * nz)
+        cell = torch.stack([ax >> 1, ay >> 1, az >> 1], 1)  # [U, 3]
+        spill = torch.stack([ax & 1, ay & 1, az & 1], 1)
+        corners = torch.tensor(
+            [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
+        )
+        b = (cell[:, None, :] + corners[None] * spill[:, None, :]).reshape(-1, 3)  # [8U, 3]
+        lin = (b[:, 0] * ny + b[:, 1]) * nz + b[:, 2]
+        idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
+        x = idx // (ny * nz)
+        y = (idx // nz) % ny
+        z = idx % nz
+        g = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
+        return torch.stack([x, y, z], 1) + g, gmin, gmax
 
     @torch.no_grad()
     def integrate(
@@ -212,73 +350,125 @@ class TorchTSDFVolume:
             number of blocks touched by this frame.
         """
         dev = self.device
+        maxd = self.max_depth
         depth = torch.as_tensor(depth_hw, dtype=torch.float32, device=dev)
         H, W = depth.shape
-        depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
-        depth = torch.where(depth < self.max_depth, depth, torch.zeros_like(depth)).clamp_(min=0.0)
-        depth_flat = depth.reshape(-1)
-        valid = depth_flat > 0
-        if not bool(valid.any()):
+        HW = H * W
+        depth = torch.nan_to_num(depth.reshape(-1), nan=0.0, posinf=0.0, neginf=0.0, out=self._ws("depth", (HW,)))
+        valid = _pos(torch.sub(maxd, depth, out=self._ws("valid", (HW,))))
+        valid.mul_(_pos(torch.clone(depth)))  # 0 < d < max_depth, as 0/1
+        depth.mul_(valid)
+        if not bool(valid.amax() > 0):
             return 0
-        K = torch.as_tensor(np.asarray(K_33, dtype=np.float64), device=dev)
+        K64 = np.asarray(K_33, dtype=np.float64)
         cTw_np = np.asarray(cam_T_world_44, dtype=np.float64)
-        cTw = torch.as_tensor(cTw_np, device=dev)
-        wTc = torch.as_tensor(invert_pose(cTw_np), device=dev)
+        R, t = cTw_np[:3, :3], cTw_np[:3, 3]
+        wTc = np.eye(4)
+        wTc[:3, :3], wTc[:3, 3] = R.T, -R.T @ t
 
-        # Backproject valid pixels (pixel centres at +0.5) to find the touched blocks.
-        idx = torch.nonzero(valid).squeeze(1)
-        rays = self._pixel_rays(np.asarray(K_33, dtype=np.float64), H, W)
-        pts_c = rays[idx] * depth_flat[idx, None]
-        wTc32 = wTc.to(torch.float32)
-        pts_w = pts_c @ wTc32[:3, :3].T + wTc32[:3, 3]
-        coords = self._touched_blocks(pts_w)
-        slots = self._allocate(coords)
+        # Touched blocks from all valid depth points.
+        rays = self._pixel_rays(K64, H, W)
+        coords, gmin, gmax = self._touched_blocks(depth, valid, rays, wTc)
+        slots = self._allocate(coords, gmin, gmax)
 
-        # Project every voxel of the touched blocks: P = K [R | t], voxel = block origin + offset.
-        P = (K @ cTw[:3, :]).to(torch.float32)  # [3, 4]
-        Pr, Pt = P[:, :3], P[:, 3]
-        base = (coords.to(torch.float32) * self.block_size) @ Pr.T + Pt  # [M, 3]
-        off = (self.local_offsets * self.voxel_size) @ Pr.T  # [n, 3]
-        # For a pinhole K (last row 0 0 1) the projective third coordinate is the camera z.
-        uz = base[:, 0:1] + off[:, 0]
-        vz = base[:, 1:2] + off[:, 1]
-        z = base[:, 2:3] + off[:, 2]
-        inv_z = 1.0 / z
-        ui = torch.floor(uz * inv_z)
-        vi = torch.floor(vz * inv_z)
-        inb = (z > 0) & (z < self.max_depth) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-        pix = torch.where(inb, vi * W + ui, torch.zeros_like(ui)).to(torch.int64)
-        dv = depth_flat[pix]
-        sdf = dv - z
-        upd = inb & (dv > 0) & (sdf > -self.trunc)
-        conf = (1.0 - (dv - 0.5) / (self.max_depth - 0.5)).clamp_(0.0, 1.0).square_()
-        upd &= conf > 0
-        tsdf_new = (sdf / self.trunc).clamp_(-1.0, 1.0)
-
-        w_old = self.weight[slots]
-        t_old = self.tsdf[slots]
-        rate = torch.where(conf < w_old, 0.02, 0.05)
-        w_new = torch.where(upd, conf * rate, torch.zeros_like(conf))
-        w_sum = w_old + w_new
-        safe = torch.where(upd, w_sum, torch.ones_like(w_sum))
-        t = torch.where(upd, (t_old * w_old + tsdf_new * w_new) / safe, t_old)
-        self.tsdf[slots] = t
-        self.weight[slots] = torch.where(upd, w_sum.clamp(max=1.0), w_old)
+        # Depth and confidence maps with a 1-pixel border of "no depth" (confidence 0): a voxel
+        # projecting outside the image is clamped onto the border instead of being masked.
+        dpad = self._padded("depth", H, W)
+        cpad = self._padded("conf", H, W)
+        dpad[1:-1, 1:-1] = depth.view(H, W)
+        conf = cpad[1:-1, 1:-1]
+        torch.sub(depth.view(H, W), 0.5, out=conf)
+        conf.div_(maxd - 0.5)
+        torch.sub(1.0, conf, out=conf)
+        conf.clamp_(0.0, 1.0).square_().mul_(valid.view(H, W))
+        colpad = None
         if color_hw3 is not None:
             self._ensure_color()
-            col = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(-1, 3)
-            c_old = self.color[slots]
-            c_new = col[pix]
+            colpad = self._padded("color", H, W, 3)
+            colpad[1:-1, 1:-1] = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(H, W, 3)
+
+        # Project every voxel of the touched blocks: P = K [R | t], voxel = block origin + offset.
+        P = torch.as_tensor(K64 @ cTw_np[:3, :], device=dev).to(torch.float32)  # [3, 4]
+        Pr, Pt = P[:, :3], P[:, 3]
+        base = (coords.to(torch.float32) * self.block_size) @ Pr.T + Pt  # [M, 3]
+        off = ((self.local_offsets * self.voxel_size) @ Pr.T).T.contiguous()  # [3, n]
+        # z is monotone in the offset: block-wise extremes decide whether 0 < z < max_depth holds
+        # for all voxels of a block (the usual case) or needs a per-voxel mask.
+        zlo = base[:, 2] + off[2].min()
+        zhi = base[:, 2] + off[2].max()
+        all_z_ok = bool(((zlo > 0) & (zhi < maxd)).all())
+        M = coords.shape[0]
+        touched = torch.empty(M, dtype=torch.bool, device=dev)
+        step = self.chunk_blocks
+        for i in range(0, M, step):
+            j = min(i + step, M)
+            touched[i:j] = self._update_blocks(
+                slots[i:j], base[i:j], off, dpad, cpad, colpad, all_z_ok, H, W
+            )
+        self.dirty.index_copy_(0, slots, self.dirty.index_select(0, slots) | touched)
+        return int(M)
+
+    def _update_blocks(self, slots, base, off, dpad, cpad, colpad, all_z_ok: bool, H: int, W: int) -> torch.Tensor:
+        """Official update of all voxels of blocks ``slots`` [m]; returns which blocks changed [m]."""
+        maxd = self.max_depth
+        m, n = base.shape[0], off.shape[1]
+        ws = self._ws
+        # For a pinhole K (last row 0 0 1) the projective third coordinate is the camera z.
+        zuv = torch.add(base[:, :, None], off[None], out=ws("zuv", (m, 3, n)))  # u z, v z, z
+        z = zuv[:, 2]
+        b1 = ws("b1", (m, n))
+        zmask = None
+        if all_z_ok:
+            torch.reciprocal(z, out=b1)
+        else:
+            torch.clamp(z, min=_TINY, out=b1).reciprocal_()
+            zmask = _pos(torch.sub(maxd, z, out=ws("zmask", (m, n))))
+            zmask.mul_(_pos(z.clone()))
+        uv = torch.mul(zuv[:, :2], b1[:, None], out=ws("uv", (m, 2, n)))
+        uv.floor_().add_(1.0)
+        uv[:, 0].clamp_(0.0, W + 1.0)
+        uv[:, 1].clamp_(0.0, H + 1.0)
+        if (H + 2) * (W + 2) >= _F32_EXACT:
+            pixf = torch.add(uv[:, 0].double(), uv[:, 1].double(), alpha=W + 2)
+        else:
+            pixf = torch.add(uv[:, 0], uv[:, 1], alpha=W + 2, out=ws("b2", (m, n)))  # index into the padded maps
+        if zmask is not None:
+            pixf.mul_(zmask)  # -> pixel 0: border, confidence 0
+        pix = ws("pix", (m * n,), torch.int32)
+        pix.copy_(pixf.view(-1))
+        dv = torch.index_select(dpad.view(-1), 0, pix, out=ws("b3", (m * n,))).view(m, n)
+        cf = torch.index_select(cpad.view(-1), 0, pix, out=ws("b4", (m * n,))).view(m, n)
+        sdf = dv.sub_(z)
+        tsdf_new = torch.div(sdf, self.trunc, out=ws("b5", (m, n))).clamp_(-1.0, 1.0)
+        msdf = _pos(sdf.add_(self.trunc))  # sdf > -trunc (b3)
+        w_old = torch.index_select(self.weight, 0, slots, out=ws("w_old", (m, n)))
+        t_old = torch.index_select(self.tsdf, 0, slots, out=ws("t_old", (m, n)))
+        # rate 2 % where conf < w_old, else 5 %; lerp with a 0/1 weight picks one of them exactly.
+        h = _pos(torch.sub(w_old, cf, out=b1))
+        w_new = torch.mul(cf, 0.05, out=ws("b2", (m, n)))
+        torch.lerp(w_new, cf.mul_(0.02), h, out=w_new)
+        w_new.mul_(msdf)
+        if zmask is not None:
+            w_new.mul_(zmask)
+        upd = torch.sign(w_new, out=msdf)  # 0/1: updated voxels (w_new > 0 <=> all conditions hold)
+        w_sum = torch.add(w_old, w_new, out=cf)
+        safe = torch.clamp(w_sum, min=_TINY, out=b1)
+        val = torch.mul(t_old, w_old, out=ws("b6", (m, n)))
+        val.add_(tsdf_new.mul_(w_new)).div_(safe)
+        if colpad is not None:
+            c_new = colpad.view(-1, 3).index_select(0, pix).view(m, n, 3)
+            c_old = self.color.index_select(0, slots)
             a = (w_old / safe)[..., None]
             b = (w_new / safe)[..., None]
-            self.color[slots] = torch.where(upd[..., None], c_old * a + c_new * b, c_old)
-        self.dirty[slots] |= upd.any(1)
-        return int(slots.numel())
+            self.color.index_copy_(0, slots, torch.lerp(c_old, c_old * a + c_new * b, upd[..., None]))
+        self.tsdf.index_copy_(0, slots, torch.lerp(t_old, val, upd, out=val))
+        self.weight.index_copy_(0, slots, w_sum.clamp_(max=1.0))
+        return w_new.amax(1) > 0
 
     # ------------------------------------------------------------------ access
     def all_keys(self) -> np.ndarray:
         """Sorted int64 keys of all allocated blocks."""
-        return self.keys.cpu().numpy()
+        return np.sort(encode_keys(self.slot_coords[: self.n_blocks]).cpu().numpy())
 
     def pop_dirty(self) -> np.ndarray:
         """Keys (int64, NumPy) of blocks changed since the last call; clears the flags."""
@@ -299,8 +489,7 @@ class TorchTSDFVolume:
         """
         r = self.res
         Q = len(coords_q3)
-        keys = encode_keys(torch.as_tensor(np.asarray(coords_q3, dtype=np.int64), device=self.device))
-        slots = self.lookup(keys)
+        slots = self._lookup_coords(torch.as_tensor(np.asarray(coords_q3, dtype=np.int64), device=self.device))
         hit = slots >= 0
         s = slots.clamp(min=0)
         tsdf = torch.where(hit[:, None], self.tsdf[s], torch.tensor(-1.0, device=self.device))
