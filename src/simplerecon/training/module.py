@@ -223,8 +223,9 @@ class RNGStateCallback(pl.Callback):
             torch.cuda.set_rng_state_all(st["cuda"])
 
 
-def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path) -> list[pl.Callback]:
-    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps), RNG states."""
+def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
+    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps), RNG states,
+    and (with a logger) the LR monitor."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 
     cbs: list[pl.Callback] = [RNGStateCallback()]
@@ -249,7 +250,8 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path) -> list[pl.Callback]:
             enable_version_counter=False,
         )
         cbs.append(best)
-    cbs.append(LearningRateMonitor(logging_interval="step"))
+    if lr_monitor:
+        cbs.append(LearningRateMonitor(logging_interval="step"))
     return cbs
 
 

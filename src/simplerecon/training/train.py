@@ -47,7 +47,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         num_nodes=cfg.num_nodes,
         strategy=cfg.strategy,
         precision=resolve_precision(cfg),
-        callbacks=[*make_callbacks(cfg, run / "checkpoints"), *extra_callbacks],
+        callbacks=[*make_callbacks(cfg, run / "checkpoints", lr_monitor=logger), *extra_callbacks],
         logger=TensorBoardLogger(str(run), name="tensorboard", version="") if logger else False,
         log_every_n_steps=max(1, cfg.log_every),
         val_check_interval=cfg.val_interval if has_val else None,
@@ -59,12 +59,6 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         default_root_dir=str(run),
         benchmark=torch.cuda.is_available(),
     )
-    if not logger:
-        kwargs.pop("callbacks")
-        from simplerecon.training.module import make_callbacks as _mk
-
-        kwargs["callbacks"] = [c for c in _mk(cfg, run / "checkpoints") if type(c).__name__ != "LearningRateMonitor"]
-        kwargs["callbacks"] += list(extra_callbacks)
     kwargs.update(overrides)
     return pl.Trainer(**kwargs)
 
