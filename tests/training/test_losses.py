@@ -154,3 +154,19 @@ def test_compute_losses_total_weights_and_finite_grads():
     # (random depth is no consistent surface, so use sources at the reference pose here)
     d3 = compute_losses(out_p, gt, invK, poses, src_gt, src_K, torch.eye(4).expand(1, 2, 4, 4))
     assert d3["ms_loss"].item() < 1e-6 and d3["mv_loss"].item() < 1e-5 and d3["normals_loss"].item() < 1e-5
+
+
+def test_losses_run_in_fp32_under_autocast():
+    H, W = 8, 12
+    K = torch.tensor(make_K(8.0, 8.0, W / 2, H / 2), dtype=torch.float32)[None]
+    gt = torch.full((1, 1, H, W), 2.0)
+    out = {f"log_depth_s{i}": torch.full((1, 1, H >> i, W >> i), math.log(2.2)) for i in range(4)}
+    out["depth_s0"] = torch.exp(out["log_depth_s0"])
+    args = (out, gt, torch.linalg.inv(K), torch.eye(4)[None], gt[:, None].expand(1, 2, 1, H, W), K[:, None].expand(1, 2, 4, 4),
+            torch.eye(4).expand(1, 2, 4, 4))
+    plain = compute_losses(*args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = compute_losses(*args)
+    for k in ("loss", "ms_loss", "mv_loss"):
+        assert mixed[k].dtype == torch.float32 and abs(mixed[k].item() - plain[k].item()) < 1e-6, k
+    assert abs(plain["mv_loss"].item() - math.log(1.1)) < 1e-5

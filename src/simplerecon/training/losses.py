@@ -211,6 +211,15 @@ def compute_losses(
     = ms + w·grad + w·normals + w·mv, the four terms, and logged-only ``si_loss``, ``abs_loss``,
     ``inv_abs_loss`` and ``log_l1_loss`` (s0 only).
     """
+    # All loss arithmetic in fp32, also under mixed precision (projections in fp16 would be too coarse).
+    with torch.autocast(device_type=depth_gt_b1hw.device.type, enabled=False):
+        return _compute_losses(
+            outputs, depth_gt_b1hw, invK_b44, world_T_cam_b44, src_depth_gt_bk1hw, src_K_bk44, src_world_T_cam_bk44, weights
+        )
+
+
+def _compute_losses(outputs, depth_gt_b1hw, invK_b44, world_T_cam_b44, src_depth_gt_bk1hw, src_K_bk44,
+                    src_world_T_cam_bk44, weights) -> dict[str, torch.Tensor]:
     log_preds = [outputs[f"log_depth_s{i}"].float() for i in range(4) if f"log_depth_s{i}" in outputs]
     if not log_preds:
         raise KeyError("model outputs hold no log_depth_s0..s3")
@@ -221,13 +230,12 @@ def compute_losses(
     depth_s0 = outputs["depth_s0"].float() if "depth_s0" in outputs else torch.exp(log_preds[0])
     ms = multiscale_log_l1_loss(log_preds, depth_gt_b1hw)
     grad = gradient_loss(depth_s0, depth_gt_b1hw)
-    with torch.autocast(device_type=depth_s0.device.type, enabled=False):
-        gt_nan = torch.where(
-            valid_depth_mask(depth_gt_b1hw), depth_gt_b1hw.float(), torch.full_like(depth_gt_b1hw.float(), float("nan"))
-        )
-        n_gt = normals_from_depth(gt_nan, invK_b44.float())
-        n_pred = normals_from_depth(depth_s0, invK_b44.float())
-        norm = normals_loss(n_pred, n_gt)
+    gt_nan = torch.where(
+        valid_depth_mask(depth_gt_b1hw), depth_gt_b1hw.float(), torch.full_like(depth_gt_b1hw.float(), float("nan"))
+    )
+    n_gt = normals_from_depth(gt_nan, invK_b44.float())
+    n_pred = normals_from_depth(depth_s0, invK_b44.float())
+    norm = normals_loss(n_pred, n_gt)
     if src_depth_gt_bk1hw is not None and weights.mv != 0:
         if world_T_cam_b44 is None or src_K_bk44 is None or src_world_T_cam_bk44 is None:
             raise ValueError("the multi-view loss needs world_T_cam_b44, src_K_bk44 and src_world_T_cam_bk44")
