@@ -32,23 +32,28 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_frames(integrate, frames, device: str) -> float:
-    """Mean seconds per frame (frames after two warm-up frames)."""
+def time_frames(integrate, frames, device: str, cpu: dict | None = None, key: str = "") -> float:
+    """Mean wall seconds per frame (frames after two warm-up frames); ``cpu[key]``: mean process
+    CPU seconds per frame (all threads; less disturbed than wall time on a shared machine)."""
     for f in frames[:2]:
         integrate(*f)
     _sync(device)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in frames[2:]:
         integrate(*f)
     _sync(device)
-    return (time.perf_counter() - t0) / max(len(frames) - 2, 1)
+    n = max(len(frames) - 2, 1)
+    if cpu is not None:
+        cpu[key] = (time.process_time() - c0) / n
+    return (time.perf_counter() - t0) / n
 
 
 def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
     out = {}
+    cpu = {}
     # torch sparse
     fz = TSDFFuser(voxel_size=voxel, backend="torch", device=device)
-    out["torch_ms"] = 1000 * time_frames(fz.integrate, frames[:-1], device)
+    out["torch_ms"] = 1000 * time_frames(fz.integrate, frames[:-1], device, cpu, "torch")
     t0 = time.perf_counter()
     mesh = fz.extract_mesh()
     out["torch_mesh_ms"] = 1000 * (time.perf_counter() - t0)
@@ -61,7 +66,8 @@ def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
     out["faces"] = len(mesh.faces)
     # Open3D
     fo = TSDFFuser(voxel_size=voxel, backend="open3d", device=o3d_device)
-    out["o3d_ms"] = 1000 * time_frames(fo.integrate, frames[:-1], "cpu")
+    out["o3d_ms"] = 1000 * time_frames(fo.integrate, frames[:-1], "cpu", cpu, "o3d")
+    out["torch_cpu_ms"], out["o3d_cpu_ms"] = 1000 * cpu["torch"], 1000 * cpu["o3d"]
     t0 = time.perf_counter()
     fo.extract_mesh()
     out["o3d_mesh_ms"] = 1000 * (time.perf_counter() - t0)
@@ -106,7 +112,8 @@ def main(argv=None) -> int:
     dev_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} threads"
     print(f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
           f"({dev_name}), Open3D on {o3d_device}")
-    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "dense/torch", "torch MB", "o3d MB",
+    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "dense/torch", "torch cpu ms",
+            "o3d cpu ms", "cpu torch/o3d", "torch MB", "o3d MB",
             "dense MB", "blocks", "mesh torch ms", "inc mesh ms", "mesh o3d-native ms", "mesh dense ms"]
     rows = []
     for size in [(256, 192), (640, 480)]:
@@ -119,6 +126,7 @@ def main(argv=None) -> int:
             rows.append([
                 f"{size[0]}x{size[1]}", f"{voxel * 100:.0f} cm", f"{r['torch_ms']:.1f}", f"{r['o3d_ms']:.1f}",
                 f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['dense_ms'] / r['torch_ms']:.2f}",
+                f"{r['torch_cpu_ms']:.1f}", f"{r['o3d_cpu_ms']:.1f}", f"{r['torch_cpu_ms'] / r['o3d_cpu_ms']:.2f}",
                 f"{r['torch_MB']:.1f}", f"{r['o3d_MB']:.1f}", f"{r['dense_MB']:.1f}", str(r["blocks"]),
                 f"{r['torch_mesh_ms']:.0f}", f"{r['torch_inc_mesh_ms']:.0f}", f"{r['o3d_native_mesh_ms']:.0f}",
                 f"{r['dense_mesh_ms']:.0f}",
@@ -129,7 +137,8 @@ def main(argv=None) -> int:
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for row in rows:
         print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |")
-    print("torch MB / o3d MB: allocated voxel storage (capacity); 'inc mesh': extraction after one more frame.")
+    print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). torch MB / o3d MB: allocated")
+    print("voxel storage (capacity; torch: + block index and work buffers); 'inc mesh': extraction after one more frame.")
     if tmp is not None:
         tmp.cleanup()
     return 0

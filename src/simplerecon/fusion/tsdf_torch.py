@@ -19,8 +19,8 @@ sampled at the nearest pixel and the official update (``official_architecture.md
 Speed (CPU): the update is written without boolean masks, ``torch.where`` or compaction, which are
 slow on CPU: the depth and confidence maps get a one-pixel border of "no depth" (confidence 0),
 projected pixel coordinates are clamped onto that border instead of being bounds-checked, masks
-are 0/1 floats (``sign(x).clamp(min=0)`` is exactly ``x > 0``), and selections are ``lerp`` with a
-0/1 weight (exactly ``a`` or ``b``). The arithmetic of every updated voxel is the same as the
+are 0/1 floats (comparisons written into float ``out=`` buffers), selections are ``lerp`` with a
+0/1 weight (exactly ``a`` or ``b``), and all per-voxel temporaries live in reused work buffers. The arithmetic of every updated voxel is the same as the
 plain masked formulation (``tsdf_dense.DenseTSDFVolume``), so results are bit-identical to it.
 """
 
@@ -36,11 +36,6 @@ __all__ = ["TorchTSDFVolume"]
 _TINY = float(torch.finfo(torch.float32).tiny)
 _F32_EXACT = 1 << 24  # integers below this are exact in float32
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
-
-
-def _pos(x: torch.Tensor) -> torch.Tensor:
-    """1.0 where ``x > 0``, else 0.0 (exact, NaN -> 0), without a boolean tensor."""
-    return torch.sign(x).clamp_(min=0.0)
 
 
 class TorchTSDFVolume:
@@ -101,12 +96,14 @@ class TorchTSDFVolume:
         return self.tsdf.shape[0]
 
     def memory_bytes(self) -> int:
-        """Bytes held by the voxel storage and block index (allocated capacity, not just used blocks)."""
+        """Bytes held: voxel storage (allocated capacity, not just used blocks), block index, work buffers."""
         total = self.tsdf.numel() * 4 + self.weight.numel() * 4 + self.slot_coords.numel() * 8
         if self.color is not None:
             total += self.color.numel() * 4
         if self.grid is not None:
             total += self.grid.numel() * 4
+        total += sum(t.numel() * t.element_size() for t in self._work.values())
+        total += sum(t.numel() * t.element_size() for t in self._pads.values())
         return total + self.keys.numel() * 16
 
     def _grow(self, needed: int) -> None:
@@ -269,6 +266,14 @@ class TorchTSDFVolume:
             self._work[name] = buf
         return buf[:numel].view(shape)
 
+    def _const(self, value: float, numel: int) -> torch.Tensor:
+        """A flat float32 buffer of ``numel`` copies of ``value`` (cached)."""
+        buf = self._work.get(("const", value))
+        if buf is None or buf.numel() < numel:
+            buf = torch.full((max(numel, 1),), value, dtype=torch.float32, device=self.device)
+            self._work[("const", value)] = buf
+        return buf[:numel]
+
     def _touched_blocks(self, depth: torch.Tensor, valid: torch.Tensor, rays: torch.Tensor, wTc: np.ndarray):
         """Unique block coords [M, 3] touched by the valid depth points ± truncation (axis-aligned
         cube), with their per-axis bounds (python lists).
@@ -355,8 +360,8 @@ class TorchTSDFVolume:
         H, W = depth.shape
         HW = H * W
         depth = torch.nan_to_num(depth.reshape(-1), nan=0.0, posinf=0.0, neginf=0.0, out=self._ws("depth", (HW,)))
-        valid = _pos(torch.sub(maxd, depth, out=self._ws("valid", (HW,))))
-        valid.mul_(_pos(torch.clone(depth)))  # 0 < d < max_depth, as 0/1
+        valid = torch.gt(depth, 0.0, out=self._ws("valid", (HW,)))  # 0 < d < max_depth, as 0/1
+        valid.mul_(torch.lt(depth, maxd, out=self._ws("hw", (HW,))))
         depth.mul_(valid)
         if not bool(valid.amax() > 0):
             return 0
@@ -396,20 +401,26 @@ class TorchTSDFVolume:
         # for all voxels of a block (the usual case) or needs a per-voxel mask.
         zlo = base[:, 2] + off[2].min()
         zhi = base[:, 2] + off[2].max()
-        all_z_ok = bool(((zlo > 0) & (zhi < maxd)).all())
+        z_pos = bool((zlo > 0).all())  # usual: no block reaches behind the camera
+        z_near = bool((zhi < maxd).all())  # often false: blocks straddle the max-depth cut
         M = coords.shape[0]
         touched = torch.empty(M, dtype=torch.bool, device=dev)
         step = self.chunk_blocks
         for i in range(0, M, step):
             j = min(i + step, M)
             touched[i:j] = self._update_blocks(
-                slots[i:j], base[i:j], off, dpad, cpad, colpad, all_z_ok, H, W
+                slots[i:j], base[i:j], off, dpad, cpad, colpad, z_pos, z_near, H, W
             )
         self.dirty.index_copy_(0, slots, self.dirty.index_select(0, slots) | touched)
         return int(M)
 
-    def _update_blocks(self, slots, base, off, dpad, cpad, colpad, all_z_ok: bool, H: int, W: int) -> torch.Tensor:
-        """Official update of all voxels of blocks ``slots`` [m]; returns which blocks changed [m]."""
+    def _update_blocks(
+        self, slots, base, off, dpad, cpad, colpad, z_pos: bool, z_near: bool, H: int, W: int
+    ) -> torch.Tensor:
+        """Official update of all voxels of blocks ``slots`` [m]; returns which blocks changed [m].
+
+        ``z_pos`` / ``z_near``: all voxels are known to have z > 0 / z < max_depth.
+        """
         maxd = self.max_depth
         m, n = base.shape[0], off.shape[1]
         ws = self._ws
@@ -417,43 +428,46 @@ class TorchTSDFVolume:
         zuv = torch.add(base[:, :, None], off[None], out=ws("zuv", (m, 3, n)))  # u z, v z, z
         z = zuv[:, 2]
         b1 = ws("b1", (m, n))
-        zmask = None
-        if all_z_ok:
+        zmask = None  # 0/1: 0 < z < max_depth, where not known for all voxels
+        if not z_pos:
+            zmask = torch.gt(z, 0.0, out=ws("zmask", (m, n)))
+            torch.reciprocal(torch.clamp(z, min=_TINY, out=b1), out=b1)
+        else:
             torch.reciprocal(z, out=b1)
-        else:
-            torch.clamp(z, min=_TINY, out=b1).reciprocal_()
-            zmask = _pos(torch.sub(maxd, z, out=ws("zmask", (m, n))))
-            zmask.mul_(_pos(z.clone()))
+        if not z_near:
+            # (voxels beyond max_depth can only pass the other tests within trunc of it)
+            far = torch.lt(z, maxd, out=ws("zfar", (m, n)))
+            zmask = far if zmask is None else zmask.mul_(far)
         uv = torch.mul(zuv[:, :2], b1[:, None], out=ws("uv", (m, 2, n)))
-        uv.floor_().add_(1.0)
-        uv[:, 0].clamp_(0.0, W + 1.0)
-        uv[:, 1].clamp_(0.0, H + 1.0)
+        uv.floor_()
+        uv[:, 0].clamp_(-1.0, float(W))  # -1 and W (H): the border
+        uv[:, 1].clamp_(-1.0, float(H))
+        # index into the padded maps: (v + 1) (W + 2) + (u + 1)
         if (H + 2) * (W + 2) >= _F32_EXACT:
-            pixf = torch.add(uv[:, 0].double(), uv[:, 1].double(), alpha=W + 2)
+            pixf = torch.add(uv[:, 0].double(), uv[:, 1].double(), alpha=W + 2).add_(W + 3)
         else:
-            pixf = torch.add(uv[:, 0], uv[:, 1], alpha=W + 2, out=ws("b2", (m, n)))  # index into the padded maps
-        if zmask is not None:
-            pixf.mul_(zmask)  # -> pixel 0: border, confidence 0
+            pixf = torch.add(uv[:, 0], uv[:, 1], alpha=W + 2, out=ws("b2", (m, n))).add_(W + 3)
+        if not z_pos:
+            pixf.mul_(zmask)  # z <= 0: pixel 0 (border, confidence 0) instead of a wild index
         pix = ws("pix", (m * n,), torch.int32)
         pix.copy_(pixf.view(-1))
         dv = torch.index_select(dpad.view(-1), 0, pix, out=ws("b3", (m * n,))).view(m, n)
         cf = torch.index_select(cpad.view(-1), 0, pix, out=ws("b4", (m * n,))).view(m, n)
         sdf = dv.sub_(z)
         tsdf_new = torch.div(sdf, self.trunc, out=ws("b5", (m, n))).clamp_(-1.0, 1.0)
-        msdf = _pos(sdf.add_(self.trunc))  # sdf > -trunc (b3)
+        msdf = torch.gt(sdf, -self.trunc, out=ws("b6", (m, n)))  # 0/1
         w_old = torch.index_select(self.weight, 0, slots, out=ws("w_old", (m, n)))
         t_old = torch.index_select(self.tsdf, 0, slots, out=ws("t_old", (m, n)))
         # rate 2 % where conf < w_old, else 5 %; lerp with a 0/1 weight picks one of them exactly.
-        h = _pos(torch.sub(w_old, cf, out=b1))
-        w_new = torch.mul(cf, 0.05, out=ws("b2", (m, n)))
-        torch.lerp(w_new, cf.mul_(0.02), h, out=w_new)
-        w_new.mul_(msdf)
+        h = torch.lt(cf, w_old, out=b1)
+        w_new = torch.lerp(self._const(0.05, m * n), self._const(0.02, m * n), h.view(-1), out=ws("b2", (m * n,)))
+        w_new = w_new.view(m, n).mul_(cf).mul_(msdf)
         if zmask is not None:
             w_new.mul_(zmask)
-        upd = torch.sign(w_new, out=msdf)  # 0/1: updated voxels (w_new > 0 <=> all conditions hold)
+        upd = torch.gt(w_new, 0.0, out=msdf)  # 0/1: updated voxels (w_new > 0 <=> all conditions hold)
         w_sum = torch.add(w_old, w_new, out=cf)
         safe = torch.clamp(w_sum, min=_TINY, out=b1)
-        val = torch.mul(t_old, w_old, out=ws("b6", (m, n)))
+        val = torch.mul(t_old, w_old, out=sdf)
         val.add_(tsdf_new.mul_(w_new)).div_(safe)
         if colpad is not None:
             c_new = colpad.view(-1, 3).index_select(0, pix).view(m, n, 3)
