@@ -143,12 +143,19 @@ class TorchTSDFVolume:
         flat = (rel[:, 0] * self.grid_dims[1] + rel[:, 1]) * self.grid_dims[2] + rel[:, 2]
         return flat, inside
 
-    def _lookup_coords(self, coords: torch.Tensor) -> torch.Tensor:
-        """Slots [N] (int64) of block coords [N, 3]; -1 where the block is not allocated."""
+    def _lookup_coords(self, coords: torch.Tensor, in_grid: bool = False) -> torch.Tensor:
+        """Slots [N] (int64) of block coords [N, 3]; -1 where the block is not allocated.
+
+        ``in_grid``: the coords are known to lie inside the dense grid (skips the bounds test).
+        """
         if coords.shape[0] == 0 or self.n_blocks == 0:
             return torch.full((coords.shape[0],), -1, dtype=torch.int64, device=self.device)
         if self.grid is None:
             return self._lookup_keys(encode_keys(coords))
+        if in_grid:
+            rel = coords - torch.as_tensor(self.grid_lo, dtype=torch.int64, device=coords.device)
+            flat = (rel[:, 0] * self.grid_dims[1] + rel[:, 1]) * self.grid_dims[2] + rel[:, 2]
+            return self.grid.index_select(0, flat).to(torch.int64)
         flat, inside = self._grid_index(coords)
         s = self.grid.index_select(0, flat).to(torch.int64)
         return torch.where(inside, s, torch.full_like(s, -1))
@@ -203,7 +210,7 @@ class TorchTSDFVolume:
         if max(max(abs(v) for v in lo), max(abs(v) for v in hi)) >= MAX_BLOCK_COORD:
             raise ValueError("TSDF block coordinates out of range: points are too far from the world origin")
         self._fit_grid(lo, hi)
-        slots = self._lookup_coords(coords)
+        slots = self._lookup_coords(coords, in_grid=True)
         missing = torch.nonzero(slots < 0).squeeze(1)
         n_new = int(missing.numel())
         if n_new:
@@ -322,9 +329,12 @@ class TorchTSDFVolume:
         az = u % (2 * nz)
         cell = torch.stack([ax >> 1, ay >> 1, az >> 1], 1)  # [U, 3]
         spill = torch.stack([ax & 1, ay & 1, az & 1], 1)
-        corners = torch.tensor(
-            [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
-        )
+        corners = self._work.get("corners")
+        if corners is None:
+            corners = torch.tensor(
+                [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
+            )
+            self._work["corners"] = corners
         b = (cell[:, None, :] + corners[None] * spill[:, None, :]).reshape(-1, 3)  # [8U, 3]
         lin = (b[:, 0] * ny + b[:, 1]) * nz + b[:, 2]
         idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
