@@ -20,8 +20,11 @@ Speed (CPU): the update is written without boolean masks, ``torch.where`` or com
 slow on CPU: the depth and confidence maps get a one-pixel border of "no depth" (confidence 0),
 projected pixel coordinates are clamped onto that border instead of being bounds-checked, masks
 are 0/1 floats (comparisons written into float ``out=`` buffers), selections are ``lerp`` with a
-0/1 weight (exactly ``a`` or ``b``), and all per-voxel temporaries live in reused work buffers. The arithmetic of every updated voxel is the same as the
-plain masked formulation (``tsdf_dense.DenseTSDFVolume``), so results are bit-identical to it.
+0/1 weight (exactly ``a`` or ``b``), and all per-voxel temporaries live in reused work buffers
+(fresh large tensors page-fault on every allocation). The arithmetic of every updated voxel is the
+same as in the plain masked formulation (boolean masks, ``torch.where``), so on the same blocks the
+values are bit-identical to it (``tests/fusion/test_tsdf.py``); the dense reference ``tsdf_dense``
+agrees up to float rounding of the voxel projection.
 """
 
 from __future__ import annotations
