@@ -56,6 +56,31 @@ def test_matching_encoder_shapes_and_normalisation():
     assert (f.var(dim=(2, 3), unbiased=False) - 1).abs().max().item() < 1e-2
 
 
+def test_matching_encoder_fast_path_equals_module_path():
+    """Folded BatchNorm, shifted-maxima max-pool and the sum-based instance norm give the module's features."""
+    torch.manual_seed(3)
+    enc = MatchingEncoder(16)
+    for m in enc.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):  # non-trivial eval statistics so the folding is exercised
+            m.running_mean.normal_(0, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.2)
+    enc.eval()
+    x = torch.randn(3, 3, 96, 128) * 2 + 0.5
+    with torch.inference_mode():
+        ref = enc(x)
+        fast = enc(x, fast=True)
+        assert fast.is_contiguous()
+        assert (fast - ref).abs().max().item() < 1e-4
+        enc.net[1].running_mean.add_(1.0)  # folded weights follow parameter/buffer changes
+        ref2 = enc(x)
+        assert (ref2 - ref).abs().max().item() > 1e-2
+        assert (enc(x, fast=True) - ref2).abs().max().item() < 1e-4
+    with torch.enable_grad():  # under autograd the module path is used
+        assert torch.equal(enc(x, fast=True).detach(), enc(x).detach())
+
+
 def test_dot_product_identity_pose_hand_value():
     """Sources identical to the reference under the identity pose: every plane scores M·|f|²."""
     vol = DotProductVolume(H, W, 16, 0.25, 5.0)

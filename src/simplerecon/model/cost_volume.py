@@ -234,7 +234,9 @@ class DotProductVolume(_PlaneSweep):
             for s in range(0, self.num_planes, self.chunk_planes):
                 d_c = planes[s : s + self.chunk_planes]
                 warped, ze, _, _ = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c)
-                dot = (warped * ref_b).sum(1)  # [M,Dc,N]
+                dot = warped[:, 0] * ref_b[:, 0]  # [M,Dc,N]: per-channel multiply-adds (fast on CPU)
+                for c in range(1, C):
+                    dot.addcmul_(warped[:, c], ref_b[:, c])
                 chunks.append((dot * (ze > 0)).sum(0))
             costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
         cost = torch.stack(costs, 0)
@@ -425,8 +427,15 @@ class FeatureVolume(_PlaneSweep):
                 m = ze > 0
                 var[o_mask:o_z].copy_(m)
                 var[o_z:o_dot].copy_(ze)
-                dot = torch.sum(warped * ref[b].view(1, C, 1, N), dim=1)
-                var[o_dot:o_ang].copy_(dot.mul_(m))
+                # dot product over channels as C fused multiply-adds on [M, Dc, N] slices (a strided
+                # reduction over dim 1 of a broadcast product is ~5x slower on CPU)
+                dot = var[o_dot:o_ang] if cdt == torch.float32 else torch.empty(M, Dc, N, device=dev)
+                torch.mul(warped[:, 0], ref[b, 0], out=dot)
+                for c in range(1, C):
+                    dot.addcmul_(warped[:, c], ref[b, c])
+                dot.mul_(m)
+                if dot.dtype != cdt:
+                    var[o_dot:o_ang].copy_(dot)
                 dx = rays[b, 0].view(1, 1, N) * dd - centres[b, :, 0].view(M, 1, 1)
                 dy = rays[b, 1].view(1, 1, N) * dd - centres[b, :, 1].view(M, 1, 1)
                 dz = rays[b, 2].view(1, 1, N) * dd - centres[b, :, 2].view(M, 1, 1)

@@ -274,7 +274,7 @@ class DepthModel(nn.Module):
             x = images_b3hw
             if x.device.type == "cpu":
                 x = x.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
-            return self.matching_model(x).contiguous()
+            return self.matching_model(x, fast=True).contiguous()
         return torch.cat([self.matching_model(images_b3hw[i : i + 1]) for i in range(images_b3hw.shape[0])], 0)
 
     def _check_inputs(self, images_bv3hw, K_bv44, world_T_cam_bv44):

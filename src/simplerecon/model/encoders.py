@@ -89,8 +89,68 @@ class MatchingEncoder(nn.Module):
             nn.InstanceNorm2d(matching_dim),
         )
 
-    def forward(self, images_b3hw: torch.Tensor) -> torch.Tensor:
+    def forward(self, images_b3hw: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        """Features [N, matching_dim, H/4, W/4]. ``fast=True`` (eval mode, no autograd): the same
+        function with BatchNorm folded into the convolutions, fused activations, max-pool by shifted
+        maxima and a cheaper instance norm (float32 results within rounding of the module path)."""
+        if fast and not self.training and not torch.is_grad_enabled():
+            return self._forward_fast(images_b3hw)
         return self.net(images_b3hw)
+
+    # ---------------------------------------------------------------- fast inference path
+    def _folded(self) -> dict:
+        """Conv weights with the eval-mode BatchNorm folded in (recomputed when any parameter changes)."""
+        key = tuple((t.data_ptr(), t._version) for t in list(self.parameters()) + list(self.buffers()))
+        cache = getattr(self, "_fold_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+
+        def fold(conv: nn.Conv2d, bn: nn.BatchNorm2d):
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            w = (conv.weight * scale.view(-1, 1, 1, 1)).contiguous(memory_format=torch.channels_last)
+            b = bn.bias - bn.running_mean * scale
+            if conv.bias is not None:
+                b = b + conv.bias * scale
+            return w.detach(), b.detach()
+
+        n = self.net
+        out = {"stem": fold(n[0], n[1])}
+        for i, blk in enumerate(n[4]):
+            out[f"b{i}_1"] = fold(blk.conv1, blk.bn1)
+            out[f"b{i}_2"] = fold(blk.conv2, blk.bn2)
+        self._fold_cache = (key, out)
+        return out
+
+    @staticmethod
+    def _instance_norm(x: torch.Tensor, eps: float) -> torch.Tensor:
+        """Instance norm (no affine) of [N, C, H, W]: statistics from sums of the first-pixel-shifted
+        values (avoids cancellation), any memory format, one normalising pass."""
+        n = x.shape[2] * x.shape[3]
+        d = x - x[:, :, :1, :1]
+        m = d.sum((2, 3), keepdim=True).div_(n)
+        var = (d * d).sum((2, 3), keepdim=True).div_(n).sub_(m * m).clamp_(min=0)
+        rs = var.add_(eps).rsqrt_()
+        return d.sub_(m).mul_(rs)
+
+    def _forward_fast(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.net
+        fw = self._folded()
+        if x.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        w, b = fw["stem"]
+        x = F.relu_(F.conv2d(x, w.to(x.dtype), b.to(x.dtype), stride=2, padding=3))
+        x = torch.maximum(x[:, :, :-1], x[:, :, 1:])  # MaxPool2d(2, stride 1), rows then columns
+        x = torch.maximum(x[..., :-1], x[..., 1:])
+        x = n[3][1](x)  # BlurPool
+        for i in range(len(n[4])):
+            w1, b1 = fw[f"b{i}_1"]
+            w2, b2 = fw[f"b{i}_2"]
+            y = F.relu_(F.conv2d(x, w1.to(x.dtype), b1.to(x.dtype), padding=1))
+            x = F.relu_(F.conv2d(y, w2.to(x.dtype), b2.to(x.dtype), padding=1).add_(x))
+        x = n[5](x)
+        x = F.leaky_relu_(self._instance_norm(x, n[6].eps), n[7].negative_slope)
+        x = n[8](x)
+        return self._instance_norm(x, n[9].eps).contiguous()
 
 
 def build_image_encoder(name: str = "tf_efficientnetv2_s") -> nn.Module:
