@@ -236,6 +236,7 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
         save_last=True,
         every_n_train_steps=max(1, cfg.checkpoint_every),
         auto_insert_metric_name=False,
+        enable_version_counter=False,  # always overwrite last.ckpt (also after a kill + resume)
     )
     cbs.append(last)
     if cfg.data.val_root:
