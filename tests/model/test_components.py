@@ -158,6 +158,33 @@ def test_decoder_skipping_discarded_heads_is_exact():
     assert a["log_depth_s0"].shape == (1, 1, 48, 64) and a["log_depth_s3"].shape == (1, 1, 6, 8)
 
 
+def test_fused_decoder_and_cv_encoder_match_module_path():
+    """oneDNN convolutions with fused LeakyReLU / residual add (fast CPU path) give the module values."""
+    from simplerecon.model import decoder as dec
+
+    assert dec._HAS_FUSED_CONV  # the fused op is available in this torch build (CPU oneDNN)
+    model = build_model("lite", image_width=128, image_height=96).optimize_for_inference()
+    enc_ch = model.encoder.num_ch_enc
+    cl = torch.channels_last
+    img = [torch.randn(1, c, 24 >> i, 32 >> i).contiguous(memory_format=cl) for i, c in enumerate(enc_ch[1:])]
+    cost = torch.randn(1, model.config.num_planes, 24, 32).contiguous(memory_format=cl)
+    x0 = torch.randn(1, enc_ch[0], 48, 64).contiguous(memory_format=cl)
+    with torch.inference_mode():
+        cv_a = model.cost_volume_net(cost, img)
+        cv_b = model.cost_volume_net(cost, img, fused=True)
+        a = model.depth_decoder([x0, *cv_a])
+        b = model.depth_decoder([x0, *cv_b], fused=True)
+    for u, v in zip(cv_a, cv_b):
+        assert (u - v).abs().max().item() < 1e-5
+    for k in a:
+        assert (a[k] - b[k]).abs().max().item() < 1e-5
+    assert b["log_depth_s0"].shape == (1, 1, 48, 64)
+    block = model.depth_decoder.convs["right_conv_00"]
+    y = torch.randn(1, enc_ch[0], 8, 8)  # not channels-last: the fused flag falls back to the module path
+    with torch.inference_mode():
+        assert torch.equal(block(y, fused=True), block(y))
+
+
 def _views(B=1, V=8, Hi=96, Wi=128, seed=0):
     g = torch.Generator().manual_seed(seed)
     images = torch.randn(B, V, 3, Hi, Wi, generator=g)

@@ -38,11 +38,65 @@ class BasicBlock(nn.Module):
         else:
             self.downsample = None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """``fused=True`` (inference on CPU, float32, channels-last): oneDNN convolutions with the
+        LeakyReLU and the residual add fused in (same values; used by the fast path)."""
+        if fused and _can_fuse(x):
+            return self._forward_fused(x)
         identity = x if self.downsample is None else self.downsample(x)
         out = self.act(self.conv1(x))
         out = self.conv2(out)
         return self.act(out + identity)
+
+    def _forward_fused(self, x: torch.Tensor) -> torch.Tensor:
+        op = torch.ops.mkldnn._convolution_pointwise
+        c1, c2 = self.conv1, self.conv2
+        identity = x if self.downsample is None else _conv_fused(self.downsample[0], x)
+        out = op(x, c1.weight, c1.bias, list(c1.padding), list(c1.stride), list(c1.dilation), 1,
+                 "leaky_relu", [self.act.negative_slope], "")
+        out = op.binary(out, identity, c2.weight, c2.bias, list(c2.padding), list(c2.stride), list(c2.dilation), 1,
+                        "add", 1.0, None, [], None)
+        return F.leaky_relu_(out, self.act.negative_slope)
+
+
+def _can_fuse(x: torch.Tensor) -> bool:
+    """Fused oneDNN convolutions apply: CPU float32 channels-last inference, no autocast."""
+    return (
+        _HAS_FUSED_CONV
+        and x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and not torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+        and x.dim() == 4
+        and x.is_contiguous(memory_format=torch.channels_last)
+    )
+
+
+def _conv_fused(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    return torch.ops.mkldnn._convolution_pointwise(x, conv.weight, conv.bias, list(conv.padding), list(conv.stride),
+                                                   list(conv.dilation), conv.groups, "none", [], "")
+
+
+def _probe_fused_conv() -> bool:
+    try:
+        x = torch.ones(1, 2, 3, 3).contiguous(memory_format=torch.channels_last)
+        w = torch.ones(2, 2, 1, 1).contiguous(memory_format=torch.channels_last)
+        with torch.no_grad():
+            y = torch.ops.mkldnn._convolution_pointwise.binary(x, x, w, None, [0, 0], [1, 1], [1, 1], 1, "add", 1.0,
+                                                               None, [], None)
+        return bool(torch.allclose(y, torch.full_like(y, 3.0)))
+    except Exception:  # no oneDNN build / op signature changed
+        return False
+
+
+_HAS_FUSED_CONV = torch.backends.mkldnn.is_available() and _probe_fused_conv()
+
+
+def _run_seq(seq: nn.Module, x: torch.Tensor, fused: bool) -> torch.Tensor:
+    """Run an nn.Sequential whose BasicBlocks take the ``fused`` flag."""
+    for m in seq:
+        x = m(x, fused=fused) if isinstance(m, BasicBlock) else m(x)
+    return x
 
 
 def double_basic_block(in_ch: int, out_ch: int) -> nn.Sequential:
@@ -74,13 +128,14 @@ class CVEncoder(nn.Module):
             )
             prev = out_channels[i]
 
-    def forward(self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    def forward(self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor],
+                fused: bool = False) -> list[torch.Tensor]:
         x = cost_volume_bdhw
         outs = []
         for i in range(4):
-            x = self.convs[f"ds_conv_{i}"](x)
+            x = self.convs[f"ds_conv_{i}"](x, fused=fused)
             x = torch.cat([x, image_feats[i]], 1)
-            x = self.convs[f"conv_{i}"](x)
+            x = _run_seq(self.convs[f"conv_{i}"], x, fused)
             outs.append(x)
         return outs
 
@@ -120,21 +175,25 @@ class DepthDecoderPP(nn.Module):
                     head.add_module("1", nn.Conv2d(dec[i], 1, 1))
                     self.convs[f"output_{i}"] = head
 
-    def forward(self, feats: Sequence[torch.Tensor], all_heads: bool = False) -> dict[str, torch.Tensor]:
-        """``feats`` = [X00..X40]; returns {"log_depth_s{i}": [B, 1, H_i, W_i]} for i = 3, 2, 1, 0."""
+    def forward(self, feats: Sequence[torch.Tensor], all_heads: bool = False,
+                fused: bool = False) -> dict[str, torch.Tensor]:
+        """``feats`` = [X00..X40]; returns {"log_depth_s{i}": [B, 1, H_i, W_i]} for i = 3, 2, 1, 0.
+
+        ``fused``: oneDNN convolutions with fused LeakyReLU / residual add where possible (CPU
+        float32 channels-last inference; same values)."""
         X = {(i, 0): f for i, f in enumerate(feats)}
         out: dict[str, torch.Tensor] = {}
         for j in range(1, 5):
             for i in range(4 - j, -1, -1):
                 parts = [
-                    self.convs[f"right_conv_{i}{j - 1}"](X[(i, j - 1)]),
-                    upsample2x(self.convs[f"diag_conv_{i + 1}{j - 1}"](X[(i + 1, j - 1)])),
+                    self.convs[f"right_conv_{i}{j - 1}"](X[(i, j - 1)], fused=fused),
+                    upsample2x(self.convs[f"diag_conv_{i + 1}{j - 1}"](X[(i + 1, j - 1)], fused=fused)),
                 ]
                 if i + j != 4:
-                    parts.append(upsample2x(self.convs[f"up_conv_{i + 1}{j}"](X[(i + 1, j)])))
-                X[(i, j)] = self.convs[f"in_conv_{i}{j}"](torch.cat(parts, 1))
+                    parts.append(upsample2x(self.convs[f"up_conv_{i + 1}{j}"](X[(i + 1, j)], fused=fused)))
+                X[(i, j)] = _run_seq(self.convs[f"in_conv_{i}{j}"], torch.cat(parts, 1), fused)
                 if all_heads or i + j == 4:
-                    out[f"log_depth_s{i}"] = self.convs[f"output_{i}"](X[(i, j)])
+                    out[f"log_depth_s{i}"] = _run_seq(self.convs[f"output_{i}"], X[(i, j)], fused)
             # free nodes no longer needed (column j-1 is consumed)
             for i in range(0, 5 - j + 1):
                 X.pop((i, j - 1), None)

@@ -385,8 +385,8 @@ class DepthModel(nn.Module):
         cost_in = cost.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost
         if fast and cost_in.device.type == "cpu":
             cost_in = cost_in.contiguous(memory_format=torch.channels_last)
-        cv_feats = self.cost_volume_net(cost_in, cur_feats[1:])
-        log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast)
+        cv_feats = self.cost_volume_net(cost_in, cur_feats[1:], fused=fast)
+        log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast, fused=fast)
 
         out: dict[str, Optional[torch.Tensor]] = {}
         for i in (3, 2, 1, 0):
