@@ -11,6 +11,14 @@ straightforward output on the official fixture inputs (hero: the official random
 
     python benchmarks/depth_latency.py                # CPU, 2 threads
     python benchmarks/depth_latency.py --device cuda  # GPU rows (and CPU baseline row)
+    python benchmarks/depth_latency.py --rows hero:straightforward:fp32,hero:fast:fp32   # chosen rows
+
+Set OMP_WAIT_POLICY=PASSIVE on a shared machine (busy-waiting OpenMP threads are 10-30x slower under
+load). The table also prints process CPU time and the load average, since wall time on a loaded
+machine says more about the other jobs than about the network.
+
+bf16 on CPU: autocast bf16 is only fast with AMX / avx512_bf16; on CPUs without them (the project's
+2-core machine has AVX-512 but neither) oneDNN emulates bf16 and the bf16 row is slower than fp32.
 """
 
 from __future__ import annotations
@@ -80,15 +88,16 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
         torch.cuda.reset_peak_memory_stats()
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     out = step()  # warm-up
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats):
         if device == "cuda":
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = step()
         if device == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
     peak = (torch.cuda.max_memory_allocated() / 1024**3) if device == "cuda" else (
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2)
     cache = Path(os.environ.get("SR_BENCH_CACHE", "/tmp")) / f"sr_bench_ref_{preset}_{device}.pt"
@@ -103,6 +112,7 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
     err = (out["log_depth_s0"].float().cpu() - ref["log_depth_s0"].cpu()).abs().max().item()
     arg = (out["argmax_depth"].cpu() == ref["argmax_depth"].cpu()).float().mean().item()
     return {"preset": preset, "path": path, "precision": precision, "device": device, "latency_s": sorted(times)[len(times) // 2],
+            "cpu_s": sorted(cpu_times)[len(cpu_times) // 2], "load1": os.getloadavg()[0],
             "peak_gb": peak, "rss_before_gb": rss0, "max_abs_dlogdepth": err, "argmax_equal": arg}
 
 
@@ -113,6 +123,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--presets", default="hero,dot_product")
     ap.add_argument("--skip-straightforward", action="store_true", help="omit the slow baseline rows")
+    ap.add_argument("--rows", default=None,
+                    help="only these rows, e.g. 'hero:straightforward:fp32,hero:fast:fp32' (PRESET:PATH:PRECISION)")
     ap.add_argument("--one", nargs=3, metavar=("PRESET", "PATH", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -124,29 +136,38 @@ def main() -> int:
         paths = [("straightforward", "fp32"), ("fast", "fp32"), ("fast", "fp16"), ("fast", "bf16"), ("streaming", "fp16")]
     if args.skip_straightforward:
         paths = [p for p in paths if p[0] != "straightforward"]
+    todo = [(preset, path, prec) for preset in args.presets.split(",") for path, prec in paths]
+    if args.rows:
+        todo = [tuple(r.split(":")) for r in args.rows.split(",")]
+    load_before = os.getloadavg()
     rows = []
-    for preset in args.presets.split(","):
-        for path, prec in paths:
-            cmd = [sys.executable, __file__, "--device", args.device, "--threads", str(args.threads),
-                   "--repeats", str(args.repeats), "--one", preset, path, prec]
-            res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-            if res.returncode != 0:
-                print(f"{preset} {path} {prec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
-                continue
-            rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
-            r = rows[-1]
-            print(f"  measured {preset} {path} {prec}: {r['latency_s']:.3f} s", file=sys.stderr, flush=True)
+    for preset, path, prec in todo:
+        cmd = [sys.executable, __file__, "--device", args.device, "--threads", str(args.threads),
+               "--repeats", str(args.repeats), "--one", preset, path, prec]
+        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        if res.returncode != 0:
+            print(f"{preset} {path} {prec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+            continue
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        r = rows[-1]
+        print(f"  measured {preset} {path} {prec}: {r['latency_s']:.3f} s", file=sys.stderr, flush=True)
     import torch
 
     dev_name = torch.cuda.get_device_name(0) if args.device == "cuda" else f"CPU, {args.threads} threads"
-    print(f"\nSimpleRecon depth latency, 512x384, 8 views, batch 1, {dev_name}, median of {args.repeats}\n")
-    print("| model | path | precision | latency (s) | vs straightforward | peak mem (GB) | max abs Δ log depth vs fp32 | argmax equal |")
-    print("|---|---|---|---|---|---|---|---|")
+    load_after = os.getloadavg()
+    print(f"\nSimpleRecon depth latency, 512x384, 8 views, batch 1, {dev_name}, median of {args.repeats}; "
+          f"load average (1/5/15 min) before {'/'.join(f'{x:.1f}' for x in load_before)}, "
+          f"after {'/'.join(f'{x:.1f}' for x in load_after)}\n")
+    print("CPU s: process CPU time of the forward (all threads); under load, wall time inflates but CPU time much less.\n")
+    print("| model | path | precision | latency (s) | vs straightforward | CPU s | load (1 min) | peak mem (GB) "
+          "| max abs Δ log depth vs fp32 | argmax equal |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         base = next((b for b in rows if b["preset"] == r["preset"] and b["path"] == "straightforward"), None)
         ratio = f"{base['latency_s'] / r['latency_s']:.2f}x faster" if base else "-"
         mem_kind = "GPU alloc" if r["device"] == "cuda" else "RSS"
-        print(f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['peak_gb']:.2f} ({mem_kind}) "
+        print(f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['cpu_s']:.2f} "
+              f"| {r['load1']:.1f} | {r['peak_gb']:.2f} ({mem_kind}) "
               f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |")
     if args.device == "cpu":
         print(f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "

@@ -86,7 +86,7 @@ class _PlaneSweep(nn.Module):
         self.register_buffer("linear_ramp_1d11", torch.linspace(0, 1, num_planes).view(1, num_planes, 1, 1))
         self.backprojector = BackprojectBuffer(height, width)
         self.projector = ProjectBuffer()
-        self.chunk_planes = 8
+        self.chunk_planes = 2  # planes per fast-path chunk: small chunks keep the per-chunk tensors cache-resident
 
     @property
     def height(self) -> int:
