@@ -137,16 +137,32 @@ class MatchingEncoder(nn.Module):
         fw = self._folded()
         if x.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
-        w, b = fw["stem"]
-        x = F.relu_(F.conv2d(x, w.to(x.dtype), b.to(x.dtype), stride=2, padding=3))
+        from simplerecon.model.decoder import _can_fuse
+
+        fused = _can_fuse(x)  # oneDNN convolutions with the ReLU / residual add fused in
+        op = torch.ops.mkldnn._convolution_pointwise
+
+        def conv_relu(x, wb, stride, pad):
+            w, b = wb[0].to(x.dtype), wb[1].to(x.dtype)
+            if fused:
+                return op(x, w, b, [pad, pad], [stride, stride], [1, 1], 1, "relu", [], "")
+            return F.relu_(F.conv2d(x, w, b, stride=stride, padding=pad))
+
+        def conv_add_relu(x, wb, res):
+            w, b = wb[0].to(x.dtype), wb[1].to(x.dtype)
+            if fused:
+                y = op.binary(x, res, w, b, [1, 1], [1, 1], [1, 1], 1, "add", 1.0, None, [], None)
+            else:
+                y = F.conv2d(x, w, b, padding=1).add_(res)
+            return F.relu_(y)
+
+        x = conv_relu(x, fw["stem"], 2, 3)
         x = torch.maximum(x[:, :, :-1], x[:, :, 1:])  # MaxPool2d(2, stride 1), rows then columns
         x = torch.maximum(x[..., :-1], x[..., 1:])
         x = n[3][1](x)  # BlurPool
         for i in range(len(n[4])):
-            w1, b1 = fw[f"b{i}_1"]
-            w2, b2 = fw[f"b{i}_2"]
-            y = F.relu_(F.conv2d(x, w1.to(x.dtype), b1.to(x.dtype), padding=1))
-            x = F.relu_(F.conv2d(y, w2.to(x.dtype), b2.to(x.dtype), padding=1).add_(x))
+            y = conv_relu(x, fw[f"b{i}_1"], 1, 1)
+            x = conv_add_relu(y, fw[f"b{i}_2"], x)
         x = n[5](x)
         x = F.leaky_relu_(self._instance_norm(x, n[6].eps), n[7].negative_slope)
         x = n[8](x)
