@@ -126,6 +126,7 @@ class MatchingEncoder(nn.Module):
         """Instance norm (no affine) of [N, C, H, W]: statistics from sums of the first-pixel-shifted
         values (avoids cancellation), any memory format, one normalising pass."""
         n = x.shape[2] * x.shape[3]
+        x = x.float()  # statistics in float32 also under reduced-precision autocast
         d = x - x[:, :, :1, :1]
         m = d.sum((2, 3), keepdim=True).div_(n)
         var = (d * d).sum((2, 3), keepdim=True).div_(n).sub_(m * m).clamp_(min=0)
