@@ -100,7 +100,11 @@ class MatchingEncoder(nn.Module):
     # ---------------------------------------------------------------- fast inference path
     def _folded(self) -> dict:
         """Conv weights with the eval-mode BatchNorm folded in (recomputed when any parameter changes)."""
-        key = tuple((t.data_ptr(), t._version) for t in list(self.parameters()) + list(self.buffers()))
+        # Inference tensors (weights loaded under torch.inference_mode) carry no version counter.
+        key = tuple(
+            (t.data_ptr(), -1 if t.is_inference() else t._version)
+            for t in list(self.parameters()) + list(self.buffers())
+        )
         cache = getattr(self, "_fold_cache", None)
         if cache is not None and cache[0] == key:
             return cache[1]
