@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Iterable, NamedTuple, Sequence
 
@@ -47,6 +46,7 @@ from simplerecon.data.keyframes import (
 )
 from simplerecon.data.scan import Scan, ScanError
 from simplerecon.geometry import pairwise_pose_measures
+from simplerecon.io import atomic_write_text
 
 TUPLE_TYPES = ("default", "dense", "offline", "dense_offline", "train")
 FILL_WINDOW = 30
@@ -297,16 +297,7 @@ def write_tuples(path: str | os.PathLike, tuples: Iterable[FrameTuple]) -> Path:
             if not field or any(c.isspace() for c in field):
                 raise ValueError(f"tuple field {field!r} is empty or holds whitespace; cannot write {path}")
         lines.append(t.line())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write("".join(line + "\n" for line in lines))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
     return path
 
 

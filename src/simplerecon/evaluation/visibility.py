@@ -19,8 +19,6 @@ Poses are ``world_T_cam`` (camera -> world), OpenCV axes, metres.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -29,6 +27,7 @@ import numpy as np
 
 from simplerecon.data.scan import ScanError
 from simplerecon.geometry import invert_pose
+from simplerecon.io import atomic_path
 
 __all__ = ["VisibilityVolume"]
 
@@ -276,15 +275,8 @@ class VisibilityVolume:
     def save(self, path) -> Path:
         """Write ``grid`` and ``world_to_grid`` to an ``.npz`` atomically; returns the path."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".npz") as tmp:  # np.savez* appends .npz to other names
             np.savez_compressed(tmp, grid=self.grid, world_to_grid=self.world_to_grid)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
         return path
 
     @classmethod

@@ -13,8 +13,9 @@ import trimesh
 
 from simplerecon.data.scan import resize_nearest
 from simplerecon.fusion.blocks import BlockDump
-from simplerecon.fusion.meshing import BlockMesher, _atomic_write_bytes, save_mesh_ply
+from simplerecon.fusion.meshing import BlockMesher, save_mesh_ply
 from simplerecon.geometry import invert_pose
+from simplerecon.io import atomic_write_bytes
 
 __all__ = ["TSDFFuser", "BACKENDS"]
 
@@ -212,7 +213,7 @@ class TSDFFuser:
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
         path = Path(path)
-        _atomic_write_bytes(path, [buf.getvalue()])
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
     @classmethod

@@ -15,7 +15,6 @@ proportion to the region touched since the previous one.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Protocol
 
@@ -24,6 +23,7 @@ import trimesh
 from skimage import measure
 
 from simplerecon.fusion.blocks import decode_keys, encode_keys
+from simplerecon.io import atomic_write_bytes
 
 __all__ = [
     "marching_cubes_volume",
@@ -265,23 +265,6 @@ def _concat_parts(parts: list[tuple], merge_vertices: bool) -> trimesh.Trimesh:
     return mesh
 
 
-def _atomic_write_bytes(path: Path, chunks: list[bytes]) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            for c in chunks:
-                fh.write(c)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def write_ply(
     path: str | os.PathLike,
     vertices: np.ndarray,
@@ -330,7 +313,7 @@ def write_ply(
         face["i"] = Fa
         body.append(face.tobytes())
     header.append("end_header")
-    _atomic_write_bytes(Path(path), [("\n".join(header) + "\n").encode("ascii")] + body)
+    atomic_write_bytes(path, [("\n".join(header) + "\n").encode("ascii")] + body)
     return Path(path)
 
 

@@ -264,7 +264,7 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     table = format_table(rows + ([mean_row] if len(rows) > 1 else []), cols)
     result["rows"] = rows
     atomic_write_json(out_root / "scores.json", result)
-    from simplerecon.viz.report import atomic_write_bytes
+    from simplerecon.io import atomic_write_bytes
 
     atomic_write_bytes(out_root / "summary.txt", (table + "\n").encode())
     result["table"] = table

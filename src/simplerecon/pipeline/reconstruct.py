@@ -20,7 +20,6 @@ warning; the run completes without them.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -35,6 +34,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 from PIL import Image
 
+import simplerecon.io as _io
 from simplerecon.cli import UserError
 from simplerecon.data.scan import FrameDroppedWarning, Scan, ScanError
 
@@ -68,10 +68,8 @@ DEPTH_VMAX = 5.0
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as JSON (NaN written as null) atomically."""
-    from simplerecon.viz.report import atomic_write_bytes
-
-    return atomic_write_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode("utf-8"))
+    """Write ``obj`` as JSON (NaN written as null) atomically (:func:`simplerecon.io.atomic_write_json`)."""
+    return _io.atomic_write_json(path, _jsonable(obj), indent=2)
 
 
 def _jsonable(x: Any) -> Any:
@@ -219,7 +217,6 @@ def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.nd
     import io
 
     from simplerecon.data.formats.writers import write_depth_png
-    from simplerecon.viz.report import atomic_write_bytes
 
     stem = depth_file_stem(frame_id)
     d = np.asarray(depth_hw, np.float32)
@@ -228,7 +225,7 @@ def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.nd
     buf = io.BytesIO()
     np.savez(buf, depth=d, K=np.asarray(K_33, np.float64), world_T_cam=np.asarray(world_T_cam, np.float64),
              frame_id=np.array(str(frame_id)), source_ids=np.array([str(s) for s in source_ids]))
-    return atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
+    return _io.atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
 
 
 def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:

@@ -198,15 +198,9 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
 
 def save_config(cfg: TrainConfig, path: str | Path) -> None:
     """Write the config as JSON atomically."""
-    import os
-    import tempfile
+    from simplerecon.io import atomic_write_json
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(cfg.to_dict(), f, indent=2)
-    os.replace(tmp, path)
+    atomic_write_json(path, cfg.to_dict(), indent=2)
 
 
 __all__.append("save_config")

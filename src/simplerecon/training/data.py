@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from collections import OrderedDict
 from pathlib import Path
 from typing import Sequence
@@ -40,6 +39,7 @@ from torch.utils.data import Dataset
 
 from simplerecon.data.scan import Frame, Scan, ScanError
 from simplerecon.geometry import pose_distance, relative_pose
+from simplerecon.io import atomic_path
 from simplerecon.model.depth_model import normalize_images, order_sources
 
 __all__ = [
@@ -111,11 +111,8 @@ class FrameCache:
             except (OSError, ValueError):
                 pass  # damaged entry: rebuild it
         arr = make()
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=p.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
+        with atomic_path(p) as tmp, open(tmp, "wb") as f:  # shared folder: readers never see a partial entry
             np.save(f, arr)
-        os.replace(tmp, p)
         return arr
 
     def color(self, frame: Frame, size: tuple[int, int]) -> np.ndarray:

@@ -10,12 +10,13 @@ import base64
 import html
 import io
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 from PIL import Image
+
+from simplerecon.io import atomic_write_bytes  # re-exported (public name of this module)
 
 __all__ = ["HtmlReport", "png_bytes", "save_png", "atomic_write_bytes"]
 
@@ -29,31 +30,6 @@ figure{margin:0} figcaption{font-size:.85em;color:#555}
 img{image-rendering:auto;border:1px solid #ddd}
 pre{background:#f7f7f7;padding:6px}
 """
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``.
-
-    The file gets the usual permissions (0666 minus the umask), not mkstemp's 0600.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
 
 
 def png_bytes(image: np.ndarray) -> bytes:

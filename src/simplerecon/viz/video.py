@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+
+from simplerecon.io import atomic_path
 
 __all__ = ["write_video", "has_mp4_writer"]
 
@@ -47,16 +48,13 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
     if path.suffix.lower() == ".mp4" and not has_mp4_writer():
         log.warning("imageio-ffmpeg is not installed; writing %s as GIF instead of MP4", path.name)
         path = path.with_suffix(".gif")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
     n = 0
-    try:
+    with atomic_path(path) as tmp:  # temp name keeps the suffix: imageio picks GIF/MP4 from it
         if path.suffix.lower() == ".gif":
-            writer = imageio.get_writer(tmp, mode="I", duration=1000.0 / fps, loop=0)
+            writer = imageio.get_writer(str(tmp), mode="I", duration=1000.0 / fps, loop=0)
         else:
             writer = imageio.get_writer(
-                tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
+                str(tmp), format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
                 macro_block_size=1, ffmpeg_log_level="error",
             )
         with writer:
@@ -65,11 +63,4 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
                 n += 1
         if n == 0:
             raise ValueError(f"{path}: no frames to write")
-        from simplerecon.viz.report import _umask
-
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -10,8 +10,6 @@ official code assumes). Every file is written atomically (temp file, then ``os.r
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -19,24 +17,12 @@ import numpy as np
 from PIL import Image
 
 from simplerecon.geometry import invert_pose
-
-
-def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+from simplerecon.io import atomic_path, atomic_write_text
 
 
 def write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
-    _atomic(Path(path), lambda t: Path(t).write_text(text))
+    atomic_write_text(path, text)
 
 
 def write_matrix(path: Path, M: np.ndarray) -> None:
@@ -51,7 +37,8 @@ def write_image(path: Path, img: np.ndarray) -> None:
     fmt = {"jpg": "JPEG", "jpeg": "JPEG", "png": "PNG"}[path.suffix.lower().lstrip(".")]
     im = Image.fromarray(np.asarray(img, dtype=np.uint8))
     opts = {"quality": 95} if fmt == "JPEG" else {}
-    _atomic(path, lambda t: im.save(t, format=fmt, **opts))
+    with atomic_path(path) as tmp:
+        im.save(tmp, format=fmt, **opts)
 
 
 def depth_to_uint16(depth_m: np.ndarray, depth_scale: float = 1000.0) -> np.ndarray:
@@ -63,7 +50,9 @@ def depth_to_uint16(depth_m: np.ndarray, depth_scale: float = 1000.0) -> np.ndar
 
 def write_depth_png(path: Path, depth_m: np.ndarray, depth_scale: float = 1000.0) -> None:
     """Write depth (metres) as a 16-bit PNG."""
-    _atomic(Path(path), lambda t: Image.fromarray(depth_to_uint16(depth_m, depth_scale)).save(t, format="PNG"))
+    im = Image.fromarray(depth_to_uint16(depth_m, depth_scale))
+    with atomic_path(path) as tmp:
+        im.save(tmp, format="PNG")
 
 
 def _K44(K: np.ndarray) -> np.ndarray:

@@ -167,7 +167,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     import json
     from dataclasses import asdict
 
-    from simplerecon.data.synthetic.writer import atomic_write_bytes
+    from simplerecon.io import atomic_write_bytes
 
     scene_dir = Path(out_root) / scene_name(cfg.seed)
     settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-scan", type=int, default=3)
     args = ap.parse_args(argv)
     from simplerecon.data.synthetic import SynthConfig, run_jobs
-    from simplerecon.data.synthetic.writer import atomic_write_bytes
+    from simplerecon.io import atomic_write_bytes
 
     with tempfile.TemporaryDirectory() as tmp:
         cfgs = [SynthConfig(args.seed + k, args.frames, 320, 240) for k in range(args.scenes)]

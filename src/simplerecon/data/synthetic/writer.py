@@ -18,46 +18,19 @@ interrupted run never leaves a half-written frame.
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from simplerecon.io import atomic_write_bytes  # re-exported (public name of this module)
+
 __all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name"]
-
-
-def _umask() -> int:
-    old = os.umask(0)
-    os.umask(old)
-    return old
-
-
-_FILE_MODE = 0o666 & ~_umask()
 
 
 def scene_name(seed: int) -> str:
     """Folder name of the scene generated from ``seed``."""
     return f"synth_{int(seed):05d}"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def frame_paths(scene_dir: Path, i: int) -> dict[str, Path]:
