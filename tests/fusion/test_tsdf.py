@@ -342,7 +342,8 @@ def _assert_equals_dense(f: TSDFFuser, dense: DenseTSDFVolume, min_observed: int
 def test_torch_equals_dense_reference_many_frames(room_scene):
     """Six nearby frames (running averages, both update rates): in the blocks that every frame
     touched (the sparse volume carves free space only in blocks a frame touches) the values equal
-    the dense reference's."""
+    the dense reference's. (At least 15 common blocks: the band allocation touches fewer blocks per
+    frame than the old ±trunc cube, which gave >= 30 here.)"""
     _, frames = room_scene
     sel = frames[:3] * 2
     f = fuse(sel)
@@ -350,7 +351,7 @@ def test_torch_equals_dense_reference_many_frames(room_scene):
     for fr in sel:
         keys = fuse([fr]).volume.all_keys()
         common = keys if common is None else np.intersect1d(common, keys)
-    assert len(common) >= 30
+    assert len(common) >= 15
     _assert_equals_dense(f, _dense(sel), 5_000, only=common)
     # weights took both rates: some voxels saw conf < w_old (2 %), the first observations took 5 %
     _, _, w, _ = _sorted_dump(f)
@@ -511,3 +512,70 @@ def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene):
                 assert torch.equal(fast.color[:n], plain.color[:n]), i
         w = fast.weight[:n]
         assert (w > 0).sum() > 20_000 and w.max() > 0.06  # both rates were exercised
+
+
+def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
+    """Blocks of the old allocation rule: the axis-aligned cube point ± trunc of every depth point."""
+    p = _backproject(d, K, T)
+    p = p[np.isfinite(d) & (d > 0) & (d < 3.0)]
+    B = res * voxel
+    lo, hi = np.floor((p - trunc) / B).astype(np.int64), np.floor((p + trunc) / B).astype(np.int64)
+    blocks = set()
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                c = np.stack([(lo, hi)[i][:, 0], (lo, hi)[j][:, 1], (lo, hi)[k][:, 2]], 1)
+                blocks.update(map(tuple, c))
+    return len(blocks)
+
+
+@pytest.mark.parametrize("voxel", [0.04, 0.02])
+def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel):
+    """Blocks are allocated along each pixel's viewing cone within [d - trunc, d + trunc] only, yet
+    every voxel the official rule puts in the truncation band (weight > 0, |tsdf| < 1) lies in an
+    allocated block with the dense reference's values (one frame per volume: the room circuit,
+    the sweep and views close to walls), and fewer blocks than the old ±trunc cube rule."""
+    mesh, frames = room_scene
+    from fusion_scene import render_depth
+
+    views = frames if voxel == 0.04 else frames[::5]
+    views = views + sweep_scene[1][::3]
+    W, H = 64, 48
+    Kn = np.array([[0.9 * W, 0, W / 2], [0, 0.9 * W, H / 2], [0, 0, 1.0]])
+    for eye, target in NEAR_VIEWS:
+        T = look_at(eye, target)
+        views = views + [(render_depth(mesh, Kn, T, W, H), Kn, T)]
+    n_band = n_blocks = n_cube = n_xor = n_diff = 0
+    r = 8
+    ar = np.arange(r)
+    local = np.stack(np.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
+    for d, K, T in views:
+        f = TSDFFuser(voxel_size=voxel)
+        f.integrate(d, K, T)
+        dense = DenseTSDFVolume((-2.2, -2.0, -0.7), (2.2, 2.0, 3.2), voxel)
+        dense.integrate(d, K, invert_pose(T))
+        coords, t, w, _ = _sorted_dump(f)
+        vox = (coords[:, None, :] * r + local[None]).reshape(-1, 3)
+        t, w = t.reshape(-1), w.reshape(-1)
+        band = (w > 0) & (np.abs(t) < 1)
+        dense_band = (dense.weight > 0) & (dense.tsdf.abs() < 1)
+        # every band voxel of the dense reference lies in an allocated block (exact) ...
+        dense_idx = np.stack(np.nonzero(dense_band.reshape(dense.dims).numpy()), 1) + dense.origin_index
+        need = np.unique(encode_keys(np.floor_divide(dense_idx, r)))
+        assert len(need) > 0 and np.isin(need, encode_keys(coords)).all()
+        # ... and the sparse volume holds the same band with the same values, up to the odd voxel
+        # whose projection rounds onto the neighbouring pixel (block origin + offset vs the dense
+        # grid's own float32 points)
+        key = lambda v: (v[:, 0] * 4096 + v[:, 1]) * 4096 + v[:, 2]  # noqa: E731
+        a, b = key(vox[band] + 2048), key(dense_idx + 2048)
+        assert len(b) > 100
+        n_xor += len(np.setxor1d(a, b))
+        t_ref, w_ref = dense.values_at(vox)
+        same = (np.abs(w - w_ref) <= 1e-6) & (np.abs(t - t_ref) <= 1e-5)
+        n_diff += int((~same).sum())  # (the old cube rule: 25 of 8771 in the third near view, too)
+        n_band += int(band.sum())
+        n_blocks += f.n_blocks
+        n_cube += _cube_rule_blocks(d, K, T, voxel, f.volume.trunc)
+    assert n_band > 20_000
+    assert n_xor <= 3e-3 * n_band and n_diff <= 3e-3 * n_band, (n_xor, n_diff, n_band)
+    assert n_blocks < 0.95 * n_cube, (n_blocks, n_cube)  # 4 cm: 0.78, 2 cm: 0.92

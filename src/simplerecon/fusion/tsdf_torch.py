@@ -246,7 +246,8 @@ class TorchTSDFVolume:
                 indexing="ij",
             )
             pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])  # [3, H*W]
-            Kinv = torch.as_tensor(np.linalg.inv(K), device=self.device)
+            self._Kinv = np.linalg.inv(K)
+            Kinv = torch.as_tensor(self._Kinv, device=self.device)
             self._rays = (Kinv @ pix).to(torch.float32).contiguous()
             self._rays_key = key
         return self._rays
@@ -285,67 +286,88 @@ class TorchTSDFVolume:
         return buf[:numel]
 
     def _touched_blocks(self, depth: torch.Tensor, valid: torch.Tensor, rays: torch.Tensor, wTc: np.ndarray):
-        """Unique block coords [M, 3] touched by the valid depth points ± truncation (axis-aligned
-        cube), with their per-axis bounds (python lists).
+        """Unique block coords [M, 3] that the truncation band of the valid depth points can reach,
+        with their per-axis bounds (python lists).
 
-        ``depth``: [H*W] metres, 0 where invalid; ``valid``: [H*W] 0/1 float.
+        A voxel is in the band of pixel p (depth d) when it projects into p and its camera z lies in
+        (d - trunc, d + trunc): it lies in the piece of p's viewing cone between those depths. That
+        piece is covered by the world-axis box around the pixel-centre ray segment
+        ``z ray, z in [d - trunc, d + trunc]``, widened per axis by the largest offset of the pixel
+        footprint at depth d + trunc (half a pixel each way). Much tighter than the cube
+        ``point ± trunc`` (the segment is thin across the ray), yet conservative: every voxel the
+        official rule updates with |sdf| < trunc lies in a returned block.
+
+        ``depth``: [H*W] metres, 0 where invalid; ``valid``: [H*W] 0/1 float. Needs the pixel
+        footprint of the last ``_pixel_rays`` call (``self._Kinv``).
         """
         dev = self.device
         HW = depth.shape[0]
         inv = 1.0 / self.block_size
-        A = torch.as_tensor(wTc[:3, :3] * inv, dtype=torch.float32, device=dev)
+        R = wTc[:3, :3]
+        A = torch.as_tensor(R * inv, dtype=torch.float32, device=dev)
         c = torch.as_tensor(wTc[:3, 3] * inv, dtype=torch.float32, device=dev)
-        # Point in block units: q = (R ray d + t) / block_size, laid out [3, H*W].
-        q = torch.mm(A, rays, out=self._ws("q", (3, HW)))
-        q.mul_(depth).add_(c[:, None])
-        tq = self.trunc * inv
-        lo = torch.sub(q, tq, out=self._ws("lo", (3, HW))).floor_()
-        hi = q.add_(tq).floor_()
+        # Footprint: camera offsets Kinv[:, :2] (du, dv) z with |du|, |dv| <= 1/2; per world axis at
+        # most kappa_i z (block units). A small slack covers float rounding of the voxel projection.
+        M = R @ self._Kinv[:, :2]
+        kappa = 0.5 * np.abs(M).sum(1) * inv
+        slack = 1e-4 + 1e-6 * float(np.abs(wTc[:3, 3]).max()) * inv
+        kap = torch.as_tensor(kappa, dtype=torch.float32, device=dev)[:, None]
+        kconst = torch.as_tensor(kappa * self.trunc + slack, dtype=torch.float32, device=dev)[:, None]
+        # g = R ray / block_size; centre q = g d + c; half extent e = trunc |g| + kappa (d + trunc).
+        g = torch.mm(A, rays, out=self._ws("g", (3, HW)))
+        q = torch.mul(g, depth, out=self._ws("q", (3, HW))).add_(c[:, None])
+        e = g.abs_().mul_(self.trunc).addcmul_(kap, depth[None]).add_(kconst)
+        lo = torch.sub(q, e, out=self._ws("lo", (3, HW))).floor_()
+        hi = q.add_(e).floor_()
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
         # sent to a dump bin below.
         gmin = [int(v) for v in lo.amin(1).tolist()]
         gmax = [int(v) for v in hi.amax(1).tolist()]
+        span = torch.sub(hi, lo, out=e)  # blocks spanned - 1, per axis
+        k = int(span.amax()) + 1  # at most k blocks per axis per pixel (usually 2)
         nx, ny, nz = (gmax[i] - gmin[i] + 1 for i in range(3))
         ncell = nx * ny * nz
-        # The cube (side 2 trunc < block side) touches at most 2 blocks per axis: its low block and
-        # a "spills into the next block" bit per axis. a = 2 (lo - gmin) + spill = lo + hi - 2 gmin
-        # packs both; dedupe the (low block, spill) codes with one bincount, then expand the few
-        # survivors to their corner blocks.
-        g2 = torch.as_tensor([2.0 * v for v in gmin], dtype=torch.float32, device=dev)
-        a = lo.add_(hi).sub_(g2[:, None])  # [3, H*W] integers in [0, 2 n)
-        dump = 8 * ncell
+        # Each pixel's box: its low block and its span (0 .. k-1) per axis. a = k (lo - gmin) + span
+        # = (k - 1) lo + hi - k gmin packs both; dedupe the (low block, span) codes with one
+        # bincount, then expand the few survivors to the blocks of their boxes.
+        gk = torch.as_tensor([k * float(v) for v in gmin], dtype=torch.float32, device=dev)
+        a = lo.mul_(float(k - 1)).add_(hi).sub_(gk[:, None])  # [3, H*W] integers in [0, k n)
+        kk = k * k * k
+        dump = kk * ncell
+        sx, sy = float(k * k * ny * nz), float(k * nz)
         if dump + 1 < _F32_EXACT:
-            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], device=dev)
+            s = torch.tensor([[sx, sy, 1.0]], device=dev)
             code = torch.mm(s, a, out=self._ws("code", (1, HW)))[0]
             # invalid -> dump bin: code * valid + dump * (1 - valid)
             code.mul_(valid).add_(torch.mul(valid, -float(dump), out=self._ws("hw", (HW,))).add_(float(dump)))
         else:
-            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], dtype=torch.float64, device=dev)
+            s = torch.tensor([[sx, sy, 1.0]], dtype=torch.float64, device=dev)
             code = torch.mm(s, a.double())[0]
             code.mul_(valid).add_(valid.double().mul(-float(dump)).add_(float(dump)))
         code_i = self._ws("code_i", (HW,), torch.int64)
         code_i.copy_(code)
         cnt = torch.bincount(code_i, minlength=dump + 1)[:dump]
         u = torch.nonzero(cnt).squeeze(1)
-        ax = u // (4 * ny * nz)
-        ay = (u // (2 * nz)) % (2 * ny)
-        az = u % (2 * nz)
-        cell = torch.stack([ax >> 1, ay >> 1, az >> 1], 1)  # [U, 3]
-        spill = torch.stack([ax & 1, ay & 1, az & 1], 1)
-        corners = self._work.get("corners")
+        ax = u // (k * k * ny * nz)
+        ay = (u // (k * nz)) % (k * ny)
+        az = u % (k * nz)
+        cell = torch.stack([ax // k, ay // k, az // k], 1)  # [U, 3]
+        spn = torch.stack([ax % k, ay % k, az % k], 1)
+        corners = self._work.get(("corners", k))
         if corners is None:
             corners = torch.tensor(
-                [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
+                [[i, j, l] for i in range(k) for j in range(k) for l in range(k)], dtype=torch.int64, device=dev
             )
-            self._work["corners"] = corners
-        b = (cell[:, None, :] + corners[None] * spill[:, None, :]).reshape(-1, 3)  # [8U, 3]
+            self._work[("corners", k)] = corners
+        # offsets beyond a box's span are clamped onto it (duplicates vanish in the dedupe below)
+        b = (cell[:, None, :] + torch.minimum(corners[None], spn[:, None, :])).reshape(-1, 3)  # [k³U, 3]
         lin = (b[:, 0] * ny + b[:, 1]) * nz + b[:, 2]
         idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
         x = idx // (ny * nz)
         y = (idx // nz) % ny
         z = idx % nz
-        g = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
-        return torch.stack([x, y, z], 1) + g, gmin, gmax
+        g0 = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
+        return torch.stack([x, y, z], 1) + g0, gmin, gmax
 
     @torch.no_grad()
     def integrate(
