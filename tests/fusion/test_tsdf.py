@@ -529,12 +529,14 @@ def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
     return len(blocks)
 
 
-@pytest.mark.parametrize("voxel", [0.04, 0.02])
-def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel):
+@pytest.mark.parametrize("voxel, tile", [(0.04, None), (0.02, None), (0.04, 4), (0.02, 3)])
+def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel, tile):
     """Blocks are allocated along each pixel's viewing cone within [d - trunc, d + trunc] only, yet
     every voxel the official rule puts in the truncation band (weight > 0, |tsdf| < 1) lies in an
     allocated block with the dense reference's values (one frame per volume: the room circuit,
-    the sweep and views close to walls), and fewer blocks than the old ±trunc cube rule."""
+    the sweep and views close to walls), and fewer blocks than the old ±trunc cube rule. ``tile``:
+    allocation on pixel tiles (the default for wide depth maps; these test images are small, so
+    by default they use single pixels), still conservative."""
     mesh, frames = room_scene
     from fusion_scene import render_depth
 
@@ -551,6 +553,7 @@ def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, s
     local = np.stack(np.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
     for d, K, T in views:
         f = TSDFFuser(voxel_size=voxel)
+        f.volume.alloc_tile = tile
         f.integrate(d, K, T)
         dense = DenseTSDFVolume((-2.2, -2.0, -0.7), (2.2, 2.0, 3.2), voxel)
         dense.integrate(d, K, invert_pose(T))
@@ -578,4 +581,5 @@ def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, s
         n_cube += _cube_rule_blocks(d, K, T, voxel, f.volume.trunc)
     assert n_band > 20_000
     assert n_xor <= 3e-3 * n_band and n_diff <= 3e-3 * n_band, (n_xor, n_diff, n_band)
-    assert n_blocks < 0.95 * n_cube, (n_blocks, n_cube)  # 4 cm: 0.78, 2 cm: 0.92
+    if tile is None:
+        assert n_blocks < 0.95 * n_cube, (n_blocks, n_cube)  # 2 cm: 0.92

@@ -1,8 +1,10 @@
 """Sparse voxel-block TSDF in PyTorch (CPU or CUDA), with the official SimpleRecon update rule.
 
-Blocks of ``res``³ voxels (default 8³) are allocated only where depth lands (each valid depth
-point ± the truncation distance), so memory follows the observed surface and no scene bounds are
-needed. Block coordinates map to slots of preallocated, growable tensors through a dense int32
+Blocks of ``res``³ voxels (default 8³) are allocated only where depth lands: along each pixel's
+viewing cone within [d - trunc, d + trunc] (a thin box around the ray segment, conservative: every
+voxel the update puts in the truncation band lies in an allocated block; wide depth maps use pixel
+tiles), so memory follows the observed surface and no scene bounds are needed. Each frame updates
+only the blocks its band reaches. Block coordinates map to slots of preallocated, growable tensors through a dense int32
 index grid over the bounding box of the allocated blocks (grown with padding when new blocks fall
 outside; O(1) vectorised lookups). Should that box become huge (very far-apart blocks), the index
 switches to a sorted int64 key table searched with ``torch.searchsorted``.
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
 
@@ -91,6 +94,9 @@ class TorchTSDFVolume:
         self.key_slots = torch.empty(0, dtype=torch.int64, device=dev)
         self._pads: dict = {}
         self._work: dict = {}
+        # Block allocation works on tiles of this many pixels squared (None: 1 below 320 pixels
+        # width, else width // 160; fewer, slightly wider boxes, cheaper for large depth maps).
+        self.alloc_tile: int | None = None
         self.chunk_blocks = 128  # voxels are updated this many blocks at a time (cache-sized)
 
     # ------------------------------------------------------------------ storage
@@ -252,6 +258,20 @@ class TorchTSDFVolume:
             self._rays_key = key
         return self._rays
 
+    def _tile_rays(self, st: int, H: int, W: int) -> torch.Tensor:
+        """Rays through the centres of full st x st pixel tiles, float32 [3, ceil(H/st) ceil(W/st)]."""
+        key = (self._rays_key, st)
+        if getattr(self, "_tile_rays_key", None) != key:
+            v, u = torch.meshgrid(
+                torch.arange(0, H, st, dtype=torch.float64, device=self.device) + 0.5 * st,
+                torch.arange(0, W, st, dtype=torch.float64, device=self.device) + 0.5 * st,
+                indexing="ij",
+            )
+            pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])
+            self._trays = (torch.as_tensor(self._Kinv, device=self.device) @ pix).to(torch.float32).contiguous()
+            self._tile_rays_key = key
+        return self._trays
+
     def _padded(self, name: str, H: int, W: int, channels: int = 0) -> torch.Tensor:
         """A reusable zero-bordered [(H + 2), (W + 2)(, C)] buffer (border stays 0)."""
         key = (name, H, W, channels)
@@ -301,72 +321,106 @@ class TorchTSDFVolume:
         footprint of the last ``_pixel_rays`` call (``self._Kinv``).
         """
         dev = self.device
-        HW = depth.shape[0]
         inv = 1.0 / self.block_size
         R = wTc[:3, :3]
         A = torch.as_tensor(R * inv, dtype=torch.float32, device=dev)
         c = torch.as_tensor(wTc[:3, 3] * inv, dtype=torch.float32, device=dev)
-        # Footprint: camera offsets Kinv[:, :2] (du, dv) z with |du|, |dv| <= 1/2; per world axis at
-        # most kappa_i z (block units). A small slack covers float rounding of the voxel projection.
+        H, W = self._rays_key[:2]
+        st = max(1, W // 160) if self.alloc_tile is None else max(1, int(self.alloc_tile))
+        if st > 1:
+            # Tiles of st x st pixels: the band pieces of a tile's pixels all lie in the tile's
+            # cone between (min valid depth) - trunc and (max depth) + trunc.
+            dmax = F.max_pool2d(depth.view(1, 1, H, W), st, st, ceil_mode=True).reshape(-1)
+            neg = torch.add(valid, -1.0, out=self._ws("hw", (depth.shape[0],))).mul_(1e9).sub_(depth)
+            dmin = F.max_pool2d(neg.view(1, 1, H, W), st, st, ceil_mode=True).reshape(-1).neg_()
+            valid = (dmax > 0).to(torch.float32)
+            dmin.mul_(valid)
+            half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
+            depth = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
+            half.add_(self.trunc)
+            rays = self._tile_rays(st, H, W)
+        else:
+            dmax, half = depth, None
+        HW = depth.shape[0]
+        # Footprint: camera offsets Kinv[:, :2] (du, dv) z with |du|, |dv| <= st / 2; per world axis
+        # at most kappa_i z (block units). A small slack covers float rounding of the projection.
         M = R @ self._Kinv[:, :2]
-        kappa = 0.5 * np.abs(M).sum(1) * inv
+        kappa = 0.5 * st * np.abs(M).sum(1) * inv
         slack = 1e-4 + 1e-6 * float(np.abs(wTc[:3, 3]).max()) * inv
         kap = torch.as_tensor(kappa, dtype=torch.float32, device=dev)[:, None]
         kconst = torch.as_tensor(kappa * self.trunc + slack, dtype=torch.float32, device=dev)[:, None]
-        # g = R ray / block_size; centre q = g d + c; half extent e = trunc |g| + kappa (d + trunc).
+        # g = R ray / block_size; centre q = g d + c; half extent e = half |g| + kappa (dmax + trunc)
+        # with half = trunc (+ half the tile's depth range).
         g = torch.mm(A, rays, out=self._ws("g", (3, HW)))
         q = torch.mul(g, depth, out=self._ws("q", (3, HW))).add_(c[:, None])
-        e = g.abs_().mul_(self.trunc).addcmul_(kap, depth[None]).add_(kconst)
+        e = g.abs_()
+        if half is None:
+            e.mul_(self.trunc)
+        else:
+            e.mul_(half)
+        e.addcmul_(kap, dmax[None]).add_(kconst)
         lo = torch.sub(q, e, out=self._ws("lo", (3, HW))).floor_()
         hi = q.add_(e).floor_()
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
         # sent to a dump bin below.
         gmin = [int(v) for v in lo.amin(1).tolist()]
         gmax = [int(v) for v in hi.amax(1).tolist()]
-        span = torch.sub(hi, lo, out=e)  # blocks spanned - 1, per axis
-        k = int(span.amax()) + 1  # at most k blocks per axis per pixel (usually 2)
         nx, ny, nz = (gmax[i] - gmin[i] + 1 for i in range(3))
         ncell = nx * ny * nz
-        # Each pixel's box: its low block and its span (0 .. k-1) per axis. a = k (lo - gmin) + span
-        # = (k - 1) lo + hi - k gmin packs both; dedupe the (low block, span) codes with one
-        # bincount, then expand the few survivors to the blocks of their boxes.
-        gk = torch.as_tensor([k * float(v) for v in gmin], dtype=torch.float32, device=dev)
-        a = lo.mul_(float(k - 1)).add_(hi).sub_(gk[:, None])  # [3, H*W] integers in [0, k n)
-        kk = k * k * k
-        dump = kk * ncell
-        sx, sy = float(k * k * ny * nz), float(k * nz)
+        g0 = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
+        span = torch.sub(hi, lo, out=e)  # blocks spanned - 1, per axis
+        # Boxes spanning more than 2 blocks on some axis (tiles across a depth edge, wide rays) are
+        # few: expanded one by one below. The rest: the compact code.
+        wide = torch.nonzero(span.amax(0).mul_(valid) > 1).squeeze(1)
+        extra = None
+        if wide.numel():
+            lo_w = lo.index_select(1, wide).T.to(torch.int64) - g0  # [Nw, 3]
+            sp_w = span.index_select(1, wide).T.to(torch.int64)
+            kw = int(sp_w.max()) + 1
+            ar = torch.arange(kw, device=dev)
+            offs = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
+            bw = (lo_w[:, None, :] + torch.minimum(offs[None], sp_w[:, None, :])).reshape(-1, 3)
+            extra = (bw[:, 0] * ny + bw[:, 1]) * nz + bw[:, 2]
+            valid = valid.clone()
+            valid[wide] = 0.0
+        # Each remaining box: its low block and a "spills into the next block" bit per axis.
+        # a = 2 (lo - gmin) + spill = lo + hi - 2 gmin packs both; dedupe the (low block, spill)
+        # codes with one bincount, then expand the few survivors to their corner blocks.
+        g2 = torch.as_tensor([2.0 * v for v in gmin], dtype=torch.float32, device=dev)
+        a = lo.add_(hi).sub_(g2[:, None])  # [3, H*W] integers in [0, 2 n) (valid boxes)
+        dump = 8 * ncell
         if dump + 1 < _F32_EXACT:
-            s = torch.tensor([[sx, sy, 1.0]], device=dev)
+            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], device=dev)
             code = torch.mm(s, a, out=self._ws("code", (1, HW)))[0]
             # invalid -> dump bin: code * valid + dump * (1 - valid)
             code.mul_(valid).add_(torch.mul(valid, -float(dump), out=self._ws("hw", (HW,))).add_(float(dump)))
         else:
-            s = torch.tensor([[sx, sy, 1.0]], dtype=torch.float64, device=dev)
+            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], dtype=torch.float64, device=dev)
             code = torch.mm(s, a.double())[0]
             code.mul_(valid).add_(valid.double().mul(-float(dump)).add_(float(dump)))
         code_i = self._ws("code_i", (HW,), torch.int64)
         code_i.copy_(code)
         cnt = torch.bincount(code_i, minlength=dump + 1)[:dump]
         u = torch.nonzero(cnt).squeeze(1)
-        ax = u // (k * k * ny * nz)
-        ay = (u // (k * nz)) % (k * ny)
-        az = u % (k * nz)
-        cell = torch.stack([ax // k, ay // k, az // k], 1)  # [U, 3]
-        spn = torch.stack([ax % k, ay % k, az % k], 1)
-        corners = self._work.get(("corners", k))
+        ax = u // (4 * ny * nz)
+        ay = (u // (2 * nz)) % (2 * ny)
+        az = u % (2 * nz)
+        cell = torch.stack([ax >> 1, ay >> 1, az >> 1], 1)  # [U, 3]
+        spill = torch.stack([ax & 1, ay & 1, az & 1], 1)
+        corners = self._work.get("corners")
         if corners is None:
             corners = torch.tensor(
-                [[i, j, l] for i in range(k) for j in range(k) for l in range(k)], dtype=torch.int64, device=dev
+                [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
             )
-            self._work[("corners", k)] = corners
-        # offsets beyond a box's span are clamped onto it (duplicates vanish in the dedupe below)
-        b = (cell[:, None, :] + torch.minimum(corners[None], spn[:, None, :])).reshape(-1, 3)  # [k³U, 3]
+            self._work["corners"] = corners
+        b = (cell[:, None, :] + corners[None] * spill[:, None, :]).reshape(-1, 3)  # [8U, 3]
         lin = (b[:, 0] * ny + b[:, 1]) * nz + b[:, 2]
+        if extra is not None:
+            lin = torch.cat([lin, extra])
         idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
         x = idx // (ny * nz)
         y = (idx // nz) % ny
         z = idx % nz
-        g0 = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
         return torch.stack([x, y, z], 1) + g0, gmin, gmax
 
     @torch.no_grad()
