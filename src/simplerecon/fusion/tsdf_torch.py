@@ -94,8 +94,8 @@ class TorchTSDFVolume:
         self.key_slots = torch.empty(0, dtype=torch.int64, device=dev)
         self._pads: dict = {}
         self._work: dict = {}
-        # Block allocation works on tiles of this many pixels squared (None: 1 below 320 pixels
-        # width, else width // 160; fewer, slightly wider boxes, cheaper for large depth maps).
+        # Block allocation works on tiles of this many pixels squared (None: chosen from the pixels
+        # a block covers at max depth; fewer, slightly wider boxes, cheaper for large depth maps).
         self.alloc_tile: int | None = None
         self.chunk_blocks = 128  # voxels are updated this many blocks at a time (cache-sized)
 
@@ -326,7 +326,15 @@ class TorchTSDFVolume:
         A = torch.as_tensor(R * inv, dtype=torch.float32, device=dev)
         c = torch.as_tensor(wTc[:3, 3] * inv, dtype=torch.float32, device=dev)
         H, W = self._rays_key[:2]
-        st = max(1, W // 160) if self.alloc_tile is None else max(1, int(self.alloc_tile))
+        if self.alloc_tile is None:
+            # Tiles pay off only where a block covers many pixels even at max depth (measured on
+            # CPU: 640x480 at 4 cm, ~60 px per block: 4 x 4 tiles; 2 cm or 256x192: single pixels,
+            # wider tile boxes would span > 2 blocks per axis and cost more than they save).
+            f = 1.0 / max(abs(self._Kinv[0, 0]), abs(self._Kinv[1, 1]))
+            px_per_block = f * self.block_size / self.max_depth
+            st = int(px_per_block // 13) if px_per_block >= 40 else 1
+        else:
+            st = max(1, int(self.alloc_tile))
         if st > 1:
             # Tiles of st x st pixels: the band pieces of a tile's pixels all lie in the tile's
             # cone between (min valid depth) - trunc and (max depth) + trunc.
