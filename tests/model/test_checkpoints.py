@@ -164,3 +164,19 @@ def test_model_config_validation():
     with pytest.raises(ValueError, match="unknown model preset"):
         build_model("resnet")
     assert OfficialOptions(a=1).a == 1
+
+
+def test_saved_model_file_is_world_readable(tmp_path):
+    """Shipped weights must be readable by other users (not mkstemp's 0600)."""
+    import os
+    import stat
+
+    from simplerecon.model import build_model, save_model
+
+    old = os.umask(0o022)
+    try:
+        p = save_model(build_model("lite"), tmp_path / "m.safetensors")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o644
+    assert not [q for q in tmp_path.iterdir() if q.name != "m.safetensors"]

@@ -22,7 +22,6 @@ import io
 import json
 import os
 import pickle
-import tempfile
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping, Optional, Union
@@ -389,23 +388,16 @@ def save_model(model: DepthModel, path: Union[str, os.PathLike]) -> Path:
     """
     from safetensors.torch import save_file
 
+    from simplerecon.io import atomic_path, atomic_write_text
+
     path = Path(path)
     folder_mode = path.suffix != ".safetensors"
     target = path / "model.safetensors" if folder_mode else path
     target.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
     meta = {"format": FORMAT_TAG, "config": model.config.to_json()}
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(sd, tmp, metadata=meta)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(target) as tmp:
+        save_file(sd, str(tmp), metadata=meta)
     if folder_mode:
-        fd, tmp = tempfile.mkstemp(dir=path, prefix="config.json", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(model.config.to_dict(), f, indent=2, sort_keys=True)
-        os.replace(tmp, path / "config.json")
+        atomic_write_text(path / "config.json", json.dumps(model.config.to_dict(), indent=2, sort_keys=True))
     return target
