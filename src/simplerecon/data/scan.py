@@ -125,6 +125,16 @@ def resize_nearest(img: np.ndarray, size: Size) -> np.ndarray:
     return img[ys][:, xs]
 
 
+def read_text_file(path: Path, what: str) -> str:
+    """Text of a small input file; :class:`ScanError` naming the file (as a ``what`` file) if missing or unreadable."""
+    try:
+        return Path(path).read_text()
+    except FileNotFoundError:
+        raise ScanError(f"{path}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScanError(f"{path}: cannot read {what} file ({type(e).__name__}: {e})") from None
+
+
 def read_color(path: Path) -> np.ndarray:
     """Read an image file as uint8 RGB [H, W, 3]; :class:`ScanError` naming the file if unreadable."""
     try:
@@ -179,12 +189,7 @@ def read_matrix_file(path: Path, what: str = "matrix") -> np.ndarray:
     Raises :class:`ScanError` naming the file if it is missing, unreadable, ragged or empty.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ScanError(f"{path}: {what} file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ScanError(f"{path}: cannot read {what} file ({type(e).__name__}: {e})") from None
+    text = read_text_file(path, what)
     rows = []
     for n, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].replace(",", " ").strip()

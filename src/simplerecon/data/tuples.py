@@ -44,7 +44,7 @@ from simplerecon.data.keyframes import (
     gather_distinct_frames,
     select_sources,
 )
-from simplerecon.data.scan import Scan, ScanError
+from simplerecon.data.scan import Scan, ScanError, read_text_file
 from simplerecon.geometry import pairwise_pose_measures
 from simplerecon.io import atomic_write_text
 
@@ -308,12 +308,7 @@ def read_tuples(path: str | os.PathLike, num_sources: int | None = None) -> list
     at least name a scan, a reference and one source. :class:`ScanError` names the file and line.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ScanError(f"{path}: tuple file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ScanError(f"{path}: cannot read tuple file ({type(e).__name__}: {e})") from None
+    text = read_text_file(path, "tuple")
     out = []
     for n, line in enumerate(text.splitlines(), 1):
         parts = line.split("#", 1)[0].split()
