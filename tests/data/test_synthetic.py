@@ -231,3 +231,20 @@ def test_gpu_camera_effects_match_numpy_reference():
     np.testing.assert_array_equal(np.isfinite(depth), np.isfinite(depth2))
     assert np.abs(img.astype(int) - ref).mean() < 6.0  # same exposure, tone curve, vignetting; noise differs
     assert 40 < img.mean() < 200 and img.std() > 10  # auto exposure gives a usable photo
+
+
+def test_torch_compiler_stack_imports_after_a_gl_context():
+    """Mesa's LLVM (EGL) and triton's LLVM must coexist: torchvision.ops (-> torch._dynamo -> triton)
+    imported after a GL context used to segfault. Run in a fresh process so the import order is real."""
+    import subprocess
+    import sys
+
+    code = (
+        "from simplerecon.data.synthetic.render import available_backends\n"
+        "assert 'gl' in available_backends(), 'no EGL context'\n"
+        "import torchvision.ops\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")

@@ -158,9 +158,26 @@ def _face_rotations() -> list[np.ndarray]:
     return out
 
 
+def _preload_triton() -> None:
+    """Load triton's LLVM before Mesa's.
+
+    Mesa's llvmpipe (the EGL context) and triton (imported lazily by ``torch._dynamo``, e.g. via
+    torchvision) each bring an LLVM; loading triton's *after* an EGL context exists segfaults. Loaded
+    first, both coexist, so do it whenever a GL context is made in a process that has torch.
+    """
+    try:
+        import importlib.util
+
+        if importlib.util.find_spec("triton") is not None:
+            import triton  # noqa: F401
+    except Exception:  # triton absent or broken: nothing to protect against
+        pass
+
+
 def _gl_context():
     import moderngl
 
+    _preload_triton()
     return moderngl.create_standalone_context(backend="egl")
 
 
