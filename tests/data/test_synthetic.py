@@ -112,13 +112,25 @@ def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
         diff = np.abs(t_hit[ok] - depth[ok])
         assert np.median(diff) < 0.001
         assert np.mean(diff < 0.005) > 0.97  # only pixels on depth edges differ
+    # like ScanNet's, the GT mesh is the observed part of the room; the whole room is beside it
+    from simplerecon.data.synthetic.writer import full_mesh_path
+    from simplerecon.evaluation.visibility import observed_vertex_mask
+
+    full = trimesh.load(full_mesh_path(scan.root if hasattr(scan, "root") else synthetic_scan_dir), process=False)
+    assert full.area > 1.5 * mesh.area
+    frames = scan.frames
+    depths_Ks = [f.load_depth() for f in frames]
+    seen = observed_vertex_mask(mesh.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames])
+    assert seen.mean() > 0.8  # faces need 2 of 3 seen vertices: border vertices may be unseen
+    seen_full = observed_vertex_mask(full.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames])
+    assert seen_full.mean() < 0.7
 
 
 def test_same_seed_gives_identical_files_and_resume_keeps_frames(tmp_path):
     a = generate_scan(tmp_path / "a", seed=7, n_frames=4, width=64, height=48)
     b = generate_scan(tmp_path / "b", seed=7, n_frames=4, width=64, height=48)
     da, db = _digest(a), _digest(b)
-    assert len(da) == 3 * 4 + 7 and da == db  # frames, 4 calibration files, metadata, mesh, settings
+    assert len(da) == 3 * 4 + 8 and da == db  # frames, 4 calibration files, metadata, 2 meshes, settings
     # interrupt: lose frame 2 and the completion marker; frame 0 must not be rewritten
     for p in a.glob("sensor_data/frame-000002.*"):
         p.unlink()

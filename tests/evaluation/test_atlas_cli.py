@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from conftest import grid_plane
+from eval_scene import grid_plane
 
 from simplerecon.cli import main
 from simplerecon.data.formats.writers import write_depth_png, write_scannet

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
-from conftest import grid_plane
+from eval_scene import grid_plane
 
 from simplerecon.data.scan import ScanError
 from simplerecon.evaluation import MESH_METRIC_KEYS, VisibilityVolume, mesh_metrics

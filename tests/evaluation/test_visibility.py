@@ -106,3 +106,26 @@ def test_save_load_and_transformerfusion_files(tmp_path):
         VisibilityVolume.from_transformerfusion(tmp_path / "occlusion_mask.npy", tmp_path / "missing.txt")
     with pytest.raises(ScanError, match="nothing.npz"):
         VisibilityVolume.load(tmp_path / "nothing.npz")
+
+
+def test_crop_to_observed_keeps_the_seen_wall_only():
+    from simplerecon.evaluation import crop_to_observed
+    from simplerecon.evaluation.visibility import observed_vertex_mask
+
+    # a box room 6 m wide, camera at the centre looking +z: it sees part of the front wall only
+    front = wall(z=2.0)
+    back = wall(z=-2.0)
+    room = trimesh.util.concatenate([front, back])
+    depth = MeshRaycaster(room).render_depth(K, np.eye(4), SIZE)
+    depth[:, :32] = np.nan  # the left half of the image measured nothing
+    crop = crop_to_observed(room, [depth], [K], [np.eye(4)], max_edge=0.05)
+    v = np.asarray(crop.vertices)
+    assert len(v) > 100
+    np.testing.assert_allclose(v[:, 2], 2.0, atol=1e-6)  # nothing of the back wall
+    # seen region: x in [0, 32/50 * 2] = [0, 1.28] m, |y| <= 24/50 * 2 = 0.96 m (+ one 5 cm edge)
+    assert v[:, 0].min() >= -0.05 and v[:, 0].max() <= 1.28 + 0.05
+    assert np.abs(v[:, 1]).max() <= 0.96 + 0.05
+    assert crop.area == pytest.approx(1.28 * 1.92, rel=0.1)
+    # the per-point rule: on the surface yes, 10 cm in front or behind it no, outside the image no
+    pts = np.array([[0.5, 0.0, 2.0], [0.5, 0.0, 1.9], [0.5, 0.0, 2.1], [-0.5, 0.0, 2.0], [3.0, 0.0, 2.0]])
+    np.testing.assert_array_equal(observed_vertex_mask(pts, [depth], [K], [np.eye(4)]), [True, False, False, False, False])

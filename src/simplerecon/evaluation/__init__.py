@@ -18,6 +18,7 @@ _LAZY = {
     "MESH_METRIC_KEYS": "simplerecon.evaluation.mesh",
     "PROTOCOLS": "simplerecon.evaluation.mesh",
     "VisibilityVolume": "simplerecon.evaluation.visibility",
+    "crop_to_observed": "simplerecon.evaluation.visibility",
     "atlas_metrics": "simplerecon.evaluation.atlas",
     "MeshRaycaster": "simplerecon.evaluation.raycast",
 }

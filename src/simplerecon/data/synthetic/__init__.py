@@ -162,7 +162,7 @@ def _task(args) -> tuple[int, int]:
 def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     """Create the scene folder and write the parts that do not need rendering (intrinsics, GT
     mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing)."""
-    from simplerecon.data.synthetic.writer import write_intrinsics, write_mesh
+    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path, write_intrinsics, write_mesh
 
     import json
     from dataclasses import asdict
@@ -190,18 +190,53 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
     if not (scene_dir / "intrinsic" / "intrinsic_depth.txt").is_file():
         write_intrinsics(scene_dir, K)
-    if not (scene_dir / f"{scene_dir.name}_vh_clean_2.ply").is_file():
-        write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size).gt_trimesh())
+    full, gt = full_mesh_path(scene_dir), gt_mesh_path(scene_dir)
+    if not full.is_file():
+        if gt.is_file():  # layout of older versions: vh_clean_2 was the whole room
+            os.replace(gt, full)
+        else:
+            write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size).gt_trimesh())
     return scene_dir
 
 
+def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None) -> Path:
+    """Write ``<scene>_vh_clean_2.ply``: the part of ``<scene>_full.ply`` that the frames' GT depth
+    observed (:func:`simplerecon.evaluation.visibility.crop_to_observed`, 5 cm edges), like a
+    ScanNet GT mesh, which is fused from the capture itself. ``size``: depth resolution used."""
+    import trimesh
+
+    from simplerecon.data.formats import load_scan
+    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
+    from simplerecon.evaluation.visibility import crop_to_observed
+    from simplerecon.io import atomic_write_bytes
+
+    scene_dir = Path(scene_dir)
+    scan = load_scan(scene_dir, format="scannet")
+    depths, Ks, poses = [], [], []
+    for fr in scan.frames:
+        d, K = fr.load_depth(size)
+        depths.append(d)
+        Ks.append(K)
+        poses.append(fr.world_T_cam)
+    full = trimesh.load(full_mesh_path(scene_dir), process=False)
+    crop = crop_to_observed(full, depths, Ks, poses, max_edge=0.05)
+    out = gt_mesh_path(scene_dir)
+    atomic_write_bytes(out, trimesh.exchange.ply.export_ply(crop, encoding="binary"))
+    return out
+
+
 def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
-    """Write ``<scene>.txt`` (the completion marker) once every frame exists."""
+    """Write the observed GT mesh and ``<scene>.txt`` (the completion marker, last) once every
+    frame exists."""
     from simplerecon.data.synthetic.writer import frame_done, write_metadata
 
     missing = [i for i in range(cfg.n_frames) if not frame_done(scene_dir, i)]
     if missing:
         raise RuntimeError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
+    from simplerecon.data.synthetic.writer import gt_mesh_path
+
+    if not gt_mesh_path(scene_dir).is_file():
+        write_observed_gt_mesh(scene_dir)
     K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
     write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
 

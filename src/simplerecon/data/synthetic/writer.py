@@ -8,7 +8,9 @@
     <scene>/intrinsic/intrinsic_depth.txt      4×4 K at depthWidth × depthHeight (= colour size)
     <scene>/intrinsic/intrinsic_color.txt      4×4 K at colorWidth × colorHeight
     <scene>/intrinsic/extrinsic_{color,depth}.txt  identity
-    <scene>/<scene>_vh_clean_2.ply             ground-truth mesh (world metres, vertex colours)
+    <scene>/<scene>_full.ply                   the whole room (world metres, vertex colours)
+    <scene>/<scene>_vh_clean_2.ply             ground-truth mesh: the part of the room the frames'
+                                               depth observed (like ScanNet's), written at the end
     <scene>/<scene>.txt                        ``key = value`` metadata, written last
 
 Every file is written atomically (temporary file in the same folder, then ``os.replace``), so an
@@ -25,7 +27,7 @@ from PIL import Image
 
 from simplerecon.io import atomic_write_bytes  # re-exported (public name of this module)
 
-__all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name"]
+__all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name", "full_mesh_path", "gt_mesh_path"]
 
 
 def scene_name(seed: int) -> str:
@@ -96,9 +98,19 @@ def write_metadata(scene_dir: Path, K: np.ndarray, width: int, height: int, n_fr
     atomic_write_bytes(scene_dir / f"{scene_dir.name}.txt", ("\n".join(lines) + "\n").encode())
 
 
-def write_mesh(scene_dir: Path, mesh, max_edge: float = 0.1) -> Path:
-    """GT mesh as binary PLY ``<scene>_vh_clean_2.ply``; long edges are subdivided to at most
-    ``max_edge`` metres so that vertex-based metrics see the whole surface."""
+def full_mesh_path(scene_dir: Path) -> Path:
+    """``<scene>/<scene>_full.ply``: the complete room mesh."""
+    return Path(scene_dir) / f"{Path(scene_dir).name}_full.ply"
+
+
+def gt_mesh_path(scene_dir: Path) -> Path:
+    """``<scene>/<scene>_vh_clean_2.ply``: the observed part (the evaluation GT)."""
+    return Path(scene_dir) / f"{Path(scene_dir).name}_vh_clean_2.ply"
+
+
+def write_mesh(scene_dir: Path, mesh, max_edge: float | None = 0.1, path: Path | None = None) -> Path:
+    """Mesh as binary PLY (default ``<scene>/<scene>_full.ply``); long edges are subdivided to at
+    most ``max_edge`` metres so that vertex-based metrics see the whole surface."""
     import trimesh
 
     scene_dir = Path(scene_dir)
@@ -110,6 +122,6 @@ def write_mesh(scene_dir: Path, mesh, max_edge: float = 0.1) -> Path:
         vc = np.zeros((len(v2), 4), np.uint8)
         vc[f2.ravel()] = np.repeat(c2, 3, axis=0)
         mesh = trimesh.Trimesh(v2, f2, vertex_colors=vc, process=False)
-    out = scene_dir / f"{scene_dir.name}_vh_clean_2.ply"
+    out = Path(path) if path is not None else full_mesh_path(scene_dir)
     atomic_write_bytes(out, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     return out
