@@ -126,6 +126,44 @@ def test_fast_cost_volume_matches_straightforward(volume_cls):
         assert m0 is None and m1 is None
 
 
+@pytest.mark.parametrize("channels", [16, 32, 8])
+def test_fused_dot_kernel_matches_grid_sample_paths(channels):
+    """The fused C dot-product kernel (fast CPU path) equals the per-plane grid_sample path and the chunked
+    torch path, including sources behind the camera (masked) and samples outside the source image."""
+    import shutil
+
+    from simplerecon.model import cost_volume as cvm
+
+    if channels % 16 == 0 and shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler: the fast path uses the torch implementation")
+    torch.manual_seed(3)
+    vol = DotProductVolume(H, W, 12, 0.25, 5.0)
+    ref = torch.randn(2, channels, H, W)
+    src = torch.randn(2, M, channels, H, W)
+    src_T_ref, ref_T_src, K, invK = _geometry()
+    src_T_ref = src_T_ref.clone()
+    src_T_ref[0, 1] = torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0]))  # looks backwards: masked everywhere
+    src_T_ref[1, 2, 0, 3] = 0.4  # large baseline: many samples leave the source image
+    geo = (src_T_ref, ref_T_src, K, invK)
+    with torch.inference_mode():
+        c0, a0, _ = vol(ref, src, *geo, fast=False)
+        vol.use_kernel = False
+        c1, _, _ = vol(ref, src, *geo, fast=True)
+        vol.use_kernel = True
+        c2, a2, _ = vol(ref, src, *geo, fast=True)
+    fn = cvm._load_dot_kernel(channels) if channels % 16 == 0 else None
+    assert (fn is not None) == (channels % 16 == 0)  # built here (C compiler present); 8 channels: torch path
+    scale = max(1.0, c0.abs().max().item())
+    assert (c2 - c0).abs().max().item() <= 1e-5 * scale
+    assert (c2 - c1).abs().max().item() <= 1e-5 * scale
+    assert (a2 == a0).float().mean().item() >= 0.999
+    # the masked source contributes nothing: dropping it changes nothing
+    keep = [k for k in range(M) if k != 1]
+    with torch.inference_mode():
+        c3, _, _ = vol(ref[:1], src[:1, keep], src_T_ref[:1, keep], ref_T_src[:1, keep], K[:1, keep], invK[:1], fast=True)
+    assert (c3 - c2[:1]).abs().max().item() <= 1e-5 * scale
+
+
 def test_feature_volume_width_and_mask_semantics():
     assert mlp_input_width(7, 16) == 202
     assert mlp_input_width(2, 8) == 3 * 8 + 3 + 9 + 6 + 6

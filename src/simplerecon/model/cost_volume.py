@@ -15,7 +15,10 @@ Each has a straightforward per-plane path (as the official code, used as the ref
 fast path (``fast=True``) that processes chunks of planes at once, reuses per-pixel geometry and,
 for the MLP, splits the first linear layer so that channels constant over planes (reference
 features, reference ray, pose metadata) and over pixels (plane depth) are multiplied once.
-The full [B, M, C+..., D, H, W] tensor is never materialised.
+The full [B, M, C+..., D, H, W] tensor is never materialised. On CPU the dot-product fast path
+goes through a fused C kernel (:func:`fused_dot_volume`: warp, bilinear sampling of channels-last
+features, dot product, mask and sum over sources per pixel; no sampled features are stored), built
+once with the system C compiler; without one it falls back to the chunked grid_sample path.
 
 State-dict keys match the official ones: ``linear_ramp_1d11``, ``backprojector.pix_coords_13N``,
 ``projector.eps`` and (MLP) ``mlp.net.{0,2,4}.{weight,bias}``.
@@ -195,7 +198,13 @@ class _PlaneSweep(nn.Module):
 
 
 class DotProductVolume(_PlaneSweep):
-    """Dot-product cost volume: C[b, d] = Σ_k mask_k · <f_ref, warp_d(f_k)> (sum, not mean)."""
+    """Dot-product cost volume: C[b, d] = Σ_k mask_k · <f_ref, warp_d(f_k)> (sum, not mean).
+
+    The fast path on CPU uses the fused C kernel (:func:`fused_dot_volume`; warp coordinates in float64)
+    when it can be built, else chunks of planes through ``grid_sample``. ``use_kernel = False`` forces the latter.
+    """
+
+    use_kernel = True
 
     def forward(
         self,
@@ -226,6 +235,22 @@ class DotProductVolume(_PlaneSweep):
                 out.append((dot * (z.view(B, M, H, W) > 0).float()).sum(1))
             cost = torch.stack(out, 1)
             return cost, self._finish(cost), None
+        if self.use_kernel and ref.device.type == "cpu" and not (
+            torch.is_grad_enabled() and (ref.requires_grad or src_feats_bmchw.requires_grad)
+        ):
+            rays = ref_invK_b44.double()[:, :3, :3] @ self.backprojector.pix_coords_13N.double()  # [B,3,N]
+            P = src_K_bm44.double() @ src_T_ref_bm44.double()  # [B,M,4,4]
+            A64 = P[:, :, :3, :3] @ rays[:, None]  # [B,M,3,N]
+            eps = float(self.projector.eps.flatten()[0])
+            costs = []
+            for b in range(B):
+                c = fused_dot_volume(ref[b].reshape(C, H * W), src_feats_bmchw[b], A64[b], P[b, :, :3, 3], planes, eps)
+                if c is None:
+                    break
+                costs.append(c.view(self.num_planes, H, W))
+            if len(costs) == B:
+                cost = torch.stack(costs, 0)
+                return cost, self._finish(cost), None
         _, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
         costs = []
         for b in range(B):
@@ -469,3 +494,194 @@ class FeatureVolume(_PlaneSweep):
         cost = torch.stack(costs, 0)
         mask = torch.stack(masks, 0) if return_mask else None
         return cost, self._finish(cost), mask
+
+
+# ---------------------------------------------------------------------------------------------
+# Fused dot-product warp kernel (CPU): bilinear warp of channels-last source features, dot product
+# with the reference features, source mask and sum over sources in one pass, so the sampled features
+# are never materialised. Plain C compiled once with the system C compiler and loaded with ctypes
+# (no PyTorch headers, ~1 s to build); without a compiler the torch implementation is used.
+# Set SIMPLERECON_NO_CKERNEL=1 to disable it, SIMPLERECON_KERNEL_DIR to choose the build cache.
+
+_DOT_KERNEL_SRC = r"""
+#include <math.h>
+#include <string.h>
+
+/* NC channels as NV vectors of 16 floats (GCC/clang vector extension: AVX-512 registers where
+   available, split into narrower ones otherwise); NC must be a multiple of 16. */
+#define NV (NC / 16)
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+
+/* feats [M, H, W, NC] float (channels-last per source), ref [N, NC] float (N = H*W),
+   A [N, M, 3] double (P[:3,:3] . ray of pixel n for source k), t [M, 3] double (P[:3,3]),
+   planes [D] double. For the planes d = d0, d0 + dstep, ... < D writes cost[d, n] (float [D, N]) =
+   sum_k [z_k + eps > 0] <ref[n], bilinear_k(u - 0.5, v - 0.5)> with zero padding (grid_sample,
+   align_corners=False); (u, v, z) = d A + t projected as in geometry.project_points, in double. */
+void sr_dot_volume(const float *feats, const float *ref, const double *A, const double *t,
+                   const double *planes, int M, int H, int W, int D, int d0, int dstep, double eps,
+                   float *cost)
+{
+    const long N = (long)H * W;
+    for (int d = d0; d < D; d += dstep) {
+        const double dd = planes[d];
+        float *out = cost + (long)d * N;
+        for (long n = 0; n < N; ++n) {
+            const double *a = A + n * 3 * M;
+            v16 acc[NV];
+            for (int j = 0; j < NV; ++j) acc[j] = (v16){0};
+            int any = 0;
+            for (int k = 0; k < M; ++k, a += 3) {
+                const double cz = dd * a[2] + t[3 * k + 2];
+                const double ze = cz + eps;
+                if (!(ze > 0.0)) continue; /* source mask: point behind the source camera */
+                const double cx = dd * a[0] + t[3 * k], cy = dd * a[1] + t[3 * k + 1];
+                double u = cx, v = cy;
+                if (fabs(cz) > eps) { const double r = 1.0 / ze; u = cx * r; v = cy * r; }
+                const double ix = u - 0.5, iy = v - 0.5;
+                if (!(ix > -1.0 && ix < (double)W && iy > -1.0 && iy < (double)H)) continue;
+                const double fx = floor(ix), fy = floor(iy);
+                const int x0 = (int)fx, y0 = (int)fy;
+                const float wx1 = (float)(ix - fx), wy1 = (float)(iy - fy);
+                const float wx0 = 1.0f - wx1, wy0 = 1.0f - wy1;
+                const float *f = feats + (long)k * N * NC;
+                const int xa = x0 >= 0, xb = x0 + 1 < W;
+                if (y0 >= 0) {
+                    const float *p = f + ((long)y0 * W + x0) * NC;
+                    if (xa) for (int j = 0; j < NV; ++j) acc[j] += (wy0 * wx0) * *(const v16u *)(p + 16 * j);
+                    if (xb) for (int j = 0; j < NV; ++j) acc[j] += (wy0 * wx1) * *(const v16u *)(p + NC + 16 * j);
+                }
+                if (y0 + 1 < H) {
+                    const float *p = f + ((long)(y0 + 1) * W + x0) * NC;
+                    if (xa) for (int j = 0; j < NV; ++j) acc[j] += (wy1 * wx0) * *(const v16u *)(p + 16 * j);
+                    if (xb) for (int j = 0; j < NV; ++j) acc[j] += (wy1 * wx1) * *(const v16u *)(p + NC + 16 * j);
+                }
+                any = 1;
+            }
+            float s = 0.0f;
+            if (any) {
+                v16 prod = acc[0] * *(const v16u *)(ref + n * NC);
+                for (int j = 1; j < NV; ++j) prod += acc[j] * *(const v16u *)(ref + n * NC + 16 * j);
+                for (int c = 0; c < 16; ++c) s += prod[c];
+            }
+            out[n] = s;
+        }
+    }
+}
+"""
+
+_dot_kernels: dict = {}
+_kernel_pool = None
+
+
+def _kernel_cache_dir() -> str:
+    import os
+
+    d = os.environ.get("SIMPLERECON_KERNEL_DIR")
+    if not d:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        d = os.path.join(base, "simplerecon", "kernels")
+    return d
+
+
+def _cpu_signature() -> str:
+    import platform
+
+    sig = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    sig += line.strip()
+                    break
+    except OSError:
+        pass
+    return sig
+
+
+def _load_dot_kernel(channels: int):
+    """ctypes function of the fused kernel for ``channels`` feature channels, or None (no compiler, disabled)."""
+    if channels in _dot_kernels:
+        return _dot_kernels[channels]
+    import ctypes
+    import hashlib
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    fn = None
+    if os.environ.get("SIMPLERECON_NO_CKERNEL", "") not in ("1", "true", "yes"):
+        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+        flags = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fPIC", "-shared",
+                 f"-DNC={int(channels)}"]
+        try:
+            if cc is None:
+                raise OSError("no C compiler")
+            key = hashlib.sha256("\0".join([_DOT_KERNEL_SRC, cc, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
+            d = _kernel_cache_dir()
+            try:
+                os.makedirs(d, exist_ok=True)
+            except OSError:
+                d = os.path.join(tempfile.gettempdir(), "simplerecon_kernels")
+                os.makedirs(d, exist_ok=True)
+            so = os.path.join(d, f"dot_volume_{key}.so")
+            if not os.path.isfile(so):
+                with tempfile.TemporaryDirectory(dir=d) as tmp:
+                    src = os.path.join(tmp, "dot_volume.c")
+                    with open(src, "w") as fh:
+                        fh.write(_DOT_KERNEL_SRC)
+                    out = os.path.join(tmp, "dot_volume.so")
+                    res = subprocess.run([cc, *flags, src, "-o", out, "-lm"], capture_output=True, text=True, timeout=120)
+                    if res.returncode != 0:
+                        raise OSError(res.stderr[-500:])
+                    os.replace(out, so)  # atomic: concurrent builders agree
+            lib = ctypes.CDLL(so)
+            fn = lib.sr_dot_volume
+            vp, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+            fn.argtypes = [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp]
+            fn.restype = None
+        except (OSError, subprocess.SubprocessError, AttributeError):
+            fn = None
+    _dot_kernels[channels] = fn
+    return fn
+
+
+def _run_parallel(jobs) -> None:
+    """Run callables on Python threads (ctypes releases the GIL); the pool is per process (fork-safe)."""
+    global _kernel_pool
+    import os
+
+    if len(jobs) == 1:
+        jobs[0]()
+        return
+    if _kernel_pool is None or _kernel_pool[0] != os.getpid() or _kernel_pool[1] < len(jobs):
+        from concurrent.futures import ThreadPoolExecutor
+
+        _kernel_pool = (os.getpid(), len(jobs), ThreadPoolExecutor(max_workers=len(jobs), thread_name_prefix="sr-kernel"))
+    for f in [_kernel_pool[2].submit(j) for j in jobs]:
+        f.result()
+
+
+def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: torch.Tensor, t_m3: torch.Tensor,
+                     planes_d: torch.Tensor, eps: float) -> Optional[torch.Tensor]:
+    """Dot-product cost volume [D, N] of one batch element with the fused C kernel, or None if unavailable.
+
+    ``ref_cn`` [C, N] and ``src_feats_mchw`` [M, C, H, W] float32 features; ``A_m3n`` [M, 3, N] and ``t_m3``
+    [M, 3] (float64) the projection of a point d·ray as d·A + t; ``planes_d`` [D] depths (metres).
+    """
+    M, C, H, W = src_feats_mchw.shape
+    fn = _load_dot_kernel(C) if C % 16 == 0 else None
+    if fn is None:
+        return None
+    feats = src_feats_mchw.detach().float().permute(0, 2, 3, 1).contiguous()  # [M, H, W, C]
+    ref = ref_cn.detach().float().t().contiguous()  # [N, C]
+    A = A_m3n.detach().double().permute(2, 0, 1).contiguous()  # [N, M, 3]
+    t = t_m3.detach().double().contiguous()
+    planes = planes_d.detach().double().contiguous()
+    D = planes.numel()
+    cost = torch.empty(D, H * W, dtype=torch.float32)
+    nt = max(1, min(torch.get_num_threads(), D))
+    args = [feats.data_ptr(), ref.data_ptr(), A.data_ptr(), t.data_ptr(), planes.data_ptr(), M, H, W, D]
+    _run_parallel([lambda i=i: fn(*args, i, nt, float(eps), cost.data_ptr()) for i in range(nt)])
+    return cost
