@@ -442,7 +442,10 @@ def _plain_integrate(vol, depth, K, cam_T_world, color=None):
     valid = (d > 0).float()
     if not bool(valid.any()):
         return
-    coords, lo, hi = vol._touched_blocks(d.clone(), valid, vol._pixel_rays(K, H, W), invert_pose(cam_T_world))
+    rays = vol._pixel_rays(K, H, W)
+    st = vol._alloc_stride()
+    dpad = vol._depth_pad(torch.as_tensor(depth, dtype=torch.float32), st)
+    coords, lo, hi = vol._touched_blocks(dpad, H, W, st, rays, invert_pose(cam_T_world))
     slots = vol._allocate(coords, lo, hi)
     P = torch.as_tensor(K @ cam_T_world[:3, :]).to(torch.float32)
     Pr, Pt = P[:, :3], P[:, 3]

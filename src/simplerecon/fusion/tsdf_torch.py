@@ -41,6 +41,7 @@ __all__ = ["TorchTSDFVolume"]
 
 _TINY = float(torch.finfo(torch.float32).tiny)
 _F32_EXACT = 1 << 24  # integers below this are exact in float32
+_NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
 
 
@@ -78,8 +79,12 @@ class TorchTSDFVolume:
         dev = self.device
         self.n_blocks = 0
         self.slot_coords = torch.zeros((cap, 3), dtype=torch.int64, device=dev)
-        self.tsdf = torch.full((cap, n), -1.0, dtype=torch.float32, device=dev)
-        self.weight = torch.zeros((cap, n), dtype=torch.float32, device=dev)
+        # tsdf and weight of a block side by side ([cap, 2, n]: one gather / scatter per update);
+        # ``tsdf`` / ``weight`` are views [cap, n] of it.
+        self._set_tw(torch.cat([
+            torch.full((cap, 1, n), -1.0, dtype=torch.float32, device=dev),
+            torch.zeros((cap, 1, n), dtype=torch.float32, device=dev),
+        ], 1))
         self.color: torch.Tensor | None = None  # [cap, n, 3], 0..255
         self.dirty = torch.zeros(cap, dtype=torch.bool, device=dev)
         ar = torch.arange(r, device=dev)
@@ -102,11 +107,16 @@ class TorchTSDFVolume:
     # ------------------------------------------------------------------ storage
     @property
     def capacity(self) -> int:
-        return self.tsdf.shape[0]
+        return self.tw.shape[0]
+
+    def _set_tw(self, tw: torch.Tensor) -> None:
+        self.tw = tw
+        self.tsdf = tw[:, 0]
+        self.weight = tw[:, 1]
 
     def memory_bytes(self) -> int:
         """Bytes held: voxel storage (allocated capacity, not just used blocks), block index, work buffers."""
-        total = self.tsdf.numel() * 4 + self.weight.numel() * 4 + self.slot_coords.numel() * 8
+        total = self.tw.numel() * 4 + self.slot_coords.numel() * 8
         if self.color is not None:
             total += self.color.numel() * 4
         if self.grid is not None:
@@ -128,13 +138,14 @@ class TorchTSDFVolume:
             out[:cap] = t
             return out
 
-        self.tsdf = grow(self.tsdf, -1.0)
-        self.weight = grow(self.weight, 0.0)
+        tw = torch.zeros((new, 2, n), dtype=torch.float32, device=dev)
+        tw[:, 0] = -1.0
+        tw[:cap] = self.tw
+        self._set_tw(tw)
         self.slot_coords = grow(self.slot_coords, 0)
         self.dirty = grow(self.dirty, False)
         if self.color is not None:
             self.color = grow(self.color, 0.0)
-        assert self.tsdf.shape == (new, n)
 
     def _ensure_color(self) -> None:
         if self.color is None:
@@ -272,13 +283,13 @@ class TorchTSDFVolume:
             self._tile_rays_key = key
         return self._trays
 
-    def _padded(self, name: str, H: int, W: int, channels: int = 0) -> torch.Tensor:
-        """A reusable zero-bordered [(H + 2), (W + 2)(, C)] buffer (border stays 0)."""
-        key = (name, H, W, channels)
+    def _padded(self, name: str, S: int, fill: float, channels: int = 0) -> torch.Tensor:
+        """A reusable [S, S(, C)] buffer: the image goes to [1:H+1, 1:W+1], the rest keeps ``fill``."""
+        key = (name, S, channels, fill)
         buf = self._pads.get(key)
         if buf is None:
-            shape = (H + 2, W + 2) + ((channels,) if channels else ())
-            buf = torch.zeros(shape, dtype=torch.float32, device=self.device)
+            shape = (S, S) + ((channels,) if channels else ())
+            buf = torch.full(shape, fill, dtype=torch.float32, device=self.device)
             self._pads[key] = buf
         return buf
 
@@ -305,9 +316,62 @@ class TorchTSDFVolume:
             self._work[("const", value)] = buf
         return buf[:numel]
 
-    def _touched_blocks(self, depth: torch.Tensor, valid: torch.Tensor, rays: torch.Tensor, wTc: np.ndarray):
+    def _alloc_stride(self) -> int:
+        """Pixel tile edge for block allocation (``alloc_tile``, or chosen from the block footprint).
+
+        Needs the intrinsics of the last ``_pixel_rays`` call.
+        """
+        if self.alloc_tile is not None:
+            return max(1, int(self.alloc_tile))
+        # Pixels a block covers at max depth; tiles of about a fifth of that keep most tile boxes
+        # within 2 blocks per axis (fewer, slightly wider boxes; tiles that are not are redone
+        # pixel by pixel). Measured on CPU: 256x192 at 4 cm: 4 x 4, 640x480 at 2 cm: 4 x 4 .. 8 x 8.
+        f = 1.0 / max(abs(self._Kinv[0, 0]), abs(self._Kinv[1, 1]))
+        px_per_block = f * self.block_size / self.max_depth
+        st = 1
+        while st < 8 and 2 * st * 5 <= px_per_block:
+            st *= 2
+        return st
+
+    def _depth_pad(self, depth: torch.Tensor, st: int) -> torch.Tensor:
+        """Depth [H, W] -> square map [S, S], S = max(H, W) + st + 1, image at [1:H+1, 1:W+1].
+
+        Invalid depth (NaN, inf, <= 0, >= max_depth) and everything outside the image hold
+        ``_NO_DEPTH`` (a large negative number): voxels projecting there fail ``sdf > -trunc``.
+        """
+        H, W = depth.shape
+        S = max(H, W) + st + 1
+        dpad = self._padded("depth", S, _NO_DEPTH)
+        d = dpad[1 : H + 1, 1 : W + 1]
+        torch.nan_to_num(depth, nan=_NO_DEPTH, posinf=_NO_DEPTH, neginf=_NO_DEPTH, out=d)
+        F.threshold_(d, 0.0, _NO_DEPTH)  # d > 0 ? d : no depth
+        d.masked_fill_(torch.ge(d, self.max_depth, out=self._ws("far", (H, W), torch.bool)), _NO_DEPTH)
+        return dpad
+
+    def _boxes(self, A, c, rays, depth, half, dfar, kap, kconst, tag: str):
+        """Floored block-coordinate boxes ``lo``, ``hi`` [3, N] (float) around ray segments.
+
+        Segment: ``rays * z`` for z in [depth - half, depth + half] (``half`` None: trunc), widened
+        per world axis by the pixel (tile) footprint at ``dfar`` + trunc: ``kap * dfar + kconst``.
+        """
+        N = rays.shape[1]
+        ws = self._ws
+        # g = R ray / block_size; centre q = g d + c; half extent e = half |g| + kappa (dfar + trunc)
+        g = torch.mm(A, rays, out=ws("g" + tag, (3, N)))
+        q = torch.mul(g, depth, out=ws("q" + tag, (3, N))).add_(c)
+        e = g.abs_()
+        if half is None:
+            e.mul_(self.trunc)
+        else:
+            e.mul_(half)
+        e.addcmul_(kap, dfar[None]).add_(kconst)
+        lo = torch.sub(q, e, out=ws("lo" + tag, (3, N))).floor_()
+        hi = q.add_(e).floor_()
+        return lo, hi
+
+    def _touched_blocks(self, dpad: torch.Tensor, H: int, W: int, st: int, rays: torch.Tensor, wTc: np.ndarray):
         """Unique block coords [M, 3] that the truncation band of the valid depth points can reach,
-        with their per-axis bounds (python lists).
+        with their per-axis bounds (python lists; None when no depth is valid).
 
         A voxel is in the band of pixel p (depth d) when it projects into p and its camera z lies in
         (d - trunc, d + trunc): it lies in the piece of p's viewing cone between those depths. That
@@ -317,58 +381,68 @@ class TorchTSDFVolume:
         ``point ± trunc`` (the segment is thin across the ray), yet conservative: every voxel the
         official rule updates with |sdf| < trunc lies in a returned block.
 
-        ``depth``: [H*W] metres, 0 where invalid; ``valid``: [H*W] 0/1 float. Needs the pixel
-        footprint of the last ``_pixel_rays`` call (``self._Kinv``).
+        With ``st`` > 1, pixels are grouped into st x st tiles: one box per tile around its cone
+        between (min valid depth) - trunc and (max depth) + trunc. Tiles whose box spans more than
+        2 blocks on some axis (depth edges, grazing surfaces) are redone pixel by pixel.
+
+        ``dpad``: ``_depth_pad`` map (valid depth at [1:H+1, 1:W+1], <= 0 elsewhere); ``rays``:
+        ``_pixel_rays`` [3, H*W] (its intrinsics give the pixel footprint).
         """
         dev = self.device
         inv = 1.0 / self.block_size
         R = wTc[:3, :3]
-        A = torch.as_tensor(R * inv, dtype=torch.float32, device=dev)
-        c = torch.as_tensor(wTc[:3, 3] * inv, dtype=torch.float32, device=dev)
-        H, W = self._rays_key[:2]
-        if self.alloc_tile is None:
-            # Tiles pay off only where a block covers many pixels even at max depth (measured on
-            # CPU: 640x480 at 4 cm, ~60 px per block: 4 x 4 tiles; 2 cm or 256x192: single pixels,
-            # wider tile boxes would span > 2 blocks per axis and cost more than they save).
-            f = 1.0 / max(abs(self._Kinv[0, 0]), abs(self._Kinv[1, 1]))
-            px_per_block = f * self.block_size / self.max_depth
-            st = int(px_per_block // 13) if px_per_block >= 40 else 1
-        else:
-            st = max(1, int(self.alloc_tile))
-        if st > 1:
-            # Tiles of st x st pixels: the band pieces of a tile's pixels all lie in the tile's
-            # cone between (min valid depth) - trunc and (max depth) + trunc.
-            dmax = F.max_pool2d(depth.view(1, 1, H, W), st, st, ceil_mode=True).reshape(-1)
-            neg = torch.add(valid, -1.0, out=self._ws("hw", (depth.shape[0],))).mul_(1e9).sub_(depth)
-            dmin = F.max_pool2d(neg.view(1, 1, H, W), st, st, ceil_mode=True).reshape(-1).neg_()
-            valid = (dmax > 0).to(torch.float32)
-            dmin.mul_(valid)
-            half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
-            depth = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
-            half.add_(self.trunc)
-            rays = self._tile_rays(st, H, W)
-        else:
-            dmax, half = depth, None
-        HW = depth.shape[0]
         # Footprint: camera offsets Kinv[:, :2] (du, dv) z with |du|, |dv| <= st / 2; per world axis
         # at most kappa_i z (block units). A small slack covers float rounding of the projection.
-        M = R @ self._Kinv[:, :2]
-        kappa = 0.5 * st * np.abs(M).sum(1) * inv
+        kunit = 0.5 * np.abs(R @ self._Kinv[:, :2]).sum(1) * inv
         slack = 1e-4 + 1e-6 * float(np.abs(wTc[:3, 3]).max()) * inv
-        kap = torch.as_tensor(kappa, dtype=torch.float32, device=dev)[:, None]
-        kconst = torch.as_tensor(kappa * self.trunc + slack, dtype=torch.float32, device=dev)[:, None]
-        # g = R ray / block_size; centre q = g d + c; half extent e = half |g| + kappa (dmax + trunc)
-        # with half = trunc (+ half the tile's depth range).
-        g = torch.mm(A, rays, out=self._ws("g", (3, HW)))
-        q = torch.mul(g, depth, out=self._ws("q", (3, HW))).add_(c[:, None])
-        e = g.abs_()
-        if half is None:
-            e.mul_(self.trunc)
+        # Per-frame constants in one transfer: A = R / bs, c = t / bs, then kap = kappa and
+        # kconst = kappa trunc + slack for one pixel and for an st x st tile.
+        cst = np.empty((3, 8))
+        cst[:, :3], cst[:, 3] = R * inv, wTc[:3, 3] * inv
+        cst[:, 4], cst[:, 5] = kunit, kunit * self.trunc + slack
+        cst[:, 6], cst[:, 7] = kunit * st, kunit * st * self.trunc + slack
+        cst = torch.as_tensor(cst, dtype=torch.float32, device=dev)
+        A, c = cst[:, :3], cst[:, 3:4]
+        S = dpad.shape[0]
+        if st > 1:
+            th, tw = -(-H // st), -(-W // st)
+            reg = dpad[1 : 1 + th * st, 1 : 1 + tw * st]  # outside the image: no depth
+            # (rows first: contiguous reductions, much faster than one over both tile axes)
+            dmax = reg.view(th, st, tw * st).amax(1).view(th * tw, st).amax(1)
+            dabs = torch.abs(reg, out=self._ws("dabs", (th * st, tw * st)))  # no depth -> huge
+            dmin = dabs.view(th, st, tw * st).amin(1).view(th * tw, st).amin(1)  # min valid depth
+            valid = torch.gt(dmax, 0.0, out=self._ws("valid_t", (th * tw,)))
+            if not bool(valid.amax() > 0):
+                return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
+            dmax.clamp_(min=0.0)
+            dmin.mul_(valid)
+            half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
+            dc = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
+            half.add_(self.trunc)
+            lo, hi = self._boxes(A, c, self._tile_rays(st, H, W), dc, half, dmax, cst[:, 6:7], cst[:, 7:8], "t")
+            coarse = torch.nonzero(torch.sub(hi, lo).amax(0).mul_(valid) > 1).squeeze(1)
+            if coarse.numel():
+                # Redo those tiles pixel by pixel (pixels past the image edge have no depth).
+                ar = torch.arange(st, device=dev)
+                y = ((coarse // tw) * st)[:, None, None] + ar[None, :, None]
+                x = ((coarse % tw) * st)[:, None, None] + ar[None, None, :]
+                y, x = y.expand(-1, st, st).reshape(-1), x.expand(-1, st, st).reshape(-1)
+                dp = dpad.view(-1).index_select(0, (y + 1) * S + (x + 1))
+                vp = torch.gt(dp, 0.0).to(torch.float32)
+                dp.clamp_(min=0.0)
+                pr = y.clamp_(max=H - 1).mul_(W).add_(x.clamp_(max=W - 1))
+                lo_p, hi_p = self._boxes(A, c, rays.index_select(1, pr), dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
+                valid.index_fill_(0, coarse, 0.0)
+                lo, hi = torch.cat([lo, lo_p], 1), torch.cat([hi, hi_p], 1)
+                valid = torch.cat([valid, vp])
         else:
-            e.mul_(half)
-        e.addcmul_(kap, dmax[None]).add_(kconst)
-        lo = torch.sub(q, e, out=self._ws("lo", (3, HW))).floor_()
-        hi = q.add_(e).floor_()
+            depth = dpad[1 : H + 1, 1 : W + 1].reshape(-1)  # (a copy)
+            valid = torch.gt(depth, 0.0).to(torch.float32)
+            if not bool(valid.amax() > 0):
+                return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
+            depth.clamp_(min=0.0)
+            lo, hi = self._boxes(A, c, rays, depth, None, depth, cst[:, 4:5], cst[:, 5:6], "p")
+        N = lo.shape[1]
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
         # sent to a dump bin below.
         gmin = [int(v) for v in lo.amin(1).tolist()]
@@ -376,9 +450,10 @@ class TorchTSDFVolume:
         nx, ny, nz = (gmax[i] - gmin[i] + 1 for i in range(3))
         ncell = nx * ny * nz
         g0 = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
-        span = torch.sub(hi, lo, out=e)  # blocks spanned - 1, per axis
-        # Boxes spanning more than 2 blocks on some axis (tiles across a depth edge, wide rays) are
-        # few: expanded one by one below. The rest: the compact code.
+        span = torch.sub(hi, lo, out=self._ws("span", (3, N)))  # blocks spanned - 1, per axis
+        # Boxes spanning more than 2 blocks on some axis (grazing rays, depth edges at st = 1) are
+        # few: expanded one by one. The rest: their 8 corner blocks (duplicates where a box does not
+        # spill into the next block on an axis), deduplicated by one bincount over the bounding box.
         wide = torch.nonzero(span.amax(0).mul_(valid) > 1).squeeze(1)
         extra = None
         if wide.numel():
@@ -389,43 +464,30 @@ class TorchTSDFVolume:
             offs = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
             bw = (lo_w[:, None, :] + torch.minimum(offs[None], sp_w[:, None, :])).reshape(-1, 3)
             extra = (bw[:, 0] * ny + bw[:, 1]) * nz + bw[:, 2]
-            valid = valid.clone()
-            valid[wide] = 0.0
-        # Each remaining box: its low block and a "spills into the next block" bit per axis.
-        # a = 2 (lo - gmin) + spill = lo + hi - 2 gmin packs both; dedupe the (low block, spill)
-        # codes with one bincount, then expand the few survivors to their corner blocks.
-        g2 = torch.as_tensor([2.0 * v for v in gmin], dtype=torch.float32, device=dev)
-        a = lo.add_(hi).sub_(g2[:, None])  # [3, H*W] integers in [0, 2 n) (valid boxes)
-        dump = 8 * ncell
-        if dump + 1 < _F32_EXACT:
-            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], device=dev)
-            code = torch.mm(s, a, out=self._ws("code", (1, HW)))[0]
-            # invalid -> dump bin: code * valid + dump * (1 - valid)
-            code.mul_(valid).add_(torch.mul(valid, -float(dump), out=self._ws("hw", (HW,))).add_(float(dump)))
-        else:
-            s = torch.tensor([[4.0 * ny * nz, 2.0 * nz, 1.0]], dtype=torch.float64, device=dev)
-            code = torch.mm(s, a.double())[0]
-            code.mul_(valid).add_(valid.double().mul(-float(dump)).add_(float(dump)))
-        code_i = self._ws("code_i", (HW,), torch.int64)
-        code_i.copy_(code)
-        cnt = torch.bincount(code_i, minlength=dump + 1)[:dump]
-        u = torch.nonzero(cnt).squeeze(1)
-        ax = u // (4 * ny * nz)
-        ay = (u // (2 * nz)) % (2 * ny)
-        az = u % (2 * nz)
-        cell = torch.stack([ax >> 1, ay >> 1, az >> 1], 1)  # [U, 3]
-        spill = torch.stack([ax & 1, ay & 1, az & 1], 1)
-        corners = self._work.get("corners")
-        if corners is None:
-            corners = torch.tensor(
-                [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64, device=dev
-            )
-            self._work["corners"] = corners
-        b = (cell[:, None, :] + corners[None] * spill[:, None, :]).reshape(-1, 3)  # [8U, 3]
-        lin = (b[:, 0] * ny + b[:, 1]) * nz + b[:, 2]
+            valid.index_fill_(0, wide, 0.0)
+        # aux: row 0 linear strides, rows 1..8 corner offsets (times the spill bits), column 3: gmin
+        aux = np.zeros((9, 4))
+        aux[0, :3] = (ny * nz, nz, 1)
+        aux[1:, :3] = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * aux[0, :3]
+        aux[:3, 3] = gmin
+        spill = span.clamp_(max=1.0)
+        if ncell + ny * nz + nz + 2 < _F32_EXACT:
+            aux = torch.as_tensor(aux, dtype=torch.float32, device=dev)
+            lin0 = torch.mm(aux[0:1, :3], lo.sub_(aux[:3, 3:4]))  # [1, N] linear index of the low corner
+            # invalid / wide -> dump bins at ncell and past it: (lin0 - ncell) valid + ncell
+            lin0.sub_(float(ncell)).mul_(valid).add_(float(ncell))
+            lin = torch.addmm(lin0, aux[1:, :3], spill, out=self._ws("lin", (8, N)))  # [8, N]
+            lin_i = self._ws("lin_i", (8, N), torch.int64)
+            lin_i.copy_(lin)
+        else:  # huge bounding box: the same in int64
+            aux = torch.as_tensor(aux, dtype=torch.int64, device=dev)
+            lin0 = aux[0:1, :3] @ (lo.to(torch.int64) - aux[:3, 3:4])
+            lin0 = (lin0 - ncell) * valid.to(torch.int64) + ncell
+            lin_i = lin0 + aux[1:, :3] @ spill.to(torch.int64)
+        lin_i = lin_i.view(-1)
         if extra is not None:
-            lin = torch.cat([lin, extra])
-        idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
+            lin_i = torch.cat([lin_i, extra])
+        idx = torch.nonzero(torch.bincount(lin_i, minlength=ncell)[:ncell]).squeeze(1)
         x = idx // (ny * nz)
         y = (idx // nz) % ny
         z = idx % nz
@@ -452,16 +514,8 @@ class TorchTSDFVolume:
             number of blocks touched by this frame.
         """
         dev = self.device
-        maxd = self.max_depth
         depth = torch.as_tensor(depth_hw, dtype=torch.float32, device=dev)
         H, W = depth.shape
-        HW = H * W
-        depth = torch.nan_to_num(depth.reshape(-1), nan=0.0, posinf=0.0, neginf=0.0, out=self._ws("depth", (HW,)))
-        valid = torch.gt(depth, 0.0, out=self._ws("valid", (HW,)))  # 0 < d < max_depth, as 0/1
-        valid.mul_(torch.lt(depth, maxd, out=self._ws("hw", (HW,))))
-        depth.mul_(valid)
-        if not bool(valid.amax() > 0):
-            return 0
         K64 = np.asarray(K_33, dtype=np.float64)
         cTw_np = np.asarray(cam_T_world_44, dtype=np.float64)
         R, t = cTw_np[:3, :3], cTw_np[:3, 3]
@@ -470,24 +524,20 @@ class TorchTSDFVolume:
 
         # Touched blocks from all valid depth points.
         rays = self._pixel_rays(K64, H, W)
-        coords, gmin, gmax = self._touched_blocks(depth, valid, rays, wTc)
+        st = self._alloc_stride()
+        # Depth map with a border of "no depth": a voxel projecting outside the image is clamped
+        # onto the border instead of being masked.
+        dpad = self._depth_pad(depth, st)
+        S = dpad.shape[0]
+        coords, gmin, gmax = self._touched_blocks(dpad, H, W, st, rays, wTc)
+        if coords.shape[0] == 0:
+            return 0
         slots = self._allocate(coords, gmin, gmax)
-
-        # Depth and confidence maps with a 1-pixel border of "no depth" (confidence 0): a voxel
-        # projecting outside the image is clamped onto the border instead of being masked.
-        dpad = self._padded("depth", H, W)
-        cpad = self._padded("conf", H, W)
-        dpad[1:-1, 1:-1] = depth.view(H, W)
-        conf = cpad[1:-1, 1:-1]
-        torch.sub(depth.view(H, W), 0.5, out=conf)
-        conf.div_(maxd - 0.5)
-        torch.sub(1.0, conf, out=conf)
-        conf.clamp_(0.0, 1.0).square_().mul_(valid.view(H, W))
         colpad = None
         if color_hw3 is not None:
             self._ensure_color()
-            colpad = self._padded("color", H, W, 3)
-            colpad[1:-1, 1:-1] = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(H, W, 3)
+            colpad = self._padded("color", S, 0.0, 3)
+            colpad[1 : H + 1, 1 : W + 1] = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(H, W, 3)
 
         # Project every voxel of the touched blocks: P = K [R | t], voxel = block origin + offset.
         P = torch.as_tensor(K64 @ cTw_np[:3, :], device=dev).to(torch.float32)  # [3, 4]
@@ -496,27 +546,24 @@ class TorchTSDFVolume:
         off = ((self.local_offsets * self.voxel_size) @ Pr.T).T.contiguous()  # [3, n]
         # z is monotone in the offset: block-wise extremes decide whether 0 < z < max_depth holds
         # for all voxels of a block (the usual case) or needs a per-voxel mask.
-        zlo = base[:, 2] + off[2].min()
-        zhi = base[:, 2] + off[2].max()
-        z_pos = bool((zlo > 0).all())  # usual: no block reaches behind the camera
-        z_near = bool((zhi < maxd).all())  # often false: blocks straddle the max-depth cut
+        zr = base[:, 2].aminmax()
+        ofr = off[2].aminmax()
+        z_pos = bool(zr.min + ofr.min > 0)  # usual: no block reaches behind the camera
+        z_near = bool(zr.max + ofr.max < self.max_depth)  # often false: blocks straddle the cut
         M = coords.shape[0]
-        touched = torch.empty(M, dtype=torch.bool, device=dev)
         step = self.chunk_blocks
+        dflat = dpad.view(-1)
         for i in range(0, M, step):
             j = min(i + step, M)
-            touched[i:j] = self._update_blocks(
-                slots[i:j], base[i:j], off, dpad, cpad, colpad, z_pos, z_near, H, W
-            )
-        self.dirty.index_copy_(0, slots, self.dirty.index_select(0, slots) | touched)
+            touched = self._update_blocks(slots[i:j], base[i:j], off, dflat, colpad, z_pos, z_near, S)
+            self.dirty.index_put_((slots[i:j],), touched, accumulate=True)
         return int(M)
 
-    def _update_blocks(
-        self, slots, base, off, dpad, cpad, colpad, z_pos: bool, z_near: bool, H: int, W: int
-    ) -> torch.Tensor:
+    def _update_blocks(self, slots, base, off, dflat, colpad, z_pos: bool, z_near: bool, S: int) -> torch.Tensor:
         """Official update of all voxels of blocks ``slots`` [m]; returns which blocks changed [m].
 
-        ``z_pos`` / ``z_near``: all voxels are known to have z > 0 / z < max_depth.
+        ``dflat``: the flattened [S, S] ``_depth_pad`` map; ``z_pos`` / ``z_near``: all voxels are
+        known to have z > 0 / z < max_depth.
         """
         maxd = self.max_depth
         m, n = base.shape[0], off.shape[1]
@@ -536,25 +583,28 @@ class TorchTSDFVolume:
             far = torch.lt(z, maxd, out=ws("zfar", (m, n)))
             zmask = far if zmask is None else zmask.mul_(far)
         uv = torch.mul(zuv[:, :2], b1[:, None], out=ws("uv", (m, 2, n)))
-        uv.floor_()
-        uv[:, 0].clamp_(-1.0, float(W))  # -1 and W (H): the border
-        uv[:, 1].clamp_(-1.0, float(H))
-        # index into the padded maps: (v + 1) (W + 2) + (u + 1)
-        if (H + 2) * (W + 2) >= _F32_EXACT:
-            pixf = torch.add(uv[:, 0].double(), uv[:, 1].double(), alpha=W + 2).add_(W + 3)
+        # -1 and anything past the image land on the no-depth border of the square map
+        uv.floor_().clamp_(-1.0, float(S - 2))
+        # index into the padded map: (v + 1) S + (u + 1)
+        if S * S >= _F32_EXACT:
+            pixf = torch.add(uv[:, 0].double(), uv[:, 1].double(), alpha=S).add_(S + 1)
         else:
-            pixf = torch.add(uv[:, 0], uv[:, 1], alpha=W + 2, out=ws("b2", (m, n))).add_(W + 3)
+            pixf = torch.add(uv[:, 0], uv[:, 1], alpha=S, out=ws("b2", (m, n))).add_(S + 1)
         if not z_pos:
-            pixf.mul_(zmask)  # z <= 0: pixel 0 (border, confidence 0) instead of a wild index
+            pixf.mul_(zmask)  # z <= 0: pixel 0 (border) instead of a wild index
         pix = ws("pix", (m * n,), torch.int32)
         pix.copy_(pixf.view(-1))
-        dv = torch.index_select(dpad.view(-1), 0, pix, out=ws("b3", (m * n,))).view(m, n)
-        cf = torch.index_select(cpad.view(-1), 0, pix, out=ws("b4", (m * n,))).view(m, n)
+        dv = torch.index_select(dflat, 0, pix, out=ws("b3", (m * n,))).view(m, n)
+        # InfiniTAM-style confidence 1 - (d - 0.5) / (max_depth - 0.5), clamped to [0, 1], squared
+        # (no depth: a huge negative d, conf 1, but sdf > -trunc fails)
+        cf = torch.sub(dv, 0.5, out=ws("b4", (m, n)))
+        torch.addcdiv(self._scalar(1.0), cf, self._scalar(maxd - 0.5), value=-1.0, out=cf)
+        cf.clamp_(0.0, 1.0).square_()
         sdf = dv.sub_(z)
         tsdf_new = torch.div(sdf, self.trunc, out=ws("b5", (m, n))).clamp_(-1.0, 1.0)
         msdf = torch.gt(sdf, -self.trunc, out=ws("b6", (m, n)))  # 0/1
-        w_old = torch.index_select(self.weight, 0, slots, out=ws("w_old", (m, n)))
-        t_old = torch.index_select(self.tsdf, 0, slots, out=ws("t_old", (m, n)))
+        old = torch.index_select(self.tw, 0, slots, out=ws("old", (m, 2, n)))
+        t_old, w_old = old[:, 0], old[:, 1]
         # rate 2 % where conf < w_old, else 5 %; lerp with a 0/1 weight picks one of them exactly.
         h = torch.lt(cf, w_old, out=b1)
         w_new = torch.lerp(self._const(0.05, m * n), self._const(0.02, m * n), h.view(-1), out=ws("b2", (m * n,)))
@@ -562,7 +612,8 @@ class TorchTSDFVolume:
         if zmask is not None:
             w_new.mul_(zmask)
         upd = torch.gt(w_new, 0.0, out=msdf)  # 0/1: updated voxels (w_new > 0 <=> all conditions hold)
-        w_sum = torch.add(w_old, w_new, out=cf)
+        new = ws("new", (m, 2, n))
+        w_sum = torch.add(w_old, w_new, out=new[:, 1])
         safe = torch.clamp(w_sum, min=_TINY, out=b1)
         val = torch.mul(t_old, w_old, out=sdf)
         val.add_(tsdf_new.mul_(w_new)).div_(safe)
@@ -572,9 +623,19 @@ class TorchTSDFVolume:
             a = (w_old / safe)[..., None]
             b = (w_new / safe)[..., None]
             self.color.index_copy_(0, slots, torch.lerp(c_old, c_old * a + c_new * b, upd[..., None]))
-        self.tsdf.index_copy_(0, slots, torch.lerp(t_old, val, upd, out=val))
-        self.weight.index_copy_(0, slots, w_sum.clamp_(max=1.0))
+        torch.lerp(t_old, val, upd, out=new[:, 0])
+        w_sum.clamp_(max=1.0)
+        self.tw.index_copy_(0, slots, new)
         return w_new.amax(1) > 0
+
+    def _scalar(self, value: float) -> torch.Tensor:
+        """A cached 0-d float32 tensor (broadcast operand)."""
+        key = ("scalar", value)
+        t = self._work.get(key)
+        if t is None:
+            t = torch.tensor(value, dtype=torch.float32, device=self.device)
+            self._work[key] = t
+        return t
 
     # ------------------------------------------------------------------ access
     def all_keys(self) -> np.ndarray:
