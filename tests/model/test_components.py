@@ -57,7 +57,8 @@ def test_matching_encoder_shapes_and_normalisation():
 
 
 def test_matching_encoder_fast_path_equals_module_path():
-    """Folded BatchNorm, shifted-maxima max-pool and the sum-based instance norm give the module's features."""
+    """Folded BatchNorm, shifted-maxima max-pool into a reflect-padded buffer, the two-pass instance norm
+    into a replicate-padded buffer give the module's features (channels-last and not, odd sizes too)."""
     torch.manual_seed(3)
     enc = MatchingEncoder(16)
     for m in enc.modules():
@@ -77,6 +78,12 @@ def test_matching_encoder_fast_path_equals_module_path():
         ref2 = enc(x)
         assert (ref2 - ref).abs().max().item() > 1e-2
         assert (enc(x, fast=True) - ref2).abs().max().item() < 1e-4
+        enc.net[1].running_mean.sub_(1.0)
+        for shape in ((2, 3, 40, 72), (1, 3, 44, 36)):
+            y = torch.randn(*shape)
+            ref3 = enc(y)
+            assert (enc(y, fast=True) - ref3).abs().max().item() < 1e-4
+            assert (enc(y.contiguous(memory_format=torch.channels_last), fast=True) - ref3).abs().max().item() < 1e-4
     with torch.enable_grad():  # under autograd the module path is used
         assert torch.equal(enc(x, fast=True).detach(), enc(x).detach())
 

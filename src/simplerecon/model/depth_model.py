@@ -274,11 +274,12 @@ class DepthModel(nn.Module):
             x = images_b3hw
             if x.device.type == "cpu":
                 x = x.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
-                # sub-batches of 4 images: the same speed on CPU, half the peak memory of the stem
-                # activations (8 x 64 x H/2 x W/2 floats each)
-                if x.shape[0] > 4 and not torch.is_grad_enabled():
-                    return torch.cat([self.matching_model(x[i : i + 4], fast=True).contiguous()
-                                      for i in range(0, x.shape[0], 4)], 0)
+                # sub-batches of 2 images: the same speed of the convolutions, a quarter of the peak
+                # memory of the stem activations (8 x 64 x H/2 x W/2 floats each), and below glibc's
+                # mmap threshold (32 MB) at 512x384, so freed buffers are reused (no fresh page faults)
+                if x.shape[0] > 2 and not torch.is_grad_enabled():
+                    return torch.cat([self.matching_model(x[i : i + 2], fast=True).contiguous()
+                                      for i in range(0, x.shape[0], 2)], 0)
             return self.matching_model(x, fast=True).contiguous()
         return torch.cat([self.matching_model(images_b3hw[i : i + 1]) for i in range(images_b3hw.shape[0])], 0)
 

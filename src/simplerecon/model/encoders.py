@@ -119,6 +119,9 @@ class MatchingEncoder(nn.Module):
 
         n = self.net
         out = {"stem": fold(n[0], n[1])}
+        for name, conv in (("proj", n[5]), ("head", n[8])):
+            b = conv.bias if conv.bias is not None else torch.zeros(conv.out_channels, device=conv.weight.device)
+            out[name] = (conv.weight.detach().contiguous(memory_format=torch.channels_last), b.detach())
         for i, blk in enumerate(n[4]):
             out[f"b{i}_1"] = fold(blk.conv1, blk.bn1)
             out[f"b{i}_2"] = fold(blk.conv2, blk.bn2)
@@ -126,16 +129,15 @@ class MatchingEncoder(nn.Module):
         return out
 
     @staticmethod
-    def _instance_norm(x: torch.Tensor, eps: float) -> torch.Tensor:
-        """Instance norm (no affine) of [N, C, H, W]: statistics from sums of the first-pixel-shifted
-        values (avoids cancellation), any memory format, one normalising pass."""
+    def _instance_norm(x: torch.Tensor, eps: float, inplace: bool = False) -> torch.Tensor:
+        """Instance norm (no affine) of [N, C, H, W], any memory format: two-pass (centred) float32
+        statistics; ``inplace`` overwrites a float32 ``x``."""
         n = x.shape[2] * x.shape[3]
         x = x.float()  # statistics in float32 also under reduced-precision autocast
-        d = x - x[:, :, :1, :1]
-        m = d.sum((2, 3), keepdim=True).div_(n)
-        var = (d * d).sum((2, 3), keepdim=True).div_(n).sub_(m * m).clamp_(min=0)
-        rs = var.add_(eps).rsqrt_()
-        return d.sub_(m).mul_(rs)
+        m = x.mean((2, 3), keepdim=True)
+        d = x.sub_(m) if inplace else x - m
+        var = (d * d).sum((2, 3), keepdim=True).div_(n)
+        return d.mul_(var.add_(eps).rsqrt_())
 
     def _forward_fast(self, x: torch.Tensor) -> torch.Tensor:
         n = self.net
@@ -146,32 +148,77 @@ class MatchingEncoder(nn.Module):
 
         fused = _can_fuse(x)  # oneDNN convolutions with the ReLU / residual add fused in
         op = torch.ops.mkldnn._convolution_pointwise
+        cl = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
 
-        def conv_relu(x, wb, stride, pad):
+        def conv(x, wb, stride, pad, act):
             w, b = wb[0].to(x.dtype), wb[1].to(x.dtype)
             if fused:
-                return op(x, w, b, [pad, pad], [stride, stride], [1, 1], 1, "relu", [], "")
-            return F.relu_(F.conv2d(x, w, b, stride=stride, padding=pad))
+                return op(x, w, b, [pad, pad], [stride, stride], [1, 1], 1, act, [], "")
+            y = F.conv2d(x, w, b, stride=stride, padding=pad)
+            return F.relu_(y) if act == "relu" else y
 
         def conv_add_relu(x, wb, res):
             w, b = wb[0].to(x.dtype), wb[1].to(x.dtype)
             if fused:
-                y = op.binary(x, res, w, b, [1, 1], [1, 1], [1, 1], 1, "add", 1.0, None, [], None)
-            else:
-                y = F.conv2d(x, w, b, padding=1).add_(res)
-            return F.relu_(y)
+                return op.binary(x, res, w, b, [1, 1], [1, 1], [1, 1], 1, "add", 1.0, "relu", [], None)
+            return F.relu_(F.conv2d(x, w, b, padding=1).add_(res))
 
-        x = conv_relu(x, fw["stem"], 2, 3)
-        x = torch.maximum(x[:, :, :-1], x[:, :, 1:])  # MaxPool2d(2, stride 1), rows then columns
-        x = torch.maximum(x[..., :-1], x[..., 1:])
-        x = n[3][1](x)  # BlurPool
+        x = conv(x, fw["stem"], 2, 3, "relu")
+        # MaxPool2d(2, stride 1) by shifted maxima (rows, then columns) written straight into the
+        # interior of BlurPool's reflect-padded buffer; the borders are then filled by copies.
+        blur = n[3][1]
+        lo, hi = blur.pad[0], blur.pad[1]
+        N, C, Hs, Ws = x.shape
+        Hm, Wm = Hs - 1, Ws - 1
+        if lo <= 1 and hi <= 2 and Hm > hi + 1 and Wm > hi + 1:
+            buf = torch.empty(N, C, Hm + lo + hi, Wm + lo + hi, dtype=x.dtype, device=x.device, memory_format=cl)
+            rows = torch.maximum(x[:, :, :-1], x[:, :, 1:])
+            torch.maximum(rows[..., :-1], rows[..., 1:], out=buf[:, :, lo : lo + Hm, lo : lo + Wm])
+            del rows
+            _reflect_borders(buf, lo, hi)
+            x = F.conv2d(buf, blur.filt.to(buf.dtype), stride=blur.stride, groups=C)
+        else:
+            x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
+            x = torch.maximum(x[..., :-1], x[..., 1:])
+            x = blur(x)
         for i in range(len(n[4])):
-            y = conv_relu(x, fw[f"b{i}_1"], 1, 1)
+            y = conv(x, fw[f"b{i}_1"], 1, 1, "relu")
             x = conv_add_relu(y, fw[f"b{i}_2"], x)
-        x = n[5](x)
-        x = F.leaky_relu_(self._instance_norm(x, n[6].eps), n[7].negative_slope)
-        x = n[8](x)
-        return self._instance_norm(x, n[9].eps).contiguous()
+        x = conv(x, fw["proj"], 1, 0, "none")  # 1x1 conv 64 -> 128
+        # instance norm + LeakyReLU written into the interior of the replicate-padded input of net.8
+        N, C, H, W = x.shape
+        pad8 = n[8].padding[0]
+        padded = torch.empty(N, C, H + 2 * pad8, W + 2 * pad8, dtype=torch.float32, device=x.device, memory_format=cl)
+        inner = padded[:, :, pad8 : pad8 + H, pad8 : pad8 + W]
+        y = self._instance_norm(x, n[6].eps, inplace=x.dtype == torch.float32)
+        del x
+        torch.ops.aten.leaky_relu.out(y, n[7].negative_slope, out=inner)
+        del y
+        _replicate_borders(padded, pad8)
+        x = conv(padded.to(fw["head"][0].dtype), fw["head"], 1, 0, "none")
+        return self._instance_norm(x, n[9].eps, inplace=x.dtype == torch.float32).contiguous()
+
+
+def _reflect_borders(buf: torch.Tensor, lo: int, hi: int) -> None:
+    """Fill the ``lo``/``hi`` border rows and columns of ``buf`` [N, C, H, W] by reflection of its interior
+    (as F.pad(mode="reflect"); lo <= 1, hi <= 2)."""
+    H, W = buf.shape[2] - lo - hi, buf.shape[3] - lo - hi
+    for axis, size in ((2, H), (3, W)):
+        for k in range(1, lo + 1):  # before: index lo - k <- lo + k
+            buf.narrow(axis, lo - k, 1).copy_(buf.narrow(axis, lo + k, 1))
+        for k in range(1, hi + 1):  # after: index lo + size - 1 + k <- lo + size - 1 - k
+            buf.narrow(axis, lo + size - 1 + k, 1).copy_(buf.narrow(axis, lo + size - 1 - k, 1))
+
+
+def _replicate_borders(buf: torch.Tensor, pad: int) -> None:
+    """Fill a ``pad``-wide border of ``buf`` [N, C, H, W] by replicating the edge of its interior."""
+    if pad == 0:
+        return
+    H, W = buf.shape[2], buf.shape[3]
+    for axis, size in ((2, H), (3, W)):
+        for k in range(pad):
+            buf.narrow(axis, k, 1).copy_(buf.narrow(axis, pad, 1))
+            buf.narrow(axis, size - 1 - k, 1).copy_(buf.narrow(axis, size - 1 - pad, 1))
 
 
 def build_image_encoder(name: str = "tf_efficientnetv2_s") -> nn.Module:
