@@ -23,6 +23,16 @@ BACKENDS = ("torch", "open3d")
 _FORMAT = "simplerecon-tsdf-v1"
 
 
+_K_ROW = np.array([0.0, 0.0, 1.0])
+_T_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float = 1e-8, rtol: float = 1e-5) -> bool:
+    """``np.allclose`` (NaN never close) without its overhead (~35 us a call; per frame)."""
+    return bool((np.abs(a - b) <= atol + rtol * np.abs(b)).all())
+
+
 def _to_numpy(x, name: str) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         return x.detach().cpu().numpy()
@@ -109,7 +119,7 @@ class TSDFFuser:
                 raise ValueError(f"depth must be a [H, W] map in metres, got shape {depth.shape}")
             if not np.issubdtype(depth.dtype, np.number):
                 raise ValueError(f"depth must be numeric, got dtype {depth.dtype}")
-            depth = depth.astype(np.float32)
+            depth = depth.astype(np.float32, copy=False)
         H, W = depth.shape
         if H < 1 or W < 1:
             raise ValueError(f"depth map is empty, shape {tuple(depth.shape)}")
@@ -118,7 +128,7 @@ class TSDFFuser:
             K = K[:3, :3]
         if K.shape != (3, 3):
             raise ValueError(f"K must be 3x3 (or 4x4) intrinsics at the depth resolution, got shape {K.shape}")
-        if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not _close(K[2], _K_ROW):
             raise ValueError(f"K must be a finite pinhole matrix with fx, fy > 0 and last row (0, 0, 1), got {K.tolist()}")
         T = _to_numpy(world_T_cam_44, "world_T_cam").astype(np.float64)
         if T.shape != (4, 4):
@@ -126,7 +136,7 @@ class TSDFFuser:
         if not np.isfinite(T).all():
             raise ValueError("world_T_cam contains non-finite values (NaN/inf); the frame cannot be fused")
         R = T[:3, :3]
-        if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3):
+        if not _close(T[3], _T_ROW, atol=1e-6) or not _close(R @ R.T, _EYE3, atol=1e-3):
             raise ValueError("world_T_cam must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
         color = None
         if color_hw3 is not None:

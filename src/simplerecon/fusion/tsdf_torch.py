@@ -41,6 +41,7 @@ __all__ = ["TorchTSDFVolume"]
 
 _TINY = float(torch.finfo(torch.float32).tiny)
 _F32_EXACT = 1 << 24  # integers below this are exact in float32
+_MAX_BINS = 1 << 22  # largest bincount used for block deduplication (else: torch.unique)
 _NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
 
@@ -336,8 +337,10 @@ class TorchTSDFVolume:
     def _depth_pad(self, depth: torch.Tensor, st: int) -> torch.Tensor:
         """Depth [H, W] -> square map [S, S], S = max(H, W) + st + 1, image at [1:H+1, 1:W+1].
 
-        Invalid depth (NaN, inf, <= 0, >= max_depth) and everything outside the image hold
-        ``_NO_DEPTH`` (a large negative number): voxels projecting there fail ``sdf > -trunc``.
+        Depth that is NaN, +-inf or <= 0, and everything outside the image, hold ``_NO_DEPTH`` (a
+        large negative number): voxels projecting there fail ``sdf > -trunc``. Depth >= max_depth
+        is kept: its confidence is exactly 0, so it updates no voxel either, and block allocation
+        skips it (``|d| < max_depth`` is the validity test there).
         """
         H, W = depth.shape
         S = max(H, W) + st + 1
@@ -345,7 +348,6 @@ class TorchTSDFVolume:
         d = dpad[1 : H + 1, 1 : W + 1]
         torch.nan_to_num(depth, nan=_NO_DEPTH, posinf=_NO_DEPTH, neginf=_NO_DEPTH, out=d)
         F.threshold_(d, 0.0, _NO_DEPTH)  # d > 0 ? d : no depth
-        d.masked_fill_(torch.ge(d, self.max_depth, out=self._ws("far", (H, W), torch.bool)), _NO_DEPTH)
         return dpad
 
     def _boxes(self, A, c, rays, depth, half, dfar, kap, kconst, tag: str):
@@ -411,11 +413,12 @@ class TorchTSDFVolume:
             dmax = reg.view(th, st, tw * st).amax(1).view(th * tw, st).amax(1)
             dabs = torch.abs(reg, out=self._ws("dabs", (th * st, tw * st)))  # no depth -> huge
             dmin = dabs.view(th, st, tw * st).amin(1).view(th * tw, st).amin(1)  # min valid depth
-            valid = torch.gt(dmax, 0.0, out=self._ws("valid_t", (th * tw,)))
+            # valid tile: holds a depth in (0, max_depth) (no depth: 1e9, far: >= max_depth)
+            valid = torch.lt(dmin, self.max_depth, out=self._ws("valid_t", (th * tw,)))
             if not bool(valid.amax() > 0):
                 return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
-            dmax.clamp_(min=0.0)
-            dmin.mul_(valid)
+            dmax.clamp_(0.0, self.max_depth).mul_(valid)  # >= the largest valid depth
+            dmin.clamp_(max=self.max_depth).mul_(valid)  # (no inf * 0)
             half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
             dc = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
             half.add_(self.trunc)
@@ -428,8 +431,8 @@ class TorchTSDFVolume:
                 x = ((coarse % tw) * st)[:, None, None] + ar[None, None, :]
                 y, x = y.expand(-1, st, st).reshape(-1), x.expand(-1, st, st).reshape(-1)
                 dp = dpad.view(-1).index_select(0, (y + 1) * S + (x + 1))
-                vp = torch.gt(dp, 0.0).to(torch.float32)
-                dp.clamp_(min=0.0)
+                vp = torch.lt(dp.abs(), self.max_depth).to(torch.float32)
+                dp.clamp_(0.0, self.max_depth).mul_(vp)
                 pr = y.clamp_(max=H - 1).mul_(W).add_(x.clamp_(max=W - 1))
                 lo_p, hi_p = self._boxes(A, c, rays.index_select(1, pr), dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
                 valid.index_fill_(0, coarse, 0.0)
@@ -437,10 +440,10 @@ class TorchTSDFVolume:
                 valid = torch.cat([valid, vp])
         else:
             depth = dpad[1 : H + 1, 1 : W + 1].reshape(-1)  # (a copy)
-            valid = torch.gt(depth, 0.0).to(torch.float32)
+            valid = torch.lt(depth.abs(), self.max_depth).to(torch.float32)
             if not bool(valid.amax() > 0):
                 return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
-            depth.clamp_(min=0.0)
+            depth.clamp_(0.0, self.max_depth).mul_(valid)
             lo, hi = self._boxes(A, c, rays, depth, None, depth, cst[:, 4:5], cst[:, 5:6], "p")
         N = lo.shape[1]
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
@@ -450,14 +453,22 @@ class TorchTSDFVolume:
         nx, ny, nz = (gmax[i] - gmin[i] + 1 for i in range(3))
         ncell = nx * ny * nz
         g0 = torch.as_tensor(gmin, dtype=torch.int64, device=dev)
-        span = torch.sub(hi, lo, out=self._ws("span", (3, N)))  # blocks spanned - 1, per axis
+        # aux row 0: code coefficients (low block linear index times 8, plus 3 spill bits);
+        # rows 1..3, column 0: gmin
+        aux = np.zeros((4, 6))
+        aux[0] = (8 * ny * nz, 8 * nz, 8, 4, 2, 1)
+        aux[1:, 0] = gmin
+        aux = torch.as_tensor(aux, dtype=torch.float32, device=dev)
+        ls = self._ws("ls", (6, N))
+        lo_rel = torch.sub(lo, aux[1:, 0:1], out=ls[:3])  # low block - gmin
+        span = torch.sub(hi, lo, out=ls[3:])  # blocks spanned - 1, per axis
         # Boxes spanning more than 2 blocks on some axis (grazing rays, depth edges at st = 1) are
-        # few: expanded one by one. The rest: their 8 corner blocks (duplicates where a box does not
-        # spill into the next block on an axis), deduplicated by one bincount over the bounding box.
+        # few: expanded one by one. The rest: (low block, spill bits) codes, deduplicated by a
+        # bincount, then expanded to the corner blocks the spill bits select.
         wide = torch.nonzero(span.amax(0).mul_(valid) > 1).squeeze(1)
         extra = None
         if wide.numel():
-            lo_w = lo.index_select(1, wide).T.to(torch.int64) - g0  # [Nw, 3]
+            lo_w = lo_rel.index_select(1, wide).T.to(torch.int64)  # [Nw, 3]
             sp_w = span.index_select(1, wide).T.to(torch.int64)
             kw = int(sp_w.max()) + 1
             ar = torch.arange(kw, device=dev)
@@ -465,33 +476,44 @@ class TorchTSDFVolume:
             bw = (lo_w[:, None, :] + torch.minimum(offs[None], sp_w[:, None, :])).reshape(-1, 3)
             extra = (bw[:, 0] * ny + bw[:, 1]) * nz + bw[:, 2]
             valid.index_fill_(0, wide, 0.0)
-        # aux: row 0 linear strides, rows 1..8 corner offsets (times the spill bits), column 3: gmin
-        aux = np.zeros((9, 4))
-        aux[0, :3] = (ny * nz, nz, 1)
-        aux[1:, :3] = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * aux[0, :3]
-        aux[:3, 3] = gmin
-        spill = span.clamp_(max=1.0)
-        if ncell + ny * nz + nz + 2 < _F32_EXACT:
-            aux = torch.as_tensor(aux, dtype=torch.float32, device=dev)
-            lin0 = torch.mm(aux[0:1, :3], lo.sub_(aux[:3, 3:4]))  # [1, N] linear index of the low corner
-            # invalid / wide -> dump bins at ncell and past it: (lin0 - ncell) valid + ncell
-            lin0.sub_(float(ncell)).mul_(valid).add_(float(ncell))
-            lin = torch.addmm(lin0, aux[1:, :3], spill, out=self._ws("lin", (8, N)))  # [8, N]
-            lin_i = self._ws("lin_i", (8, N), torch.int64)
-            lin_i.copy_(lin)
-        else:  # huge bounding box: the same in int64
-            aux = torch.as_tensor(aux, dtype=torch.int64, device=dev)
-            lin0 = aux[0:1, :3] @ (lo.to(torch.int64) - aux[:3, 3:4])
-            lin0 = (lin0 - ncell) * valid.to(torch.int64) + ncell
-            lin_i = lin0 + aux[1:, :3] @ spill.to(torch.int64)
-        lin_i = lin_i.view(-1)
+        span.clamp_(max=1.0)  # spill bits (wide boxes are masked)
+        D = 8 * ncell  # dump bin for invalid / wide boxes
+        if D + 1 < min(_F32_EXACT, _MAX_BINS):
+            code = torch.mm(aux[0:1], ls, out=self._ws("code", (1, N)))[0]
+            code.sub_(float(D)).mul_(valid).add_(float(D))  # (code - D) valid + D
+            code_i = self._ws("code_i", (N,), torch.int64)
+            code_i.copy_(code)
+            u = torch.nonzero(torch.bincount(code_i, minlength=D + 1)[:D]).squeeze(1)
+        else:  # huge bounding box (tiny voxels): the same with int64 and sorting
+            code = (ls.to(torch.int64) * aux[0].to(torch.int64)[:, None]).sum(0)
+            u = torch.unique(code[valid > 0])
+        lin = ((u >> 3)[:, None] + self._corner_table(ny, nz).index_select(0, u & 7)).view(-1)
         if extra is not None:
-            lin_i = torch.cat([lin_i, extra])
-        idx = torch.nonzero(torch.bincount(lin_i, minlength=ncell)[:ncell]).squeeze(1)
+            lin = torch.cat([lin, extra])
+        if ncell < _MAX_BINS:
+            idx = torch.nonzero(torch.bincount(lin, minlength=ncell)).squeeze(1)
+        else:
+            idx = torch.unique(lin)
         x = idx // (ny * nz)
         y = (idx // nz) % ny
         z = idx % nz
         return torch.stack([x, y, z], 1) + g0, gmin, gmax
+
+    def _corner_table(self, ny: int, nz: int) -> torch.Tensor:
+        """[8, 8] int64: linear offset of corner block k (bits x 4, y 2, z 1) of a box whose spill
+        bits are b, or 0 (the low block again) where k is not within b."""
+        key = ("corner_table", ny, nz)
+        t = self._work.get(key)
+        if t is None:
+            tab = np.zeros((8, 8), np.int64)
+            for b in range(8):
+                for k in range(8):
+                    if k & ~b == 0:
+                        tab[b, k] = (k >> 2) * ny * nz + ((k >> 1) & 1) * nz + (k & 1)
+            t = torch.as_tensor(tab, device=self.device)
+            self._work = {k: v for k, v in self._work.items() if not (isinstance(k, tuple) and k[0] == "corner_table")}
+            self._work[key] = t
+        return t
 
     @torch.no_grad()
     def integrate(
@@ -596,7 +618,7 @@ class TorchTSDFVolume:
         pix.copy_(pixf.view(-1))
         dv = torch.index_select(dflat, 0, pix, out=ws("b3", (m * n,))).view(m, n)
         # InfiniTAM-style confidence 1 - (d - 0.5) / (max_depth - 0.5), clamped to [0, 1], squared
-        # (no depth: a huge negative d, conf 1, but sdf > -trunc fails)
+        # (no depth: a huge negative d, conf 1, but sdf > -trunc fails; d >= max_depth: conf 0)
         cf = torch.sub(dv, 0.5, out=ws("b4", (m, n)))
         torch.addcdiv(self._scalar(1.0), cf, self._scalar(maxd - 0.5), value=-1.0, out=cf)
         cf.clamp_(0.0, 1.0).square_()
