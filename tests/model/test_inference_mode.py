@@ -1,5 +1,6 @@
-"""A model whose weights were created under ``torch.inference_mode`` still runs its fast path."""
+"""A model whose weights were created under ``torch.inference_mode`` still runs its fast path; CPU allocator tuning."""
 
+import pytest
 import torch
 
 from simplerecon.model import build_model
@@ -14,3 +15,19 @@ def test_fast_matching_encoder_with_inference_tensors():
         ref = model.matching_model.net(x)
     assert fast.shape == ref.shape and fast.shape[-2:] == (16, 24)
     assert torch.allclose(fast, ref, atol=1e-4)
+
+
+def test_cpu_allocator_tuning_is_idempotent(monkeypatch):
+    import sys
+
+    from simplerecon.model import depth_model
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc malloc tuning is Linux-only")
+    monkeypatch.delenv("SIMPLERECON_NO_MALLOC_TUNING", raising=False)
+    first = depth_model.tune_cpu_allocator()
+    assert depth_model.tune_cpu_allocator() == first  # repeated calls: same answer, nothing re-applied
+    monkeypatch.setattr(depth_model, "_ALLOCATOR_TUNED", False)
+    monkeypatch.setenv("SIMPLERECON_NO_MALLOC_TUNING", "1")
+    assert depth_model.tune_cpu_allocator() is False  # opt-out
+    monkeypatch.setattr(depth_model, "_ALLOCATOR_TUNED", first)
