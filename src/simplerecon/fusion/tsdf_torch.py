@@ -281,6 +281,17 @@ class TorchTSDFVolume:
             )
             pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])
             self._trays = (torch.as_tensor(self._Kinv, device=self.device) @ pix).to(torch.float32).contiguous()
+            # Per tile, its st x st pixels: flat index into the _depth_pad map (S = max(H, W) + st
+            # + 1; pixels past the image edge hit its no-depth margin) and their rays (clamped).
+            th, tw = -(-H // st), -(-W // st)
+            ar = torch.arange(st, device=self.device)
+            y = (torch.arange(th, device=self.device) * st)[:, None, None, None] + ar[None, None, :, None]
+            x = (torch.arange(tw, device=self.device) * st)[None, :, None, None] + ar[None, None, None, :]
+            y, x = torch.broadcast_tensors(y, x)  # [th, tw, st, st]
+            S = max(H, W) + st + 1
+            self._tile_pmap = ((y + 1) * S + (x + 1)).reshape(th * tw, st * st).to(torch.int32)
+            ray_idx = (y.clamp(max=H - 1) * W + x.clamp(max=W - 1)).reshape(-1)
+            self._tile_prays = self._rays.index_select(1, ray_idx).view(3, th * tw, st * st)
             self._tile_rays_key = key
         return self._trays
 
@@ -405,7 +416,6 @@ class TorchTSDFVolume:
         cst[:, 6], cst[:, 7] = kunit * st, kunit * st * self.trunc + slack
         cst = torch.as_tensor(cst, dtype=torch.float32, device=dev)
         A, c = cst[:, :3], cst[:, 3:4]
-        S = dpad.shape[0]
         if st > 1:
             th, tw = -(-H // st), -(-W // st)
             reg = dpad[1 : 1 + th * st, 1 : 1 + tw * st]  # outside the image: no depth
@@ -426,24 +436,20 @@ class TorchTSDFVolume:
             coarse = torch.nonzero(torch.sub(hi, lo).amax(0).mul_(valid) > 1).squeeze(1)
             if coarse.numel():
                 # Redo those tiles pixel by pixel (pixels past the image edge have no depth).
-                ar = torch.arange(st, device=dev)
-                y = ((coarse // tw) * st)[:, None, None] + ar[None, :, None]
-                x = ((coarse % tw) * st)[:, None, None] + ar[None, None, :]
-                y, x = y.expand(-1, st, st).reshape(-1), x.expand(-1, st, st).reshape(-1)
-                dp = dpad.view(-1).index_select(0, (y + 1) * S + (x + 1))
-                vp = torch.lt(dp.abs(), self.max_depth).to(torch.float32)
-                dp.clamp_(0.0, self.max_depth).mul_(vp)
-                pr = y.clamp_(max=H - 1).mul_(W).add_(x.clamp_(max=W - 1))
-                lo_p, hi_p = self._boxes(A, c, rays.index_select(1, pr), dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
+                dp = dpad.view(-1).index_select(0, self._tile_pmap.index_select(0, coarse).view(-1))
+                vp = torch.lt(dp.abs(), self.max_depth, out=self._ws("vp", dp.shape))
+                dp.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped below)
+                rp = self._tile_prays.index_select(1, coarse).view(3, -1)
+                lo_p, hi_p = self._boxes(A, c, rp, dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
                 valid.index_fill_(0, coarse, 0.0)
                 lo, hi = torch.cat([lo, lo_p], 1), torch.cat([hi, hi_p], 1)
                 valid = torch.cat([valid, vp])
         else:
             depth = dpad[1 : H + 1, 1 : W + 1].reshape(-1)  # (a copy)
-            valid = torch.lt(depth.abs(), self.max_depth).to(torch.float32)
+            valid = torch.lt(depth.abs(), self.max_depth, out=self._ws("vp", depth.shape))
             if not bool(valid.amax() > 0):
                 return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
-            depth.clamp_(0.0, self.max_depth).mul_(valid)
+            depth.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped below)
             lo, hi = self._boxes(A, c, rays, depth, None, depth, cst[:, 4:5], cst[:, 5:6], "p")
         N = lo.shape[1]
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
