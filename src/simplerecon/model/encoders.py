@@ -164,7 +164,7 @@ class MatchingEncoder(nn.Module):
             return F.relu_(F.conv2d(x, w, b, padding=1).add_(res))
 
         x = conv(x, fw["stem"], 2, 3, "relu")
-        # MaxPool2d(2, stride 1) by shifted maxima (rows, then columns) written straight into the
+        # MaxPool2d(2, stride 1) by shifted maxima (columns, then rows) written straight into the
         # interior of BlurPool's reflect-padded buffer; the borders are then filled by copies.
         blur = n[3][1]
         lo, hi = blur.pad[0], blur.pad[1]
@@ -172,9 +172,9 @@ class MatchingEncoder(nn.Module):
         Hm, Wm = Hs - 1, Ws - 1
         if lo <= 1 and hi <= 2 and Hm > hi + 1 and Wm > hi + 1:
             buf = torch.empty(N, C, Hm + lo + hi, Wm + lo + hi, dtype=x.dtype, device=x.device, memory_format=cl)
-            rows = torch.maximum(x[:, :, :-1], x[:, :, 1:])
-            torch.maximum(rows[..., :-1], rows[..., 1:], out=buf[:, :, lo : lo + Hm, lo : lo + Wm])
-            del rows
+            cols = torch.maximum(x[..., :-1], x[..., 1:])  # columns first: the strided write below is faster
+            torch.maximum(cols[:, :, :-1], cols[:, :, 1:], out=buf[:, :, lo : lo + Hm, lo : lo + Wm])
+            del cols
             _reflect_borders(buf, lo, hi)
             x = F.conv2d(buf, blur.filt.to(buf.dtype), stride=blur.stride, groups=C)
         else:
