@@ -91,6 +91,7 @@ class TorchTSDFVolume:
         ar = torch.arange(r, device=dev)
         gx, gy, gz = torch.meshgrid(ar, ar, ar, indexing="ij")  # flat index = x*r*r + y*r + z
         self.local_offsets = torch.stack([gx, gy, gz], -1).reshape(n, 3).to(torch.float32)
+        self._offsets_m: torch.Tensor | None = None  # local_offsets * voxel_size
         # Block index: dense grid (slot or -1) over block coords [grid_lo, grid_lo + grid_dims),
         # or, past GRID_MAX_CELLS, a sorted key table (keys, key_slots).
         self.grid: torch.Tensor | None = torch.empty(0, dtype=torch.int32, device=dev)
@@ -568,16 +569,21 @@ class TorchTSDFVolume:
             colpad[1 : H + 1, 1 : W + 1] = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(H, W, 3)
 
         # Project every voxel of the touched blocks: P = K [R | t], voxel = block origin + offset.
-        P = torch.as_tensor(K64 @ cTw_np[:3, :], device=dev).to(torch.float32)  # [3, 4]
+        P64 = K64 @ cTw_np[:3, :]
+        P = torch.as_tensor(P64.astype(np.float32), device=dev)  # [3, 4]
         Pr, Pt = P[:, :3], P[:, 3]
         base = (coords.to(torch.float32) * self.block_size) @ Pr.T + Pt  # [M, 3]
-        off = ((self.local_offsets * self.voxel_size) @ Pr.T).T.contiguous()  # [3, n]
-        # z is monotone in the offset: block-wise extremes decide whether 0 < z < max_depth holds
-        # for all voxels of a block (the usual case) or needs a per-voxel mask.
+        if self._offsets_m is None:
+            self._offsets_m = self.local_offsets * self.voxel_size
+        off = (self._offsets_m @ Pr.T).T.contiguous()  # [3, n]
+        # Whether 0 < z < max_depth holds for all voxels (the usual case for z > 0; blocks often
+        # straddle the max-depth cut) or needs a per-voxel mask: block z range plus the offsets'
+        # z range (analytic, with a margin for float32 rounding; when in doubt: the mask).
         zr = base[:, 2].aminmax()
-        ofr = off[2].aminmax()
-        z_pos = bool(zr.min + ofr.min > 0)  # usual: no block reaches behind the camera
-        z_near = bool(zr.max + ofr.max < self.max_depth)  # often false: blocks straddle the cut
+        zmin, zmax = float(zr.min), float(zr.max)
+        oz = P64[2, :3] * (self.voxel_size * (self.res - 1))
+        z_pos = zmin + float(np.minimum(oz, 0.0).sum()) > 1e-3  # usual: nothing behind the camera
+        z_near = zmax + float(np.maximum(oz, 0.0).sum()) < self.max_depth - 1e-3
         M = coords.shape[0]
         step = self.chunk_blocks
         dflat = dpad.view(-1)
