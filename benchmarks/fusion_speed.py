@@ -1,16 +1,26 @@
 """TSDF fusion speed and memory: torch sparse blocks vs Open3D VoxelBlockGrid vs a dense torch grid.
 
 All three run in the same process on the same frames (GT depth of a synthetic scan), for 256x192 and
-640x480 depth at 4 cm and 2 cm voxels. Per-frame integration time is the mean over all frames after
-two warm-up frames; memory is the voxel storage each backend holds at the end; mesh extraction is a
-full (cold) extraction, and an incremental one after one more frame.
+640x480 depth at 4 cm and 2 cm voxels. Torch and Open3D integrate each frame in turn (torch, then
+Open3D, frame by frame), ``--repeats`` times with fresh volumes; a frame's time is its fastest
+repeat, the per-frame time the mean of those over all frames after two warm-up frames (robust to
+other jobs on a shared machine: a burst of load hits both backends, and the best repeat drops it).
+Memory is the voxel storage each backend holds at the end; mesh extraction is a full (cold)
+extraction, and an incremental one after one more frame. The dense reference runs once.
 
-    .venv/bin/python benchmarks/fusion_speed.py [--frames 20] [--threads 2] [--device cpu|cuda]
+``--threads``: ``torch.set_num_threads`` (torch's intra-op threads). Open3D's kernels have their
+own OpenMP threads (compare its CPU and wall time). Linux autogroup scheduling gives each session
+an equal CPU share whatever its nice value, so while another session's job keeps the cores busy a
+second thread gets little CPU (and can make torch slower); the load average is printed.
+
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/fusion_speed.py [--frames 20] [--threads 1]
+        [--repeats 3] [--device cpu|cuda] [--scan DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -48,12 +58,44 @@ def time_frames(integrate, frames, device: str, cpu: dict | None = None, key: st
     return (time.perf_counter() - t0) / n
 
 
-def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
+def time_interleaved(fusers: dict, frames, device: str, repeats: int) -> tuple[dict, dict, dict]:
+    """Wall and process-CPU ms per frame of each fuser factory in ``fusers``, integrating the frames
+    in turn (frame i: every backend, then frame i + 1), ``repeats`` times with fresh volumes; per frame
+    the fastest repeat, then the mean over frames after two warm-up frames. Returns the wall and CPU
+    dicts and the fusers of the last repeat."""
+    n = len(frames) - 2
+    wall = {k: np.full(n, np.inf) for k in fusers}
+    cpu = {k: np.full(n, np.inf) for k in fusers}
+    last = {}
+    for _ in range(max(repeats, 1)):
+        live = {k: make() for k, make in fusers.items()}
+        for f in live.values():
+            for fr in frames[:2]:
+                f.integrate(*fr)
+        _sync(device)
+        for i, fr in enumerate(frames[2:]):
+            for k, f in live.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                f.integrate(*fr)
+                _sync(device)
+                wall[k][i] = min(wall[k][i], time.perf_counter() - t0)
+                cpu[k][i] = min(cpu[k][i], time.process_time() - c0)
+        last = live
+    return ({k: 1000 * float(v.mean()) for k, v in wall.items()},
+            {k: 1000 * float(v.mean()) for k, v in cpu.items()}, last)
+
+
+def run(frames, bounds, voxel: float, device: str, o3d_device: str, repeats: int = 3) -> dict:
     out = {}
-    cpu = {}
-    # torch sparse
-    fz = TSDFFuser(voxel_size=voxel, backend="torch", device=device)
-    out["torch_ms"] = 1000 * time_frames(fz.integrate, frames[:-1], device, cpu, "torch")
+    makers = {
+        "torch": lambda: TSDFFuser(voxel_size=voxel, backend="torch", device=device),
+        "o3d": lambda: TSDFFuser(voxel_size=voxel, backend="open3d", device=o3d_device),
+    }
+    wall, cpu, last = time_interleaved(makers, frames[:-1], device, repeats)
+    out["torch_ms"], out["o3d_ms"] = wall["torch"], wall["o3d"]
+    out["torch_cpu_ms"], out["o3d_cpu_ms"] = cpu["torch"], cpu["o3d"]
+    fz, fo = last["torch"], last["o3d"]
+    # torch sparse: meshing and memory
     t0 = time.perf_counter()
     mesh = fz.extract_mesh()
     out["torch_mesh_ms"] = 1000 * (time.perf_counter() - t0)
@@ -64,10 +106,7 @@ def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
     out["torch_MB"] = fz.memory_bytes() / 2**20
     out["blocks"] = fz.n_blocks
     out["faces"] = len(mesh.faces)
-    # Open3D
-    fo = TSDFFuser(voxel_size=voxel, backend="open3d", device=o3d_device)
-    out["o3d_ms"] = 1000 * time_frames(fo.integrate, frames[:-1], "cpu", cpu, "o3d")
-    out["torch_cpu_ms"], out["o3d_cpu_ms"] = 1000 * cpu["torch"], 1000 * cpu["o3d"]
+    # Open3D: meshing and memory
     t0 = time.perf_counter()
     fo.extract_mesh()
     out["o3d_mesh_ms"] = 1000 * (time.perf_counter() - t0)
@@ -89,7 +128,8 @@ def run(frames, bounds, voxel: float, device: str, o3d_device: str) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (see the module doc)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; per frame the fastest counts")
     ap.add_argument("--device", default="cpu", help="torch device for the torch and dense fusers")
     ap.add_argument("--scan", type=Path, default=None, help="existing ScanNet-layout scan (default: synthesise)")
     args = ap.parse_args(argv)
@@ -111,7 +151,8 @@ def main(argv=None) -> int:
         o3d_device = "cpu"
     dev_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} threads"
     print(f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
-          f"({dev_name}), Open3D on {o3d_device}")
+          f"({dev_name}), Open3D on {o3d_device}; {args.repeats} interleaved repeats; "
+          f"load average {os.getloadavg()[0]:.2f} at start")
     cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "dense/torch", "torch cpu ms",
             "o3d cpu ms", "cpu torch/o3d", "torch MB", "o3d MB",
             "dense MB", "blocks", "mesh torch ms", "inc mesh ms", "mesh o3d-native ms", "mesh dense ms"]
@@ -122,7 +163,7 @@ def main(argv=None) -> int:
             d, K = fr.load_depth(size=size)
             frames.append((d, K, fr.world_T_cam))
         for voxel in (0.04, 0.02):
-            r = run(frames, bounds, voxel, args.device, o3d_device)
+            r = run(frames, bounds, voxel, args.device, o3d_device, args.repeats)
             rows.append([
                 f"{size[0]}x{size[1]}", f"{voxel * 100:.0f} cm", f"{r['torch_ms']:.1f}", f"{r['o3d_ms']:.1f}",
                 f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['dense_ms'] / r['torch_ms']:.2f}",
@@ -137,6 +178,7 @@ def main(argv=None) -> int:
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for row in rows:
         print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |")
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
     print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). torch MB / o3d MB: allocated")
     print("voxel storage (capacity; torch: + block index and work buffers); 'inc mesh': extraction after one more frame.")
     if tmp is not None:

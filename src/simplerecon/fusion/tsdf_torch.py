@@ -105,6 +105,10 @@ class TorchTSDFVolume:
         # a block covers at max depth; fewer, slightly wider boxes, cheaper for large depth maps).
         self.alloc_tile: int | None = None
         self.chunk_blocks = 128  # voxels are updated this many blocks at a time (cache-sized)
+        # With several CPU threads: the update is multi-threaded from this many voxels per frame on,
+        # in chunks of at least parallel_chunk_blocks blocks (large enough to split).
+        self.parallel_voxels = 1 << 18  # (measured under load: splitting smaller updates loses)
+        self.parallel_chunk_blocks = 512
 
     # ------------------------------------------------------------------ storage
     @property
@@ -542,6 +546,19 @@ class TorchTSDFVolume:
         Returns:
             number of blocks touched by this frame.
         """
+        # CPU threads: the per-frame bookkeeping is many small ops that only lose from being split
+        # across threads (each split waits for a sleeping worker), so it runs on one thread; the
+        # per-voxel update uses torch's threads when there are enough voxels to share.
+        nt = torch.get_num_threads() if self.device.type == "cpu" else 1
+        if nt == 1:
+            return self._integrate(depth_hw, K_33, cam_T_world_44, color_hw3, 1)
+        torch.set_num_threads(1)
+        try:
+            return self._integrate(depth_hw, K_33, cam_T_world_44, color_hw3, nt)
+        finally:
+            torch.set_num_threads(nt)
+
+    def _integrate(self, depth_hw, K_33, cam_T_world_44, color_hw3, nt: int) -> int:
         dev = self.device
         depth = torch.as_tensor(depth_hw, dtype=torch.float32, device=dev)
         H, W = depth.shape
@@ -586,6 +603,9 @@ class TorchTSDFVolume:
         z_near = zmax + float(np.maximum(oz, 0.0).sum()) < self.max_depth - 1e-3
         M = coords.shape[0]
         step = self.chunk_blocks
+        if nt > 1 and M * off.shape[1] >= self.parallel_voxels:
+            torch.set_num_threads(nt)  # (restored by integrate)
+            step = max(step, self.parallel_chunk_blocks)
         dflat = dpad.view(-1)
         for i in range(0, M, step):
             j = min(i + step, M)
