@@ -13,6 +13,10 @@ straightforward output on the official fixture inputs (hero: the official random
     python benchmarks/depth_latency.py --device cuda  # GPU rows (and CPU baseline row)
     python benchmarks/depth_latency.py --rows hero:straightforward:fp32,hero:fast:fp32   # chosen rows
 
+``--baseline-src DIR`` also runs every row with another checkout's ``src`` (e.g. ``git archive <commit> src |
+tar -x -C DIR``) first on ``PYTHONPATH``, interleaved with the current code, and adds its latency / CPU time
+and the speed-up, so that both are measured under the same load.
+
 Set OMP_WAIT_POLICY=PASSIVE on a shared machine (busy-waiting OpenMP threads are 10-30x slower under
 load). The table also prints process CPU time and the load average, since wall time on a loaded
 machine says more about the other jobs than about the network.
@@ -125,6 +129,8 @@ def main() -> int:
     ap.add_argument("--skip-straightforward", action="store_true", help="omit the slow baseline rows")
     ap.add_argument("--rows", default=None,
                     help="only these rows, e.g. 'hero:straightforward:fp32,hero:fast:fp32' (PRESET:PATH:PRECISION)")
+    ap.add_argument("--baseline-src", default=None,
+                    help="directory whose src/ holds a baseline simplerecon: each row also runs with it (same run)")
     ap.add_argument("--one", nargs=3, metavar=("PRESET", "PATH", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -140,17 +146,32 @@ def main() -> int:
     if args.rows:
         todo = [tuple(r.split(":")) for r in args.rows.split(",")]
     load_before = os.getloadavg()
-    rows = []
-    for preset, path, prec in todo:
+    rows, base_rows = [], {}
+
+    def measure(preset, path, prec, src=None):
         cmd = [sys.executable, __file__, "--device", args.device, "--threads", str(args.threads),
                "--repeats", str(args.repeats), "--one", preset, path, prec]
-        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+        if src is not None:
+            env["PYTHONPATH"] = os.pathsep.join([str(Path(src) / "src"), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+            env["SR_BENCH_CACHE"] = str(Path(src))  # its own straightforward reference
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if res.returncode != 0:
-            print(f"{preset} {path} {prec}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
-            continue
-        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
-        r = rows[-1]
-        print(f"  measured {preset} {path} {prec}: {r['latency_s']:.3f} s", file=sys.stderr, flush=True)
+            print(f"{preset} {path} {prec}{' (baseline)' if src else ''}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+            return None
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        print(f"  measured {preset} {path} {prec}{' (baseline)' if src else ''}: {r['latency_s']:.3f} s, "
+              f"CPU {r['cpu_s']:.2f} s", file=sys.stderr, flush=True)
+        return r
+
+    for preset, path, prec in todo:
+        if args.baseline_src:
+            b = measure(preset, path, prec, args.baseline_src)
+            if b is not None:
+                base_rows[(preset, path, prec)] = b
+        r = measure(preset, path, prec)
+        if r is not None:
+            rows.append(r)
     import torch
 
     dev_name = torch.cuda.get_device_name(0) if args.device == "cuda" else f"CPU, {args.threads} threads"
@@ -159,16 +180,22 @@ def main() -> int:
           f"load average (1/5/15 min) before {'/'.join(f'{x:.1f}' for x in load_before)}, "
           f"after {'/'.join(f'{x:.1f}' for x in load_after)}\n")
     print("CPU s: process CPU time of the forward (all threads); under load, wall time inflates but CPU time much less.\n")
+    extra_h = " baseline latency (s) | baseline CPU s | speed-up vs baseline |" if base_rows else ""
     print("| model | path | precision | latency (s) | vs straightforward | CPU s | load (1 min) | peak mem (GB) "
-          "| max abs Δ log depth vs fp32 | argmax equal |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          f"| max abs Δ log depth vs fp32 | argmax equal |{extra_h}")
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if base_rows else ""))
     for r in rows:
         base = next((b for b in rows if b["preset"] == r["preset"] and b["path"] == "straightforward"), None)
         ratio = f"{base['latency_s'] / r['latency_s']:.2f}x faster" if base else "-"
         mem_kind = "GPU alloc" if r["device"] == "cuda" else "RSS"
+        extra = ""
+        if base_rows:
+            b = base_rows.get((r["preset"], r["path"], r["precision"]))
+            extra = (f" {b['latency_s']:.3f} | {b['cpu_s']:.2f} | {b['latency_s'] / r['latency_s']:.2f}x wall, "
+                     f"{b['cpu_s'] / r['cpu_s']:.2f}x CPU |") if b else " - | - | - |"
         print(f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['cpu_s']:.2f} "
               f"| {r['load1']:.1f} | {r['peak_gb']:.2f} ({mem_kind}) "
-              f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |")
+              f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |{extra}")
     if args.device == "cpu":
         print(f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "
               f"its fast path {REFERENCE_CPU['hero_fast_official']} s, dot-product {REFERENCE_CPU['dot_product']} s.")
