@@ -2,8 +2,9 @@
 
 Blocks of ``res``³ voxels (default 8³) are allocated only where depth lands: along each pixel's
 viewing cone within [d - trunc, d + trunc] (a thin box around the ray segment, conservative: every
-voxel the update puts in the truncation band lies in an allocated block; wide depth maps use pixel
-tiles), so memory follows the observed surface and no scene bounds are needed. Each frame updates
+voxel the update puts in the truncation band lies in an allocated block; pixels are grouped into
+tiles sized from the block footprint, tiles across depth edges are redone pixel by pixel), so
+memory follows the observed surface and no scene bounds are needed. Each frame updates
 only the blocks its band reaches. Block coordinates map to slots of preallocated, growable tensors through a dense int32
 index grid over the bounding box of the allocated blocks (grown with padding when new blocks fall
 outside; O(1) vectorised lookups). Should that box become huge (very far-apart blocks), the index
@@ -19,8 +20,9 @@ sampled at the nearest pixel and the official update (``official_architecture.md
   tsdf (and colour), ``weight = min(w_old + w_new, 1)``. Unobserved voxels keep tsdf -1, weight 0.
 
 Speed (CPU): the update is written without boolean masks, ``torch.where`` or compaction, which are
-slow on CPU: the depth and confidence maps get a one-pixel border of "no depth" (confidence 0),
-projected pixel coordinates are clamped onto that border instead of being bounds-checked, masks
+slow on CPU: the depth map is a square buffer whose border holds "no depth" (a huge negative value,
+which fails ``sdf > -trunc``; confidence is computed per voxel from the sampled depth), projected
+pixel coordinates are clamped onto that border instead of being bounds-checked, masks
 are 0/1 floats (comparisons written into float ``out=`` buffers), selections are ``lerp`` with a
 0/1 weight (exactly ``a`` or ``b``), and all per-voxel temporaries live in reused work buffers
 (fresh large tensors page-fault on every allocation). The arithmetic of every updated voxel is the
