@@ -141,8 +141,11 @@ def test_fused_dot_kernel_matches_grid_sample_paths(channels):
 
     from simplerecon.model import cost_volume as cvm
 
-    if channels % 16 == 0 and shutil.which("cc") is None and shutil.which("gcc") is None:
-        pytest.skip("no C compiler: the fast path uses the torch implementation")
+    import os
+
+    if channels % 16 == 0 and (shutil.which("cc") is None and shutil.which("gcc") is None
+                               or os.environ.get("SIMPLERECON_NO_CKERNEL", "") in ("1", "true", "yes")):
+        pytest.skip("no C compiler / kernel disabled: the fast path uses the torch implementation")
     torch.manual_seed(3)
     vol = DotProductVolume(H, W, 12, 0.25, 5.0)
     ref = torch.randn(2, channels, H, W)

@@ -632,7 +632,12 @@ def _load_dot_kernel(channels: int):
                     with open(src, "w") as fh:
                         fh.write(_DOT_KERNEL_SRC)
                     out = os.path.join(tmp, "dot_volume.so")
-                    res = subprocess.run([cc, *flags, src, "-o", out, "-lm"], capture_output=True, text=True, timeout=120)
+                    portable = ["-O3", "-fno-math-errno", "-fPIC", "-shared", f"-DNC={int(channels)}"]
+                    for fl in (flags, portable):  # a compiler without -march=native / the vector-width option
+                        res = subprocess.run([cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True,
+                                             timeout=120)
+                        if res.returncode == 0:
+                            break
                     if res.returncode != 0:
                         raise OSError(res.stderr[-500:])
                     os.replace(out, so)  # atomic: concurrent builders agree
