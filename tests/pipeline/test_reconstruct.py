@@ -207,7 +207,7 @@ def test_many_scans_torchrun_two_ranks(dataset_root, tmp_path, tiny_weights):
 
     out = tmp_path / "out"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",  # free port
            "-m", "simplerecon.cli", "reconstruct", str(dataset_root), "--out", str(out),
            "--weights", str(tiny_weights), "--mesh-eval-points", "2000"]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
