@@ -75,7 +75,9 @@ def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch
     [3, H, W] / [H, W, 3] in [0, 1]. Resizing is bilinear with antialiasing (like PIL's bilinear
     resize used by the official loader); no resize when the size already matches.
     """
-    t = torch.as_tensor(np.ascontiguousarray(image) if isinstance(image, np.ndarray) else image)
+    if isinstance(image, np.ndarray):  # read-only arrays (np.asarray of a PIL image) are copied
+        image = np.ascontiguousarray(image) if image.flags.writeable else np.array(image)
+    t = torch.as_tensor(image)
     if t.dim() != 3:
         raise ValueError(f"an image must be [H, W, 3] or [3, H, W], got shape {tuple(t.shape)}")
     if t.shape[-1] == 3 and t.shape[0] != 3:
