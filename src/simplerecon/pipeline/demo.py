@@ -56,7 +56,8 @@ def demo_scan(n_frames: int = DEMO_FRAMES, size: tuple[int, int] = DEMO_SIZE, se
     from simplerecon.data.synthetic import generate_scan
 
     cache = cache or cache_root()
-    key = f"demo_seed{seed}_n{n_frames}_{size[0]}x{size[1]}"
+    # "-gt2": scans whose GT mesh is the observed part (older caches hold the whole room)
+    key = f"demo_seed{seed}_n{n_frames}_{size[0]}x{size[1]}-gt2"
     final = cache / key
     if final.is_dir():
         found = [p for p in final.iterdir() if p.is_dir() and detect_format(p)]
