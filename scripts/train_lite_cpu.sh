@@ -2,7 +2,7 @@
 # The shipped `lite` model: training on the CPU (resumes from runs/lite_cpu/checkpoints/last.ckpt).
 # Data: simplerecon synth data_cache/synth_train --scenes 120 --frames 80 --seed 0 --width 256 --height 192
 #       simplerecon synth data_cache/synth_test  --scenes 3   --frames 80 --seed 1000 --width 256 --height 192
-# Usage: bash scripts/train_lite_cpu.sh [STEPS]   (env: NSCENES=97, OUT=runs/lite_cpu, NICE=15)
+# Usage: bash scripts/train_lite_cpu.sh [STEPS]   (env: NSCENES=97, OUT=runs/lite_cpu, NICE=15, LR_STEPS=4000,4500)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-5000}
@@ -12,7 +12,7 @@ SIMPLERECON=${SIMPLERECON:-.venv/bin/simplerecon}
 scans=$(python3 -c "import json; print(json.dumps(['synth_%05d' % i for i in range($NSCENES)]))")
 export OMP_WAIT_POLICY=PASSIVE
 exec nice -n "${NICE:-15}" "$SIMPLERECON" train --data data_cache/synth_train --val-data data_cache/synth_test \
-  --preset lite --out "$OUT" --steps "$STEPS" --lr 2e-4 --lr-steps 4000,4500 --batch-size 2 --threads 2 \
+  --preset lite --out "$OUT" --steps "$STEPS" --lr 2e-4 --lr-steps "${LR_STEPS:-4000,4500}" --batch-size 2 --threads 2 \
   --num-workers 1 --cache-dir data_cache/frame_cache --val-interval 100 --val-batches 15 \
   --set data.val_batch_size=2 --set data.max_val_tuples=30 --set checkpoint_every=25 --set log_every=10 \
   --set image_log_every=200 --set "data.train_scans=$scans" "${@:2}"
