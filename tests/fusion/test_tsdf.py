@@ -586,3 +586,26 @@ def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, s
     assert n_xor <= 3e-3 * n_band and n_diff <= 3e-3 * n_band, (n_xor, n_diff, n_band)
     if tile is None:
         assert n_blocks < 0.95 * n_cube, (n_blocks, n_cube)  # 2 cm: 0.92
+
+
+def test_frames_of_another_size_do_not_read_the_previous_frame(room_scene):
+    """A frame of another H x W (same padded size) after a full frame must not see the previous
+    frame's depth outside its own image: integrating the top rows alone equals integrating the
+    full-size frame with the other rows set to NaN."""
+    _, frames = room_scene
+    (d0, K0, T0), (d1, K1, T1) = frames[0], frames[2]
+    H = d1.shape[0]
+    top = np.ascontiguousarray(d1[: H // 2])  # same K: cutting rows off the bottom keeps the principal point
+    padded = d1.copy()
+    padded[H // 2 :] = np.nan
+    a = TSDFFuser()
+    a.integrate(d0, K0, T0)
+    a.integrate(top, K1, T1)
+    b = TSDFFuser()
+    b.integrate(d0, K0, T0)
+    b.integrate(padded, K1, T1)
+    ca, ta, wa, _ = _sorted_dump(a)
+    cb, tb, wb, _ = _sorted_dump(b)
+    np.testing.assert_array_equal(ca, cb)
+    np.testing.assert_array_equal(wa, wb)
+    np.testing.assert_array_equal(ta, tb)

@@ -302,9 +302,11 @@ class TorchTSDFVolume:
             self._tile_rays_key = key
         return self._trays
 
-    def _padded(self, name: str, S: int, fill: float, channels: int = 0) -> torch.Tensor:
-        """A reusable [S, S(, C)] buffer: the image goes to [1:H+1, 1:W+1], the rest keeps ``fill``."""
-        key = (name, S, channels, fill)
+    def _padded(self, name: str, S: int, fill: float, hw: tuple[int, int], channels: int = 0) -> torch.Tensor:
+        """A reusable [S, S(, C)] buffer: the image (``hw`` = H, W) goes to [1:H+1, 1:W+1], the rest
+        keeps ``fill``. Keyed on the image size too: another H x W with the same S would otherwise
+        read the previous frame's values outside its own image."""
+        key = (name, S, channels, fill, tuple(hw))
         buf = self._pads.get(key)
         if buf is None:
             shape = (S, S) + ((channels,) if channels else ())
@@ -362,7 +364,7 @@ class TorchTSDFVolume:
         """
         H, W = depth.shape
         S = max(H, W) + st + 1
-        dpad = self._padded("depth", S, _NO_DEPTH)
+        dpad = self._padded("depth", S, _NO_DEPTH, (H, W))
         d = dpad[1 : H + 1, 1 : W + 1]
         torch.nan_to_num(depth, nan=_NO_DEPTH, posinf=_NO_DEPTH, neginf=_NO_DEPTH, out=d)
         F.threshold_(d, 0.0, _NO_DEPTH)  # d > 0 ? d : no depth
@@ -584,7 +586,7 @@ class TorchTSDFVolume:
         colpad = None
         if color_hw3 is not None:
             self._ensure_color()
-            colpad = self._padded("color", S, 0.0, 3)
+            colpad = self._padded("color", S, 0.0, (H, W), 3)
             colpad[1 : H + 1, 1 : W + 1] = torch.as_tensor(color_hw3, dtype=torch.float32, device=dev).reshape(H, W, 3)
 
         # Project every voxel of the touched blocks: P = K [R | t], voxel = block origin + offset.
