@@ -287,3 +287,20 @@ def test_feature_volume_trains_with_autograd():
     with torch.no_grad():
         fast, _, _ = vol(ref, src, *geo, fast=True)
     assert (fast - cost.detach()).abs().max().item() <= 1e-4 * max(1.0, fast.abs().max().item())
+
+
+def test_fused_dot_kernel_rejects_mismatched_inputs():
+    from simplerecon.model.cost_volume import fused_dot_volume
+
+    M, C, H, W = 2, 16, 4, 5
+    feats = torch.zeros(M, C, H, W)
+    ref = torch.zeros(C, H * W)
+    A = torch.zeros(M, 3, H * W, dtype=torch.float64)
+    t = torch.zeros(M, 3, dtype=torch.float64)
+    planes = torch.linspace(0.5, 2.0, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="shapes"):
+        fused_dot_volume(ref[:, :-1], feats, A, t, planes, 1e-7)  # N != H*W
+    with pytest.raises(ValueError, match="shapes"):
+        fused_dot_volume(ref, feats, A[:1], t, planes, 1e-7)  # one source short
+    with pytest.raises(ValueError, match="shapes"):
+        fused_dot_volume(ref, feats, A, t[:, :2], planes, 1e-7)

@@ -236,7 +236,8 @@ class DotProductVolume(_PlaneSweep):
             cost = torch.stack(out, 1)
             return cost, self._finish(cost), None
         if self.use_kernel and ref.device.type == "cpu" and not (
-            torch.is_grad_enabled() and (ref.requires_grad or src_feats_bmchw.requires_grad)
+            torch.is_grad_enabled()
+            and any(x.requires_grad for x in (ref, src_feats_bmchw, ref_invK_b44, src_K_bm44, src_T_ref_bm44))
         ):
             rays = ref_invK_b44.double()[:, :3, :3] @ self.backprojector.pix_coords_13N.double()  # [B,3,N]
             P = src_K_bm44.double() @ src_T_ref_bm44.double()  # [B,M,4,4]
@@ -591,7 +592,7 @@ def _cpu_signature() -> str:
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("flags"):
+                if line.startswith(("flags", "Features")):  # x86 / Arm feature lists
                     sig += line.strip()
                     break
     except OSError:
@@ -612,19 +613,28 @@ def _load_dot_kernel(channels: int):
 
     fn = None
     if os.environ.get("SIMPLERECON_NO_CKERNEL", "") not in ("1", "true", "yes"):
-        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+        import shlex
+
+        cc_env = shlex.split(os.environ.get("CC", ""))  # e.g. "ccache gcc"
+        cc = cc_env or [c for c in (shutil.which("cc") or shutil.which("gcc") or shutil.which("clang"),) if c]
         flags = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fPIC", "-shared",
                  f"-DNC={int(channels)}"]
         try:
-            if cc is None:
+            if not cc:
                 raise OSError("no C compiler")
-            key = hashlib.sha256("\0".join([_DOT_KERNEL_SRC, cc, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
+            key = hashlib.sha256("\0".join([_DOT_KERNEL_SRC, *cc, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
             d = _kernel_cache_dir()
             try:
                 os.makedirs(d, exist_ok=True)
+                if not os.access(d, os.W_OK):
+                    raise OSError(f"{d} is not writable")
             except OSError:
-                d = os.path.join(tempfile.gettempdir(), "simplerecon_kernels")
-                os.makedirs(d, exist_ok=True)
+                # per-user private fallback: a shared, predictable folder could hold someone else's .so
+                d = os.path.join(tempfile.gettempdir(), f"simplerecon_kernels_{os.getuid()}")
+                os.makedirs(d, mode=0o700, exist_ok=True)
+                st = os.stat(d)
+                if st.st_uid != os.getuid() or st.st_mode & 0o022:
+                    raise OSError(f"{d} is not a private folder of this user")
             so = os.path.join(d, f"dot_volume_{key}.so")
             if not os.path.isfile(so):
                 with tempfile.TemporaryDirectory(dir=d) as tmp:
@@ -634,7 +644,7 @@ def _load_dot_kernel(channels: int):
                     out = os.path.join(tmp, "dot_volume.so")
                     portable = ["-O3", "-fno-math-errno", "-fPIC", "-shared", f"-DNC={int(channels)}"]
                     for fl in (flags, portable):  # a compiler without -march=native / the vector-width option
-                        res = subprocess.run([cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True,
+                        res = subprocess.run([*cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True,
                                              timeout=120)
                         if res.returncode == 0:
                             break
@@ -660,12 +670,18 @@ def _run_parallel(jobs) -> None:
     if len(jobs) == 1:
         jobs[0]()
         return
-    if _kernel_pool is None or _kernel_pool[0] != os.getpid() or _kernel_pool[1] < len(jobs):
-        from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import ThreadPoolExecutor, wait
 
+    if _kernel_pool is None or _kernel_pool[0] != os.getpid() or _kernel_pool[1] < len(jobs):
+        if _kernel_pool is not None and _kernel_pool[0] == os.getpid():
+            _kernel_pool[2].shutdown(wait=False)
         _kernel_pool = (os.getpid(), len(jobs), ThreadPoolExecutor(max_workers=len(jobs), thread_name_prefix="sr-kernel"))
-    for f in [_kernel_pool[2].submit(j) for j in jobs]:
-        f.result()
+    futures = [_kernel_pool[2].submit(j) for j in jobs]
+    try:
+        for f in futures:
+            f.result()
+    finally:  # never return (e.g. on KeyboardInterrupt) while a job still reads the caller's buffers
+        wait(futures)
 
 
 def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: torch.Tensor, t_m3: torch.Tensor,
@@ -676,6 +692,16 @@ def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: 
     [M, 3] (float64) the projection of a point d·ray as d·A + t; ``planes_d`` [D] depths (metres).
     """
     M, C, H, W = src_feats_mchw.shape
+    N = H * W
+    D = planes_d.numel()
+    tensors = (ref_cn, src_feats_mchw, A_m3n, t_m3, planes_d)
+    if any(x.device.type != "cpu" for x in tensors):
+        raise ValueError("fused_dot_volume: all tensors must be on the CPU")
+    if tuple(ref_cn.shape) != (C, N) or tuple(A_m3n.shape) != (M, 3, N) or tuple(t_m3.shape) != (M, 3):
+        raise ValueError(
+            f"fused_dot_volume: shapes ref {tuple(ref_cn.shape)}, A {tuple(A_m3n.shape)}, t {tuple(t_m3.shape)} "
+            f"do not match features {tuple(src_feats_mchw.shape)} (need [C, H*W], [M, 3, H*W], [M, 3])"
+        )
     fn = _load_dot_kernel(C) if C % 16 == 0 else None
     if fn is None:
         return None
@@ -684,9 +710,9 @@ def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: 
     A = A_m3n.detach().double().permute(2, 0, 1).contiguous()  # [N, M, 3]
     t = t_m3.detach().double().contiguous()
     planes = planes_d.detach().double().contiguous()
-    D = planes.numel()
-    cost = torch.empty(D, H * W, dtype=torch.float32)
+    cost = torch.empty(D, N, dtype=torch.float32)
     nt = max(1, min(torch.get_num_threads(), D))
+    keep = (feats, ref, A, t, planes, cost)  # the jobs hold raw pointers: keep the tensors alive with them
     args = [feats.data_ptr(), ref.data_ptr(), A.data_ptr(), t.data_ptr(), planes.data_ptr(), M, H, W, D]
-    _run_parallel([lambda i=i: fn(*args, i, nt, float(eps), cost.data_ptr()) for i in range(nt)])
+    _run_parallel([lambda i=i, keep=keep: fn(*args, i, nt, float(eps), keep[-1].data_ptr()) for i in range(nt)])
     return cost

@@ -196,9 +196,10 @@ def tune_cpu_allocator(threshold_bytes: int = 1 << 30) -> bool:
 
         libc = ctypes.CDLL("libc.so.6")
         M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-        ok = libc.mallopt(M_MMAP_THRESHOLD, int(threshold_bytes)) == 1
-        ok = ok and libc.mallopt(M_TRIM_THRESHOLD, int(threshold_bytes)) == 1
-    except (OSError, AttributeError):
+        value = max(0, min(int(threshold_bytes), (1 << 31) - 1))  # mallopt takes a C int
+        ok = libc.mallopt(M_MMAP_THRESHOLD, value) == 1
+        ok = ok and libc.mallopt(M_TRIM_THRESHOLD, value) == 1
+    except (OSError, AttributeError, ctypes.ArgumentError):
         return False
     _ALLOCATOR_TUNED = ok
     return ok
