@@ -260,3 +260,22 @@ def test_torch_compiler_stack_imports_after_a_gl_context():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("ok")
+
+
+def test_old_layout_whole_room_gt_is_converted_on_rerun(tmp_path):
+    import shutil
+
+    import trimesh
+
+    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
+
+    a = generate_scan(tmp_path, seed=3, n_frames=4, width=64, height=48)
+    full, gt = full_mesh_path(a), gt_mesh_path(a)
+    observed_area = trimesh.load(gt, process=False).area
+    # older versions: the whole room in vh_clean_2, no _full.ply
+    shutil.copyfile(full, gt)
+    full.unlink()
+    generate_scan(tmp_path, seed=3, n_frames=4, width=64, height=48)
+    assert full.is_file()
+    assert trimesh.load(full, process=False).area > 2 * observed_area
+    assert trimesh.load(gt, process=False).area == pytest.approx(observed_area)

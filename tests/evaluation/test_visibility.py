@@ -129,3 +129,7 @@ def test_crop_to_observed_keeps_the_seen_wall_only():
     # the per-point rule: on the surface yes, 10 cm in front or behind it no, outside the image no
     pts = np.array([[0.5, 0.0, 2.0], [0.5, 0.0, 1.9], [0.5, 0.0, 2.1], [-0.5, 0.0, 2.0], [3.0, 0.0, 2.0]])
     np.testing.assert_array_equal(observed_vertex_mask(pts, [depth], [K], [np.eye(4)]), [True, False, False, False, False])
+    # a non-finite (lost tracking) pose observes nothing and is no error
+    lost = np.full((4, 4), np.nan)
+    np.testing.assert_array_equal(observed_vertex_mask(pts, [depth, depth], [K, K], [lost, np.eye(4)]),
+                                  [True, False, False, False, False])

@@ -349,9 +349,12 @@ def observed_vertex_mask(
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
+        T = np.asarray(T, dtype=np.float64)
+        if not np.isfinite(T).all():  # a lost-tracking pose observes nothing
+            continue
         d = np.asarray(depth, dtype=np.float32)
         H, W = d.shape
-        P = (np.asarray(K, dtype=np.float64)[:3, :3] @ invert_pose(np.asarray(T, dtype=np.float64))[:3]).astype(np.float32)
+        P = (np.asarray(K, dtype=np.float64)[:3, :3] @ invert_pose(T)[:3]).astype(np.float32)
         cam = Xh[todo] @ P.T
         z = cam[:, 2]
         front = z > 1e-6

@@ -192,11 +192,24 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
         write_intrinsics(scene_dir, K)
     full, gt = full_mesh_path(scene_dir), gt_mesh_path(scene_dir)
     if not full.is_file():
-        if gt.is_file():  # layout of older versions: vh_clean_2 was the whole room
-            os.replace(gt, full)
+        if gt.is_file():  # layout of older versions: vh_clean_2 was the whole room; keep it until cropped
+            atomic_write_bytes(full, gt.read_bytes())
         else:
             write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size).gt_trimesh())
     return scene_dir
+
+
+def _gt_mesh_is_observed_part(scene_dir: Path) -> bool:
+    """Whether ``<scene>_vh_clean_2.ply`` exists and is the cropped observed part (older versions
+    wrote the whole room there, which :func:`prepare_scene` copied to ``_full.ply``)."""
+    import filecmp
+
+    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
+
+    gt, full = gt_mesh_path(scene_dir), full_mesh_path(scene_dir)
+    if not gt.is_file():
+        return False
+    return not (full.is_file() and gt.stat().st_size == full.stat().st_size and filecmp.cmp(gt, full, shallow=False))
 
 
 def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None) -> Path:
@@ -233,9 +246,7 @@ def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
     missing = [i for i in range(cfg.n_frames) if not frame_done(scene_dir, i)]
     if missing:
         raise RuntimeError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
-    from simplerecon.data.synthetic.writer import gt_mesh_path
-
-    if not gt_mesh_path(scene_dir).is_file():
+    if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
     K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
     write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
