@@ -156,6 +156,15 @@ def render_frames(cfg: SynthConfig, scene_dir: Path, indices: Iterable[int], on_
 
 def _task(args) -> tuple[int, int]:
     cfg, scene_dir, indices = args
+    stall = os.environ.get("_SIMPLERECON_SYNTH_STALL")  # "seed:frame": test hook imitating a stuck GL frame
+    if stall:
+        seed, frame = (int(v) for v in stall.split(":"))
+        if cfg.seed == seed and frame in indices:
+            k = list(indices).index(frame)
+            render_frames(cfg, Path(scene_dir), indices[:k])
+            import time
+
+            time.sleep(3600)
     return cfg.seed, render_frames(cfg, Path(scene_dir), indices)
 
 
@@ -252,6 +261,72 @@ def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
     write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
 
 
+IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the calling process
+STALL_SECONDS = 120.0  # no frame written for this long: a worker is stuck (normal frames take < 2 s)
+
+
+def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None] | None,
+                       stall_s: float | None = None) -> None:
+    """Render ``tasks`` in spawned worker processes, watching the frames written.
+
+    Mesa's llvmpipe (the CPU OpenGL) can stall forever on rare exact camera poses (seen once in
+    8000 frames; a pose 1 cm away renders in 0.1 s). If no frame is written for ``stall_s``
+    seconds, the workers are stopped, the first missing frame of every unfinished task is ray
+    cast in this process (same depth, numpy camera effects) and the rest is handed out again.
+    """
+    import dataclasses
+    import multiprocessing as mp
+    import time
+
+    from simplerecon.data.synthetic.writer import frame_done, write_frame
+
+    stall_s = STALL_SECONDS if stall_s is None else stall_s
+    pending = list(tasks)
+    while pending:
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            results = [pool.apply_async(_task, (t,)) for t in pending]
+            pos = [0] * len(pending)  # frames of a task are written in order: count the done prefix
+
+            def advance() -> int:
+                n = 0
+                for k, (_c, d, idx) in enumerate(pending):
+                    while pos[k] < len(idx) and frame_done(Path(d), idx[pos[k]]):
+                        pos[k] += 1
+                        n += 1
+                return n
+
+            advance()
+            last_change = time.monotonic()
+            while not all(r.ready() for r in results):
+                time.sleep(0.5)
+                n = advance()
+                if n:
+                    if progress is not None:
+                        progress(n)
+                    last_change = time.monotonic()
+                elif time.monotonic() - last_change > stall_s:
+                    break
+            stalled = not all(r.ready() for r in results)
+            for r in results:
+                if r.ready():
+                    r.get()  # re-raise a worker's error
+            pool.terminate()
+        n = advance()
+        if progress is not None and n:
+            progress(n)
+        left = [(c, d, [i for i in idx if not frame_done(Path(d), i)]) for c, d, idx in pending]
+        left = [t for t in left if t[2]]
+        if not stalled or not left:
+            break
+        for c, d, idx in left:  # the stuck frame is the first missing one of some task
+            sc = _Scene(dataclasses.replace(c, backend="raycast"))
+            colour, depth, pose = sc.frame(idx[0])
+            write_frame(Path(d), idx[0], colour, depth, pose, c.jpeg_quality)
+            if progress is not None:
+                progress(1)
+        pending = [(c, d, idx[1:]) for c, d, idx in left if idx[1:]]
+
+
 def run_jobs(cfgs: list[SynthConfig], out_root: Path, workers: int = 1, progress: Callable[[int], None] | None = None, chunk: int = 40) -> list[Path]:
     """Generate several scans, frames spread over ``workers`` processes; ``progress(n)`` is
     called with the number of frames just finished. Finished frames are skipped (resume)."""
@@ -269,16 +344,12 @@ def run_jobs(cfgs: list[SynthConfig], out_root: Path, workers: int = 1, progress
         else:
             size = max(1, len(todo))
         tasks += [(c, str(d), todo[k : k + size]) for k in range(0, len(todo), size)]
-    if workers <= 1 or len(tasks) <= 1:
+    n_todo = sum(len(t[2]) for t in tasks)
+    if n_todo <= IN_PROCESS_FRAMES and workers <= 1:
         for c, d, idx in tasks:
             render_frames(c, Path(d), idx, (lambda i: progress(1)) if progress else None)
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-            for _seed, n in pool.imap_unordered(_task, tasks):
-                if progress is not None:
-                    progress(n)
+    elif n_todo:
+        _render_supervised(tasks, max(1, workers), progress)
     for c, d in zip(cfgs, dirs):
         finish_scene(c, d)
     return dirs
