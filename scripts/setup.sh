@@ -10,6 +10,10 @@ if command -v apt-get >/dev/null 2>&1; then
   if [ -n "$need" ]; then
     $SUDO apt-get install -y -qq $need >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq $need; }
   fi
+  # optional: a C compiler builds the fused CPU cost-volume kernel (without one, PyTorch ops are used)
+  if ! command -v cc >/dev/null 2>&1; then
+    $SUDO apt-get install -y -qq gcc libc6-dev >/dev/null 2>&1 || echo "setup: no C compiler installed; the dot-product CPU kernel falls back to PyTorch"
+  fi
 fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
