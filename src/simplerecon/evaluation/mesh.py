@@ -92,6 +92,25 @@ def load_mesh(mesh: MeshLike, what: str = "mesh", missing_ok: bool = False):
     return obj
 
 
+def subdivide_mesh(mesh, max_edge: float, max_iter: int = 16):
+    """``mesh`` with edges split until none is longer than ``max_edge`` metres (a copy).
+
+    Vertex-based metrics use GT vertices as the GT points, so coarse triangles (a wall of two) must
+    be split first. Vertex colours, if any, become per new face the colour of the parent face's
+    first vertex.
+    """
+    import trimesh
+
+    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    v2, f2, parent = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=max_iter, return_index=True)
+    colours = None
+    if getattr(mesh.visual, "kind", None) == "vertex":
+        src = np.asarray(mesh.visual.vertex_colors)
+        colours = np.zeros((len(v2), src.shape[1]), src.dtype)
+        colours[f2.ravel()] = np.repeat(src[f[parent, 0]], 3, axis=0)
+    return trimesh.Trimesh(v2, f2, vertex_colors=colours, process=False)
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
     """``n_points`` points [N, 3] uniformly distributed over a triangle surface (area-weighted).
 

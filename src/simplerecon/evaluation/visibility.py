@@ -394,17 +394,13 @@ def crop_to_observed(
     """
     import trimesh
 
+    from simplerecon.evaluation.mesh import subdivide_mesh
+
+    if max_edge:
+        mesh = subdivide_mesh(mesh, max_edge)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
-    colours = None
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        colours = np.asarray(mesh.visual.vertex_colors)
-    if max_edge:
-        v, f, parent = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=16, return_index=True)
-        if colours is not None:  # new vertices take the colour of a parent face's first vertex
-            vc = np.zeros((len(v), colours.shape[1]), colours.dtype)
-            vc[f.ravel()] = np.repeat(colours[np.asarray(mesh.faces)[parent, 0]], 3, axis=0)
-            colours = vc
+    colours = np.asarray(mesh.visual.vertex_colors) if getattr(mesh.visual, "kind", None) == "vertex" else None
     seen = observed_vertex_mask(v, depths, Ks, world_T_cams, abs_tol=abs_tol, rel_tol=rel_tol)
     keep_f = seen[f].sum(1) >= 2
     f = f[keep_f]

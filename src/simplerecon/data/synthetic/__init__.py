@@ -265,12 +265,11 @@ IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the call
 STALL_SECONDS = 120.0  # no frame written for this long: a worker is stuck (normal frames take < 2 s)
 
 
-def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None] | None,
-                       stall_s: float | None = None) -> None:
+def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None] | None) -> None:
     """Render ``tasks`` in spawned worker processes, watching the frames written.
 
     Mesa's llvmpipe (the CPU OpenGL) can stall forever on rare exact camera poses (seen once in
-    8000 frames; a pose 1 cm away renders in 0.1 s). If no frame is written for ``stall_s``
+    8000 frames; a pose 1 cm away renders in 0.1 s). If no frame is written for ``STALL_SECONDS``
     seconds, the workers are stopped, the first missing frame of every unfinished task is ray
     cast in this process (same depth, numpy camera effects) and the rest is handed out again.
     """
@@ -280,7 +279,6 @@ def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None
 
     from simplerecon.data.synthetic.writer import frame_done, write_frame
 
-    stall_s = STALL_SECONDS if stall_s is None else stall_s
     pending = list(tasks)
     while pending:
         with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
@@ -304,7 +302,7 @@ def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None
                     if progress is not None:
                         progress(n)
                     last_change = time.monotonic()
-                elif time.monotonic() - last_change > stall_s:
+                elif time.monotonic() - last_change > STALL_SECONDS:
                     break
             stalled = not all(r.ready() for r in results)
             for r in results:

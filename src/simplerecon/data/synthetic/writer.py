@@ -108,20 +108,15 @@ def gt_mesh_path(scene_dir: Path) -> Path:
     return Path(scene_dir) / f"{Path(scene_dir).name}_vh_clean_2.ply"
 
 
-def write_mesh(scene_dir: Path, mesh, max_edge: float | None = 0.1, path: Path | None = None) -> Path:
-    """Mesh as binary PLY (default ``<scene>/<scene>_full.ply``); long edges are subdivided to at
-    most ``max_edge`` metres so that vertex-based metrics see the whole surface."""
+def write_mesh(scene_dir: Path, mesh, max_edge: float | None = 0.1) -> Path:
+    """The whole-room mesh as binary PLY ``<scene>/<scene>_full.ply``; long edges are subdivided to
+    at most ``max_edge`` metres so that vertex-based metrics see the whole surface."""
     import trimesh
 
-    scene_dir = Path(scene_dir)
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    colours = np.asarray(mesh.visual.vertex_colors)
+    from simplerecon.evaluation.mesh import subdivide_mesh
+
     if max_edge:
-        v2, f2, idx = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=12, return_index=True)
-        c2 = colours[f[idx, 0]]  # face colour of the parent face, per new face
-        vc = np.zeros((len(v2), 4), np.uint8)
-        vc[f2.ravel()] = np.repeat(c2, 3, axis=0)
-        mesh = trimesh.Trimesh(v2, f2, vertex_colors=vc, process=False)
-    out = Path(path) if path is not None else full_mesh_path(scene_dir)
+        mesh = subdivide_mesh(mesh, max_edge)
+    out = full_mesh_path(scene_dir)
     atomic_write_bytes(out, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     return out
