@@ -6,7 +6,9 @@ Open3D, frame by frame), ``--repeats`` times with fresh volumes; a frame's time 
 repeat, the per-frame time the mean of those over all frames after two warm-up frames (robust to
 other jobs on a shared machine: a burst of load hits both backends, and the best repeat drops it).
 Memory is the voxel storage each backend holds at the end; mesh extraction is a full (cold)
-extraction, and an incremental one after one more frame. The dense reference runs once.
+extraction, and an incremental one after one more frame. The dense reference runs once. On CPU the
+torch backend's voxel update is a C loop when a compiler is available (``simplerecon.native``);
+"torch ops" times the same backend with its tensor-op update (the path a GPU runs).
 
 ``--threads``: ``torch.set_num_threads`` (torch's intra-op threads). Open3D's kernels have their
 own OpenMP threads (compare its CPU and wall time). Linux autogroup scheduling gives each session
@@ -87,12 +89,20 @@ def time_interleaved(fusers: dict, frames, device: str, repeats: int) -> tuple[d
 
 def run(frames, bounds, voxel: float, device: str, o3d_device: str, repeats: int = 3) -> dict:
     out = {}
+    def ops_only():  # the torch backend without its C voxel-update kernel (the GPU code path)
+        f = TSDFFuser(voxel_size=voxel, backend="torch", device=device)
+        f.volume.use_kernel = False
+        return f
+
     makers = {
         "torch": lambda: TSDFFuser(voxel_size=voxel, backend="torch", device=device),
         "o3d": lambda: TSDFFuser(voxel_size=voxel, backend="open3d", device=o3d_device),
     }
+    if not device.startswith("cuda"):
+        makers["ops"] = ops_only
     wall, cpu, last = time_interleaved(makers, frames[:-1], device, repeats)
     out["torch_ms"], out["o3d_ms"] = wall["torch"], wall["o3d"]
+    out["ops_ms"] = wall.get("ops", float("nan"))
     out["torch_cpu_ms"], out["o3d_cpu_ms"] = cpu["torch"], cpu["o3d"]
     fz, fo = last["torch"], last["o3d"]
     # torch sparse: meshing and memory
@@ -153,7 +163,7 @@ def main(argv=None) -> int:
     print(f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
           f"({dev_name}), Open3D on {o3d_device}; {args.repeats} interleaved repeats; "
           f"load average {os.getloadavg()[0]:.2f} at start")
-    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "dense/torch", "torch cpu ms",
+    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "torch ops ms", "dense/torch", "torch cpu ms",
             "o3d cpu ms", "cpu torch/o3d", "torch MB", "o3d MB",
             "dense MB", "blocks", "mesh torch ms", "inc mesh ms", "mesh o3d-native ms", "mesh dense ms"]
     rows = []
@@ -166,7 +176,8 @@ def main(argv=None) -> int:
             r = run(frames, bounds, voxel, args.device, o3d_device, args.repeats)
             rows.append([
                 f"{size[0]}x{size[1]}", f"{voxel * 100:.0f} cm", f"{r['torch_ms']:.1f}", f"{r['o3d_ms']:.1f}",
-                f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['dense_ms'] / r['torch_ms']:.2f}",
+                f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['ops_ms']:.1f}",
+                f"{r['dense_ms'] / r['torch_ms']:.2f}",
                 f"{r['torch_cpu_ms']:.1f}", f"{r['o3d_cpu_ms']:.1f}", f"{r['torch_cpu_ms'] / r['o3d_cpu_ms']:.2f}",
                 f"{r['torch_MB']:.1f}", f"{r['o3d_MB']:.1f}", f"{r['dense_MB']:.1f}", str(r["blocks"]),
                 f"{r['torch_mesh_ms']:.0f}", f"{r['torch_inc_mesh_ms']:.0f}", f"{r['o3d_native_mesh_ms']:.0f}",
@@ -179,7 +190,8 @@ def main(argv=None) -> int:
     for row in rows:
         print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |")
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
-    print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). torch MB / o3d MB: allocated")
+    print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). 'torch ops': the torch backend")
+    print("without its C voxel-update kernel (CPU only; the code path a GPU runs). torch MB / o3d MB: allocated")
     print("voxel storage (capacity; torch: + block index and work buffers); 'inc mesh': extraction after one more frame.")
     if tmp is not None:
         tmp.cleanup()

@@ -475,11 +475,21 @@ def _plain_integrate(vol, depth, K, cam_T_world, color=None):
         vol.color[slots] = torch.where(upd[..., None], c_old * a + c_new * b, c_old)
 
 
-def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene):
+@pytest.mark.parametrize("kernel", [False, True], ids=["tensor-ops", "c-kernel"])
+def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene, kernel):
     """The mask-free update (border-padded maps, 0/1 float masks, lerp selections, work buffers,
-    block chunks) gives exactly the values of the plain masked formulation: many frames (running
-    averages, both rates, colour), near-camera views, a max-depth cut, NaN / inf / negative depth."""
-    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume
+    block chunks), and the C voxel-update kernel used on CPU, give exactly the values of the plain
+    masked formulation: many frames (running averages, both rates, colour), near-camera views, a
+    max-depth cut, NaN / inf / negative depth."""
+    import shutil
+
+    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
+    from simplerecon.native import kernels_enabled
+
+    if kernel:
+        if not kernels_enabled() or not (shutil.which("cc") or shutil.which("gcc")):
+            pytest.skip("no C compiler / kernels disabled: the tensor-op update is used")
+        assert _update_kernel() is not None  # a compiler is present: the kernel builds
 
     mesh, frames = room_scene
     from fusion_scene import render_depth
@@ -497,9 +507,21 @@ def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene):
     d[20:30, :40] = 0.0
     seq.append((d, T))
     rng = np.random.default_rng(0)
+    threads = torch.get_num_threads()
+    if kernel:
+        torch.set_num_threads(2)  # the kernel's blocks are split over two threads
+    try:
+        _run_fast_vs_plain(TorchTSDFVolume, seq, K, W, H, kernel, rng)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_fast_vs_plain(TorchTSDFVolume, seq, K, W, H, kernel: bool, rng) -> None:
     for max_depth in (3.0, 1.5):
         fast = TorchTSDFVolume(max_depth=max_depth)
-        fast.chunk_blocks = 50  # several chunks per frame
+        fast.use_kernel = kernel
+        fast.chunk_blocks = 50  # several chunks per frame (tensor ops)
+        fast.kernel_parallel_voxels = 0 if kernel else fast.kernel_parallel_voxels  # kernel: split over threads
         plain = TorchTSDFVolume(max_depth=max_depth)
         for i, (d, T) in enumerate(seq):
             col = rng.uniform(0, 255, (H, W, 3)).astype(np.float32) if i % 3 == 0 else None

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
+from simplerecon.native import load_kernel, run_parallel
 
 __all__ = ["TorchTSDFVolume"]
 
@@ -46,6 +47,98 @@ _F32_EXACT = 1 << 24  # integers below this are exact in float32
 _MAX_BINS = 1 << 22  # largest bincount used for block deduplication (else: torch.unique)
 _NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
+
+# The per-voxel update on CPU as one C loop (simplerecon.native): the same arithmetic as
+# ``_update_blocks`` (float32, nearest pixel, official rule), without its ~40 tensor passes.
+_UPDATE_KERNEL_SRC = r"""
+#include <math.h>
+#include <stdint.h>
+
+#define CH 256 /* voxels per pass (stack buffers) */
+/* clamp as selects (fminf / fmaxf keep IEEE NaN rules, which stops vectorisation) */
+#define CLAMP(x, lo, hi) ((x) < (lo) ? (lo) : ((x) > (hi) ? (hi) : (x)))
+
+/* tw [cap, 2, n] (tsdf, weight), color [cap, n, 3] or 0, slots [m], base [m, 3] (K [R|t] of the block
+   origins), off [3, n] (K R of the voxel offsets), dpad [S*S] depth map whose border (index 0
+   included) holds "no depth", colpad [S*S*3] or 0. Blocks b0, b0 + bstep, ... are updated;
+   touched[b] = any voxel of block b updated. Written branch-free so that the compiler vectorises
+   both passes (projection; gather of the depth and update). */
+void sr_tsdf_update(float *restrict tw, float *restrict color, const int64_t *restrict slots,
+                    const float *restrict base, const float *restrict off, const float *restrict dpad,
+                    const float *restrict colpad, int m, int n, int S, float trunc, float maxd,
+                    float conf_range, int b0, int bstep, uint8_t *restrict touched)
+{
+    const float hi = (float)(S - 2);
+    const float *ox = off, *oy = off + n, *oz = off + 2 * n;
+    int32_t pix[CH];
+    float zz[CH];
+    uint8_t upd_m[CH];
+    float wo[CH], wn[CH]; /* this pass's old and new weights (colour) */
+    for (int b = b0; b < m; b += bstep) {
+        const int64_t s = slots[b];
+        float *restrict ts = tw + s * 2 * (int64_t)n, *restrict ws = ts + n;
+        float *restrict cs = color ? color + s * 3 * (int64_t)n : 0;
+        const float bx = base[3 * b], by = base[3 * b + 1], bz = base[3 * b + 2];
+        int any = 0;
+        for (int v0 = 0; v0 < n; v0 += CH) {
+            const int len = n - v0 < CH ? n - v0 : CH;
+            for (int j = 0; j < len; ++j) {
+                const float z = bz + oz[v0 + j];
+                const float r = 1.0f / z;
+                const float u = CLAMP(floorf((bx + ox[v0 + j]) * r), -1.0f, hi);
+                const float y = CLAMP(floorf((by + oy[v0 + j]) * r), -1.0f, hi);
+                const int ok = (z > 0.0f) & (z < maxd);
+                const int32_t p = ((int32_t)y + 1) * S + ((int32_t)u + 1);
+                pix[j] = ok ? p : 0; /* outside (0, max_depth): the no-depth corner */
+                zz[j] = z;
+            }
+            int a = 0;
+            for (int j = 0; j < len; ++j) {
+                const float d = dpad[pix[j]];
+                const float sdf = d - zz[j];
+                float cf = CLAMP(1.0f - (d - 0.5f) / conf_range, 0.0f, 1.0f);
+                cf = cf * cf;
+                const float w_old = ws[v0 + j], t_old = ts[v0 + j];
+                float w_new = (cf < w_old ? 0.02f : 0.05f) * cf;
+                w_new = sdf > -trunc ? w_new : 0.0f;
+                const float t_new = CLAMP(sdf / trunc, -1.0f, 1.0f);
+                const float w_sum = w_old + w_new;
+                const int upd = w_new > 0.0f;
+                const float safe = upd ? w_sum : 1.0f;
+                const float val = (t_old * w_old + t_new * w_new) / safe;
+                ts[v0 + j] = upd ? val : t_old;
+                ws[v0 + j] = w_sum > 1.0f ? 1.0f : w_sum;
+                upd_m[j] = (uint8_t)upd;
+                wo[j] = w_old;
+                wn[j] = w_new;
+                a |= upd;
+            }
+            if (a && cs) {
+                for (int j = 0; j < len; ++j) {
+                    if (!upd_m[j]) continue;
+                    const float w_sum = wo[j] + wn[j];
+                    const float ka = wo[j] / w_sum, kc = wn[j] / w_sum;
+                    float *c = cs + 3 * (int64_t)(v0 + j);
+                    const float *cn = colpad + 3 * (int64_t)pix[j];
+                    for (int k = 0; k < 3; ++k) c[k] = c[k] * ka + cn[k] * kc;
+                }
+            }
+            any |= a;
+        }
+        touched[b] = (uint8_t)any;
+    }
+}
+"""
+
+
+def _update_kernel():
+    """ctypes function of the C voxel update, or None (no compiler, disabled)."""
+    import ctypes
+
+    vp, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+    return load_kernel("tsdf_update", _UPDATE_KERNEL_SRC, "sr_tsdf_update",
+                       [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp],
+                       extra_flags=["-ffp-contract=off", "-fno-trapping-math", "-mprefer-vector-width=512"])
 
 
 class TorchTSDFVolume:
@@ -111,6 +204,10 @@ class TorchTSDFVolume:
         # in chunks of at least parallel_chunk_blocks blocks (large enough to split).
         self.parallel_voxels = 1 << 18  # (measured under load: splitting smaller updates loses)
         self.parallel_chunk_blocks = 512
+        # CPU: the voxel update runs as one C loop when a C compiler is available (same arithmetic;
+        # False: always the tensor-op implementation). It splits over threads from kernel_parallel_voxels.
+        self.use_kernel = True
+        self.kernel_parallel_voxels = 1 << 16
 
     # ------------------------------------------------------------------ storage
     @property
@@ -597,6 +694,10 @@ class TorchTSDFVolume:
         if self._offsets_m is None:
             self._offsets_m = self.local_offsets * self.voxel_size
         off = (self._offsets_m @ Pr.T).T.contiguous()  # [3, n]
+        fn = _update_kernel() if dev.type == "cpu" and self.use_kernel else None
+        if fn is not None:
+            self._update_native(fn, slots, base, off, dpad, colpad, nt)
+            return int(coords.shape[0])
         # Whether 0 < z < max_depth holds for all voxels (the usual case for z > 0; blocks often
         # straddle the max-depth cut) or needs a per-voxel mask: block z range plus the offsets'
         # z range (analytic, with a margin for float32 rounding; when in doubt: the mask).
@@ -616,6 +717,22 @@ class TorchTSDFVolume:
             touched = self._update_blocks(slots[i:j], base[i:j], off, dflat, colpad, z_pos, z_near, S)
             self.dirty.index_put_((slots[i:j],), touched, accumulate=True)
         return int(M)
+
+    def _update_native(self, fn, slots, base, off, dpad, colpad, nt: int) -> None:
+        """The official update of all voxels of blocks ``slots`` [M] with the C kernel (CPU)."""
+        M, n = base.shape[0], off.shape[1]
+        S = dpad.shape[0]
+        slots, base = slots.contiguous(), base.contiguous()
+        touched = torch.empty(M, dtype=torch.uint8)
+        color = self.color if colpad is not None else None
+        # the jobs hold raw pointers: keep every tensor alive with them
+        keep = (self.tw, color, slots, base, off, dpad, colpad, touched)
+        args = [self.tw.data_ptr(), None if color is None else color.data_ptr(), slots.data_ptr(), base.data_ptr(),
+                off.data_ptr(), dpad.data_ptr(), None if colpad is None else colpad.data_ptr(), M, n, S,
+                self.trunc, self.max_depth, float(np.float32(self.max_depth - 0.5))]
+        k = max(1, min(nt, M)) if M * n >= self.kernel_parallel_voxels else 1
+        run_parallel([lambda i=i, keep=keep: fn(*args, i, k, keep[-1].data_ptr()) for i in range(k)])
+        self.dirty.index_put_((slots,), touched.bool(), accumulate=True)
 
     def _update_blocks(self, slots, base, off, dflat, colpad, z_pos: bool, z_near: bool, S: int) -> torch.Tensor:
         """Official update of all voxels of blocks ``slots`` [m]; returns which blocks changed [m].
@@ -748,7 +865,9 @@ class TorchTSDFVolume:
         n, r = len(dump.block_coords), self.res
         if dump.tsdf.shape[1:] != (r, r, r):
             raise ValueError(f"block resolution {dump.tsdf.shape[1:]} does not match volume ({r},)*3")
+        use_kernel = self.use_kernel
         self.__init__(self.voxel_size, self.trunc_voxels, self.max_depth, r, self.device, max(n, 1))
+        self.use_kernel = use_kernel
         coords = torch.as_tensor(np.asarray(dump.block_coords, dtype=np.int64), device=self.device)
         slots = self._allocate(coords)
         self.tsdf[slots] = torch.as_tensor(dump.tsdf.reshape(n, -1), dtype=torch.float32, device=self.device)

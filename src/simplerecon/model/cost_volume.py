@@ -34,6 +34,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from simplerecon import geometry
+from simplerecon.native import load_kernel, run_parallel
 
 __all__ = ["BackprojectBuffer", "ProjectBuffer", "DotProductVolume", "FeatureVolume", "mlp_input_width"]
 
@@ -501,8 +502,8 @@ class FeatureVolume(_PlaneSweep):
 # Fused dot-product warp kernel (CPU): bilinear warp of channels-last source features, dot product
 # with the reference features, source mask and sum over sources in one pass, so the sampled features
 # are never materialised. Plain C compiled once with the system C compiler and loaded with ctypes
-# (no PyTorch headers, ~1 s to build); without a compiler the torch implementation is used.
-# Set SIMPLERECON_NO_CKERNEL=1 to disable it, SIMPLERECON_KERNEL_DIR to choose the build cache.
+# (:mod:`simplerecon.native`); without a compiler (or with SIMPLERECON_NO_CKERNEL=1) the torch
+# implementation is used.
 
 _DOT_KERNEL_SRC = r"""
 #include <math.h>
@@ -571,117 +572,13 @@ void sr_dot_volume(const float *feats, const float *ref, const double *A, const 
 }
 """
 
-_dot_kernels: dict = {}
-_kernel_pool = None
-
-
-def _kernel_cache_dir() -> str:
-    import os
-
-    d = os.environ.get("SIMPLERECON_KERNEL_DIR")
-    if not d:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        d = os.path.join(base, "simplerecon", "kernels")
-    return d
-
-
-def _cpu_signature() -> str:
-    import platform
-
-    sig = platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith(("flags", "Features")):  # x86 / Arm feature lists
-                    sig += line.strip()
-                    break
-    except OSError:
-        pass
-    return sig
-
-
 def _load_dot_kernel(channels: int):
     """ctypes function of the fused kernel for ``channels`` feature channels, or None (no compiler, disabled)."""
-    if channels in _dot_kernels:
-        return _dot_kernels[channels]
     import ctypes
-    import hashlib
-    import os
-    import shutil
-    import subprocess
-    import tempfile
 
-    fn = None
-    if os.environ.get("SIMPLERECON_NO_CKERNEL", "") not in ("1", "true", "yes"):
-        import shlex
-
-        cc_env = shlex.split(os.environ.get("CC", ""))  # e.g. "ccache gcc"
-        cc = cc_env or [c for c in (shutil.which("cc") or shutil.which("gcc") or shutil.which("clang"),) if c]
-        flags = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fPIC", "-shared",
-                 f"-DNC={int(channels)}"]
-        try:
-            if not cc:
-                raise OSError("no C compiler")
-            key = hashlib.sha256("\0".join([_DOT_KERNEL_SRC, *cc, *flags, _cpu_signature()]).encode()).hexdigest()[:16]
-            d = _kernel_cache_dir()
-            try:
-                os.makedirs(d, exist_ok=True)
-                if not os.access(d, os.W_OK):
-                    raise OSError(f"{d} is not writable")
-            except OSError:
-                # per-user private fallback: a shared, predictable folder could hold someone else's .so
-                d = os.path.join(tempfile.gettempdir(), f"simplerecon_kernels_{os.getuid()}")
-                os.makedirs(d, mode=0o700, exist_ok=True)
-                st = os.stat(d)
-                if st.st_uid != os.getuid() or st.st_mode & 0o022:
-                    raise OSError(f"{d} is not a private folder of this user")
-            so = os.path.join(d, f"dot_volume_{key}.so")
-            if not os.path.isfile(so):
-                with tempfile.TemporaryDirectory(dir=d) as tmp:
-                    src = os.path.join(tmp, "dot_volume.c")
-                    with open(src, "w") as fh:
-                        fh.write(_DOT_KERNEL_SRC)
-                    out = os.path.join(tmp, "dot_volume.so")
-                    portable = ["-O3", "-fno-math-errno", "-fPIC", "-shared", f"-DNC={int(channels)}"]
-                    for fl in (flags, portable):  # a compiler without -march=native / the vector-width option
-                        res = subprocess.run([*cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True,
-                                             timeout=120)
-                        if res.returncode == 0:
-                            break
-                    if res.returncode != 0:
-                        raise OSError(res.stderr[-500:])
-                    os.replace(out, so)  # atomic: concurrent builders agree
-            lib = ctypes.CDLL(so)
-            fn = lib.sr_dot_volume
-            vp, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-            fn.argtypes = [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp]
-            fn.restype = None
-        except (OSError, subprocess.SubprocessError, AttributeError):
-            fn = None
-    _dot_kernels[channels] = fn
-    return fn
-
-
-def _run_parallel(jobs) -> None:
-    """Run callables on Python threads (ctypes releases the GIL); the pool is per process (fork-safe)."""
-    global _kernel_pool
-    import os
-
-    if len(jobs) == 1:
-        jobs[0]()
-        return
-    from concurrent.futures import ThreadPoolExecutor, wait
-
-    if _kernel_pool is None or _kernel_pool[0] != os.getpid() or _kernel_pool[1] < len(jobs):
-        if _kernel_pool is not None and _kernel_pool[0] == os.getpid():
-            _kernel_pool[2].shutdown(wait=False)
-        _kernel_pool = (os.getpid(), len(jobs), ThreadPoolExecutor(max_workers=len(jobs), thread_name_prefix="sr-kernel"))
-    futures = [_kernel_pool[2].submit(j) for j in jobs]
-    try:
-        for f in futures:
-            f.result()
-    finally:  # never return (e.g. on KeyboardInterrupt) while a job still reads the caller's buffers
-        wait(futures)
+    vp, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+    return load_kernel("dot_volume", _DOT_KERNEL_SRC, "sr_dot_volume", [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp],
+                       defines={"NC": int(channels)}, extra_flags=["-mprefer-vector-width=512"])
 
 
 def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: torch.Tensor, t_m3: torch.Tensor,
@@ -714,5 +611,5 @@ def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: 
     nt = max(1, min(torch.get_num_threads(), D))
     keep = (feats, ref, A, t, planes, cost)  # the jobs hold raw pointers: keep the tensors alive with them
     args = [feats.data_ptr(), ref.data_ptr(), A.data_ptr(), t.data_ptr(), planes.data_ptr(), M, H, W, D]
-    _run_parallel([lambda i=i, keep=keep: fn(*args, i, nt, float(eps), keep[-1].data_ptr()) for i in range(nt)])
+    run_parallel([lambda i=i, keep=keep: fn(*args, i, nt, float(eps), keep[-1].data_ptr()) for i in range(nt)])
     return cost
