@@ -539,6 +539,31 @@ def _run_fast_vs_plain(TorchTSDFVolume, seq, K, W, H, kernel: bool, rng) -> None
         assert (w > 0).sum() > 20_000 and w.max() > 0.06  # both rates were exercised
 
 
+@pytest.mark.parametrize("res", [5, 12])
+def test_c_kernel_equals_tensor_ops_for_other_block_sizes(room_scene, res):
+    """Blocks of 5³ (125 voxels, not a multiple of the vector width) and 12³ (1728, more than one
+    kernel pass): the C update equals the tensor-op update, colour included."""
+    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
+
+    if _update_kernel() is None:
+        pytest.skip("no C compiler / kernels disabled")
+    _, frames = room_scene
+    vols = []
+    for kernel in (True, False):
+        v = TorchTSDFVolume(block_resolution=res)
+        v.use_kernel = kernel
+        for i, (d, K, T) in enumerate(frames[:6]):
+            col = torch.full(d.shape + (3,), 10.0 * i)
+            v.integrate(d, K, invert_pose(T), col)
+        vols.append(v)
+    a, b = vols
+    n = a.n_blocks
+    assert n == b.n_blocks and n > 20
+    assert torch.equal(a.tsdf[:n], b.tsdf[:n]) and torch.equal(a.weight[:n], b.weight[:n])
+    assert torch.equal(a.color[:n], b.color[:n])
+    assert (a.weight[:n] > 0).sum() > 5_000
+
+
 def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
     """Blocks of the old allocation rule: the axis-aligned cube point ± trunc of every depth point."""
     p = _backproject(d, K, T)

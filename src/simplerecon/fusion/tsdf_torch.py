@@ -694,7 +694,8 @@ class TorchTSDFVolume:
         if self._offsets_m is None:
             self._offsets_m = self.local_offsets * self.voxel_size
         off = (self._offsets_m @ Pr.T).T.contiguous()  # [3, n]
-        fn = _update_kernel() if dev.type == "cpu" and self.use_kernel else None
+        # (the kernel indexes the depth map with int32)
+        fn = _update_kernel() if dev.type == "cpu" and self.use_kernel and S * S < 2**31 else None
         if fn is not None:
             self._update_native(fn, slots, base, off, dpad, colpad, nt)
             return int(coords.shape[0])
