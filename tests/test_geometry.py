@@ -182,3 +182,34 @@ def test_rotation_matrix_is_rotation():
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
     np.testing.assert_allclose(rotation_matrix([1, 0, 0], math.pi / 2) @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+
+
+def test_fast_vector_helpers_match_torch_functional():
+    """normalize_vectors / cosine_similarity / vector_norm give torch.nn.functional's values and
+    gradients (they only avoid torch's slow CPU reduction over a short middle axis); zero vectors
+    stay zero (the eps clamp)."""
+    import torch.nn.functional as F
+
+    from simplerecon.geometry import cosine_similarity, normalize_vectors, vector_norm
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 7, 3, 50, generator=g, dtype=torch.float64)
+    x[0, 0, :, 0] = 0.0  # a zero vector
+    y = torch.randn(2, 1, 3, 50, generator=g, dtype=torch.float64)
+    xa, ya = x.clone().requires_grad_(), y.clone().requires_grad_()
+    xb, yb = x.clone().requires_grad_(), y.clone().requires_grad_()
+    n_ours, n_ref = normalize_vectors(xa, 2), F.normalize(xb, dim=2)
+    torch.testing.assert_close(n_ours, n_ref, rtol=1e-12, atol=1e-12)
+    assert (n_ours[0, 0, :, 0] == 0).all()
+    c_ours = cosine_similarity(ya, xa, dim=2, eps=1e-5)
+    c_ref = F.cosine_similarity(yb, xb, dim=2, eps=1e-5)
+    torch.testing.assert_close(c_ours, c_ref, rtol=1e-10, atol=1e-10)
+    assert c_ours.shape == (2, 7, 50) and c_ours.abs().max() <= 1 + 1e-12
+    (n_ours.sum() + (c_ours * torch.arange(50.0, dtype=torch.float64)).sum()).backward()
+    (n_ref.sum() + (c_ref * torch.arange(50.0, dtype=torch.float64)).sum()).backward()
+    assert torch.isfinite(xa.grad).all()  # also at the zero vector (training must not see NaN)
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[0, 0, :, 0] = False  # the gradient at the zero vector itself is a convention
+    torch.testing.assert_close(xa.grad[mask], xb.grad[mask], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(ya.grad, yb.grad, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(vector_norm(x, 2), torch.linalg.vector_norm(x, dim=2), rtol=1e-12, atol=0)

@@ -27,6 +27,9 @@ import torch.nn.functional as F
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 __all__ = [
+    "vector_norm",
+    "normalize_vectors",
+    "cosine_similarity",
     "make_K",
     "scale_intrinsics",
     "invert_pose",
@@ -48,6 +51,30 @@ __all__ = [
 
 def _copy(x: ArrayT) -> ArrayT:
     return x.clone() if isinstance(x, torch.Tensor) else np.array(x, dtype=np.float64, copy=True)
+
+
+def vector_norm(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
+    """Euclidean norm over ``dim`` as the square root of a sum of squares.
+
+    Same values as ``torch.linalg.vector_norm`` up to float rounding, but over a short axis that is
+    not the last (3-vectors stored [B, 3, N] or [B, M, 3, N]) the CPU reduction of torch is ~100x
+    slower than this (it dominated a training step of the cost volume).
+    """
+    return x.square().sum(dim, keepdim=keepdim).sqrt()
+
+
+def normalize_vectors(x: torch.Tensor, dim: int, eps: float = 1e-12) -> torch.Tensor:
+    """``x / max(||x||, eps)`` over ``dim`` (``torch.nn.functional.normalize`` semantics, fast on CPU).
+
+    The clamp is applied to the squared norm, so a zero vector gets a zero (not NaN) gradient.
+    """
+    return x / x.square().sum(dim, keepdim=True).clamp_min(eps * eps).sqrt()
+
+
+def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int, eps: float = 1e-8) -> torch.Tensor:
+    """Cosine of the angle between ``a`` and ``b`` along ``dim`` (broadcast), each normalised with
+    ``max(||.||, eps)`` as ``torch.nn.functional.cosine_similarity`` does (fast on CPU)."""
+    return (normalize_vectors(a, dim, eps) * normalize_vectors(b, dim, eps)).sum(dim)
 
 
 def make_K(fx: float, fy: float, cx: float, cy: float, size4: bool = True) -> np.ndarray:
@@ -259,7 +286,7 @@ def normals_from_depth(depth_b1hw: torch.Tensor, invK_b44: torch.Tensor, blur: b
     pts = backproject_depth(d, invK_b44)[:, :3].reshape(B, 3, H, W)
     du, dv = sobel_gradients(pts)
     n = torch.cross(du, dv, dim=1)
-    return F.normalize(n, dim=1)
+    return normalize_vectors(n, dim=1)
 
 
 def rotation_matrix(axis: Sequence[float], angle_rad: float) -> np.ndarray:

@@ -361,9 +361,9 @@ class FeatureVolume(_PlaneSweep):
             m = (z > 0).float().view(B, M, H, W)
             dot = (ref[:, None] * warped).sum(2) * m
             X = X_b4n[:, :3]  # [B,3,N]
-            ref_ray = F.normalize(X, dim=1)
-            src_ray = F.normalize(X[:, None] - centres[..., None], dim=2)  # [B,M,3,N]
-            angle = F.cosine_similarity(ref_ray[:, None], src_ray, dim=2, eps=1e-5)  # [B,M,N]
+            ref_ray = geometry.normalize_vectors(X, dim=1)
+            src_ray = geometry.normalize_vectors(X[:, None] - centres[..., None], dim=2)  # [B,M,3,N]
+            angle = geometry.cosine_similarity(ref_ray[:, None], src_ray, dim=2, eps=1e-5)  # [B,M,N]
             feats = torch.cat(
                 [
                     warped.reshape(B, M * C, H, W),
@@ -406,8 +406,8 @@ class FeatureVolume(_PlaneSweep):
         planes = self.depth_planes().to(dev)
         ref = ref_feats_bchw.float().reshape(B, C, N)
         rays, A, t = self._plane_points(ref_invK_b44, src_K_bm44, src_T_ref_bm44)
-        rnorm = rays.norm(dim=1)  # [B,N]
-        ref_ray = F.normalize(rays, dim=1)  # [B,3,N] (normalize(d·r) = normalize(r) for d > 0)
+        rnorm = geometry.vector_norm(rays, dim=1)  # [B,N]
+        ref_ray = geometry.normalize_vectors(rays, dim=1)  # [B,3,N] (normalize(d·r) = normalize(r) for d > 0)
         centres = ref_T_src_bm44[:, :, :3, 3].float()  # [B,M,3] source centres in the ref frame
         rdotc = torch.einsum("bkx,bxn->bkn", centres, ref_ray)  # [B,M,N]
         W_var, W_const, b1 = self._split_weights()
