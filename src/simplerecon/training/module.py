@@ -90,6 +90,9 @@ class DepthTrainingModule(pl.LightningModule):
             enc = _image_encoder(self.model)
             if enc is not None:
                 init_from_lite0_imagenet(enc)
+        if self.cfg.channels_last:
+            # (in place: parameters keep their identity; checkpoints store values, any layout loads)
+            self.model.to(memory_format=torch.channels_last)
         w = {"ms": 1.0, "grad": 1.0, "normals": 1.0, "mv": 0.2, **self.cfg.loss_weights}
         self.loss_weights = LossWeights(**w)
         try:
