@@ -523,6 +523,7 @@ def _run_fast_vs_plain(TorchTSDFVolume, seq, K, W, H, kernel: bool, rng) -> None
         fast.chunk_blocks = 50  # several chunks per frame (tensor ops)
         fast.kernel_parallel_voxels = 0 if kernel else fast.kernel_parallel_voxels  # kernel: split over threads
         plain = TorchTSDFVolume(max_depth=max_depth)
+        plain.use_kernel = kernel  # (its block allocation: the same path as ``fast``)
         for i, (d, T) in enumerate(seq):
             col = rng.uniform(0, 255, (H, W, 3)).astype(np.float32) if i % 3 == 0 else None
             cTw = invert_pose(T)
@@ -542,7 +543,8 @@ def _run_fast_vs_plain(TorchTSDFVolume, seq, K, W, H, kernel: bool, rng) -> None
 @pytest.mark.parametrize("res", [5, 12])
 def test_c_kernel_equals_tensor_ops_for_other_block_sizes(room_scene, res):
     """Blocks of 5³ (125 voxels, not a multiple of the vector width) and 12³ (1728, more than one
-    kernel pass): the C update equals the tensor-op update, colour included."""
+    kernel pass): the C allocation and update equal the tensor-op ones (same blocks in the same
+    slots, same values, colour included)."""
     from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
 
     if _update_kernel() is None:
@@ -558,7 +560,7 @@ def test_c_kernel_equals_tensor_ops_for_other_block_sizes(room_scene, res):
         vols.append(v)
     a, b = vols
     n = a.n_blocks
-    assert n == b.n_blocks and n > 20
+    assert n == b.n_blocks and n > 20 and torch.equal(a.slot_coords[:n], b.slot_coords[:n])
     assert torch.equal(a.tsdf[:n], b.tsdf[:n]) and torch.equal(a.weight[:n], b.weight[:n])
     assert torch.equal(a.color[:n], b.color[:n])
     assert (a.weight[:n] > 0).sum() > 5_000
@@ -579,14 +581,16 @@ def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
     return len(blocks)
 
 
-@pytest.mark.parametrize("voxel, tile", [(0.04, None), (0.02, None), (0.04, 4), (0.02, 3)])
-def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel, tile):
+@pytest.mark.parametrize("voxel, tile, kernel", [(0.04, None, True), (0.02, None, True), (0.04, 4, True),
+                                                 (0.02, 3, True), (0.04, None, False), (0.04, 4, False)])
+def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel, tile, kernel):
     """Blocks are allocated along each pixel's viewing cone within [d - trunc, d + trunc] only, yet
     every voxel the official rule puts in the truncation band (weight > 0, |tsdf| < 1) lies in an
     allocated block with the dense reference's values (one frame per volume: the room circuit,
     the sweep and views close to walls), and fewer blocks than the old ±trunc cube rule. ``tile``:
     allocation on pixel tiles (the default for wide depth maps; these test images are small, so
-    by default they use single pixels), still conservative."""
+    by default they use single pixels), still conservative. ``kernel``: the C allocation (CPU
+    default) or the tensor-op one."""
     mesh, frames = room_scene
     from fusion_scene import render_depth
 
@@ -604,6 +608,7 @@ def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, s
     for d, K, T in views:
         f = TSDFFuser(voxel_size=voxel)
         f.volume.alloc_tile = tile
+        f.volume.use_kernel = kernel
         f.integrate(d, K, T)
         dense = DenseTSDFVolume((-2.2, -2.0, -0.7), (2.2, 2.0, 3.2), voxel)
         dense.integrate(d, K, invert_pose(T))

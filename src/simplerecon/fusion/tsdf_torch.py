@@ -53,6 +53,7 @@ GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it
 _UPDATE_KERNEL_SRC = r"""
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
 
 #define CH 256 /* voxels per pass (stack buffers) */
 /* clamp as selects (fminf / fmaxf keep IEEE NaN rules, which stops vectorisation) */
@@ -128,7 +129,127 @@ void sr_tsdf_update(float *restrict tw, float *restrict color, const int64_t *re
         touched[b] = (uint8_t)any;
     }
 }
+
+/* ---- block allocation: boxes of block coordinates around each pixel's (or pixel tile's) truncation
+   band, the same construction as TorchTSDFVolume._touched_blocks, in double precision.
+   P (double[22]): A = R / block_size (row-major 3x3), c = t / block_size (3), Kinv (row-major 3x3),
+   kunit (3), slack, trunc, max_depth, st. dpad [S*S]: depth with the image at [1:H+1, 1:W+1]. */
+
+typedef struct { double A[9], c[3], Ki[9], ku[3], slack, trunc, maxd; int st; } sr_alloc_par;
+
+static void sr_par(const double *P, sr_alloc_par *q)
+{
+    for (int i = 0; i < 9; ++i) { q->A[i] = P[i]; q->Ki[i] = P[12 + i]; }
+    for (int i = 0; i < 3; ++i) { q->c[i] = P[9 + i]; q->ku[i] = P[21 + i]; }
+    q->slack = P[24]; q->trunc = P[25]; q->maxd = P[26]; q->st = (int)P[27];
+}
+
+/* box of the segment ray * z, z in [dc - half, dc + half], widened by kap * dfar + kconst per axis */
+static void sr_box(const sr_alloc_par *q, double px, double py, double dc, double half, double dfar, double fp,
+                   int64_t lo[3], int64_t hi[3])
+{
+    const double r0 = q->Ki[0] * px + q->Ki[1] * py + q->Ki[2];
+    const double r1 = q->Ki[3] * px + q->Ki[4] * py + q->Ki[5];
+    const double r2 = q->Ki[6] * px + q->Ki[7] * py + q->Ki[8];
+    for (int i = 0; i < 3; ++i) {
+        const double g = q->A[3 * i] * r0 + q->A[3 * i + 1] * r1 + q->A[3 * i + 2] * r2;
+        const double ctr = g * dc + q->c[i];
+        const double e = fabs(g) * half + q->ku[i] * fp * (dfar + q->trunc) + q->slack;
+        lo[i] = (int64_t)floor(ctr - e);
+        hi[i] = (int64_t)floor(ctr + e);
+    }
+}
+
+typedef void (*sr_box_cb)(void *ctx, const int64_t lo[3], const int64_t hi[3]);
+
+/* every box of a frame: one per st x st tile holding valid depth, tiles spanning more than two blocks
+   on an axis redone pixel by pixel (st = 1: one box per valid pixel) */
+static void sr_boxes(const float *dpad, int S, int H, int W, const sr_alloc_par *q, sr_box_cb cb, void *ctx)
+{
+    const int st = q->st;
+    int64_t lo[3], hi[3];
+    for (int y0 = 0; y0 < H; y0 += st) {
+        for (int x0 = 0; x0 < W; x0 += st) {
+            int redo = st == 1;
+            if (st > 1) {
+                double dmax = -1e30, dmin = 1e30;
+                for (int y = y0; y < y0 + st && y < H; ++y)
+                    for (int x = x0; x < x0 + st && x < W; ++x) {
+                        const double d = dpad[(int64_t)(y + 1) * S + x + 1];
+                        if (d > dmax) dmax = d;
+                        if (fabs(d) < dmin) dmin = fabs(d);
+                    }
+                if (!(dmin < q->maxd)) continue; /* no valid depth in the tile */
+                dmax = dmax < 0.0 ? 0.0 : (dmax > q->maxd ? q->maxd : dmax);
+                const double half = 0.5 * (dmax - dmin);
+                sr_box(q, x0 + 0.5 * st, y0 + 0.5 * st, dmin + half, half + q->trunc, dmax, (double)st, lo, hi);
+                for (int i = 0; i < 3; ++i) redo |= hi[i] - lo[i] > 1;
+                if (!redo) { cb(ctx, lo, hi); continue; }
+            }
+            for (int y = y0; y < y0 + st && y < H; ++y)
+                for (int x = x0; x < x0 + st && x < W; ++x) {
+                    const double d = dpad[(int64_t)(y + 1) * S + x + 1];
+                    if (!(fabs(d) < q->maxd)) continue;
+                    sr_box(q, x + 0.5, y + 0.5, d, q->trunc, d, 1.0, lo, hi);
+                    cb(ctx, lo, hi);
+                }
+        }
+    }
+}
+
+typedef struct { uint8_t *mark; int64_t g0[3], g1[3], ny, nz, lo[3], hi[3], n; } sr_mark_ctx;
+
+static void sr_mark_cb(void *p, const int64_t lo_in[3], const int64_t hi_in[3])
+{
+    sr_mark_ctx *m = (sr_mark_ctx *)p;
+    int64_t lo[3], hi[3];
+    for (int i = 0; i < 3; ++i) { /* (inside the frustum bound by construction; clamped for memory safety) */
+        lo[i] = lo_in[i] < m->g0[i] ? m->g0[i] : lo_in[i];
+        hi[i] = hi_in[i] > m->g1[i] ? m->g1[i] : hi_in[i];
+        if (lo[i] > hi[i]) return;
+        if (lo[i] < m->lo[i]) m->lo[i] = lo[i];
+        if (hi[i] > m->hi[i]) m->hi[i] = hi[i];
+    }
+    m->n++;
+    for (int64_t x = lo[0]; x <= hi[0]; ++x)
+        for (int64_t y = lo[1]; y <= hi[1]; ++y) {
+            uint8_t *row = m->mark + ((x - m->g0[0]) * m->ny + (y - m->g0[1])) * m->nz - m->g0[2];
+            for (int64_t z = lo[2]; z <= hi[2]; ++z) row[z] = 1;
+        }
+}
+
+/* Marks the blocks of every box in mark (nx*ny*nz bytes over the block bounds grid[0..5] = lo x, y, z,
+   hi x, y, z, which must contain the frustum; zeroed here) and writes the marked block coordinates in
+   ascending (x, y, z) order to coords [cap, 3] and their bounds to out_bounds[6]; returns their
+   number (more than cap: only cap written). */
+int64_t sr_tsdf_touched_blocks(const float *dpad, int S, int H, int W, const double *P, const int64_t *grid,
+                               uint8_t *mark, int64_t *coords, int64_t cap, int64_t *out_bounds)
+{
+    sr_alloc_par q;
+    sr_par(P, &q);
+    const int64_t nx = grid[3] - grid[0] + 1, ny = grid[4] - grid[1] + 1, nz = grid[5] - grid[2] + 1;
+    memset(mark, 0, (size_t)(nx * ny * nz));
+    sr_mark_ctx m = {mark, {grid[0], grid[1], grid[2]}, {grid[3], grid[4], grid[5]}, ny, nz,
+                     {INT64_MAX, INT64_MAX, INT64_MAX}, {INT64_MIN, INT64_MIN, INT64_MIN}, 0};
+    sr_boxes(dpad, S, H, W, &q, sr_mark_cb, &m);
+    if (m.n == 0) return 0;
+    int64_t n = 0;
+    for (int64_t x = m.lo[0]; x <= m.hi[0]; ++x)
+        for (int64_t y = m.lo[1]; y <= m.hi[1]; ++y) {
+            const uint8_t *row = mark + ((x - grid[0]) * ny + (y - grid[1])) * nz - grid[2];
+            for (int64_t z = m.lo[2]; z <= m.hi[2]; ++z) {
+                if (!row[z]) continue;
+                if (n < cap) { coords[3 * n] = x; coords[3 * n + 1] = y; coords[3 * n + 2] = z; }
+                ++n;
+            }
+        }
+    for (int i = 0; i < 3; ++i) { out_bounds[i] = m.lo[i]; out_bounds[3 + i] = m.hi[i]; }
+    return n;
+}
 """
+
+
+_KERNEL_FLAGS = ["-ffp-contract=off", "-fno-trapping-math", "-mprefer-vector-width=512"]
 
 
 def _update_kernel():
@@ -137,8 +258,19 @@ def _update_kernel():
 
     vp, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
     return load_kernel("tsdf_update", _UPDATE_KERNEL_SRC, "sr_tsdf_update",
-                       [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp],
-                       extra_flags=["-ffp-contract=off", "-fno-trapping-math", "-mprefer-vector-width=512"])
+                       [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp], extra_flags=_KERNEL_FLAGS)
+
+
+def _alloc_kernel():
+    """ctypes function of the C block allocation (touched blocks of a frame), or None."""
+    import ctypes
+
+    vp, i, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
+    fn = load_kernel("tsdf_update", _UPDATE_KERNEL_SRC, "sr_tsdf_touched_blocks",
+                     [vp, i, i, i, vp, vp, vp, vp, i64, vp], extra_flags=_KERNEL_FLAGS)
+    if fn is not None:
+        fn.restype = i64
+    return fn
 
 
 class TorchTSDFVolume:
@@ -514,6 +646,11 @@ class TorchTSDFVolume:
         # at most kappa_i z (block units). A small slack covers float rounding of the projection.
         kunit = 0.5 * np.abs(R @ self._Kinv[:, :2]).sum(1) * inv
         slack = 1e-4 + 1e-6 * float(np.abs(wTc[:3, 3]).max()) * inv
+        fn = _alloc_kernel() if dev.type == "cpu" and self.use_kernel else None
+        if fn is not None:
+            res = self._touched_blocks_native(fn, dpad, H, W, st, R * inv, wTc[:3, 3] * inv, kunit, slack)
+            if res is not None:
+                return res
         # Per-frame constants in one transfer: A = R / bs, c = t / bs, then kap = kappa and
         # kconst = kappa trunc + slack for one pixel and for an st x st tile.
         cst = np.empty((3, 8))
@@ -610,6 +747,40 @@ class TorchTSDFVolume:
         y = (idx // nz) % ny
         z = idx % nz
         return torch.stack([x, y, z], 1) + g0, gmin, gmax
+
+    def _touched_blocks_native(self, fn, dpad, H: int, W: int, st: int, A, c, kunit, slack):
+        """``_touched_blocks`` with the C kernel (the same boxes, in float64, marked in a byte grid
+        over the frame's frustum), or None when that grid would be too large (the tensor path runs)."""
+        S = dpad.shape[0]
+        P = np.empty(28)
+        P[0:9], P[9:12], P[12:21], P[21:24] = A.reshape(-1), c, self._Kinv.reshape(-1), kunit
+        P[24:28] = slack, self.trunc, self.max_depth, st
+        # Every box lies in the frustum between z = -trunc and max_depth + trunc over the tile grid's
+        # extent (a convex hull of 8 corner rays), widened by the largest footprint term.
+        th, tw = -(-H // st), -(-W // st)
+        uv = np.array([[0, 0, 1], [tw * st, 0, 1], [0, th * st, 1], [tw * st, th * st, 1]], float)
+        rays = uv @ self._Kinv.T  # [4, 3]
+        z = np.array([-self.trunc, self.max_depth + self.trunc])
+        pts = (rays[None] * z[:, None, None]).reshape(-1, 3) @ A.T + c  # block units
+        margin = kunit * st * (self.max_depth + self.trunc) + slack + 2.0
+        grid = np.concatenate([np.floor(pts.min(0) - margin), np.floor(pts.max(0) + margin)]).astype(np.int64)
+        dims = grid[3:] - grid[:3] + 1
+        ncell = int(dims[0]) * int(dims[1]) * int(dims[2])
+        if ncell > GRID_MAX_CELLS:
+            return None
+        mark = self._ws("mark", (ncell,), torch.uint8)
+        bounds = np.empty(6, np.int64)
+        while True:
+            cap = max(4096, int(getattr(self, "_coords_cap", 0)))
+            out = self._ws("coords_k", (cap, 3), torch.int64)
+            m = fn(dpad.data_ptr(), S, H, W, P.ctypes.data, grid.ctypes.data, mark.data_ptr(),
+                               out.data_ptr(), cap, bounds.ctypes.data)
+            if m <= cap:
+                break
+            self._coords_cap = 2 * m
+        if m == 0:
+            return torch.empty((0, 3), dtype=torch.int64), None, None
+        return out[:m].clone(), [int(v) for v in bounds[:3]], [int(v) for v in bounds[3:]]
 
     def _corner_table(self, ny: int, nz: int) -> torch.Tensor:
         """[8, 8] int64: linear offset of corner block k (bits x 4, y 2, z 1) of a box whose spill
