@@ -28,7 +28,8 @@ are 0/1 floats (comparisons written into float ``out=`` buffers), selections are
 (fresh large tensors page-fault on every allocation). The arithmetic of every updated voxel is the
 same as in the plain masked formulation (boolean masks, ``torch.where``), so on the same blocks the
 values are bit-identical to it (``tests/fusion/test_tsdf.py``); the dense reference ``tsdf_dense``
-agrees up to float rounding of the voxel projection.
+agrees up to float rounding of the voxel projection. On CPU with a C compiler, block allocation and
+the voxel update run as C loops instead (``use_kernel``; bit-identical volumes, 2-3x faster frames).
 """
 
 from __future__ import annotations
@@ -48,8 +49,10 @@ _MAX_BINS = 1 << 22  # largest bincount used for block deduplication (else: torc
 _NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
 
-# The per-voxel update on CPU as one C loop (simplerecon.native): the same arithmetic as
-# ``_update_blocks`` (float32, nearest pixel, official rule), without its ~40 tensor passes.
+# CPU kernels (simplerecon.native), used when a C compiler is available: the per-voxel update as
+# one vectorised loop with the same float32 arithmetic as ``_update_blocks`` (official rule, nearest
+# pixel; without its ~40 tensor passes), and block allocation with the boxes of ``_touched_blocks``.
+# Both give bit-identical volumes to the tensor ops (tests/fusion/test_tsdf.py).
 _UPDATE_KERNEL_SRC = r"""
 #include <math.h>
 #include <stdint.h>
