@@ -211,7 +211,7 @@ def test_many_scans_torchrun_two_ranks(dataset_root, tmp_path, tiny_weights):
            "-m", "simplerecon.cli", "reconstruct", str(dataset_root), "--out", str(out),
            "--weights", str(tiny_weights), "--mesh-eval-points", "2000"]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.returncode == 0, p.stderr[-8000:]  # (the ranks' own errors come before torchrun's summary)
     combined = _check_combined(out, p.stdout)
     # Each rank did one scan: both folders exist and each scan was predicted exactly once.
     rows = {r["scan"]: r for r in combined["rows"]}

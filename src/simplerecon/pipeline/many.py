@@ -200,11 +200,17 @@ def reconstruct_many(
     if world > 1:
         import torch.distributed as dist
 
-        if not dist.is_initialized():
+        own_group = not dist.is_initialized()
+        if own_group:
             dist.init_process_group("gloo")
         gathered: list[Any] = [None] * world
         dist.all_gather_object(gathered, errors)
         errors = {k: v for g in gathered for k, v in (g or {}).items()}
+        if own_group:
+            # every rank past the gather, then an orderly teardown: a gloo group left to the
+            # interpreter's exit can abort a rank that exits while another still holds the connection
+            dist.barrier()
+            dist.destroy_process_group()
         if rank != 0:
             return {"rows": rows}
     return combine_results(out_root, errors)
