@@ -80,7 +80,8 @@ def load_kernel(name: str, source: str, symbol: str, argtypes: Sequence, defines
             portable ``-O3`` if the compiler rejects them.
     """
     defs = tuple(f"-D{k}={v}" for k, v in sorted((defines or {}).items()))
-    key = (name, symbol, hashlib.sha256(source.encode()).hexdigest(), defs, tuple(extra_flags))
+    # (called per frame / forward: the source string itself is the key; str caches its hash)
+    key = (name, symbol, source, defs, tuple(extra_flags))
     if key in _cache:
         return _cache[key]
     fn = None

@@ -53,7 +53,7 @@ GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it
 # one vectorised loop with the same float32 arithmetic as ``_update_blocks`` (official rule, nearest
 # pixel; without its ~40 tensor passes), and block allocation with the boxes of ``_touched_blocks``.
 # Both give bit-identical volumes to the tensor ops (tests/fusion/test_tsdf.py).
-_UPDATE_KERNEL_SRC = r"""
+_KERNEL_SRC = r"""
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -135,7 +135,7 @@ void sr_tsdf_update(float *restrict tw, float *restrict color, const int64_t *re
 
 /* ---- block allocation: boxes of block coordinates around each pixel's (or pixel tile's) truncation
    band, the same construction as TorchTSDFVolume._touched_blocks, in double precision.
-   P (double[22]): A = R / block_size (row-major 3x3), c = t / block_size (3), Kinv (row-major 3x3),
+   P (double[28]): A = R / block_size (row-major 3x3), c = t / block_size (3), Kinv (row-major 3x3),
    kunit (3), slack, trunc, max_depth, st. dpad [S*S]: depth with the image at [1:H+1, 1:W+1]. */
 
 typedef struct { double A[9], c[3], Ki[9], ku[3], slack, trunc, maxd; int st; } sr_alloc_par;
@@ -260,7 +260,7 @@ def _update_kernel():
     import ctypes
 
     vp, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-    return load_kernel("tsdf_update", _UPDATE_KERNEL_SRC, "sr_tsdf_update",
+    return load_kernel("tsdf", _KERNEL_SRC, "sr_tsdf_update",
                        [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp], extra_flags=_KERNEL_FLAGS)
 
 
@@ -269,7 +269,7 @@ def _alloc_kernel():
     import ctypes
 
     vp, i, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
-    fn = load_kernel("tsdf_update", _UPDATE_KERNEL_SRC, "sr_tsdf_touched_blocks",
+    fn = load_kernel("tsdf", _KERNEL_SRC, "sr_tsdf_touched_blocks",
                      [vp, i, i, i, vp, vp, vp, vp, i64, vp], extra_flags=_KERNEL_FLAGS)
     if fn is not None:
         fn.restype = i64
@@ -339,8 +339,9 @@ class TorchTSDFVolume:
         # in chunks of at least parallel_chunk_blocks blocks (large enough to split).
         self.parallel_voxels = 1 << 18  # (measured under load: splitting smaller updates loses)
         self.parallel_chunk_blocks = 512
-        # CPU: the voxel update runs as one C loop when a C compiler is available (same arithmetic;
-        # False: always the tensor-op implementation). It splits over threads from kernel_parallel_voxels.
+        # CPU: block allocation and the voxel update run as C loops when a C compiler is available
+        # (bit-identical; False: always the tensor ops). The update splits over threads from
+        # kernel_parallel_voxels voxels per frame.
         self.use_kernel = True
         self.kernel_parallel_voxels = 1 << 16
 
@@ -776,8 +777,8 @@ class TorchTSDFVolume:
         while True:
             cap = max(4096, int(getattr(self, "_coords_cap", 0)))
             out = self._ws("coords_k", (cap, 3), torch.int64)
-            m = fn(dpad.data_ptr(), S, H, W, P.ctypes.data, grid.ctypes.data, mark.data_ptr(),
-                               out.data_ptr(), cap, bounds.ctypes.data)
+            m = fn(dpad.data_ptr(), S, H, W, P.ctypes.data, grid.ctypes.data, mark.data_ptr(), out.data_ptr(), cap,
+                   bounds.ctypes.data)
             if m <= cap:
                 break
             self._coords_cap = 2 * m
