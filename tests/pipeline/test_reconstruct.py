@@ -255,3 +255,21 @@ def test_tuple_file(tiny_scan_dir, tmp_path, oracle):
     assert res.n_predicted == 2
     assert sorted(p.stem for p in (tmp_path / "out" / "depth").glob("*.npz")) == ["6", "9"]
     assert load_depth_npz(tmp_path / "out" / "depth" / "9.npz")["source_ids"] == ["8", "7", "6"]
+
+
+def test_depth_source_gt_fuses_ground_truth_not_the_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
+    out = tmp_path / "gt"
+    rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
+               "--mesh-eval-points", "20000", "--depth-source", "gt", "--max-depth", "4"])
+    assert rc == 0
+    assert not list((out / "depth").glob("*.npz"))  # nothing that a later run could resume as a prediction
+    scores = json.loads((out / "scores.json").read_text())
+    # The random-weight model is not used: GT depth at the output size (48x32) against the 96x72 GT
+    # differs only where nearest downsampling picks another pixel at an edge.
+    assert scores["depth"]["abs_rel"] < 0.02 and scores["depth"]["a25"] > 98.0
+    assert scores["mesh"]["acc"] < 0.03 and scores["mesh"]["precision"] > 0.85
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_predicted"] == summary["n_keyframes"] >= 8 and summary["depth_source"] == "gt"
+    scan = load_scan(tiny_scan_dir)
+    with pytest.raises(Exception, match="depth source"):
+        reconstruct_scan(scan, tmp_path / "bad", None, depth_source="lidar")

@@ -339,6 +339,7 @@ class ReconstructResult:
     scores: dict[str, Any] | None = None
     mesh_vertices: int = 0
     mesh_faces: int = 0
+    depth_source: str = "model"  # "gt" when GT depth was fused in place of predictions
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
     def summary_row(self) -> dict[str, Any]:
@@ -405,6 +406,7 @@ def reconstruct_scan(
     progress: bool = True,
     resume: bool = True,
     keep_predictions: bool = False,
+    depth_source: str = "model",
 ) -> ReconstructResult:
     """Reconstruct one scan end to end; see the module docstring for the files written.
 
@@ -430,6 +432,9 @@ def reconstruct_scan(
         resume: reuse depth ``.npz`` files already in ``out_dir/depth``.
         keep_predictions: keep the depth maps in memory (``result.predictions``: frame id ->
             dict of depth, K, world_T_cam) for reports.
+        depth_source: "model" (predict) or "gt": fuse the scan's GT depth of the same keyframes at
+            the model's output resolution instead, which scores the upper bound that fusion and the
+            mesh protocol allow (nothing is written to ``out_dir/depth``).
 
     Returns:
         :class:`ReconstructResult` (also saved as ``summary.json``).
@@ -449,6 +454,10 @@ def reconstruct_scan(
 
     if mesh_protocol not in PROTOCOLS:
         raise UserError(f"unknown mesh protocol {mesh_protocol!r}; use one of {', '.join(PROTOCOLS)}")
+    if depth_source not in ("model", "gt"):
+        raise UserError(f"unknown depth source {depth_source!r}; use model or gt")
+    if depth_source == "gt" and not scan.has_depth:
+        raise ScanError(f"{scan.root}: scan {scan.name} has no GT depth to fuse (depth source gt)")
     out = check_output_dir(out_dir)
     depth_dir = out / "depth"
     depth_dir.mkdir(exist_ok=True)
@@ -465,7 +474,7 @@ def reconstruct_scan(
         raise UserError(str(e)) from None
 
     images = _ColorCache(scan, size)
-    res = ReconstructResult(scan.name, out, len(scan), len(plan))
+    res = ReconstructResult(scan.name, out, len(scan), len(plan), depth_source=depth_source)
     res.skipped = [(fid, reason) for fid, reason in scan.dropped]
     predictions: dict[str, dict[str, Any]] = {}
     video_frames: list[np.ndarray] = []
@@ -479,8 +488,12 @@ def reconstruct_scan(
         ref_id = tup.ref
         frame = scan[scan.index_of(ref_id)]
         stem = depth_file_stem(ref_id)
-        rec = load_depth_npz(depth_dir / f"{stem}.npz") if resume else None
-        if rec is not None:
+        rec = load_depth_npz(depth_dir / f"{stem}.npz") if resume and depth_source == "model" else None
+        if depth_source == "gt":
+            gt_depth, gt_K = frame.load_depth(size=(size[0] // 2, size[1] // 2))  # the network's output size
+            rec = {"depth": gt_depth, "K": gt_K.astype(np.float64), "world_T_cam": frame.world_T_cam}
+            res.n_predicted += 1
+        elif rec is not None:
             res.n_resumed += 1
         else:
             ref = images.get(ref_id)

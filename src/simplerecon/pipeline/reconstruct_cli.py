@@ -50,6 +50,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
     p.add_argument("--mesh-protocol", choices=("transformerfusion", "doubletake", "atlas"),
                    default="transformerfusion", help="mesh metric protocol (default transformerfusion)")
+    p.add_argument("--depth-source", choices=("model", "gt"), default="model",
+                   help="gt: fuse the scan's GT depth (same keyframes, model output size) instead of "
+                        "predictions, to score the upper bound of fusion + protocol")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
     p.add_argument("--gpus", default=None, metavar="LIST",
                    help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)")
@@ -81,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         tuples=args.tuples, fuser=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth,
         color=args.color, points=args.points, video=args.video, evaluate=not args.no_eval,
         mesh_eval_points=args.mesh_eval_points, mesh_protocol=args.mesh_protocol, resume=not args.no_resume,
+        depth_source=args.depth_source,
     )
     _, world, _ = dist_env()
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
