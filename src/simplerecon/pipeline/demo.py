@@ -27,6 +27,7 @@ __all__ = ["DEMO_SEED", "cache_root", "demo_scan", "run_demo", "write_report"]
 DEMO_SEED = 0
 DEMO_FRAMES = 60
 DEMO_SIZE = (320, 240)  # rendered colour/depth resolution (width, height)
+DEMO_MAX_DEPTH = 5.0  # fusion depth cut, metres
 
 
 def cache_root(out_dir: Path | None = None) -> Path:
@@ -201,8 +202,11 @@ def run_demo(
     model = load_pipeline_model(weights, device)
     scan_dir = demo_scan(n_frames, size, cache=cache_root(out))
     scan = load_scan(scan_dir)
+    # Fused up to the model's 5 m range, not ScanNet's 3 m: the synthetic rooms are 3-8 m wide, and
+    # far walls cut at 3 m cost more mesh F-score than their less accurate depth (docs/training.md).
     res = reconstruct_scan(scan, out / "recon", model, device=device, keep_predictions=True,
-                           mesh_eval_points=mesh_eval_points, progress=progress, video=False)
+                           mesh_eval_points=mesh_eval_points, progress=progress, video=False,
+                           max_depth=DEMO_MAX_DEPTH)
     report = write_report(scan, res, out / "report.html",
                           extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
                                      f"{model.image_size[0]}x{model.image_size[1]}; weights: "
