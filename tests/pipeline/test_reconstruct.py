@@ -273,3 +273,15 @@ def test_depth_source_gt_fuses_ground_truth_not_the_model(tiny_scan_dir, tmp_pat
     scan = load_scan(tiny_scan_dir)
     with pytest.raises(Exception, match="depth source"):
         reconstruct_scan(scan, tmp_path / "bad", None, depth_source="lidar")
+
+
+def test_depth_source_gt_skips_a_corrupt_depth_file(scan_copy, tmp_path, oracle):
+    scan = load_scan(scan_copy)
+    plan = make_tuples(scan, "default", num_sources=oracle.config.num_sources)
+    bad = plan[1].ref
+    (scan_copy / "sensor_data" / f"frame-{int(bad):06d}.depth.png").write_bytes(b"not a png")
+    with pytest.warns(UserWarning, match="GT depth unreadable"):
+        res = reconstruct_scan(load_scan(scan_copy), tmp_path / "out", oracle, depth_source="gt",
+                               mesh_eval_points=5000, progress=False)
+    assert res.n_skipped == 1 and res.n_predicted == len(plan) - 1 and res.skipped[-1][0] == bad
+    assert not oracle.calls  # GT depth only: the model is never run

@@ -490,7 +490,13 @@ def reconstruct_scan(
         stem = depth_file_stem(ref_id)
         rec = load_depth_npz(depth_dir / f"{stem}.npz") if resume and depth_source == "model" else None
         if depth_source == "gt":
-            gt_depth, gt_K = frame.load_depth(size=(size[0] // 2, size[1] // 2))  # the network's output size
+            try:
+                gt_depth, gt_K = frame.load_depth(size=(size[0] // 2, size[1] // 2))  # the network's output size
+            except ScanError as e:
+                _warn(f"scan {scan.name}: frame {ref_id}: GT depth unreadable, not fused: {e}")
+                res.n_skipped += 1
+                res.skipped.append((ref_id, f"GT depth unreadable: {e}"))
+                continue
             rec = {"depth": gt_depth, "K": gt_K.astype(np.float64), "world_T_cam": frame.world_T_cam}
             res.n_predicted += 1
         elif rec is not None:
