@@ -11,7 +11,7 @@ import torch
 import trimesh
 from PIL import Image
 
-from simplerecon.cli import main
+from simplerecon.cli import UserError, main
 from simplerecon.data.formats import load_scan
 from simplerecon.data.tuples import make_tuples
 from simplerecon.pipeline.many import expand_scan_args, shard
@@ -271,7 +271,7 @@ def test_depth_source_gt_fuses_ground_truth_not_the_model(tiny_scan_dir, tmp_pat
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_predicted"] == summary["n_keyframes"] >= 8 and summary["depth_source"] == "gt"
     scan = load_scan(tiny_scan_dir)
-    with pytest.raises(Exception, match="depth source"):
+    with pytest.raises(UserError, match="unknown depth source"):
         reconstruct_scan(scan, tmp_path / "bad", None, depth_source="lidar")
 
 
