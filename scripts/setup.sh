@@ -15,6 +15,12 @@ if command -v apt-get >/dev/null 2>&1; then
     $SUDO apt-get install -y -qq gcc libc6-dev >/dev/null 2>&1 || echo "setup: no C compiler installed; the dot-product CPU kernel falls back to PyTorch"
   fi
 fi
+# PyTorch's CUDA build takes ~5.5 GB in .venv; say so up front instead of failing mid-install with ENOSPC.
+free_kb=$(df -Pk . | awk 'NR==2 {print $4}')
+if [ -n "$free_kb" ] && [ "$free_kb" -lt 8000000 ] && ! [ -x .venv/bin/python ]; then
+  echo "setup: only $((free_kb / 1024)) MB free on $(df -P . | awk 'NR==2 {print $6}'); the install needs about 8 GB" >&2
+fi
+export PIP_NO_CACHE_DIR=1  # the wheel cache would double the disk used by torch
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
