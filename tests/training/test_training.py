@@ -8,6 +8,7 @@ import pytest
 import pytorch_lightning as pl
 import torch
 
+from simplerecon.cli import main
 from simplerecon.data.formats import load_scan
 from simplerecon.data.tuples import FrameTuple, write_tuples
 from simplerecon.training.config import DataConfig, TrainConfig
@@ -158,3 +159,54 @@ def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
         if not torch.equal(v, init[k].detach()):
             moved += 1
     assert moved > 10  # the weights did train
+
+
+def _fake_checkpoint(path: Path, cfg: TrainConfig, seed: int) -> dict[str, torch.Tensor]:
+    """A checkpoint file as Lightning writes it (config + ``model.``-prefixed state dict), random weights."""
+    from simplerecon.training.module import build_model_for
+
+    torch.manual_seed(seed)
+    model = build_model_for(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_()
+    sd = model.state_dict()
+    torch.save({"hyper_parameters": {"config": cfg.to_dict()}, "state_dict": {"model." + k: v for k, v in sd.items()},
+                "global_step": seed}, path)
+    return sd
+
+
+def test_export_averages_the_weights_of_several_checkpoints(room_root, tmp_path):
+    from simplerecon.model import load_model
+    from simplerecon.training.train import average_checkpoints
+
+    cfg = tiny_config(room_root, tmp_path / "run")
+    sds = [_fake_checkpoint(tmp_path / f"s{i}.ckpt", cfg, seed=i) for i in range(3)]
+    model, _, last = average_checkpoints([tmp_path / f"s{i}.ckpt" for i in range(3)])
+    assert last["global_step"] == 2
+    avg = model.state_dict()
+    n_float = 0
+    for k, v in avg.items():
+        if v.is_floating_point():
+            n_float += 1
+            assert torch.allclose(v, (sds[0][k] + sds[1][k] + sds[2][k]) / 3, atol=1e-6), k
+        else:  # integer buffers (BatchNorm step counters) come from the last checkpoint
+            assert torch.equal(v, sds[2][k]), k
+    assert n_float > 10
+    # through the CLI: several --export checkpoints write their average
+    out = tmp_path / "avg.safetensors"
+    assert main(["train", "--export", str(tmp_path / "s0.ckpt"), str(tmp_path / "s2.ckpt"), "--to", str(out)]) == 0
+    k = next(k for k, v in sds[0].items() if v.is_floating_point() and k.endswith("weight"))
+    assert torch.allclose(load_model(out).state_dict()[k], (sds[0][k] + sds[2][k]) / 2, atol=1e-6)
+
+
+def test_averaging_checkpoints_of_different_architectures_names_the_file(room_root, tmp_path, capsys):
+    cfg = tiny_config(room_root, tmp_path / "run")
+    _fake_checkpoint(tmp_path / "a.ckpt", cfg, seed=0)
+    other = tiny_config(room_root, tmp_path / "run", model_overrides={**TINY, "num_planes": 4})
+    _fake_checkpoint(tmp_path / "b.ckpt", other, seed=1)
+    assert main(["train", "--export", str(tmp_path / "a.ckpt"), str(tmp_path / "b.ckpt"),
+                 "--to", str(tmp_path / "x.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert "b.ckpt" in err and "differs" in err
+    assert not (tmp_path / "x.safetensors").exists()

@@ -7,7 +7,8 @@ Examples::
     simplerecon train --data D --out runs/lite --set data.batch_size=4 --set lr_steps=[7000,8000]
 
 Running the same command again resumes from ``OUT/checkpoints/last.ckpt``. ``--export CKPT``
-only writes the model of a checkpoint in the project format (``--to PATH``).
+only writes the model of a checkpoint in the project format (``--to PATH``); ``--export A B C``
+writes the average of their weights (snapshots of one run).
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config value, dotted key, JSON value")
     p.add_argument("--fresh", action="store_true", help="do not resume from OUT/checkpoints/last.ckpt")
     p.add_argument("--resume", help="checkpoint to resume from (default: OUT/checkpoints/last.ckpt if present)")
-    p.add_argument("--export", metavar="CKPT", help="only export this checkpoint in the project format")
+    p.add_argument("--export", metavar="CKPT", nargs="+",
+                   help="only export this checkpoint in the project format (several: their weights averaged)")
     p.add_argument("--to", help="with --export: output .safetensors file or folder")
     p.add_argument("--validate", metavar="CKPT", help="only report validation losses and depth metrics of CKPT on --val-data")
     p.add_argument("--half", action="store_true", help="with --export: store float16 weights (half the size)")

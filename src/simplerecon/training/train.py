@@ -17,7 +17,7 @@ import torch
 
 from simplerecon.training.config import TrainConfig, config_from_dict, save_config
 
-__all__ = ["make_trainer", "train", "validate", "export_checkpoint", "resolve_precision", "find_resume_checkpoint"]
+__all__ = ["make_trainer", "train", "validate", "export_checkpoint", "average_checkpoints", "resolve_precision", "find_resume_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -160,17 +160,47 @@ def _model_from_checkpoint(ckpt_path: str | Path):
     return model.eval(), cfg, ck
 
 
-def export_checkpoint(ckpt_path: str | Path, out_path: str | Path, half: bool = False) -> Path:
+def average_checkpoints(ckpt_paths: Sequence[str | Path]):
+    """Uniform average of the model weights of several training checkpoints of one run.
+
+    Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer buffers
+    (``num_batches_tracked``) are taken from the last checkpoint. Averaging snapshots of the late, flat
+    part of a run (stochastic weight averaging) usually generalises better than any one of them.
+    Returns ``(model, config, last checkpoint dict)``. Raises ValueError naming the file whose
+    architecture differs from the first one's.
+    """
+    paths = [Path(p) for p in ckpt_paths]
+    if not paths:
+        raise ValueError("average_checkpoints needs at least one checkpoint")
+    model, cfg, ck = _model_from_checkpoint(paths[0])
+    if len(paths) == 1:
+        return model, cfg, ck
+    acc = {k: v.double().clone() if v.is_floating_point() else v.clone() for k, v in model.state_dict().items()}
+    for p in paths[1:]:
+        other, _, ck = _model_from_checkpoint(p)
+        if getattr(other, "config", None) != getattr(model, "config", None) or other.state_dict().keys() != acc.keys():
+            raise ValueError(f"{p}: model config differs from {paths[0]}'s; only checkpoints of one architecture can be averaged")
+        for k, v in other.state_dict().items():
+            acc[k] = acc[k] + v.double() if v.is_floating_point() else v.clone()
+    n = float(len(paths))
+    ref = model.state_dict()
+    model.load_state_dict({k: (v / n).to(ref[k].dtype) if ref[k].is_floating_point() else v for k, v in acc.items()})
+    return model.eval(), cfg, ck
+
+
+def export_checkpoint(ckpt_path: str | Path | Sequence[str | Path], out_path: str | Path, half: bool = False) -> Path:
     """Write the model of a training checkpoint in the project format (``simplerecon.model.save_model``).
 
-    ``out_path`` ending in ``.safetensors`` is one file (config in its metadata); otherwise a folder
-    receiving ``model.safetensors`` and ``config.json``. ``half`` stores floating-point tensors as
-    float16 (half the size; ``load_model`` casts them back to the model's float32). Returns what
-    ``save_model`` wrote.
+    ``ckpt_path`` may be a list of checkpoints of one run: their weights are averaged
+    (:func:`average_checkpoints`). ``out_path`` ending in ``.safetensors`` is one file (config in its
+    metadata); otherwise a folder receiving ``model.safetensors`` and ``config.json``. ``half`` stores
+    floating-point tensors as float16 (half the size; ``load_model`` casts them back to the model's
+    float32). Returns what ``save_model`` wrote.
     """
     from simplerecon.model import save_model
 
-    model, _, _ = _model_from_checkpoint(ckpt_path)
+    paths = [ckpt_path] if isinstance(ckpt_path, (str, os.PathLike)) else list(ckpt_path)
+    model, _, _ = average_checkpoints(paths)
     if half:
         model = model.half()
     return Path(save_model(model, out_path))
