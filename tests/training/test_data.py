@@ -126,3 +126,44 @@ def test_bad_tuples_give_clear_errors(scan):
     short = _ds(scan, [FrameTuple(scan.name, scan.frame_ids[4], (scan.frame_ids[5],))], train=False)[0]
     assert short["images_v3hw"].shape[0] == 3  # one source is repeated to fill the tuple
     assert torch.equal(short["images_v3hw"][1], short["images_v3hw"][2])
+
+
+def test_resumable_sampler_shards_shuffles_and_starts_mid_epoch():
+    from simplerecon.training.data import ResumableSampler
+
+    full = list(ResumableSampler(10, seed=3))
+    idx = [i for i, _ in full]
+    assert sorted(idx) == list(range(10)) and idx != list(range(10))  # a permutation, shuffled
+    assert len({s for _, s in full}) == 10  # one augmentation seed per position
+    assert list(ResumableSampler(10, seed=3)) == full  # a function of the seed only
+    s = ResumableSampler(10, seed=3)
+    s.set_epoch(1)
+    assert [i for i, _ in s] != idx  # another epoch, another order
+    # two processes: disjoint halves of one permutation, padded to equal length (11 items -> 6 + 6)
+    shards = [[i for i, _ in ResumableSampler(11, seed=3, num_replicas=2, rank=r)] for r in (0, 1)]
+    assert [len(x) for x in shards] == [6, 6] and set(shards[0]) | set(shards[1]) == set(range(11))
+    # start_at: the next pass over that epoch starts at a position, once, and keeps the seeds of those positions
+    s = ResumableSampler(10, seed=3)
+    s.start_at(0, 4)
+    assert list(s) == full[4:]
+    assert list(s) == full
+    s.start_at(5, 4)  # another epoch than the current one: ignored
+    assert list(s) == full
+    assert [i for i, _ in ResumableSampler(4, shuffle=False)] == [0, 1, 2, 3]
+    with pytest.raises(ValueError):
+        ResumableSampler(4, num_replicas=2, rank=2)
+
+
+def test_item_seed_fixes_flip_and_jitter(room_root):
+    scan = load_scan(room_root / "scene0000_00")
+    ids = scan.frame_ids
+    ds = TupleDataset({scan.name: scan}, [(scan.name, ids[4], [ids[2], ids[6]])], (64, 64), 3, train=True,
+                      color_jitter=0.3, flip_prob=0.5)
+    a, b = ds[(0, 123)], ds[(0, 123)]
+    assert torch.equal(a["images_v3hw"], b["images_v3hw"]) and bool(a["flipped"]) == bool(b["flipped"])
+    torch.manual_seed(0)
+    draws = {(bool(ds[(0, s)]["flipped"]), float(ds[(0, s)]["images_v3hw"].mean())) for s in range(8)}
+    assert len(draws) > 4  # different seeds give different augmentations
+    state = torch.get_rng_state()
+    ds[(0, 5)]
+    assert torch.equal(torch.get_rng_state(), state)  # the global RNG is left untouched

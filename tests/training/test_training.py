@@ -72,6 +72,40 @@ class _StopAt(pl.Callback):
             trainer.should_stop = True
 
 
+class _SigtermAt(pl.Callback):
+    """Sends this process SIGTERM once step ``step`` has finished, as ``kill PID`` would."""
+
+    def __init__(self, step):
+        self.step = step
+
+    def on_train_batch_end(self, trainer, *a):
+        if trainer.global_step == self.step:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_sigterm_writes_the_finished_step_and_resume_matches(room_root, tuple_file, tmp_path):
+    from simplerecon.training.train import TrainingStopped
+
+    torch.set_num_threads(1)
+    # augmentation on, one worker process: order, flips and jitter must all come back the same
+    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5, "num_workers": 1},
+                  image_prior_flip=True, max_steps=5, checkpoint_every=1000)
+    ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
+    cfg = tiny_config(room_root, tmp_path / "run", **common)
+    with pytest.raises(TrainingStopped) as stop:
+        train(cfg, resume="auto", extra_callbacks=[_SigtermAt(3)], logger=False, export=False)
+    assert stop.value.step == 3
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ck["global_step"] == 3  # no periodic checkpoint was due: this one came from the SIGTERM
+    resumed = train(cfg, resume="auto", logger=False, export=False)
+    assert resumed.global_step == 5
+    w_ref, w_res = _weights(ref), _weights(resumed)
+    assert all(torch.allclose(w_ref[k].float(), w_res[k].float(), atol=1e-5) for k in w_ref)
+
+
 def _weights(trainer):
     return {k: v.detach().clone() for k, v in trainer.lightning_module.state_dict().items()}
 

@@ -164,13 +164,16 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(metrics, indent=2, sort_keys=True))
         return 0
     cfg = build_config(args)
-    from simplerecon.training.train import train
+    from simplerecon.training.train import TrainingStopped, train
 
     resume = None if args.fresh else (args.resume or "auto")
     try:
         trainer = train(cfg, resume=resume)
     except ValueError as e:  # bad configuration detected while building the model
         raise UserError(str(e)) from None
+    except TrainingStopped as e:
+        print(str(e))
+        return 143  # 128 + SIGTERM, as a shell reports a job ended by it
     if trainer.is_global_zero:
         print(f"trained {trainer.global_step} steps; run folder {cfg.out_dir}")
     return 0

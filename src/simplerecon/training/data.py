@@ -22,11 +22,16 @@ mirrors the images and depths horizontally and keeps the geometry consistent:
 
 Resized frames are cached (:class:`FrameCache`): on disk under ``cache_dir`` (shared by
 workers and runs) or in a bounded in-memory LRU per worker.
+
+Order and augmentation are functions of (seed, epoch, position) only (:class:`ResumableSampler`
+hands each item its own augmentation seed), never of a worker's RNG, so a run stopped mid-epoch
+and resumed sees the same samples, in the same order, with the same flips and jitter.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from collections import OrderedDict
 from pathlib import Path
@@ -35,7 +40,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from PIL import Image
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from simplerecon.data.scan import Frame, Scan, ScanError
 from simplerecon.geometry import pose_distance, relative_pose
@@ -46,6 +51,7 @@ __all__ = [
     "TupleSpec",
     "FrameCache",
     "TupleDataset",
+    "ResumableSampler",
     "flip_K",
     "flip_pose",
 ]
@@ -124,6 +130,56 @@ class FrameCache:
         if frame.depth_path is None:
             raise ScanError(f"frame {frame.frame_id} ({frame.color_path}): no depth, cannot train on it")
         return self._get(self._key("d", frame.depth_path, size), lambda: frame.load_depth(size)[0].astype(np.float32))
+
+
+class ResumableSampler(Sampler):
+    """Per-epoch shuffle seeded by ``seed + epoch``, split over ``num_replicas`` processes, that can
+    start mid-epoch; yields ``(index, augmentation_seed)`` pairs for :class:`TupleDataset`.
+
+    Like torch's ``DistributedSampler``: each process gets ``ceil(n / num_replicas)`` positions of one
+    permutation (padded by repeating it), ``set_epoch`` (called by Lightning) picks the permutation.
+    :meth:`start_at` makes the next pass over that epoch begin at a position, which is how a resumed
+    run skips what it has already trained on. The augmentation seed depends on (seed, epoch, position
+    in the epoch's permutation), so it does not depend on which worker loads the item.
+    """
+
+    def __init__(self, n: int, shuffle: bool = True, seed: int = 0, num_replicas: int = 1, rank: int = 0):
+        if n <= 0:
+            raise ValueError("ResumableSampler needs a non-empty dataset")
+        if not 0 <= rank < num_replicas:
+            raise ValueError(f"rank {rank} out of range for {num_replicas} replicas")
+        self.n, self.shuffle, self.seed = int(n), bool(shuffle), int(seed)
+        self.num_replicas, self.rank = int(num_replicas), int(rank)
+        self.epoch = 0
+        self._start: tuple[int, int] | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def start_at(self, epoch: int, position: int) -> None:
+        """The next pass over ``epoch`` begins at ``position`` of this process's share (once)."""
+        self._start = (int(epoch), int(position))
+
+    def __len__(self) -> int:
+        return math.ceil(self.n / self.num_replicas)
+
+    def __iter__(self):
+        if self.shuffle:
+            g = torch.Generator()
+            g.manual_seed(self.seed + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = list(range(self.n))
+        total = len(self) * self.num_replicas
+        order = (order * math.ceil(total / self.n))[:total]
+        positions = range(self.rank, total, self.num_replicas)
+        start = 0
+        if self._start is not None and self._start[0] == self.epoch:
+            start = self._start[1]
+        self._start = None
+        base = (self.seed * 1_000_003 + self.epoch) * 1_000_003
+        for p in list(positions)[start:]:
+            yield order[p], (base + p) % (2**63)
 
 
 class TupleDataset(Dataset):
@@ -205,7 +261,17 @@ class TupleDataset(Dataset):
         order = order_sources(ref_f.world_T_cam, np.stack([f.world_T_cam for f in src_f]), n)
         return [ref_f] + [src_f[j] for j in order]
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        """Item ``i``; ``key = (i, seed)`` (from :class:`ResumableSampler`) draws its flip and jitter
+        from ``seed`` instead of the global torch RNG."""
+        if isinstance(key, (tuple, list)):
+            i, seed = int(key[0]), int(key[1])
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                return self._item(i)
+        return self._item(int(key))
+
+    def _item(self, i: int) -> dict[str, torch.Tensor]:
         frames = self.frames_of(i)
         (w, h), (dw, dh) = self.image_size, self.depth_size
         flip = bool(self.flip_prob > 0 and torch.rand(()).item() < self.flip_prob)

@@ -226,12 +226,33 @@ class RNGStateCallback(pl.Callback):
             torch.cuda.set_rng_state_all(st["cuda"])
 
 
+class CheckpointOnSigterm(pl.Callback):
+    """Writes ``last.ckpt`` when the run is stopped with SIGTERM, so that no step is lost.
+
+    Lightning turns SIGTERM into ``SIGTERMException`` at the end of the current training step (after the
+    optimiser and LR schedule have stepped), so the state saved is that of a finished step and resuming
+    continues exactly. (A backgrounded job started from a script ignores SIGINT, so SIGTERM is the way to
+    stop it; other exceptions are not checkpointed, since they may strike mid-step.)
+    """
+
+    def __init__(self, ckpt_dir: str | Path):
+        self.path = Path(ckpt_dir) / "last.ckpt"
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        from pytorch_lightning.utilities.exceptions import SIGTERMException
+
+        if isinstance(exception, SIGTERMException) and trainer.state.fn == "fit":
+            trainer.save_checkpoint(str(self.path))
+            if trainer.is_global_zero:
+                log.info("SIGTERM: stopped after step %d; wrote %s (re-run to resume)", trainer.global_step, self.path)
+
+
 def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
-    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps), RNG states,
-    and (with a logger) the LR monitor."""
+    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, and when
+    stopped by SIGTERM), RNG states, and (with a logger) the LR monitor."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 
-    cbs: list[pl.Callback] = [RNGStateCallback()]
+    cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir)]
     last = ModelCheckpoint(
         dirpath=str(ckpt_dir),
         filename="step-{step}",
@@ -280,6 +301,25 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
             raise ScanError(f"{p}: two scans are named {s.name!r}")
         scans[s.name] = s
     return scans
+
+
+class _ResumableLoader(DataLoader):
+    """A DataLoader over a :class:`~simplerecon.training.data.ResumableSampler`.
+
+    Its state (stored by Lightning in checkpoints) is what the data order depends on besides the
+    epoch and step Lightning stores itself; a resume that changes it cannot continue the same order.
+    """
+
+    def state_dict(self) -> dict[str, int]:
+        s = self.sampler
+        return {"seed": s.seed, "num_replicas": s.num_replicas, "n": s.n, "batch_size": int(self.batch_size)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        now = self.state_dict()
+        diff = {k: (state[k], now[k]) for k in now if k in state and state[k] != now[k]}
+        if diff:
+            log.warning("resuming with different data settings (%s): the rest of this epoch will not follow "
+                        "the interrupted run's order", ", ".join(f"{k} {a} -> {b}" for k, (a, b) in diff.items()))
 
 
 class DepthDataModule(pl.LightningDataModule):
@@ -338,10 +378,23 @@ class DepthDataModule(pl.LightningDataModule):
             self.val_set = TupleDataset(scans, tuples, self.image_size, d.num_views, train=False, cache=cache)
 
     def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
+        from simplerecon.training.data import ResumableSampler
+
         nw = self.cfg.data.num_workers
-        return DataLoader(
-            ds, batch_size=batch_size, shuffle=shuffle, drop_last=drop_last, num_workers=nw,
-            pin_memory=torch.cuda.is_available(), persistent_workers=nw > 0,
+        trainer = getattr(self, "trainer", None)
+        world, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+        sampler = ResumableSampler(len(ds), shuffle=shuffle, seed=self.cfg.seed, num_replicas=world, rank=rank)
+        if shuffle and trainer is not None and trainer.fit_loop.restarting:
+            # resumed mid-epoch: skip the batches of this epoch that were already trained on
+            fit = trainer.fit_loop
+            done = fit.epoch_loop.batch_progress.current.ready
+            sampler.start_at(fit.epoch_progress.current.processed, done * batch_size)
+        # own generator: creating the iterator must not consume the global RNG (resume exactness)
+        g = torch.Generator()
+        g.manual_seed(self.cfg.seed)
+        return _ResumableLoader(
+            ds, batch_size=batch_size, sampler=sampler, drop_last=drop_last, num_workers=nw,
+            pin_memory=torch.cuda.is_available(), persistent_workers=nw > 0, generator=g,
         )
 
     def train_dataloader(self) -> DataLoader:

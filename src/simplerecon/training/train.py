@@ -17,7 +17,7 @@ import torch
 
 from simplerecon.training.config import TrainConfig, config_from_dict, save_config
 
-__all__ = ["make_trainer", "train", "validate", "export_checkpoint", "average_checkpoints", "resolve_precision", "find_resume_checkpoint"]
+__all__ = ["make_trainer", "train", "TrainingStopped", "validate", "export_checkpoint", "average_checkpoints", "resolve_precision", "find_resume_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         enable_model_summary=False,
         default_root_dir=str(run),
         benchmark=torch.cuda.is_available(),
+        use_distributed_sampler=False,  # DepthDataModule shards with its own resumable sampler
     )
     kwargs.update(overrides)
     return pl.Trainer(**kwargs)
@@ -76,6 +77,15 @@ def find_resume_checkpoint(cfg: TrainConfig, resume: str | None) -> str | None:
     return str(p)
 
 
+class TrainingStopped(Exception):
+    """The run was stopped by SIGTERM after ``step`` steps; ``checkpoint`` resumes it."""
+
+    def __init__(self, step: int, checkpoint: Path):
+        super().__init__(f"stopped by SIGTERM after step {step}; {checkpoint} written, run the same command to resume")
+        self.step = step
+        self.checkpoint = checkpoint
+
+
 def train(
     cfg: TrainConfig,
     resume: str | None = "auto",
@@ -87,9 +97,12 @@ def train(
     """Train ``cfg`` (resuming per :func:`find_resume_checkpoint`); returns the Lightning trainer.
 
     After training, rank 0 exports the best checkpoint (or the last without validation) to
-    ``out_dir/model.safetensors`` when ``export``.
+    ``out_dir/model.safetensors`` when ``export``. SIGTERM stops the run after the current step with
+    ``last.ckpt`` written (:class:`~simplerecon.training.module.CheckpointOnSigterm`) and raises
+    :class:`TrainingStopped`.
     """
     import pytorch_lightning as pl
+    from pytorch_lightning.utilities.exceptions import SIGTERMException
 
     from simplerecon.training.module import DepthDataModule, DepthTrainingModule
 
@@ -106,7 +119,10 @@ def train(
     trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
     if ckpt:
         log.info("resuming from %s", ckpt)
-    trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+    except SIGTERMException:
+        raise TrainingStopped(int(trainer.global_step), run / "checkpoints" / "last.ckpt") from None
     if export and trainer.is_global_zero:
         best = run / "checkpoints" / "best.ckpt"
         src = best if best.is_file() else run / "checkpoints" / "last.ckpt"
