@@ -17,7 +17,10 @@ import torch
 
 from simplerecon.training.config import TrainConfig, config_from_dict, save_config
 
-__all__ = ["make_trainer", "train", "TrainingStopped", "validate", "export_checkpoint", "average_checkpoints", "resolve_precision", "find_resume_checkpoint"]
+__all__ = [
+    "make_trainer", "train", "TrainingStopped", "validate", "export_checkpoint", "average_checkpoints",
+    "resolve_precision", "find_resume_checkpoint",
+]
 
 log = logging.getLogger(__name__)
 
