@@ -5,6 +5,8 @@
 #       simplerecon synth data_cache/synth_test  --scenes 10  --frames 80 --seed 1000 --width 256 --height 192
 # Validation (checkpoint selection) uses VAL=data_cache/synth_val; the held-out report uses synth_test.
 # (Runs up to session 3 validated on synth_test's first 3 scans; VAL=data_cache/synth_test reproduces that.)
+# Stop it with `kill <pid of simplerecon train>` (SIGTERM: last.ckpt is written at the step reached; a
+# background job ignores SIGINT); the same command resumes exactly.
 # Usage: bash scripts/train_lite_cpu.sh [STEPS] [EXTRA ARGS]
 #   (env: NSCENES=97, OUT=runs/lite_cpu, NICE=15, LR_STEPS=4000,4500, VAL=data_cache/synth_val)
 set -euo pipefail
