@@ -342,6 +342,11 @@ class ReconstructResult:
     depth_source: str = "model"  # "gt" when GT depth was fused in place of predictions
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
+    def skip(self, frame_id: str, reason: str) -> None:
+        """Record a keyframe that was not fused."""
+        self.n_skipped += 1
+        self.skipped.append((frame_id, reason))
+
     def summary_row(self) -> dict[str, Any]:
         """One row of the summary table (also used for the many-scan table)."""
         row: dict[str, Any] = {
@@ -494,8 +499,7 @@ def reconstruct_scan(
                 gt_depth, gt_K = frame.load_depth(size=(size[0] // 2, size[1] // 2))  # the network's output size
             except ScanError as e:
                 _warn(f"scan {scan.name}: frame {ref_id}: GT depth unreadable, not fused: {e}")
-                res.n_skipped += 1
-                res.skipped.append((ref_id, f"GT depth unreadable: {e}"))
+                res.skip(ref_id, f"GT depth unreadable: {e}")
                 continue
             rec = {"depth": gt_depth, "K": gt_K.astype(np.float64), "world_T_cam": frame.world_T_cam}
             res.n_predicted += 1
@@ -506,8 +510,7 @@ def reconstruct_scan(
             srcs = [(s, images.get(s)) for s in tup.sources]
             srcs = [(s, v) for s, v in srcs if v is not None]
             if ref is None or not srcs:
-                res.n_skipped += 1
-                res.skipped.append((ref_id, images.bad.get(ref_id, "no readable source frame")))
+                res.skip(ref_id, images.bad.get(ref_id, "no readable source frame"))
                 continue
             src_frames = [scan[scan.index_of(s)] for s, _ in srcs]
             t0 = time.perf_counter()

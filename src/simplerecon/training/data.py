@@ -172,13 +172,10 @@ class ResumableSampler(Sampler):
             order = list(range(self.n))
         total = len(self) * self.num_replicas
         order = (order * math.ceil(total / self.n))[:total]
-        positions = range(self.rank, total, self.num_replicas)
-        start = 0
-        if self._start is not None and self._start[0] == self.epoch:
-            start = self._start[1]
+        start = self._start[1] if self._start is not None and self._start[0] == self.epoch else 0
         self._start = None
         base = (self.seed * 1_000_003 + self.epoch) * 1_000_003
-        for p in list(positions)[start:]:
+        for p in range(self.rank + start * self.num_replicas, total, self.num_replicas):
             yield order[p], (base + p) % (2**63)
 
 

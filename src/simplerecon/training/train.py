@@ -197,9 +197,10 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     acc = {k: v.double().clone() if v.is_floating_point() else v.clone() for k, v in model.state_dict().items()}
     for p in paths[1:]:
         other, _, ck = _model_from_checkpoint(p)
-        if getattr(other, "config", None) != getattr(model, "config", None) or other.state_dict().keys() != acc.keys():
+        sd = other.state_dict()
+        if getattr(other, "config", None) != getattr(model, "config", None) or sd.keys() != acc.keys():
             raise ValueError(f"{p}: model config differs from {paths[0]}'s; only checkpoints of one architecture can be averaged")
-        for k, v in other.state_dict().items():
+        for k, v in sd.items():
             acc[k] = acc[k] + v.double() if v.is_floating_point() else v.clone()
     n = float(len(paths))
     ref = model.state_dict()
