@@ -8,14 +8,16 @@
 # Stop it with `kill <pid of simplerecon train>` (SIGTERM: last.ckpt is written at the step reached; a
 # background job ignores SIGINT); the same command resumes exactly.
 # Usage: bash scripts/train_lite_cpu.sh [STEPS] [EXTRA ARGS]
-#   (env: NSCENES=97, OUT=runs/lite_cpu, NICE=15, LR_STEPS=4000,4500, VAL=data_cache/synth_val)
+#   (env: NSCENES=97, SCENES_FROM=0 (first seed), OUT=runs/lite_cpu, NICE=15, LR_STEPS=4000,4500,
+#    VAL=data_cache/synth_val)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-5000}
 NSCENES=${NSCENES:-97}
 OUT=${OUT:-runs/lite_cpu}
 SIMPLERECON=${SIMPLERECON:-.venv/bin/simplerecon}
-scans=$(python3 -c "import json; print(json.dumps(['synth_%05d' % i for i in range($NSCENES)]))")
+FROM=${SCENES_FROM:-0}
+scans=$(python3 -c "import json; print(json.dumps(['synth_%05d' % i for i in range($FROM, $FROM + $NSCENES)]))")
 export OMP_WAIT_POLICY=PASSIVE
 exec nice -n "${NICE:-15}" "$SIMPLERECON" train --data data_cache/synth_train --val-data "${VAL:-data_cache/synth_val}" \
   --preset lite --out "$OUT" --steps "$STEPS" --lr 2e-4 --lr-steps "${LR_STEPS:-4000,4500}" --batch-size 2 --threads 2 \

@@ -244,3 +244,42 @@ def test_averaging_checkpoints_of_different_architectures_names_the_file(room_ro
     err = capsys.readouterr().err
     assert "b.ckpt" in err and "differs" in err
     assert not (tmp_path / "x.safetensors").exists()
+
+
+class _WeightsAtStart(pl.Callback):
+    def on_train_start(self, trainer, module):
+        self.sd = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+
+
+def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, capsys):
+    torch.set_num_threads(1)
+    cfg = tiny_config(room_root, tmp_path / "run")
+    src_sd = _fake_checkpoint(tmp_path / "src.ckpt", cfg, seed=3)
+    shipped = tmp_path / "shipped.safetensors"
+    export_checkpoint(tmp_path / "src.ckpt", shipped, half=True)  # as the package ships its weights
+    seen = _WeightsAtStart()
+    t = train(tiny_config(room_root, tmp_path / "new", max_steps=1, init_weights=str(shipped)), resume="auto",
+              extra_callbacks=[seen], logger=False, export=False)
+    assert t.global_step == 1
+    n = 0
+    for k, v in seen.sd.items():
+        if v.is_floating_point():
+            n += 1
+            # float16 storage: equal to half precision, and the run trains in float32
+            assert v.dtype == torch.float32 and torch.allclose(v, src_sd[k].half().float()), k
+    assert n > 10
+    # without init weights the same config starts elsewhere
+    fresh = _WeightsAtStart()
+    train(tiny_config(room_root, tmp_path / "fresh", max_steps=1), resume=None, extra_callbacks=[fresh],
+          logger=False, export=False)
+    k = next(k for k, v in src_sd.items() if v.is_floating_point() and k.endswith("weight"))
+    assert not torch.allclose(fresh.sd[k], seen.sd[k])
+    # another architecture: refused before training, naming the file and the differing field
+    other = tiny_config(room_root, tmp_path / "o", max_steps=1, init_weights=str(shipped),
+                        model_overrides={**TINY, "num_planes": 4})
+    with pytest.raises(ValueError, match=r"shipped\.safetensors.*num_planes=8 \(run: 4\)"):
+        train(other, resume=None, logger=False, export=False)
+    # CLI: a missing file is one clear line
+    assert main(["train", "--data", str(room_root), "--out", str(tmp_path / "c"),
+                 "--init-weights", str(tmp_path / "nope.safetensors")]) == 2
+    assert "nope.safetensors: init weights file not found" in capsys.readouterr().err

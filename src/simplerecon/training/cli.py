@@ -50,6 +50,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads per process")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights")
+    p.add_argument("--init-weights", metavar="PATH",
+                   help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser")
     p.add_argument("--config", help="JSON config to start from (e.g. OUT/config.json)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config value, dotted key, JSON value")
     p.add_argument("--fresh", action="store_true", help="do not resume from OUT/checkpoints/last.ckpt")
@@ -123,7 +125,11 @@ def build_config(args: argparse.Namespace):
             cfg.devices = int(args.devices) if args.devices.isdigit() else args.devices
         if args.no_imagenet_init:
             cfg.init_imagenet = False
+        if args.init_weights:
+            cfg.init_weights = args.init_weights
         apply_overrides(cfg, args.set)
+        if cfg.init_weights and not Path(cfg.init_weights).exists():
+            raise UserError(f"{cfg.init_weights}: init weights file not found")
         if not cfg.data.train_root:
             raise UserError("--data is required (a folder of training scans)")
         if not Path(cfg.data.train_root).is_dir():

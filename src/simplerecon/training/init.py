@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-__all__ = ["lite0_imagenet_state_dict", "init_from_lite0_imagenet", "WeightsUnavailable"]
+__all__ = ["lite0_imagenet_state_dict", "init_from_lite0_imagenet", "init_from_weights", "WeightsUnavailable"]
 
 log = logging.getLogger(__name__)
 
@@ -52,11 +52,8 @@ def init_from_lite0_imagenet(encoder: nn.Module) -> int:
     """
     src = lite0_imagenet_state_dict()
     dst = encoder.state_dict()
-    if len(dst) < len(src):
-        # A features_only encoder may drop the last stage(s); copy the common prefix only.
-        pairs = list(zip(src.items(), dst.items()))
-    else:
-        pairs = list(zip(src.items(), dst.items()))
+    # (a features_only encoder may drop the last stage(s): zip copies the common prefix only)
+    pairs = list(zip(src.items(), dst.items()))
     new = {}
     for (sk, sv), (dk, dv) in pairs:
         if tuple(sv.shape) != tuple(dv.shape):
@@ -68,3 +65,33 @@ def init_from_lite0_imagenet(encoder: nn.Module) -> int:
     encoder.load_state_dict(new, strict=False)
     log.info("initialised %d image-prior tensors from ImageNet EfficientNet-Lite0", len(new))
     return len(new)
+
+
+def init_from_weights(model: nn.Module, source: str | Path) -> int:
+    """Copy every tensor of the saved model ``source`` into ``model`` (a DepthModel of the same architecture).
+
+    ``source`` is anything :func:`simplerecon.model.load_model` reads (exported ``.safetensors``,
+    a training ``.ckpt``, an official checkpoint); float16 files are cast to the model's dtypes.
+    Used to continue training from shipped weights when the run's own checkpoint is gone.
+    Returns the number of tensors copied. Raises ValueError naming the file if it cannot be read
+    or its architecture differs (the differing config fields are listed).
+    """
+    import dataclasses
+
+    from simplerecon.model import CheckpointError, load_model
+
+    path = Path(source)
+    try:
+        src = load_model(path)
+    except CheckpointError as e:
+        raise ValueError(f"init weights: {e}") from None
+    want, got = getattr(model, "config", None), src.config
+    if want != got:
+        diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
+                for f in dataclasses.fields(got) if getattr(got, f.name) != getattr(want, f.name, None)]
+        raise ValueError(f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
+                         "pick the matching --preset / --set model_overrides")
+    dst = model.state_dict()
+    model.load_state_dict({k: v.to(dst[k].dtype) for k, v in src.state_dict().items()}, strict=True)
+    log.info("initialised %d tensors from %s", len(dst), path)
+    return len(dst)

@@ -84,7 +84,8 @@ class DepthTrainingModule(pl.LightningModule):
         self.cfg: TrainConfig = config_from_dict(config)
         self.model = model if model is not None else build_model_for(self.cfg)
         self.model.train()  # build_model returns eval mode; Lightning keeps submodule modes as found
-        if model is None and self.cfg.init_imagenet and self._encoder_name() == "efficientnet_lite0":
+        if (model is None and self.cfg.init_imagenet and not self.cfg.init_weights
+                and self._encoder_name() == "efficientnet_lite0"):
             from simplerecon.training.init import init_from_lite0_imagenet
 
             enc = _image_encoder(self.model)

@@ -99,6 +99,8 @@ def train(
 ):
     """Train ``cfg`` (resuming per :func:`find_resume_checkpoint`); returns the Lightning trainer.
 
+    A run with nothing to resume starts from ``cfg.init_weights`` when set (fresh optimiser).
+
     After training, rank 0 exports the best checkpoint (or the last without validation) to
     ``out_dir/model.safetensors`` when ``export``. SIGTERM stops the run after the current step with
     ``last.ckpt`` written (:class:`~simplerecon.training.module.CheckpointOnSigterm`) and raises
@@ -118,10 +120,14 @@ def train(
     ckpt = find_resume_checkpoint(cfg, resume)
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = DepthTrainingModule(cfg.to_dict())
-    dm = DepthDataModule(cfg, module.model.image_size)
-    trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
     if ckpt:
         log.info("resuming from %s", ckpt)
+    elif cfg.init_weights:
+        from simplerecon.training.init import init_from_weights
+
+        init_from_weights(module.model, cfg.init_weights)
+    dm = DepthDataModule(cfg, module.model.image_size)
+    trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
     except SIGTERMException:
