@@ -274,6 +274,12 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
           logger=False, export=False)
     k = next(k for k, v in src_sd.items() if v.is_floating_point() and k.endswith("weight"))
     assert not torch.allclose(fresh.sd[k], seen.sd[k])
+    # another input size is the same architecture: accepted, same weights
+    resized = _WeightsAtStart()
+    train(tiny_config(room_root, tmp_path / "big", max_steps=1, init_weights=str(shipped),
+                      data={"image_width": 96, "image_height": 64}), resume=None, extra_callbacks=[resized],
+          logger=False, export=False)
+    assert torch.equal(resized.sd[k], seen.sd[k])
     # another architecture: refused before training, naming the file and the differing field
     other = tiny_config(room_root, tmp_path / "o", max_steps=1, init_weights=str(shipped),
                         model_overrides={**TINY, "num_planes": 4})

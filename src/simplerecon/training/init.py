@@ -70,6 +70,8 @@ def init_from_lite0_imagenet(encoder: nn.Module) -> int:
 def init_from_weights(model: nn.Module, source: str | Path) -> int:
     """Copy every tensor of the saved model ``source`` into ``model`` (a DepthModel of the same architecture).
 
+    The input size may differ (the weights do not depend on it); every other config field must match.
+
     ``source`` is anything :func:`simplerecon.model.load_model` reads (exported ``.safetensors``,
     a training ``.ckpt``, an official checkpoint); float16 files are cast to the model's dtypes.
     Used to continue training from shipped weights when the run's own checkpoint is gone.
@@ -81,11 +83,14 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     from simplerecon.model import CheckpointError, load_model
 
     path = Path(source)
+    want = getattr(model, "config", None)
+    # the weights do not depend on the input size: rebuild the source at the run's size (pixel buffers)
+    size = (want.image_width, want.image_height) if want is not None else None
     try:
-        src = load_model(path)
+        src = load_model(path, image_size=size)
     except CheckpointError as e:
         raise ValueError(f"init weights: {e}") from None
-    want, got = getattr(model, "config", None), src.config
+    got = src.config
     if want != got:
         diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
                 for f in dataclasses.fields(got) if getattr(got, f.name) != getattr(want, f.name, None)]
