@@ -16,6 +16,16 @@ from simplerecon import load_model
 SCALES = (0, 1, 2, 3)
 
 
+def same_plane(ours_bhw: torch.Tensor, official_bhw: torch.Tensor) -> float:
+    """Fraction of pixels whose arg-max depth is the official plane.
+
+    Compared to 1e-6 relative, not bit for bit: the plane depths exp(log 0.25 + log 20 * ramp) are a
+    float32 exp, whose last bit depends on the CPU's vector exp kernel (one plane of the fixture is
+    1 ulp apart on some machines); neighbouring planes are 4.9 % apart.
+    """
+    return torch.isclose(ours_bhw, official_bhw, rtol=1e-6, atol=0.0).float().mean().item()
+
+
 @pytest.fixture(scope="module")
 def fx():
     return load_fixture()
@@ -78,7 +88,7 @@ def test_fast_forward_matches_official_outputs(fast_out, fx):
         assert (ours - theirs).abs().max().item() <= 1e-4, f"log depth s{i}"
         assert torch.allclose(out[f"depth_s{i}"], torch.exp(ours))
     assert out["argmax_depth"].shape == (1, 96, 128)
-    assert (out["argmax_depth"] == ref["lowest_cost_bhw"]).float().mean().item() >= 0.999
+    assert same_plane(out["argmax_depth"], ref["lowest_cost_bhw"]) >= 0.999
     assert out["mask"].dtype == torch.bool
     assert torch.equal(out["mask"], ref["overall_mask_bhw"])
     assert 0.05 < out["mask"].float().mean().item() < 1.0  # the mask is informative here
@@ -102,7 +112,7 @@ def test_cost_volume_matches_official(volumes, fx, fast):
     sub = cost[:, :, 4::8, 4::8]
     official = fx["extras"]["cost_volume_sub8"]
     assert (sub - official).abs().max().item() <= 1e-4 * max(1.0, official.abs().max().item())
-    assert (argmax_depth == fx["outputs"]["lowest_cost_bhw"]).float().mean().item() >= 0.999
+    assert same_plane(argmax_depth, fx["outputs"]["lowest_cost_bhw"]) >= 0.999
     assert torch.equal(mask, fx["outputs"]["overall_mask_bhw"])
 
 
