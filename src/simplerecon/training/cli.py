@@ -128,8 +128,6 @@ def build_config(args: argparse.Namespace):
         if args.init_weights:
             cfg.init_weights = args.init_weights
         apply_overrides(cfg, args.set)
-        if cfg.init_weights and not Path(cfg.init_weights).exists():
-            raise UserError(f"{cfg.init_weights}: init weights file not found")
         if not cfg.data.train_root:
             raise UserError("--data is required (a folder of training scans)")
         if not Path(cfg.data.train_root).is_dir():

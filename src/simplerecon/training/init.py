@@ -83,17 +83,18 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     from simplerecon.model import CheckpointError, load_model
 
     path = Path(source)
-    want = getattr(model, "config", None)
+    if not path.exists():  # (load_model would take a missing path for a preset name: random weights)
+        raise ValueError(f"{path}: init weights file not found")
+    want = model.config
     # the weights do not depend on the input size: rebuild the source at the run's size (pixel buffers)
-    size = (want.image_width, want.image_height) if want is not None else None
     try:
-        src = load_model(path, image_size=size)
+        src = load_model(path, image_size=(want.image_width, want.image_height))
     except CheckpointError as e:
         raise ValueError(f"init weights: {e}") from None
     got = src.config
     if want != got:
         diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
-                for f in dataclasses.fields(got) if getattr(got, f.name) != getattr(want, f.name, None)]
+                for f in dataclasses.fields(got) if getattr(got, f.name) != getattr(want, f.name)]
         raise ValueError(f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
                          "pick the matching --preset / --set model_overrides")
     dst = model.state_dict()
