@@ -118,7 +118,7 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
     assert ref.global_step == 8
     # the same run killed after 4 steps (a checkpoint every 4), then resumed with the same command
-    cfg = tiny_config(room_root, tmp_path / "run", **common)
+    cfg = tiny_config(room_root, tmp_path / "run", snapshot_every=3, snapshot_from=5, **common)
     first = train(cfg, resume="auto", extra_callbacks=[_StopAt(4)], logger=False, export=False)
     assert first.global_step == 4
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
@@ -127,6 +127,11 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert ck["optimizer_states"][0]["state"]  # Adam moments saved
     resumed = train(cfg, resume="auto", logger=False, export=True)
     assert resumed.global_step == 8
+    # kept snapshots: every 3 steps from step 5 on (step 3 is before it), across the resume
+    snaps = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("snapshot-*"))
+    assert snaps == ["snapshot-000006.ckpt"]
+    snap = torch.load(tmp_path / "run" / "checkpoints" / snaps[0], map_location="cpu", weights_only=False)
+    assert snap["global_step"] == 6 and "rng_states" in snap
     opt_state = resumed.optimizers[0].state_dict()["state"]
     assert all(int(s["step"]) == 8 for s in opt_state.values())  # optimizer continued, not restarted
     assert resumed.lr_scheduler_configs[0].scheduler.get_last_lr()[0] == pytest.approx(1e-4)  # past the step at 6

@@ -90,6 +90,9 @@ class TrainConfig:
         val_interval: validate every this many steps; val_batches: batches per validation.
         log_every: log training scalars every this many steps; image_log_every: depth images.
         checkpoint_every: write ``last.ckpt`` every this many steps (plus at validation).
+        snapshot_every / snapshot_from: keep ``checkpoints/snapshot-<step>.ckpt`` every ``snapshot_every``
+            steps from step ``snapshot_from`` on (0: none), e.g. over the low-LR end of a run, for
+            averaging with ``simplerecon train --export`` (stochastic weight averaging).
         out_dir: run folder (checkpoints/, tensorboard/, config.json, exported model).
         threads: torch CPU threads per process (0: leave torch's default).
         channels_last: store the model's weights channels-last (convolutions run in NHWC: ~12 %
@@ -119,6 +122,8 @@ class TrainConfig:
     log_every: int = 50
     image_log_every: int = 1000
     checkpoint_every: int = 500
+    snapshot_every: int = 0
+    snapshot_from: int = 0
     out_dir: str = "runs/train"
     threads: int = 0
     channels_last: bool = True
@@ -133,6 +138,8 @@ class TrainConfig:
             raise ConfigError(f"max_steps must be positive, got {self.max_steps}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
+        if self.snapshot_every < 0 or self.snapshot_from < 0:
+            raise ConfigError(f"snapshot_every / snapshot_from must be >= 0, got {self.snapshot_every} / {self.snapshot_from}")
         if list(self.lr_steps) != sorted(self.lr_steps):
             raise ConfigError(f"lr_steps must be increasing, got {self.lr_steps}")
         d = self.data

@@ -35,6 +35,7 @@ __all__ = [
     "DepthTrainingModule",
     "DepthDataModule",
     "RNGStateCallback",
+    "SnapshotCheckpoints",
     "make_callbacks",
     "build_model_for",
     "lr_factor",
@@ -248,9 +249,40 @@ class CheckpointOnSigterm(pl.Callback):
                 log.info("SIGTERM: stopped after step %d; wrote %s (re-run to resume)", trainer.global_step, self.path)
 
 
+class SnapshotCheckpoints(pl.Callback):
+    """Keeps ``snapshot-<step, 6 digits>.ckpt`` every ``every`` optimisation steps from step ``start`` on.
+
+    ``last.ckpt`` is overwritten as the run goes; these stay, so that the late, flat part of a run can be
+    averaged afterwards (:func:`simplerecon.training.train.average_checkpoints`). They are full
+    checkpoints (a run can also be resumed from one). Each is written to a temporary name and renamed,
+    so an interrupted write leaves no half file under the final name.
+    """
+
+    def __init__(self, ckpt_dir: str | Path, every: int, start: int = 0):
+        if every <= 0:
+            raise ValueError(f"snapshot interval must be positive, got {every}")
+        self.dir, self.every, self.start = Path(ckpt_dir), int(every), int(start)
+        self._saved_step = -1  # several batches share a step under gradient accumulation
+
+    def path_for(self, step: int) -> Path:
+        return self.dir / f"snapshot-{step:06d}.ckpt"
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step  # optimisation steps finished
+        if step < self.start or step % self.every or step == self._saved_step:
+            return
+        self._saved_step = step
+        final = self.path_for(step)
+        tmp = final.with_name(final.name + ".tmp")
+        trainer.save_checkpoint(str(tmp))  # collective under DDP: every rank calls it, rank 0 writes
+        if trainer.is_global_zero:
+            tmp.replace(final)
+
+
 def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
     """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, and when
-    stopped by SIGTERM), RNG states, and (with a logger) the LR monitor."""
+    stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
+    LR monitor."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 
     cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir)]
@@ -264,6 +296,8 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
         enable_version_counter=False,  # always overwrite last.ckpt (also after a kill + resume)
     )
     cbs.append(last)
+    if cfg.snapshot_every > 0:
+        cbs.append(SnapshotCheckpoints(ckpt_dir, cfg.snapshot_every, cfg.snapshot_from))
     if cfg.data.val_root:
         best = ModelCheckpoint(
             dirpath=str(ckpt_dir),
