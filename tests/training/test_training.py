@@ -118,20 +118,25 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
     assert ref.global_step == 8
     # the same run killed after 4 steps (a checkpoint every 4), then resumed with the same command
-    cfg = tiny_config(room_root, tmp_path / "run", snapshot_every=3, snapshot_from=5, **common)
+    cfg = tiny_config(room_root, tmp_path / "run", snapshot_every=2, snapshot_from=3, **common)
     first = train(cfg, resume="auto", extra_callbacks=[_StopAt(4)], logger=False, export=False)
     assert first.global_step == 4
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     ck = torch.load(last, map_location="cpu", weights_only=False)
     assert ck["global_step"] == 4 and "rng_states" in ck and ck["hyper_parameters"]["config"]["max_steps"] == 8
     assert ck["optimizer_states"][0]["state"]  # Adam moments saved
+    snap4 = torch.load(tmp_path / "run" / "checkpoints" / "snapshot-000004.ckpt", map_location="cpu", weights_only=False)
+    assert snap4["global_step"] == 4 and all(torch.equal(v, ck["state_dict"][k]) for k, v in snap4["state_dict"].items())
     resumed = train(cfg, resume="auto", logger=False, export=True)
     assert resumed.global_step == 8
-    # kept snapshots: every 3 steps from step 5 on (step 3 is before it), across the resume
+    # kept snapshots: the multiples of 2 from step 3 on (not 2), before and after the resume, no temp files
     snaps = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("snapshot-*"))
-    assert snaps == ["snapshot-000006.ckpt"]
-    snap = torch.load(tmp_path / "run" / "checkpoints" / snaps[0], map_location="cpu", weights_only=False)
+    assert snaps == ["snapshot-000004.ckpt", "snapshot-000006.ckpt", "snapshot-000008.ckpt"]
+    snap = torch.load(tmp_path / "run" / "checkpoints" / snaps[1], map_location="cpu", weights_only=False)
     assert snap["global_step"] == 6 and "rng_states" in snap
+    # a new run into the same folder would mix its snapshots with these: refused, naming the folder
+    with pytest.raises(ValueError, match="snapshot"):
+        train(cfg, resume=None, logger=False, export=False)
     opt_state = resumed.optimizers[0].state_dict()["state"]
     assert all(int(s["step"]) == 8 for s in opt_state.values())  # optimizer continued, not restarted
     assert resumed.lr_scheduler_configs[0].scheduler.get_last_lr()[0] == pytest.approx(1e-4)  # past the step at 6

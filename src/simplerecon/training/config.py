@@ -90,8 +90,8 @@ class TrainConfig:
         val_interval: validate every this many steps; val_batches: batches per validation.
         log_every: log training scalars every this many steps; image_log_every: depth images.
         checkpoint_every: write ``last.ckpt`` every this many steps (plus at validation).
-        snapshot_every / snapshot_from: keep ``checkpoints/snapshot-<step>.ckpt`` every ``snapshot_every``
-            steps from step ``snapshot_from`` on (0: none), e.g. over the low-LR end of a run, for
+        snapshot_every / snapshot_from: keep ``checkpoints/snapshot-<step>.ckpt`` at the multiples of
+            ``snapshot_every`` (0: none) that are >= ``snapshot_from``, e.g. over the low-LR end of a run, for
             averaging with ``simplerecon train --export`` (stochastic weight averaging).
         out_dir: run folder (checkpoints/, tensorboard/, config.json, exported model).
         threads: torch CPU threads per process (0: leave torch's default).

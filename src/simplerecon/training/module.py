@@ -250,7 +250,7 @@ class CheckpointOnSigterm(pl.Callback):
 
 
 class SnapshotCheckpoints(pl.Callback):
-    """Keeps ``snapshot-<step, 6 digits>.ckpt`` every ``every`` optimisation steps from step ``start`` on.
+    """Keeps ``snapshot-<step, 6 digits>.ckpt`` at the multiples of ``every`` (optimisation steps) >= ``start``.
 
     ``last.ckpt`` is overwritten as the run goes; these stay, so that the late, flat part of a run can be
     averaged afterwards (:func:`simplerecon.training.train.average_checkpoints`). They are full
@@ -269,7 +269,7 @@ class SnapshotCheckpoints(pl.Callback):
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step  # optimisation steps finished
-        if step < self.start or step % self.every or step == self._saved_step:
+        if step == 0 or step < self.start or step % self.every or step == self._saved_step:
             return
         self._saved_step = step
         final = self.path_for(step)

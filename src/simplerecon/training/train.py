@@ -15,7 +15,7 @@ from typing import Any, Sequence
 
 import torch
 
-from simplerecon.training.config import TrainConfig, config_from_dict, save_config
+from simplerecon.training.config import ConfigError, TrainConfig, config_from_dict, save_config
 
 __all__ = [
     "make_trainer", "train", "TrainingStopped", "validate", "export_checkpoint", "average_checkpoints",
@@ -115,9 +115,14 @@ def train(
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     run = Path(cfg.out_dir)
+    ckpt = find_resume_checkpoint(cfg, resume)
+    stale = sorted((run / "checkpoints").glob("snapshot-*.ckpt")) if not ckpt else []
+    if stale:
+        # a new run would mix its snapshots with these in `--export checkpoints/snapshot-*.ckpt`
+        raise ConfigError(f"{run / 'checkpoints'}: holds {len(stale)} snapshot(s) of an earlier run "
+                          f"({stale[0].name} ...); move them away or train into another --out")
     run.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run / "config.json")
-    ckpt = find_resume_checkpoint(cfg, resume)
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = DepthTrainingModule(cfg.to_dict())
     if ckpt:
