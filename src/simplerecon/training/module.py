@@ -258,6 +258,8 @@ class SnapshotCheckpoints(pl.Callback):
     so an interrupted write leaves no half file under the final name.
     """
 
+    pattern = "snapshot-*.ckpt"  # glob of the files written (for averaging, and the stale-folder check)
+
     def __init__(self, ckpt_dir: str | Path, every: int, start: int = 0):
         if every <= 0:
             raise ValueError(f"snapshot interval must be positive, got {every}")

@@ -109,14 +109,14 @@ def train(
     import pytorch_lightning as pl
     from pytorch_lightning.utilities.exceptions import SIGTERMException
 
-    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
+    from simplerecon.training.module import DepthDataModule, DepthTrainingModule, SnapshotCheckpoints
 
     cfg.validate()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     run = Path(cfg.out_dir)
     ckpt = find_resume_checkpoint(cfg, resume)
-    stale = sorted((run / "checkpoints").glob("snapshot-*.ckpt")) if not ckpt else []
+    stale = sorted((run / "checkpoints").glob(SnapshotCheckpoints.pattern)) if not ckpt else []
     if stale:
         # a new run would mix its snapshots with these in `--export checkpoints/snapshot-*.ckpt`
         raise ConfigError(f"{run / 'checkpoints'}: holds {len(stale)} snapshot(s) of an earlier run "
