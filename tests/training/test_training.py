@@ -290,12 +290,66 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
                       data={"image_width": 96, "image_height": 64}), resume=None, extra_callbacks=[resized],
           logger=False, export=False)
     assert torch.equal(resized.sd[k], seen.sd[k])
+    # another plane count is accepted: the plane-indexed weights are resampled (exactly: 15 planes hold the 8)
+    replaned = _WeightsAtStart()
+    train(tiny_config(room_root, tmp_path / "p", max_steps=1, init_weights=str(shipped),
+                      model_overrides={**TINY, "num_planes": 15}), resume=None, extra_callbacks=[replaned],
+          logger=False, export=False)
+    w8 = seen.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
+    w15 = replaned.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
+    assert w15.shape[1] == 15 and torch.equal(w15[:, ::2], w8) and torch.all(w15[:, 1::2] == 0)
+    assert torch.equal(replaned.sd[k], seen.sd[k])
     # another architecture: refused before training, naming the file and the differing field
     other = tiny_config(room_root, tmp_path / "o", max_steps=1, init_weights=str(shipped),
-                        model_overrides={**TINY, "num_planes": 4})
-    with pytest.raises(ValueError, match=r"shipped\.safetensors.*num_planes=8 \(run: 4\)"):
+                        model_overrides={**TINY, "mlp_hidden": [16, 8]})
+    with pytest.raises(ValueError, match=r"shipped\.safetensors.*mlp_hidden=\(16, 16\) \(run: \(16, 8\)\)"):
         train(other, resume=None, logger=False, export=False)
     # CLI: a missing file is one clear line
     assert main(["train", "--data", str(room_root), "--out", str(tmp_path / "c"),
                  "--init-weights", str(tmp_path / "nope.safetensors")]) == 2
     assert "nope.safetensors: init weights file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("src,dst", [(8, 15), (8, 22), (6, 20), (16, 8)])
+def test_plane_resampling_keeps_the_depth_model_output(src, dst):
+    """A model continued with another plane count starts where it was: exact when the new sweep holds the
+    old planes (8 -> 15, 22), close otherwise (6 -> 20; 16 -> 8 drops planes)."""
+    from simplerecon.model.depth_model import DepthModel
+    from simplerecon.model.presets import get_preset
+    from simplerecon.training.init import plane_resampling_matrix, resample_planes
+
+    R = plane_resampling_matrix(src, dst)
+    assert R.shape == (src, dst) and torch.allclose(R.sum(1), torch.ones(src, dtype=R.dtype))
+    torch.manual_seed(0)
+    arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
+    a = DepthModel(get_preset("lite", **{**arch, "num_planes": src})).eval()
+    b = DepthModel(get_preset("lite", **{**arch, "num_planes": dst})).eval()
+    b.load_state_dict(resample_planes(a.state_dict(), src, b))
+    # a smooth textured scene seen from three poses, at 0.6-2 m (inside the planes' range)
+    yy, xx = torch.meshgrid(torch.linspace(0, 6, 64), torch.linspace(0, 6, 64), indexing="ij")
+    img = torch.stack([torch.sin(xx * 2 + yy), torch.cos(xx - yy * 3), torch.sin(xx * yy)], 0)
+    images = torch.stack([img, img.roll(2, -1), img.roll(-2, -2)])[None]
+    K = torch.tensor([[50.0, 0, 32, 0], [0, 50, 32, 0], [0, 0, 1, 0], [0, 0, 0, 1]]).repeat(1, 3, 1, 1)
+    poses = torch.eye(4).repeat(1, 3, 1, 1)
+    poses[0, 1, 0, 3], poses[0, 2, 1, 3] = 0.1, -0.1
+    with torch.no_grad():
+        oa, ob = a(images, K, poses), b(images, K, poses)
+    diff = float((oa["log_depth_s0"] - ob["log_depth_s0"]).abs().max())
+    spread = float(oa["log_depth_s0"].std())
+    if (dst - 1) % (src - 1) == 0:
+        assert diff < 1e-5
+    else:
+        assert diff < 0.2 * spread, (diff, spread)
+
+
+def test_plane_resampling_refuses_what_it_cannot_hold():
+    from simplerecon.model.depth_model import DepthModel
+    from simplerecon.model.presets import get_preset
+    from simplerecon.training.init import resample_planes
+
+    arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
+    a = DepthModel(get_preset("lite", **{**arch, "num_planes": 6}))
+    # 16 planes = the encoder's first width: its shortcut is the identity, the old 1x1 projection does not fit
+    b = DepthModel(get_preset("lite", **{**arch, "num_planes": 16}))
+    with pytest.raises(ValueError, match="6 -> 16 planes"):
+        resample_planes(a.state_dict(), 6, b)
