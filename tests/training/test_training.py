@@ -168,6 +168,11 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     full = dict(load_model(tmp_path / "exported_dir").named_parameters())
     assert all(p.dtype == torch.float32 for p in ph.values())
     assert all(torch.allclose(ph[k], full[k], rtol=2e-3, atol=1e-4) for k in full)
+    # buffers keep float32: the plane ramp and the projection epsilon are exact, not float16-rounded
+    bh, bf = dict(mh.named_buffers()), dict(load_model(tmp_path / "exported_dir").named_buffers())
+    for k in ("cost_volume.linear_ramp_1d11", "cost_volume.projector.eps"):
+        assert torch.equal(bh[k], bf[k]) and float(bh[k].flatten()[-1]) > 0, k
+    assert not torch.equal(bf["cost_volume.linear_ramp_1d11"].half().float(), bf["cost_volume.linear_ramp_1d11"])
 
 
 class SaveRankWeights(pl.Callback):
@@ -271,12 +276,16 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     t = train(tiny_config(room_root, tmp_path / "new", max_steps=1, init_weights=str(shipped)), resume="auto",
               extra_callbacks=[seen], logger=False, export=False)
     assert t.global_step == 1
+    from simplerecon.training.module import build_model_for
+
+    params = {k for k, _ in build_model_for(cfg).named_parameters()}
     n = 0
     for k, v in seen.sd.items():
         if v.is_floating_point():
             n += 1
-            # float16 storage: equal to half precision, and the run trains in float32
-            assert v.dtype == torch.float32 and torch.allclose(v, src_sd[k].half().float()), k
+            # parameters in float16 storage: equal to half precision, buffers exact; the run trains in float32
+            want = src_sd[k].half().float() if k in params else src_sd[k]
+            assert v.dtype == torch.float32 and torch.equal(v, want), k
     assert n > 10
     # without init weights the same config starts elsewhere
     fresh = _WeightsAtStart()
@@ -298,6 +307,9 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     w8 = seen.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
     w15 = replaned.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
     assert w15.shape[1] == 15 and torch.equal(w15[:, ::2], w8) and torch.all(w15[:, 1::2] == 0)
+    s8 = seen.sd["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]  # 8 planes -> 16 channels: a 1x1 conv
+    s15 = replaned.sd["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]
+    assert torch.equal(s15[:, ::2], s8) and torch.all(s15[:, 1::2] == 0)
     assert torch.equal(replaned.sd[k], seen.sd[k])
     # another architecture: refused before training, naming the file and the differing field
     other = tiny_config(room_root, tmp_path / "o", max_steps=1, init_weights=str(shipped),
@@ -310,22 +322,46 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     assert "nope.safetensors: init weights file not found" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("src,dst", [(8, 15), (8, 22), (6, 20), (16, 8)])
-def test_plane_resampling_keeps_the_depth_model_output(src, dst):
-    """A model continued with another plane count starts where it was: exact when the new sweep holds the
-    old planes (8 -> 15, 22), close otherwise (6 -> 20; 16 -> 8 drops planes)."""
+@pytest.mark.parametrize("src,dst", [(8, 15), (16, 31), (6, 20), (16, 8), (16, 20)])
+def test_plane_resampling_keeps_the_cost_volume_encoder(src, dst):
+    """The resampled first encoder block on a new sweep computes what the old block computed on the old
+    sweep, for any cost that is linear in log depth between the new planes (then the old planes' values
+    are the interpolation R @ new): exact for every pair, including the shortcut changes (16 = the
+    block's width: identity -> 1x1 conv) and fewer planes."""
     from simplerecon.model.depth_model import DepthModel
     from simplerecon.model.presets import get_preset
     from simplerecon.training.init import plane_resampling_matrix, resample_planes
 
     R = plane_resampling_matrix(src, dst)
     assert R.shape == (src, dst) and torch.allclose(R.sum(1), torch.ones(src, dtype=R.dtype))
-    torch.manual_seed(0)
+    assert torch.all(R >= 0) and R[0, 0] == 1 and R[-1, -1] == 1  # the end planes coincide
+    torch.manual_seed(src * 100 + dst)
     arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
     a = DepthModel(get_preset("lite", **{**arch, "num_planes": src})).eval()
     b = DepthModel(get_preset("lite", **{**arch, "num_planes": dst})).eval()
     b.load_state_dict(resample_planes(a.state_dict(), src, b))
-    # a smooth textured scene seen from three poses, at 0.6-2 m (inside the planes' range)
+    new_cost = torch.randn(2, dst, 16, 16)  # a cost per new plane, linear in between
+    old_cost = torch.einsum("kj,bjhw->bkhw", R.float(), new_cost)
+    with torch.no_grad():
+        ya = a.cost_volume_net.convs["ds_conv_0"](old_cost)
+        yb = b.cost_volume_net.convs["ds_conv_0"](new_cost)
+    assert torch.allclose(ya, yb, atol=1e-5), float((ya - yb).abs().max())
+    assert b.cost_volume.depth_planes().shape == (dst,)
+
+
+def test_plane_resampling_nested_sweeps_keep_the_depth_output():
+    """When the new planes include the old ones (8 -> 15: every second plane), the whole model's output is
+    unchanged on a real multi-view input."""
+    from simplerecon.model.depth_model import DepthModel
+    from simplerecon.model.presets import get_preset
+    from simplerecon.training.init import resample_planes
+
+    torch.manual_seed(0)
+    arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
+    a = DepthModel(get_preset("lite", **{**arch, "num_planes": 8})).eval()
+    b = DepthModel(get_preset("lite", **{**arch, "num_planes": 15})).eval()
+    b.load_state_dict(resample_planes(a.state_dict(), 8, b))
+    assert torch.allclose(b.cost_volume.depth_planes()[::2], a.cost_volume.depth_planes())
     yy, xx = torch.meshgrid(torch.linspace(0, 6, 64), torch.linspace(0, 6, 64), indexing="ij")
     img = torch.stack([torch.sin(xx * 2 + yy), torch.cos(xx - yy * 3), torch.sin(xx * yy)], 0)
     images = torch.stack([img, img.roll(2, -1), img.roll(-2, -2)])[None]
@@ -333,13 +369,10 @@ def test_plane_resampling_keeps_the_depth_model_output(src, dst):
     poses = torch.eye(4).repeat(1, 3, 1, 1)
     poses[0, 1, 0, 3], poses[0, 2, 1, 3] = 0.1, -0.1
     with torch.no_grad():
-        oa, ob = a(images, K, poses), b(images, K, poses)
-    diff = float((oa["log_depth_s0"] - ob["log_depth_s0"]).abs().max())
-    spread = float(oa["log_depth_s0"].std())
-    if (dst - 1) % (src - 1) == 0:
-        assert diff < 1e-5
-    else:
-        assert diff < 0.2 * spread, (diff, spread)
+        ca, cb = (m(images, K, poses, return_cost_volume=True) for m in (a, b))
+    vol = next(k for k in ca if "cost" in k)
+    assert torch.allclose(cb[vol][:, ::2], ca[vol], atol=1e-5)  # same costs on the shared planes
+    assert torch.allclose(ca["log_depth_s0"], cb["log_depth_s0"], atol=1e-5)
 
 
 def test_plane_resampling_refuses_what_it_cannot_hold():

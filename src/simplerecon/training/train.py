@@ -225,13 +225,16 @@ def export_checkpoint(ckpt_path: str | Path | Sequence[str | Path], out_path: st
     ``ckpt_path`` may be a list of checkpoints of one run: their weights are averaged
     (:func:`average_checkpoints`). ``out_path`` ending in ``.safetensors`` is one file (config in its
     metadata); otherwise a folder receiving ``model.safetensors`` and ``config.json``. ``half`` stores
-    floating-point tensors as float16 (half the size; ``load_model`` casts them back to the model's
-    float32). Returns what ``save_model`` wrote.
+    the parameters as float16 (half the size; ``load_model`` casts them back to the model's float32);
+    buffers stay float32: they are small, and some are constants that float16 would change (the
+    projection epsilon 1e-8 would round to 0, the plane ramp by up to 2e-4, i.e. ~2 mm at 5 m).
+    Returns what ``save_model`` wrote.
     """
     from simplerecon.model import save_model
 
     paths = [ckpt_path] if isinstance(ckpt_path, (str, os.PathLike)) else list(ckpt_path)
     model, _, _ = average_checkpoints(paths)
     if half:
-        model = model.half()
+        for p in model.parameters():
+            p.data = p.data.half()
     return Path(save_model(model, out_path))
