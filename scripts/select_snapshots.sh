@@ -30,7 +30,9 @@ if [ -n "${BASE:-}" ]; then
   bash scripts/eval_heldout.sh "$BASE" "runs/eval/${NAME}_base_val" "$list" > /dev/null 2>&1
   rows+=("${NAME}_base=runs/eval/${NAME}_base_val")
 fi
-for c in last "last$N" all; do
+cands=(last "last$N")
+if [ ${#snaps[@]} -gt "$N" ]; then cands+=(all); fi  # (with N or fewer snapshots, all = the last N)
+for c in "${cands[@]}"; do
   # shellcheck disable=SC2086  # the member list is split on purpose
   "$SIMPLERECON" train --export ${members[$c]} --to "runs/w/${NAME}_$c.safetensors" --half
   bash scripts/eval_heldout.sh "runs/w/${NAME}_$c.safetensors" "runs/eval/${NAME}_${c}_val" "$list" > /dev/null 2>&1
