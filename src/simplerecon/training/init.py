@@ -163,10 +163,10 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     except CheckpointError as e:
         raise ValueError(f"init weights: {e}") from None
     got = src.config
-    if want != dataclasses.replace(got, num_planes=want.num_planes):
-        diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
-                for f in dataclasses.fields(got)
-                if f.name != "num_planes" and getattr(got, f.name) != getattr(want, f.name)]
+    diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
+            for f in dataclasses.fields(got)
+            if f.name != "num_planes" and getattr(got, f.name) != getattr(want, f.name)]  # (planes: resampled)
+    if diff:
         raise ValueError(f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
                          "pick the matching --preset / --set model_overrides")
     try:
