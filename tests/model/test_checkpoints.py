@@ -105,6 +105,34 @@ def test_own_format_roundtrip(tmp_path, lite):
     assert d.name == "model.safetensors"
 
 
+def test_float16_file_loads_exact_constant_buffers_and_keeps_learned_ones(tmp_path, lite):
+    """An all-float16 file (as older ``export --half`` wrote): the constant buffers come back exact
+    (epsilon 1e-8, not 0; the float32 plane ramp), learned buffers (BatchNorm statistics) come from the file."""
+    sd = {k: v.clone() for k, v in lite.state_dict().items()}
+    bn = next(k for k in sd if k.endswith("running_mean"))
+    sd[bn] = sd[bn] + 0.5  # a learned buffer that differs from a fresh model's
+    half = {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
+    f = save_model(lite, tmp_path / "x.safetensors")
+    from safetensors.torch import load_file, save_file
+    from safetensors import safe_open
+
+    with safe_open(str(f), "pt") as fh:
+        meta = fh.metadata()
+    save_file(half, str(f), metadata=meta)
+    assert load_file(str(f))["cost_volume.projector.eps"].item() == 0.0  # what float16 storage does to 1e-8
+    back = load_model(f).state_dict()
+    ref = lite.state_dict()
+    n_const = 0
+    for k, v in back.items():
+        if k.rsplit(".", 1)[-1] in ("pix_coords_13N", "linear_ramp_1d11", "eps", "filt"):
+            assert torch.equal(v, ref[k]), k
+            n_const += 1
+    assert n_const >= 6
+    assert back["cost_volume.projector.eps"].item() == pytest.approx(1e-8, rel=1e-6)
+    assert torch.equal(back[bn], sd[bn].half().float())
+    assert not torch.equal(back[bn], ref[bn])
+
+
 def test_other_architecture_lists_missing_and_unexpected_keys(lite):
     sd = dict(lite.state_dict())
     sd.pop("cost_volume_net.convs.conv_0.1.conv1.weight")

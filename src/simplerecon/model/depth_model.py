@@ -280,14 +280,19 @@ class DepthModel(nn.Module):
         self.mv_depth_loss.backproject.set_resolution(height // 2, width // 2)
         self.compute_normals.backproject.set_resolution(height // 2, width // 2)
 
+    # Buffers that follow from the config alone (pixel grids, plane ramp, projection epsilon, blur filter):
+    # never learned, so the loaded copies are replaced by this model's float32 ones.
+    CONSTANT_BUFFERS = ("pix_coords_13N", "linear_ramp_1d11", "eps", "filt")
+
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        """As ``nn.Module.load_state_dict``, but resolution-dependent ``pix_coords_13N`` buffers of another
-        image size are replaced by this model's (they are recomputable), so a checkpoint trained at
-        512x384 loads into a model of any size."""
+        """As ``nn.Module.load_state_dict``, but the constant buffers (:attr:`CONSTANT_BUFFERS`) keep this
+        model's values: a checkpoint trained at 512x384 loads into a model of any size (``pix_coords_13N``
+        of another shape), and a float16 file gets exact planes (float16 turns the 1e-8 epsilon into 0
+        and moves the plane ramp by up to ~2 mm at 5 m). Keys must still all be present when ``strict``."""
         own = dict(self.named_buffers())
         sd = dict(state_dict)
         for k in list(sd):
-            if k.endswith("pix_coords_13N") and k in own and tuple(sd[k].shape) != tuple(own[k].shape):
+            if k in own and k.rsplit(".", 1)[-1] in self.CONSTANT_BUFFERS:
                 sd[k] = own[k].detach().clone()
         return super().load_state_dict(sd, strict=strict, assign=assign)
 
