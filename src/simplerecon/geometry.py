@@ -34,6 +34,8 @@ __all__ = [
     "scale_intrinsics",
     "invert_pose",
     "relative_pose",
+    "flip_K",
+    "flip_pose",
     "transform_points",
     "pixel_grid",
     "backproject_depth",
@@ -120,6 +122,28 @@ def invert_pose(T: ArrayT) -> ArrayT:
     out[..., :3, :3] = Rt
     out[..., :3, 3:] = -Rt @ t
     out[..., 3, 3] = 1
+    return out
+
+
+def flip_K(K: ArrayT, width: float) -> ArrayT:
+    """Intrinsics [..., 3|4, 3|4] (pixels) of an image mirrored horizontally, ``width`` pixels wide.
+
+    With the pixel-corner origin u' = width - u, so cx' = width - cx and skew' = -skew.
+    """
+    out = _copy(K)
+    out[..., 0, 2] = width - out[..., 0, 2]
+    out[..., 0, 1] = -out[..., 0, 1]
+    return out
+
+
+def flip_pose(world_T_cam: ArrayT) -> ArrayT:
+    """Pose [..., 4, 4] (camera -> world) of the horizontally mirrored camera: ``T @ diag(-1, 1, 1, 1)``.
+
+    The mirrored camera has x pointing left (an improper transform); with :func:`flip_K` and the image
+    flipped, every world point projects to the mirrored pixel at the same depth.
+    """
+    out = _copy(world_T_cam)
+    out[..., :, 0] = -out[..., :, 0]
     return out
 
 

@@ -114,6 +114,28 @@ def test_feature_cache_reuses_frames(model, frames, base_pred):
     assert feats.shape == (16, 24, 32)
 
 
+def test_flip_average_is_geometric_mean_with_the_mirrored_tuple(model, frames, base_pred):
+    """flip_average = sqrt(depth · mirror(depth of the tuple mirrored by hand at the input resolution))."""
+    imgs, K, ref_T, src_T = frames
+    W = imgs[0].shape[1]
+    mirrored = [np.ascontiguousarray(im[:, ::-1]) for im in imgs]
+    fK = geometry.flip_K(K, W)
+    flipped = model.predict(mirrored[0], fK, geometry.flip_pose(ref_T), mirrored[1:], [fK] * 4,
+                            [geometry.flip_pose(T) for T in src_T])
+    assert flipped.source_order == base_pred.source_order  # mirroring keeps pose distances
+    avg = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True)
+    want = torch.sqrt(base_pred.depth * flipped.depth.flip(-1))
+    assert avg.depth.shape == base_pred.depth.shape
+    assert torch.allclose(avg.depth, want, rtol=1e-4, atol=1e-5)
+    assert (avg.depth - base_pred.depth).abs().max() > 1e-3  # the mirrored pass really changes the result
+    assert torch.equal(avg.argmax_depth, base_pred.argmax_depth) and torch.equal(avg.K, base_pred.K)
+    cache = MatchingFeatureCache(capacity=32)
+    cached = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True,
+                           feature_cache=cache, frame_ids=[0, 1, 2, 3, 4])
+    assert len(cache) == 10  # plain and mirrored features kept apart
+    assert torch.allclose(cached.depth, avg.depth, rtol=1e-5, atol=1e-5)
+
+
 def test_precision_options(model, frames, base_pred):
     imgs, K, ref_T, src_T = frames
     fp32 = base_pred

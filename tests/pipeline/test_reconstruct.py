@@ -97,6 +97,23 @@ def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsy
         assert 0 < mm["acc"] <= 1.0 and 0 < mm["comp"] <= 1.0
 
 
+def test_cli_flip_average_changes_the_depth_maps(tiny_scan_dir, tmp_path, tiny_weights, capsys):
+    """--flip-average reaches the model: same keyframes and sources, other (averaged) depths."""
+    depths = {}
+    for name, extra in (("plain", []), ("flip", ["--flip-average"])):
+        out = tmp_path / name
+        assert main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
+                     "--no-eval"] + extra) == 0
+        depths[name] = {p.name: load_depth_npz(p) for p in sorted((out / "depth").glob("*.npz"))}
+    capsys.readouterr()
+    assert depths["plain"].keys() == depths["flip"].keys() and len(depths["plain"]) >= 8
+    for k, a in depths["plain"].items():
+        b = depths["flip"][k]
+        assert a["source_ids"] == b["source_ids"]
+        assert np.isfinite(b["depth"]).all() and 0.25 - 1e-3 <= b["depth"].min() <= b["depth"].max() <= 5.0 + 1e-3
+        assert np.abs(np.log(a["depth"]) - np.log(b["depth"])).max() > 1e-3
+
+
 def _err(capsys) -> str:
     err = capsys.readouterr().err.strip().splitlines()
     assert err, "expected an error message"

@@ -475,6 +475,7 @@ class DepthModel(nn.Module):
         fast: bool = True,
         feature_cache: Optional[MatchingFeatureCache] = None,
         frame_ids: Optional[Sequence[Any]] = None,
+        flip_average: bool = False,
     ) -> DepthPrediction:
         """Depth for one reference frame from 1..V-1 source frames (unbatched result).
 
@@ -483,11 +484,12 @@ class DepthModel(nn.Module):
         camera-to-world, metres). Returns depth [h, w] at the output resolution (model image / 2) with
         its K [3, 3], argmax depth, mask and the source order used. ``frame_ids`` (reference first, then
         sources) with a ``feature_cache`` reuse matching features of frames seen before.
+        ``flip_average``: test-time augmentation, see :meth:`predict_batch`.
         """
         ids = None if frame_ids is None else [list(frame_ids)]
         res = self.predict_batch([ref_image], [ref_K], [ref_world_T_cam], [list(src_images)], [src_Ks],
                                  [src_world_T_cams], precision=precision, fast=fast, feature_cache=feature_cache,
-                                 frame_ids=ids)
+                                 frame_ids=ids, flip_average=flip_average)
         return res.squeeze()
 
     def predict_batch(
@@ -503,8 +505,16 @@ class DepthModel(nn.Module):
         fast: bool = True,
         feature_cache: Optional[MatchingFeatureCache] = None,
         frame_ids: Optional[Sequence[Sequence[Any]]] = None,
+        flip_average: bool = False,
     ) -> DepthPrediction:
-        """Batched :meth:`predict`: B references, each with its own list of sources (B results, leading B)."""
+        """Batched :meth:`predict`: B references, each with its own list of sources (B results, leading B).
+
+        ``flip_average``: also run every tuple mirrored left-right (images flipped, ``cx`` and the poses
+        mirrored with :func:`~simplerecon.geometry.flip_K` / :func:`~simplerecon.geometry.flip_pose`, the
+        geometry the training flip uses), flip that depth back and return the geometric mean of the two
+        depths (the network regresses log depth). Twice the compute. ``argmax_depth`` and ``mask`` are the
+        unflipped pass's; ``outputs`` holds both passes (first B unflipped).
+        """
         B = len(ref_images)
         if B == 0:
             raise ValueError("predict_batch needs at least one reference frame")
@@ -548,6 +558,12 @@ class DepthModel(nn.Module):
         images_bv3hw = torch.stack(images)
         K_bv44 = torch.stack(Ks)
         T_bv44 = torch.stack(poses)
+        if flip_average:
+            images_bv3hw = torch.cat([images_bv3hw, images_bv3hw.flip(-1)])
+            K_bv44 = torch.cat([K_bv44, geometry.flip_K(K_bv44, Wm)])
+            T_bv44 = torch.cat([T_bv44, geometry.flip_pose(T_bv44)])
+            if ids:
+                ids = ids + [[("flipped", f) for f in row] for row in ids]
 
         if fast:
             self.optimize_for_inference()
@@ -559,15 +575,18 @@ class DepthModel(nn.Module):
                 out = self.forward(images_bv3hw, K_bv44.float().to(dev), T_bv44.float().to(dev),
                                    cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
                                    matching_feats_bvchw=feats, fast=fast, return_mask=True)
-        K_out = geometry.scale_intrinsics(K_bv44[:, 0, :3, :3], (Wm, Hm), (Wm // 2, Hm // 2))
-        K_arg = geometry.scale_intrinsics(K_bv44[:, 0, :3, :3], (Wm, Hm), (Wm // 4, Hm // 4))
+        K_out = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 2, Hm // 2))
+        K_arg = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 4, Hm // 4))
         mask = out["mask"]
+        depth_bhw = out["depth_s0"][:, 0].float()
+        if flip_average:
+            depth_bhw = torch.exp(0.5 * (torch.log(depth_bhw[:B]) + torch.log(depth_bhw[B:].flip(-1))))
         return DepthPrediction(
-            depth=out["depth_s0"][:, 0].float().cpu(),
+            depth=depth_bhw.cpu(),
             K=K_out,
-            argmax_depth=out["argmax_depth"].float().cpu(),
+            argmax_depth=out["argmax_depth"][:B].float().cpu(),
             K_argmax=K_arg,
-            mask=None if mask is None else mask.cpu(),
+            mask=None if mask is None else mask[:B].cpu(),
             source_order=orders,
             outputs=out,
         )

@@ -412,6 +412,7 @@ def reconstruct_scan(
     resume: bool = True,
     keep_predictions: bool = False,
     depth_source: str = "model",
+    flip_average: bool = False,
 ) -> ReconstructResult:
     """Reconstruct one scan end to end; see the module docstring for the files written.
 
@@ -440,6 +441,9 @@ def reconstruct_scan(
         depth_source: "model" (predict) or "gt": fuse the scan's GT depth of the same keyframes at
             the model's output resolution instead, which scores the upper bound that fusion and the
             mesh protocol allow (nothing is written to ``out_dir/depth``).
+        flip_average: predict each keyframe also mirrored left-right and keep the geometric mean of the
+            two depths (``DepthModel.predict_batch``); twice the depth time. Resumed depth maps are reused
+            whichever setting made them.
 
     Returns:
         :class:`ReconstructResult` (also saved as ``summary.json``).
@@ -518,7 +522,7 @@ def reconstruct_scan(
                 pred = model.predict(
                     ref[0], ref[1], frame.world_T_cam,
                     [v[0] for _, v in srcs], np.stack([v[1] for _, v in srcs]),
-                    np.stack([f.world_T_cam for f in src_frames]),
+                    np.stack([f.world_T_cam for f in src_frames]), flip_average=flip_average,
                 )
             depth = pred.depth.float().cpu().numpy()
             K_d = pred.K.cpu().numpy().astype(np.float64)

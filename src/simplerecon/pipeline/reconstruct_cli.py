@@ -53,6 +53,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--depth-source", choices=("model", "gt"), default="model",
                    help="gt: fuse the scan's GT depth (same keyframes, model output size) instead of "
                         "predictions, to score the upper bound of fusion + protocol")
+    p.add_argument("--flip-average", action="store_true",
+                   help="test-time augmentation: also predict each keyframe mirrored left-right and average "
+                        "the two depths (twice the depth time)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
     p.add_argument("--gpus", default=None, metavar="LIST",
                    help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)")
@@ -84,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         tuples=args.tuples, fuser=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth,
         color=args.color, points=args.points, video=args.video, evaluate=not args.no_eval,
         mesh_eval_points=args.mesh_eval_points, mesh_protocol=args.mesh_protocol, resume=not args.no_resume,
-        depth_source=args.depth_source,
+        depth_source=args.depth_source, flip_average=args.flip_average,
     )
     _, world, _ = dist_env()
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:

@@ -43,7 +43,7 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
 from simplerecon.data.scan import Frame, Scan, ScanError
-from simplerecon.geometry import pose_distance, relative_pose
+from simplerecon.geometry import flip_K, flip_pose, pose_distance, relative_pose
 from simplerecon.io import atomic_path
 from simplerecon.model.depth_model import normalize_images, order_sources
 
@@ -58,24 +58,6 @@ __all__ = [
 
 #: (scan name, reference frame id, source frame ids)
 TupleSpec = tuple[str, str, Sequence[str]]
-
-FLIP_X = np.diag([-1.0, 1.0, 1.0, 1.0])
-
-
-def flip_pose(world_T_cam: np.ndarray) -> np.ndarray:
-    """Pose [..., 4, 4] (camera -> world) of the horizontally mirrored camera: ``T @ diag(-1,1,1,1)``."""
-    return np.asarray(world_T_cam) @ FLIP_X
-
-
-def flip_K(K: np.ndarray, width: float) -> np.ndarray:
-    """Intrinsics [..., 3|4, 3|4] of an image mirrored horizontally, ``width`` pixels wide.
-
-    u' = width - u for the pixel-corner origin, so cx' = width - cx and skew' = -skew.
-    """
-    out = np.array(K, dtype=np.float64, copy=True)
-    out[..., 0, 2] = width - out[..., 0, 2]
-    out[..., 0, 1] = -out[..., 0, 1]
-    return out
 
 
 class FrameCache:
