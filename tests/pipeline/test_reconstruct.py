@@ -71,6 +71,20 @@ def test_resume_skips_finished_frames(tiny_scan_dir, tmp_path, oracle):
     assert abs(second.mesh_faces - first.mesh_faces) <= 0.01 * first.mesh_faces
 
 
+def test_trunc_voxels_reaches_the_fuser(tiny_scan_dir, tmp_path, oracle):
+    """A one-voxel truncation band observes fewer voxels around the surface than the default 3, and the
+    single-walled mesh drops faces that touch unobserved voxels: fewer faces from the same exact depth."""
+    faces = {}
+    for t in (1.0, 3.0):
+        res = reconstruct_scan(load_scan(tiny_scan_dir), tmp_path / f"t{t}", oracle, evaluate=False, progress=False,
+                               trunc_voxels=t)
+        faces[t] = res.mesh_faces
+    assert 0 < faces[1.0] < 0.95 * faces[3.0]
+    with pytest.raises(UserError, match="trunc_voxels"):
+        reconstruct_scan(load_scan(tiny_scan_dir), tmp_path / "bad", oracle, evaluate=False, progress=False,
+                         trunc_voxels=-1.0)
+
+
 def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
     out = tmp_path / "cli"
     rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),

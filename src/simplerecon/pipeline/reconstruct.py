@@ -402,6 +402,7 @@ def reconstruct_scan(
     fuser: str = "torch",
     voxel_size: float = 0.04,
     max_depth: float = 3.0,
+    trunc_voxels: float = 3.0,
     color: bool = False,
     points: bool = False,
     video: bool = False,
@@ -426,6 +427,7 @@ def reconstruct_scan(
         fuser: TSDF backend, "torch" or "open3d".
         voxel_size: TSDF voxel edge (metres).
         max_depth: depth beyond this is not fused (metres).
+        trunc_voxels: TSDF truncation distance in voxels (3, i.e. 12 cm at 4 cm voxels, as the official fusion).
         color: fuse colour and write a coloured mesh.
         points: also write ``points.ply`` from multi-view consistent point-cloud fusion.
         video: also write ``depth.mp4``.
@@ -478,7 +480,8 @@ def reconstruct_scan(
         raise ScanError(f"{scan.root}: scan {scan.name} gives no keyframe with source frames "
                         f"({len(scan)} frames; is the camera moving?)")
     try:
-        fus = TSDFFuser(voxel_size=voxel_size, max_depth=max_depth, backend=fuser, device=device)
+        fus = TSDFFuser(voxel_size=voxel_size, max_depth=max_depth, backend=fuser, device=device,
+                        trunc_voxels=trunc_voxels)
     except ValueError as e:
         raise UserError(str(e)) from None
 

@@ -39,6 +39,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--fuser", choices=("torch", "open3d"), default="torch", help="TSDF backend (default torch)")
     p.add_argument("--voxel-size", type=_positive_float, default=0.04, metavar="M", help="voxel size, metres (0.04)")
     p.add_argument("--max-depth", type=_positive_float, default=3.0, metavar="M", help="fusion max depth, metres (3.0)")
+    p.add_argument("--trunc-voxels", type=_positive_float, default=3.0, metavar="N",
+                   help="TSDF truncation in voxels (3.0, i.e. 12 cm at 4 cm voxels)")
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
     p.add_argument("--points", action="store_true", help="also write points.ply (point-cloud fusion)")
     p.add_argument("--video", action="store_true", help="also write depth.mp4")
@@ -85,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     scans = expand_scan_args(args.scans)
     kwargs = dict(
         tuples=args.tuples, fuser=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth,
-        color=args.color, points=args.points, video=args.video, evaluate=not args.no_eval,
+        trunc_voxels=args.trunc_voxels, color=args.color, points=args.points, video=args.video, evaluate=not args.no_eval,
         mesh_eval_points=args.mesh_eval_points, mesh_protocol=args.mesh_protocol, resume=not args.no_resume,
         depth_source=args.depth_source, flip_average=args.flip_average,
     )
