@@ -3,7 +3,7 @@
 # data, seed, schedule and number of steps; the two runs share the machine (1 thread each) so they get the
 # same compute. Re-running with more STEPS resumes both from their last.ckpt.
 # Usage: bash scripts/ablation_cpu.sh [STEPS]   -> ${OUT}_{mlp,dot}
-#   (env: OUT=runs/ablation, NSCENES=97, SCENES_FROM=0 (first training seed), LR_STEPS=100000 (lr x0.1 at these
+#   (env: OUT=runs/ablation, NSCENES=97, SCENES_FROM=0 (first training scene, synth_<SCENES_FROM>), LR_STEPS=100000 (lr x0.1 at these
 #    steps), VAL=data_cache/synth_val)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -1,6 +1,6 @@
 """Validation curves of training runs side by side, read from their TensorBoard logs.
 
-Usage: python scripts/val_curves.py NAME=RUN_DIR [NAME=RUN_DIR ...] [--tag val_metrics/abs_rel] [--every 100]
+Usage: python scripts/val_curves.py NAME=RUN_DIR [NAME=RUN_DIR ...] [--tag val_metrics/abs_rel] [--every N]
 Prints a markdown table: one row per validated step, one column per run (runs resumed several times
 write several event files; the last value logged for a step wins).
 """
@@ -20,12 +20,16 @@ def read_scalars(run_dir: str, tag: str) -> dict[int, float]:
     files = sorted(glob.glob(f"{run_dir}/**/events.out*", recursive=True))
     if not files:
         raise SystemExit(f"{run_dir}: no TensorBoard event files")
+    tags: set[str] = set()
     for f in files:
         ea = EventAccumulator(f, size_guidance={"scalars": 0})
         ea.Reload()
+        tags.update(ea.Tags()["scalars"])
         if tag in ea.Tags()["scalars"]:
             for e in ea.Scalars(tag):
                 out[int(e.step)] = float(e.value)
+    if not out and tags:  # (a run that has not validated yet has no val tags at all)
+        raise SystemExit(f"{run_dir}: no scalar {tag!r}; logged: {', '.join(sorted(tags))}")
     return out
 
 
@@ -33,8 +37,10 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", metavar="NAME=RUN_DIR")
     p.add_argument("--tag", default="val_metrics/abs_rel")
-    p.add_argument("--every", type=int, default=1, help="print every N-th validated step (default all)")
+    p.add_argument("--every", type=int, default=1, help="print every N-th validation (default all)")
     args = p.parse_args(argv)
+    if args.every < 1:
+        p.error("--every must be >= 1")
     curves = {}
     for spec in args.runs:
         name, _, d = spec.partition("=")

@@ -8,6 +8,8 @@ import torch
 
 from simplerecon.geometry import (
     backproject_depth,
+    flip_K,
+    flip_pose,
     invert_pose,
     make_K,
     normals_from_depth,
@@ -213,3 +215,31 @@ def test_fast_vector_helpers_match_torch_functional():
     torch.testing.assert_close(xa.grad[mask], xb.grad[mask], rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(ya.grad, yb.grad, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(vector_norm(x, 2), torch.linalg.vector_norm(x, dim=2), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("as_torch", [False, True])
+def test_flipped_camera_sees_every_point_at_the_mirrored_pixel(as_torch):
+    """flip_K + flip_pose: a world point lands at u' = W - u, v' = v, same depth (pixel-corner origin)."""
+    W = 64
+    K = make_K(50.0, 52.0, 23.0, 19.0)  # off-centre principal point, so the cx flip matters
+    K[0, 1] = 0.7  # and a skew
+    T = random_poses(3, seed=5)
+    rng = np.random.default_rng(2)
+    cam = np.concatenate([rng.uniform(-1, 1, (3, 2, 40)), rng.uniform(0.5, 4, (3, 1, 40)), np.ones((3, 1, 40))], 1)
+    world = T @ cam  # [3, 4, N]: points in front of each camera
+    conv = (lambda a: torch.tensor(a)) if as_torch else (lambda a: a)
+    K0, T0 = K.copy(), T.copy()
+    fK, fT = flip_K(conv(K), W), flip_pose(conv(T))
+    assert np.array_equal(K, K0) and np.array_equal(T, T0)  # inputs untouched
+    assert type(fK) is type(conv(K)) and type(fT) is type(conv(T))
+    if as_torch:
+        assert fK.dtype == torch.float64 and fT.dtype == torch.float64
+    fK, fT = np.asarray(fK), np.asarray(fT)
+    Kt, fKt = torch.tensor(K[None].repeat(3, 0)), torch.tensor(fK[None].repeat(3, 0))
+    uv, z = project_points(torch.tensor(world), Kt, invert_pose(torch.tensor(T)))
+    fuv, fz = project_points(torch.tensor(world), fKt, invert_pose(torch.tensor(fT)))
+    np.testing.assert_allclose(fuv[:, 0].numpy(), W - uv[:, 0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(fuv[:, 1].numpy(), uv[:, 1].numpy(), atol=1e-9)
+    np.testing.assert_allclose(fz.numpy(), z.numpy(), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(flip_pose(flip_pose(conv(T)))), T)
+    np.testing.assert_allclose(np.asarray(flip_K(flip_K(conv(K), W), W)), K)

@@ -131,6 +131,14 @@ def test_float16_file_loads_exact_constant_buffers_and_keeps_learned_ones(tmp_pa
     assert back["cost_volume.projector.eps"].item() == pytest.approx(1e-8, rel=1e-6)
     assert torch.equal(back[bn], sd[bn].half().float())
     assert not torch.equal(back[bn], ref[bn])
+    # The same when the model is loaded as a submodule (Lightning resume, checkpoint averaging).
+    wrapper = torch.nn.Module()
+    wrapper.model = build_model(lite.config)
+    wrapper.load_state_dict({"model." + k: v.float() if v.is_floating_point() else v for k, v in half.items()})
+    inner = wrapper.model.state_dict()
+    assert inner["cost_volume.projector.eps"].item() == pytest.approx(1e-8, rel=1e-6)
+    assert torch.equal(inner["cost_volume.linear_ramp_1d11"], ref["cost_volume.linear_ramp_1d11"])
+    assert torch.equal(inner[bn], sd[bn].half().float())
 
 
 def test_other_architecture_lists_missing_and_unexpected_keys(lite):

@@ -114,21 +114,41 @@ def test_feature_cache_reuses_frames(model, frames, base_pred):
     assert feats.shape == (16, 24, 32)
 
 
-def test_flip_average_is_geometric_mean_with_the_mirrored_tuple(model, frames, base_pred):
-    """flip_average = sqrt(depth · mirror(depth of the tuple mirrored by hand at the input resolution))."""
-    imgs, K, ref_T, src_T = frames
+def test_flip_average_is_geometric_mean_with_the_mirrored_tuple(model, frames):
+    """flip_average = sqrt(depth · mirror(depth of the tuple mirrored by hand at the input resolution)),
+    and the mirrored half of the batch carries the mirrored geometry."""
+    imgs, _, ref_T, src_T = frames
+    K = np.array([[140.0, 0, 70.0], [0, 141.0, 55.0], [0, 0, 1]])  # off-centre: the cx flip matters
     W = imgs[0].shape[1]
-    mirrored = [np.ascontiguousarray(im[:, ::-1]) for im in imgs]
-    fK = geometry.flip_K(K, W)
-    flipped = model.predict(mirrored[0], fK, geometry.flip_pose(ref_T), mirrored[1:], [fK] * 4,
-                            [geometry.flip_pose(T) for T in src_T])
-    assert flipped.source_order == base_pred.source_order  # mirroring keeps pose distances
-    avg = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True)
-    want = torch.sqrt(base_pred.depth * flipped.depth.flip(-1))
-    assert avg.depth.shape == base_pred.depth.shape
-    assert torch.allclose(avg.depth, want, rtol=1e-4, atol=1e-5)
-    assert (avg.depth - base_pred.depth).abs().max() > 1e-3  # the mirrored pass really changes the result
-    assert torch.equal(avg.argmax_depth, base_pred.argmax_depth) and torch.equal(avg.K, base_pred.K)
+    seen = []
+    forward = model.forward
+
+    def spy(images, K_bv44, T_bv44, **kw):
+        seen.append((images, K_bv44, T_bv44, kw["cam_T_world_bv44"]))
+        return forward(images, K_bv44, T_bv44, **kw)
+
+    model.forward = spy
+    try:
+        plain = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T)
+        mirrored = [np.ascontiguousarray(im[:, ::-1]) for im in imgs]
+        fK = geometry.flip_K(K, W)
+        flipped = model.predict(mirrored[0], fK, geometry.flip_pose(ref_T), mirrored[1:], [fK] * 4,
+                                [geometry.flip_pose(T) for T in src_T])
+        avg = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True)
+    finally:
+        del model.forward
+    (i1, K1, T1, C1), (i2, K2, T2, C2), (i3, K3, T3, C3) = seen
+    assert i3.shape[0] == 2 and torch.equal(i3[:1], i1) and torch.equal(K3[:1], K1) and torch.equal(T3[:1], T1)
+    # the mirrored half equals the tuple mirrored by hand before resizing (same images, K, poses)
+    assert torch.allclose(i3[1:], i2, atol=1e-6)
+    assert torch.allclose(K3[1:], K2, atol=1e-5) and K3[1, 0, 0, 2] != K3[0, 0, 0, 2]
+    assert torch.allclose(T3[1:], T2, atol=1e-6) and torch.allclose(C3[1:], C2, atol=1e-5)
+    assert flipped.source_order == plain.source_order  # mirroring keeps pose distances
+    want = torch.sqrt(plain.depth * flipped.depth.flip(-1))
+    assert avg.depth.shape == plain.depth.shape
+    assert torch.allclose(avg.depth, want, rtol=1e-5, atol=1e-6)
+    assert (avg.depth - plain.depth).abs().max() > 1e-3  # the mirrored pass really changes the result
+    assert torch.equal(avg.argmax_depth, plain.argmax_depth) and torch.equal(avg.K, plain.K)
     cache = MatchingFeatureCache(capacity=32)
     cached = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True,
                            feature_cache=cache, frame_ids=[0, 1, 2, 3, 4])

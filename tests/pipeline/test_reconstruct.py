@@ -111,21 +111,35 @@ def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsy
         assert 0 < mm["acc"] <= 1.0 and 0 < mm["comp"] <= 1.0
 
 
-def test_cli_flip_average_changes_the_depth_maps(tiny_scan_dir, tmp_path, tiny_weights, capsys):
-    """--flip-average reaches the model: same keyframes and sources, other (averaged) depths."""
-    depths = {}
-    for name, extra in (("plain", []), ("flip", ["--flip-average"])):
-        out = tmp_path / name
+def test_cli_flip_average_changes_the_depth_maps_and_resumes_only_its_own(tiny_scan_dir, tmp_path, tiny_weights,
+                                                                          capsys):
+    """--flip-average reaches the model (same keyframes and sources, other depths); resume reuses only
+    depth maps made with the same setting; the settings are recorded in summary.json."""
+    def run(out, *extra):
         assert main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
-                     "--no-eval"] + extra) == 0
-        depths[name] = {p.name: load_depth_npz(p) for p in sorted((out / "depth").glob("*.npz"))}
+                     "--no-eval", *extra]) == 0
+        return json.loads((out / "summary.json").read_text())
+
+    plain, flip = tmp_path / "plain", tmp_path / "flip"
+    run(plain)
+    first = run(flip, "--flip-average", "--trunc-voxels", "2.5")
+    assert first["flip_average"] is True and first["trunc_voxels"] == 2.5 and first["n_resumed"] == 0
     capsys.readouterr()
-    assert depths["plain"].keys() == depths["flip"].keys() and len(depths["plain"]) >= 8
-    for k, a in depths["plain"].items():
-        b = depths["flip"][k]
-        assert a["source_ids"] == b["source_ids"]
+    depths = {d.name: {p.name: load_depth_npz(p) for p in sorted((d / "depth").glob("*.npz"))} for d in (plain, flip)}
+    a_all, b_all = depths["plain"], depths["flip"]
+    assert a_all.keys() == b_all.keys() and len(a_all) >= 8
+    for k, a in a_all.items():
+        b = b_all[k]
+        assert a["source_ids"] == b["source_ids"] and not a["flip_average"] and b["flip_average"]
         assert np.isfinite(b["depth"]).all() and 0.25 - 1e-3 <= b["depth"].min() <= b["depth"].max() <= 5.0 + 1e-3
         assert np.abs(np.log(a["depth"]) - np.log(b["depth"])).max() > 1e-3
+    again = run(flip, "--flip-average")
+    assert (again["n_predicted"], again["n_resumed"]) == (0, len(b_all))
+    switched = run(flip)  # the maps were flip averages: predicted again without the flag
+    assert (switched["n_predicted"], switched["n_resumed"]) == (len(b_all), 0)
+    for p in sorted((flip / "depth").glob("*.npz")):
+        np.testing.assert_allclose(load_depth_npz(p)["depth"], a_all[p.name]["depth"], rtol=1e-5)
+    capsys.readouterr()
 
 
 def _err(capsys) -> str:

@@ -262,6 +262,8 @@ class DepthModel(nn.Module):
             self.cost_volume = DotProductVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth)
         self.matching_model = MatchingEncoder(config.matching_dim)
         self.fast = True
+        # Runs however the model is loaded: directly, or as a submodule (Lightning resume, averaging).
+        self.register_load_state_dict_pre_hook(DepthModel._keep_constant_buffers)
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -281,20 +283,19 @@ class DepthModel(nn.Module):
         self.compute_normals.backproject.set_resolution(height // 2, width // 2)
 
     # Buffers that follow from the config alone (pixel grids, plane ramp, projection epsilon, blur filter):
-    # never learned, so the loaded copies are replaced by this model's float32 ones.
+    # never learned, so loaded copies are replaced by this model's float32 ones.
     CONSTANT_BUFFERS = ("pix_coords_13N", "linear_ramp_1d11", "eps", "filt")
 
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        """As ``nn.Module.load_state_dict``, but the constant buffers (:attr:`CONSTANT_BUFFERS`) keep this
-        model's values: a checkpoint trained at 512x384 loads into a model of any size (``pix_coords_13N``
-        of another shape), and a float16 file gets exact planes (float16 turns the 1e-8 epsilon into 0
-        and moves the plane ramp by up to ~2 mm at 5 m). Keys must still all be present when ``strict``."""
-        own = dict(self.named_buffers())
-        sd = dict(state_dict)
-        for k in list(sd):
-            if k in own and k.rsplit(".", 1)[-1] in self.CONSTANT_BUFFERS:
-                sd[k] = own[k].detach().clone()
-        return super().load_state_dict(sd, strict=strict, assign=assign)
+    @staticmethod
+    def _keep_constant_buffers(module: "DepthModel", state_dict, prefix: str, *_args) -> None:
+        """Load-state-dict pre-hook: a checkpoint of another image size (``pix_coords_13N`` of another
+        shape) loads into a model of any size, and a file whose constants went through float16 (the
+        1e-8 epsilon becomes 0, the plane ramp moves by up to ~0.07 % of the depth) gets exact ones.
+        Keys must still all be present for a strict load."""
+        for name, buf in module.named_buffers():
+            key = prefix + name
+            if key in state_dict and name.rsplit(".", 1)[-1] in DepthModel.CONSTANT_BUFFERS:
+                state_dict[key] = buf.detach().clone()
 
     def optimize_for_inference(self) -> "DepthModel":
         """Store convolution weights channels-last (faster oneDNN convolutions on CPU; values unchanged)

@@ -209,8 +209,9 @@ def depth_file_stem(frame_id: str) -> str:
 
 
 def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
-               source_ids: Sequence[str] = ()) -> Path:
-    """Write ``<frame>.png`` (uint16 mm, 0 invalid) then ``<frame>.npz`` (float metres, K, pose), atomically.
+               source_ids: Sequence[str] = (), flip_average: bool = False) -> Path:
+    """Write ``<frame>.png`` (uint16 mm, 0 invalid) then ``<frame>.npz`` (float metres, K, pose, sources,
+    whether the depth is a flip average), atomically.
 
     The ``.npz`` is written last, so its presence means the frame is complete.
     """
@@ -224,7 +225,8 @@ def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.nd
 
     buf = io.BytesIO()
     np.savez(buf, depth=d, K=np.asarray(K_33, np.float64), world_T_cam=np.asarray(world_T_cam, np.float64),
-             frame_id=np.array(str(frame_id)), source_ids=np.array([str(s) for s in source_ids]))
+             frame_id=np.array(str(frame_id)), source_ids=np.array([str(s) for s in source_ids]),
+             flip_average=np.array(bool(flip_average)))
     return _io.atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
 
 
@@ -233,7 +235,8 @@ def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:
     try:
         with np.load(path) as z:
             out = {"depth": z["depth"].astype(np.float32), "K": z["K"], "world_T_cam": z["world_T_cam"],
-                   "frame_id": str(z["frame_id"]), "source_ids": [str(s) for s in z["source_ids"]]}
+                   "frame_id": str(z["frame_id"]), "source_ids": [str(s) for s in z["source_ids"]],
+                   "flip_average": bool(z["flip_average"]) if "flip_average" in z.files else False}
     except Exception:
         return None
     if out["depth"].ndim != 2 or out["K"].shape != (3, 3) or out["world_T_cam"].shape != (4, 4):
@@ -340,6 +343,8 @@ class ReconstructResult:
     mesh_vertices: int = 0
     mesh_faces: int = 0
     depth_source: str = "model"  # "gt" when GT depth was fused in place of predictions
+    flip_average: bool = False
+    trunc_voxels: float = 3.0
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
     def skip(self, frame_id: str, reason: str) -> None:
@@ -444,8 +449,8 @@ def reconstruct_scan(
             the model's output resolution instead, which scores the upper bound that fusion and the
             mesh protocol allow (nothing is written to ``out_dir/depth``).
         flip_average: predict each keyframe also mirrored left-right and keep the geometric mean of the
-            two depths (``DepthModel.predict_batch``); twice the depth time. Resumed depth maps are reused
-            whichever setting made them.
+            two depths (``DepthModel.predict_batch``); twice the network work. Depth maps saved with the
+            other setting are predicted again, not resumed.
 
     Returns:
         :class:`ReconstructResult` (also saved as ``summary.json``).
@@ -486,7 +491,8 @@ def reconstruct_scan(
         raise UserError(str(e)) from None
 
     images = _ColorCache(scan, size)
-    res = ReconstructResult(scan.name, out, len(scan), len(plan), depth_source=depth_source)
+    res = ReconstructResult(scan.name, out, len(scan), len(plan), depth_source=depth_source,
+                            flip_average=flip_average, trunc_voxels=trunc_voxels)
     res.skipped = [(fid, reason) for fid, reason in scan.dropped]
     predictions: dict[str, dict[str, Any]] = {}
     video_frames: list[np.ndarray] = []
@@ -501,6 +507,8 @@ def reconstruct_scan(
         frame = scan[scan.index_of(ref_id)]
         stem = depth_file_stem(ref_id)
         rec = load_depth_npz(depth_dir / f"{stem}.npz") if resume and depth_source == "model" else None
+        if rec is not None and rec["flip_average"] != flip_average:
+            rec = None  # made with the other --flip-average setting: predict again
         if depth_source == "gt":
             try:
                 gt_depth, gt_K = frame.load_depth(size=(size[0] // 2, size[1] // 2))  # the network's output size
@@ -531,7 +539,7 @@ def reconstruct_scan(
             K_d = pred.K.cpu().numpy().astype(np.float64)
             res.depth_times.append(time.perf_counter() - t0)
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-            save_depth(depth_dir, ref_id, depth, K_d, frame.world_T_cam, [s for s, _ in srcs])
+            save_depth(depth_dir, ref_id, depth, K_d, frame.world_T_cam, [s for s, _ in srcs], flip_average)
             rec = {"depth": depth, "K": K_d, "world_T_cam": frame.world_T_cam}
             res.n_predicted += 1
         # Fusion (also for resumed frames).
