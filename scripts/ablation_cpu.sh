@@ -2,9 +2,11 @@
 # Paper ablation on a CPU budget: metadata (MLP) feature volume vs dot-product cost volume, same lite network,
 # data, seed, schedule and number of steps; the two runs share the machine (1 thread each) so they get the
 # same compute. Re-running with more STEPS resumes both from their last.ckpt.
+# Stop both gracefully (SIGTERM to each main process only; its DataLoader workers share the command line
+# and would die first): for r in mlp dot; do pkill -TERM -o -f "out ${OUT:-runs/ablation}_$r "; done
 # Usage: bash scripts/ablation_cpu.sh [STEPS]   -> ${OUT}_{mlp,dot}
-#   (env: OUT=runs/ablation, NSCENES=97, SCENES_FROM=0 (first training scene, synth_<SCENES_FROM>), LR_STEPS=100000 (lr x0.1 at these
-#    steps), VAL=data_cache/synth_val)
+#   (env: OUT=runs/ablation, NSCENES=97, SCENES_FROM=0 (first training scene, synth_<SCENES_FROM>),
+#    LR_STEPS=100000 (lr x0.1 at these steps), VAL=data_cache/synth_val)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-500}
