@@ -57,7 +57,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "predictions, to score the upper bound of fusion + protocol")
     p.add_argument("--flip-average", action="store_true",
                    help="test-time augmentation: also predict each keyframe mirrored left-right and average "
-                        "the two depths (twice the depth time)")
+                        "the two depths (twice the network work)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
     p.add_argument("--gpus", default=None, metavar="LIST",
                    help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)")
@@ -87,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     scans = expand_scan_args(args.scans)
     kwargs = dict(
         tuples=args.tuples, fuser=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth,
-        trunc_voxels=args.trunc_voxels, color=args.color, points=args.points, video=args.video, evaluate=not args.no_eval,
+        trunc_voxels=args.trunc_voxels, color=args.color, points=args.points, video=args.video,
+        evaluate=not args.no_eval,
         mesh_eval_points=args.mesh_eval_points, mesh_protocol=args.mesh_protocol, resume=not args.no_resume,
         depth_source=args.depth_source, flip_average=args.flip_average,
     )
