@@ -87,3 +87,9 @@ def room_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("rooms")
     make_room_scan(root, "scene0000_00", seed=0)
     return root
+
+
+@pytest.fixture(scope="session")
+def room_render():
+    """(look_at, render) of the box room, for tests that render their own cameras."""
+    return look_at, render

@@ -63,3 +63,46 @@ def test_lite_prior_imagenet_init_copies_every_backbone_tensor():
 
     with pytest.raises(WeightsUnavailable, match="do not match"):
         init_from_lite0_imagenet(timm.create_model("resnet18", pretrained=False, features_only=True))
+
+
+def test_config_values_are_type_checked_and_converted():
+    cfg = apply_overrides(TrainConfig(), ["lr_steps=5000", "max_steps=1e5", "data.train_scans=scene0000_00",
+                                          "lr=1", "loss_weights={\"mv\": 1}"]).validate()
+    assert cfg.lr_steps == [5000] and cfg.max_steps == 100000 and isinstance(cfg.max_steps, int)
+    assert cfg.data.train_scans == ["scene0000_00"] and cfg.lr == 1.0 and cfg.loss_weights == {"mv": 1.0}
+    bad = {"loss_weights=0.2": "loss_weights: expected dict", "data.batch_size=abc": "data.batch_size: expected int",
+           "data.num_views=2.5": "data.num_views: expected int", "image_prior_flip=1": "image_prior_flip: expected bool",
+           "lr_steps=[1,\"x\"]": r"lr_steps\[1\]: expected int", "val_interval=0": "val_interval must be >= 1",
+           "data=5": "data: expected a section", "data.max_val_tuples=0": "max_val_tuples >= 1"}
+    for override, msg in bad.items():
+        with pytest.raises(ConfigError, match=msg):
+            apply_overrides(TrainConfig(), [override]).validate()
+    with pytest.raises(ConfigError, match=r"unknown config keys \['data.batchsize'\]"):
+        config_from_dict({"data": {"batchsize": 3}})
+    with pytest.raises(ConfigError, match="JSON object"):
+        config_from_dict(["a"])
+
+
+def test_cli_config_file_keeps_its_preset_unless_a_flag_overrides_it(tmp_path):
+    from simplerecon.training.cli import add_parser, build_config
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_parser(p.add_subparsers())
+    cfg_file = tmp_path / "config.json"
+    cfg_file.write_text(json.dumps({"preset": "hero", "data": {"train_root": str(tmp_path)}, "out_dir": str(tmp_path / "r")}))
+    assert build_config(p.parse_args(["train", "--config", str(cfg_file)])).preset == "hero"
+    assert build_config(p.parse_args(["train", "--config", str(cfg_file), "--preset", "dot_product"])).preset == "dot_product"
+    assert build_config(p.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")])).preset == "lite"
+
+
+def test_cli_bad_checkpoint_and_devices_are_one_line_errors(tmp_path, capsys):
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"garbage\n" * 10)
+    assert main(["train", "--export", str(junk), "--to", str(tmp_path / "m.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert f"{junk}: unreadable checkpoint" in err and "Traceback" not in err
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--set", "lr_steps=[1,x]"]) == 2
+    assert "lr_steps: expected list[int], got '[1,x]'" in capsys.readouterr().err
+    assert main(["train", "--validate", str(junk)]) == 2
+    assert "--validate needs --val-data" in capsys.readouterr().err

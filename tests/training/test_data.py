@@ -167,3 +167,67 @@ def test_item_seed_fixes_flip_and_jitter(room_root):
     state = torch.get_rng_state()
     ds[(0, 5)]
     assert torch.equal(torch.get_rng_state(), state)  # the global RNG is left untouched
+
+
+def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
+    """Raw Kinect depth (focal 585) read by the 7-Scenes reader becomes a target pixel for pixel with the
+    colour image (focal 525): equal to the depth rendered through the colour camera."""
+    from simplerecon.data.formats.sevenscenes import SEVENSCENES_K, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE
+    from simplerecon.data.formats.writers import write_sevenscenes
+    from simplerecon.data.scan import register_depth
+    from simplerecon.geometry import scale_intrinsics
+
+    look_at, render = room_render
+    size = (160, 120)
+    Kc = scale_intrinsics(SEVENSCENES_K, SEVENSCENES_SIZE, size)
+    Kd = SEVENSCENES_RAW_DEPTH_K  # the depth file at its full 640x480
+    T = look_at(np.array([-1.2, 0.4, 0.2]), np.array([2.0, -0.3, -0.4]))
+    color, _ = render(T, Kc, size)
+    _, depth_raw = render(T, Kd, SEVENSCENES_SIZE)
+    d = write_sevenscenes(tmp_path, "chess", "seq-01", [color], T[None], [depth_raw], projected=False)
+    frame = load_scan(d)[0]
+    assert frame.depth_K is not None
+    out = (80, 60)
+    want = render(T, scale_intrinsics(Kc, size, out), out)[1]  # through the colour camera, at the target size
+    for got in (frame.load_depth(out, in_color=True)[0], FrameCache().depth(frame, out)):
+        ok = np.isfinite(got)
+        # the depth camera's narrower view (longer focal) covers the centre (525/585)² of the colour image
+        assert ok.mean() == pytest.approx((525 / 585) ** 2, abs=0.02) and not ok[0].any() and ok[30, 40]
+        rel = np.abs(got[ok] - want[ok]) / want[ok]
+        assert np.median(rel) < 1e-3 and np.mean(rel > 0.02) < 0.01, (np.median(rel), np.mean(rel > 0.02))
+    unregistered = frame.load_depth(out)[0]
+    assert np.mean(np.abs(unregistered - want) / want > 0.02) > 0.1  # what training on it used to see
+    # the pure resampling: the same camera gives back the same depth
+    assert np.array_equal(register_depth(depth_raw, Kd, Kd, SEVENSCENES_SIZE), depth_raw)
+
+
+def test_depth_targets_without_valid_pixels_are_refused(scan):
+    """Depth in the wrong units (here: read with depth_scale 1, i.e. millimetres taken as metres) would
+    train on loss 0; it is refused naming the file, the raw range and the scale."""
+    from dataclasses import replace
+
+    from simplerecon.data.scan import Scan
+    from simplerecon.training.module import check_depth_targets
+
+    check_depth_targets({scan.name: scan}, FrameCache(), (48, 32))  # usable depth passes
+    bad = Scan(scan.name, scan.root, [replace(f, depth_scale=1.0) for f in scan.frames])
+    with pytest.raises(ScanError, match=r"no valid ground-truth depth in 3 frames .* raw values \d+\.\.\d+, divided by depth_scale 1 ") as e:
+        check_depth_targets({bad.name: bad}, FrameCache(), (48, 32))
+    assert str(bad.frames[0].depth_path) in str(e.value)
+
+
+def test_tuple_file_lines_with_missing_frames_are_skipped_and_named(scan, tmp_path, caplog):
+    from simplerecon.training.module import _usable_file_tuples
+
+    ids = scan.frame_ids
+    p = tmp_path / "tuples.txt"
+    p.write_text(f"# comment\n{scan.name} {ids[4]} {ids[2]} {ids[6]}\n{scan.name} {ids[5]} 999 {ids[7]}\n"
+                 f"other_scan 1 2 3\n")
+    with caplog.at_level("WARNING"):
+        kept = _usable_file_tuples(p, {scan.name: scan})
+    assert kept == [FrameTuple(scan.name, ids[4], (ids[2], ids[6]))]
+    assert f"{p}:3: scan {scan.name} has no valid frame 999" in caplog.text and "skipped 1 of 3" in caplog.text
+    assert "1 tuples name scans that are not loaded" in caplog.text
+    p.write_text(f"{scan.name} 999 {ids[2]}\n")
+    with pytest.raises(ScanError, match=f"{p}: no usable tuple; {p}:1: scan {scan.name} has no valid frame 999"):
+        _usable_file_tuples(p, {scan.name: scan})

@@ -134,9 +134,6 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert snaps == ["snapshot-000004.ckpt", "snapshot-000006.ckpt", "snapshot-000008.ckpt"]
     snap = torch.load(tmp_path / "run" / "checkpoints" / snaps[1], map_location="cpu", weights_only=False)
     assert snap["global_step"] == 6 and "rng_states" in snap
-    # a new run into the same folder would mix its snapshots with these: refused, naming the folder
-    with pytest.raises(ValueError, match="snapshot"):
-        train(cfg, resume=None, logger=False, export=False)
     opt_state = resumed.optimizers[0].state_dict()["state"]
     assert all(int(s["step"]) == 8 for s in opt_state.values())  # optimizer continued, not restarted
     assert resumed.lr_scheduler_configs[0].scheduler.get_last_lr()[0] == pytest.approx(1e-4)  # past the step at 6
@@ -173,6 +170,22 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     for k in ("cost_volume.linear_ramp_1d11", "cost_volume.projector.eps"):
         assert torch.equal(bh[k], bf[k]) and float(bh[k].flatten()[-1]) > 0, k
     assert not torch.equal(bf["cost_volume.linear_ramp_1d11"].half().float(), bf["cost_volume.linear_ramp_1d11"])
+
+    # a fresh run into the same folder first moves the earlier run's checkpoints aside, so it never
+    # mixes its snapshots with them or exports them; 3 steps with a checkpoint every 4: the end is saved
+    ckdir = tmp_path / "run" / "checkpoints"
+    fresh = train(tiny_config(room_root, tmp_path / "run", **{**common, "max_steps": 3}), resume=None,
+                  logger=False, export=True)
+    assert fresh.global_step == 3
+    (earlier,) = ckdir.glob("earlier-*")
+    assert sorted(p.name for p in earlier.iterdir()) == ["last.ckpt", *snaps]
+    assert torch.load(earlier / "last.ckpt", map_location="cpu", weights_only=True)["global_step"] == 8
+    assert not list(ckdir.glob("snapshot-*")) and not list(ckdir.glob("*.tmp"))
+    ck3 = torch.load(ckdir / "last.ckpt", map_location="cpu", weights_only=True)
+    assert ck3["global_step"] == 3
+    m3 = load_model(exported).state_dict()  # the export is this run's last state, not the earlier run's
+    wk = next(n for n in m3 if n.endswith("weight") and m3[n].ndim == 4)
+    assert torch.equal(m3[wk], ck3["state_dict"]["model." + wk]) and not torch.equal(m3[wk], sd[wk])
 
 
 class SaveRankWeights(pl.Callback):
@@ -386,3 +399,43 @@ def test_plane_resampling_refuses_what_it_cannot_hold():
     b = DepthModel(get_preset("lite", **{**arch, "num_planes": 16}))
     with pytest.raises(ValueError, match="6 -> 16 planes"):
         resample_planes(a.state_dict(), 6, b)
+
+
+def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file, tmp_path):
+    from simplerecon.training.config import ConfigError
+
+    cfg = tiny_config(room_root, tmp_path / "run", data={"train_tuples": str(tuple_file)}, max_steps=2)
+    train(cfg, resume="auto", logger=False, export=False)
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 2  # final step saved
+    # the same folder with another plane count: named, with the setting that differs
+    other = tiny_config(room_root, tmp_path / "run", data={"train_tuples": str(tuple_file)}, max_steps=4,
+                        model_overrides={**TINY, "num_planes": 6})
+    with pytest.raises(ConfigError, match=r"last\.ckpt: holds a model with other settings \(num_planes 8 -> 6\)"):
+        train(other, resume="auto", logger=False, export=False)
+    # cut off as by a kill during a (non-atomic) write
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) // 3])
+    more = tiny_config(room_root, tmp_path / "run", data={"train_tuples": str(tuple_file)}, max_steps=4)
+    with pytest.raises(ValueError, match=r"last\.ckpt: unreadable checkpoint to resume from"):
+        train(more, resume="auto", logger=False, export=False)
+
+
+def test_checkpoint_writes_are_atomic(tmp_path):
+    from simplerecon.training.module import AtomicCheckpointIO
+
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"global_step": 1, "w": torch.ones(3)}, path)
+    with pytest.raises(Exception):
+        io.save_checkpoint({"global_step": 2, "bad": lambda: 0}, path)  # fails while writing (cannot pickle)
+    assert torch.load(path, weights_only=True)["global_step"] == 1  # the previous file is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]  # and no temporary file is left
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_gpu_accelerator_without_cuda_is_a_config_error(room_root, tmp_path):
+    from simplerecon.training.config import ConfigError
+
+    with pytest.raises(ConfigError, match="no CUDA device"):
+        train(tiny_config(room_root, tmp_path / "g", accelerator="gpu", max_steps=1), resume=None, logger=False)

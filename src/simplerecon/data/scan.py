@@ -91,13 +91,20 @@ class Frame:
         return img, self.K_at(size)
 
     def load_depth(
-        self, size: Size | None = None, min_depth: float = 1e-3, max_depth: float = 10.0
+        self, size: Size | None = None, min_depth: float = 1e-3, max_depth: float = 10.0, in_color: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """Depth as float32 [H, W] metres (NaN where invalid) and its 3×3 intrinsics.
 
         Resized with nearest neighbour. Valid means ``min_depth < d < max_depth`` (the official
-        ScanNet rule is 1e-3 < d < 10 m).
+        ScanNet rule is 1e-3 < d < 10 m). ``in_color``: a depth map with its own intrinsics
+        (``depth_K``) is resampled into the colour camera (:func:`register_depth`), pixel for pixel
+        with the colour image; ``size`` then defaults to ``K_size`` and the colour K is returned.
+        This is what training targets and depth metrics need.
         """
+        if in_color and self.depth_K is not None:
+            raw, K_native = self.load_depth(None, min_depth, max_depth)
+            size = tuple(size) if size is not None else tuple(self.K_size)
+            return register_depth(raw, K_native, self.K_at(size), size), self.K_at(size)
         if self.depth_path is None:
             raise ScanError(f"frame {self.frame_id}: no depth file in this scan ({self.color_path.parent})")
         K0, size0 = (self.depth_K, self.depth_K_size) if self.depth_K is not None else (self.K, self.K_size)
@@ -123,6 +130,28 @@ def resize_nearest(img: np.ndarray, size: Size) -> np.ndarray:
     ys = np.minimum(((np.arange(h) + 0.5) * (H / h)).astype(np.int64), H - 1)
     xs = np.minimum(((np.arange(w) + 0.5) * (W / w)).astype(np.int64), W - 1)
     return img[ys][:, xs]
+
+
+def register_depth(depth_hw: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, size: Size) -> np.ndarray:
+    """Depth [H, W] of a depth camera resampled into a colour camera at the same pose.
+
+    The two cameras share a centre (the model the 7-Scenes reader uses for raw Kinect depth: depth focal
+    585, colour 525), so the mapping between their pixels is a 2D affine map that keeps depth: for each
+    colour pixel centre (+0.5) of an image of ``size`` = (width, height) with intrinsics ``K_color``
+    (3×3, at ``size``), the depth pixel seen through the same ray (``K_depth``, at the depth map's own
+    size) is taken, nearest neighbour. Colour pixels outside the depth image are NaN.
+    """
+    H, W = depth_hw.shape[:2]
+    w, h = size
+    Kc, Kd = np.asarray(K_color, np.float64)[:3, :3], np.asarray(K_depth, np.float64)[:3, :3]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.linalg.solve(Kc, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
+    pd = Kd @ rays
+    x, y = np.floor(pd[0] / pd[2]).astype(np.int64), np.floor(pd[1] / pd[2]).astype(np.int64)
+    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    out = np.full(w * h, np.nan, dtype=np.float32)
+    out[inside] = depth_hw[y[inside], x[inside]]
+    return out.reshape(h, w)
 
 
 def read_text_file(path: Path, what: str) -> str:

@@ -73,6 +73,7 @@ __all__ = [
     "dense_offline_tuples",
     "train_tuples",
     "read_tuples",
+    "read_tuples_numbered",
     "write_tuples",
 ]
 
@@ -307,6 +308,11 @@ def read_tuples(path: str | os.PathLike, num_sources: int | None = None) -> list
     With ``num_sources`` every line must have exactly that many sources; otherwise lines must
     at least name a scan, a reference and one source. :class:`ScanError` names the file and line.
     """
+    return [t for _, t in read_tuples_numbered(path, num_sources)]
+
+
+def read_tuples_numbered(path: str | os.PathLike, num_sources: int | None = None) -> list[tuple[int, FrameTuple]]:
+    """:func:`read_tuples` with the line number (from 1) of each tuple, for messages about it."""
     path = Path(path)
     text = read_text_file(path, "tuple")
     out = []
@@ -318,5 +324,5 @@ def read_tuples(path: str | os.PathLike, num_sources: int | None = None) -> list
             raise ScanError(f"{path}:{n}: expected 'scan ref src1 ...', got {line.strip()!r}")
         if num_sources is not None and len(parts) - 2 != num_sources:
             raise ScanError(f"{path}:{n}: expected {num_sources} sources, got {len(parts) - 2}")
-        out.append(FrameTuple(parts[0], parts[1], tuple(parts[2:])))
+        out.append((n, FrameTuple(parts[0], parts[1], tuple(parts[2:]))))
     return out

@@ -152,7 +152,7 @@ def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
         if p is None:
             continue
         matched.add(p)
-        gt, _ = f.load_depth()
+        gt, _ = f.load_depth(in_color=True)  # predictions are in the colour camera
         metrics.append(depth_metrics(_read_pred_depth(p), gt))
         ids.append(f.frame_id)
     n_unmatched = len(set(files.values()) - matched)

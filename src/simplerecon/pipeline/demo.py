@@ -128,7 +128,7 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
         frame = scan[scan.index_of(fid)]
         if frame.depth_path is not None:
             try:
-                gt, _ = frame.load_depth(size=disp)
+                gt, _ = frame.load_depth(size=disp, in_color=True)
                 row.append((f"{fid}: ground truth", depth_to_rgb(gt, 0.0, DEPTH_VMAX)))
                 row.append((f"{fid}: |error|", error_to_rgb(pred, gt, vmax=0.2)))
             except Exception as e:  # GT unreadable: show the prediction only

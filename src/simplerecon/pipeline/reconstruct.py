@@ -554,7 +554,7 @@ def reconstruct_scan(
         res.fusion_times.append(time.perf_counter() - t0)
         if has_gt_depth:
             try:
-                gt, _ = frame.load_depth()
+                gt, _ = frame.load_depth(in_color=True)  # pixel for pixel with the prediction
                 depth_scores[ref_id] = depth_metrics(rec["depth"], gt)
             except ScanError as e:
                 _warn(f"scan {scan.name}: frame {ref_id}: GT depth unreadable, not scored: {e}")

@@ -30,7 +30,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--val-data", help="folder of held-out validation scans")
     p.add_argument("--train-tuples", help="tuple file for training (default: DVMVS train crawl of every scan)")
     p.add_argument("--val-tuples", help="tuple file for validation (default: keyframe test tuples)")
-    p.add_argument("--preset", default="lite", choices=["lite", "hero", "dot_product"], help="model preset (default lite)")
+    p.add_argument("--preset", choices=["lite", "hero", "dot_product"],
+                   help="model preset (default: the --config file's, else lite)")
     p.add_argument("--out", help="run folder (checkpoints, tensorboard, exported model)")
     p.add_argument("--steps", type=int, help="optimisation steps (default 110000)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
@@ -65,8 +66,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def build_config(args: argparse.Namespace):
-    """TrainConfig from the parsed arguments (``--config`` file, then flags, then ``--set``)."""
+def build_config(args: argparse.Namespace, need_train_data: bool = True):
+    """TrainConfig from the parsed arguments (``--config`` file, then flags, then ``--set``).
+    ``need_train_data=False`` (``--validate``): only the validation data is required."""
     from simplerecon.cli import UserError
     from simplerecon.training.config import ConfigError, TrainConfig, apply_overrides, config_from_dict
 
@@ -128,9 +130,9 @@ def build_config(args: argparse.Namespace):
         if args.init_weights:
             cfg.init_weights = args.init_weights
         apply_overrides(cfg, args.set)
-        if not cfg.data.train_root:
+        if need_train_data and not cfg.data.train_root:
             raise UserError("--data is required (a folder of training scans)")
-        if not Path(cfg.data.train_root).is_dir():
+        if cfg.data.train_root and not Path(cfg.data.train_root).is_dir():
             raise UserError(f"{cfg.data.train_root}: training data folder not found")
         if cfg.data.val_root and not Path(cfg.data.val_root).is_dir():
             raise UserError(f"{cfg.data.val_root}: validation data folder not found")
@@ -160,7 +162,9 @@ def run(args: argparse.Namespace) -> int:
 
         if not args.out:
             args.out = str(Path(args.validate).parent)
-        cfg = build_config(args)
+        cfg = build_config(args, need_train_data=False)
+        if not cfg.data.val_root:
+            raise UserError("--validate needs --val-data (a folder of validation scans)")
         try:
             metrics = validate(cfg, args.validate)
         except ValueError as e:

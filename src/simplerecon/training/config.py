@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -90,7 +93,7 @@ class TrainConfig:
         seed: ``seed_everything`` seed (official 0); workers are seeded too.
         val_interval: validate every this many steps; val_batches: batches per validation.
         log_every: log training scalars every this many steps; image_log_every: depth images.
-        checkpoint_every: write ``last.ckpt`` every this many steps (plus at validation).
+        checkpoint_every: write ``last.ckpt`` every this many steps (plus at the end of the run).
         snapshot_every / snapshot_from: keep ``checkpoints/snapshot-<step>.ckpt`` at the multiples of
             ``snapshot_every`` (0: none) that are >= ``snapshot_from``, e.g. over the low-LR end of a run, for
             averaging with ``simplerecon train --export`` (stochastic weight averaging).
@@ -134,7 +137,20 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def validate(self) -> "TrainConfig":
-        """Check value ranges; raises :class:`ConfigError` naming the key. Returns self."""
+        """Check value types and ranges; raises :class:`ConfigError` naming the key. Returns self.
+
+        Values are converted where that is unambiguous (``1e5`` -> 100000 for an int, one name -> a
+        one-element list); anything else of the wrong type is an error.
+        """
+        _check_types(self, "")
+        _check_types(self.data, "data.")
+        for k in ("val_interval", "val_batches", "log_every", "checkpoint_every"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.image_log_every < 0 or self.threads < 0 or self.num_nodes < 1:
+            raise ConfigError("image_log_every and threads must be >= 0, num_nodes >= 1")
+        if self.data.num_workers < 0 or self.data.max_val_tuples < 1:
+            raise ConfigError("data.num_workers must be >= 0 and data.max_val_tuples >= 1")
         if self.max_steps <= 0:
             raise ConfigError(f"max_steps must be positive, got {self.max_steps}")
         if self.lr <= 0:
@@ -158,6 +174,68 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"loss_weights has unknown keys {sorted(unknown)} (use grad, normals, mv)")
         return self
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) if not typing.get_args(tp) else str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """``value`` as type ``tp`` (a field annotation), or :class:`ConfigError` naming ``key``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, a, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{key}: expected {_type_name(tp)}, got {value!r}")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+            return int(value)  # 1e5 as JSON is a float
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif origin is list:
+        (item,) = args or (Any,)
+        if isinstance(value, (list, tuple)):
+            return [_coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+        # one value where a list is expected (lr_steps=5000, train_scans=scene0000_00)
+        try:
+            return [_coerce(value, item, key)]
+        except ConfigError:
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}") from None
+    elif origin is dict:
+        kt, vt = args or (Any, Any)
+        if isinstance(value, dict):
+            return {_coerce(k, kt, key): _coerce(v, vt, f"{key}.{k}") for k, v in value.items()}
+    else:
+        return value
+    raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+
+
+def _check_types(obj: Any, prefix: str) -> None:
+    """Check (and convert in place) every field of the dataclass ``obj`` against its annotation."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        if dataclasses.is_dataclass(hints[f.name]):
+            if not isinstance(getattr(obj, f.name), hints[f.name]):
+                raise ConfigError(f"{prefix}{f.name}: expected a section of settings, got {getattr(obj, f.name)!r}")
+            continue
+        setattr(obj, f.name, _coerce(getattr(obj, f.name), hints[f.name], prefix + f.name))
 
 
 def _parse_value(text: str) -> Any:
@@ -202,13 +280,17 @@ def apply_overrides(cfg: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
 
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     """Rebuild a :class:`TrainConfig` from :meth:`TrainConfig.to_dict` output (unknown keys are an error)."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"a config must be a JSON object of settings, got {type(d).__name__}")
     d = dict(d)
-    data = DataConfig(**d.pop("data", {}))
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = set(d) - known
-    if unknown:
-        raise ConfigError(f"unknown config keys {sorted(unknown)}")
-    return TrainConfig(data=data, **d)
+    data = d.pop("data", {})
+    if not isinstance(data, dict):
+        raise ConfigError(f"data: expected an object of data settings, got {data!r}")
+    for cls, values, prefix in ((TrainConfig, d, ""), (DataConfig, data, "data.")):
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ConfigError(f"unknown config keys {sorted(prefix + k for k in unknown)}")
+    return TrainConfig(data=DataConfig(**data), **d)
 
 
 def save_config(cfg: TrainConfig, path: str | Path) -> None:

@@ -111,7 +111,10 @@ class FrameCache:
         """float32 [h, w] depth (m, NaN invalid) of ``frame`` at ``size`` = (w, h)."""
         if frame.depth_path is None:
             raise ScanError(f"frame {frame.frame_id} ({frame.color_path}): no depth, cannot train on it")
-        return self._get(self._key("d", frame.depth_path, size), lambda: frame.load_depth(size)[0].astype(np.float32))
+        # depth with its own camera (raw 7-Scenes) is registered to colour: key "dr" keeps such entries apart
+        kind = "d" if frame.depth_K is None else "dr"
+        return self._get(self._key(kind, frame.depth_path, size),
+                         lambda: frame.load_depth(size, in_color=True)[0].astype(np.float32))
 
 
 class ResumableSampler(Sampler):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import inspect
 import logging
 import math
+import os
 import random
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.plugins.io import TorchCheckpointIO
 from torch.utils.data import DataLoader
 
 from simplerecon.training.config import TrainConfig, config_from_dict
@@ -36,6 +38,8 @@ __all__ = [
     "DepthDataModule",
     "RNGStateCallback",
     "SnapshotCheckpoints",
+    "FinalCheckpoint",
+    "AtomicCheckpointIO",
     "make_callbacks",
     "build_model_for",
     "lr_factor",
@@ -92,6 +96,10 @@ class DepthTrainingModule(pl.LightningModule):
             enc = _image_encoder(self.model)
             if enc is not None:
                 init_from_lite0_imagenet(enc)
+        elif model is None and not self.cfg.init_weights:
+            log.warning("preset %s: its image prior (%s) starts from random weights: offline ImageNet weights exist "
+                        "only for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts "
+                        "from a trained model instead", self.cfg.preset, self._encoder_name())
         if self.cfg.channels_last:
             # (in place: parameters keep their identity; checkpoints store values, any layout loads)
             self.model.to(memory_format=torch.channels_last)
@@ -104,6 +112,7 @@ class DepthTrainingModule(pl.LightningModule):
         if self.cfg.image_prior_flip and not self._prior_flip_ok:
             log.warning("model forward has no flip_prior argument; image-prior flip disabled")
         self._val_metrics: list[dict[str, float]] = []
+        self._no_gt_batches = 0
 
     def _encoder_name(self) -> str | None:
         c = getattr(self.model, "config", None)
@@ -140,6 +149,11 @@ class DepthTrainingModule(pl.LightningModule):
         losses = self._losses(batch, out)
         B = batch["images_v3hw"].shape[0]
         step = self.global_step
+        if not bool(torch.isfinite(batch["depth_v1hw"][:, 0]).any()):
+            self._no_gt_batches += 1  # such a batch gives loss 0: say so, but not every time
+            if self._no_gt_batches in (1, 10, 100, 1000, 10000):
+                log.warning("step %d: %d training batch(es) so far had no valid ground-truth depth in their "
+                            "reference frames (loss 0, nothing learned)", step, self._no_gt_batches)
         if step % max(1, self.cfg.log_every) == 0:
             if self.global_rank == 0:
                 log.info("step %d  loss %.4f  (ms %.4f grad %.4f normals %.4f mv %.4f)", step,
@@ -249,6 +263,39 @@ class CheckpointOnSigterm(pl.Callback):
                 log.info("SIGTERM: stopped after step %d; wrote %s (re-run to resume)", trainer.global_step, self.path)
 
 
+class FinalCheckpoint(pl.Callback):
+    """Writes ``last.ckpt`` after the final step (``max_steps``) when the periodic ``last.ckpt`` (every
+    ``every`` steps) did not fall on it, so the last steps are kept and exported.
+
+    It saves at the end of the step's batch, the moment the periodic checkpoint saves at, so a
+    resume with more steps continues exactly as from any other ``last.ckpt``.
+    """
+
+    def __init__(self, ckpt_dir: str | Path, every: int):
+        self.path = Path(ckpt_dir) / "last.ckpt"
+        self.every = max(1, int(every))
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if trainer.max_steps > 0 and step == trainer.max_steps and step % self.every:
+            trainer.save_checkpoint(str(self.path))  # collective under DDP: every rank calls it
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's torch checkpoint writer, but to a temporary file renamed over the target, so a run
+    killed while writing leaves the previous ``last.ckpt`` intact instead of a truncated one."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            super().save_checkpoint(checkpoint, tmp, storage_options)
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+
 class SnapshotCheckpoints(pl.Callback):
     """Keeps ``snapshot-<step, 6 digits>.ckpt`` at the multiples of ``every`` (optimisation steps) >= ``start``.
 
@@ -282,12 +329,13 @@ class SnapshotCheckpoints(pl.Callback):
 
 
 def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
-    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, and when
-    stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
+    """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, at the end,
+    and when stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
     LR monitor."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 
-    cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir)]
+    cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir),
+                               FinalCheckpoint(ckpt_dir, cfg.checkpoint_every)]
     last = ModelCheckpoint(
         dirpath=str(ckpt_dir),
         filename="step-{step}",
@@ -340,6 +388,63 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
     return scans
 
 
+def _usable_file_tuples(path: str | Path, scans: dict[str, Any]) -> list:
+    """The tuples of a tuple file whose scan is loaded and whose frames it has.
+
+    Lines naming frames a scan lacks (e.g. dropped by the reader for a missing image or an invalid
+    pose) are skipped with one warning that counts them and quotes the first as ``file:line``; a file
+    with nothing usable is a :class:`ScanError` that does the same.
+    """
+    from simplerecon.data.scan import ScanError
+    from simplerecon.data.tuples import read_tuples_numbered
+
+    kept, bad, other_scans = [], [], 0
+    for n, t in read_tuples_numbered(path):
+        scan = scans.get(t.scan)
+        if scan is None:
+            other_scans += 1
+            continue
+        ids = set(scan.frame_ids)
+        absent = [f for f in (t.ref, *t.sources) if f not in ids]
+        if absent:
+            why = dict(scan.dropped).get(absent[0])
+            bad.append(f"{path}:{n}: scan {t.scan} has no valid frame {absent[0]}" + (f" (dropped: {why})" if why else ""))
+            continue
+        kept.append(t)
+    if not kept:
+        first = bad[0] if bad else f"no line names a loaded scan ({', '.join(list(scans)[:3])}, ...)"
+        raise ScanError(f"{path}: no usable tuple; {first}")
+    if bad:
+        log.warning("%s: skipped %d of %d tuples naming frames their scan does not have; first: %s",
+                    path, len(bad), len(bad) + len(kept) + other_scans, bad[0])
+    if other_scans:
+        log.warning("%s: %d tuples name scans that are not loaded (not under the data folder, or not in "
+                    "train_scans / val_scans); they are not used", path, other_scans)
+    return kept
+
+
+def check_depth_targets(scans: dict[str, Any], cache: Any, size: tuple[int, int], frames_per_scan: int = 3) -> None:
+    """Refuse scans whose ground-truth depth has no valid pixel (wrong depth scale or units).
+
+    Checks ``frames_per_scan`` frames spread over each scan, at the training target ``size`` = (w, h).
+    Such depth would make every loss 0: the run would train on nothing without a word. Raises
+    :class:`ScanError` naming the depth file, the raw value range and the depth scale used.
+    """
+    from simplerecon.data.scan import ScanError, read_depth_raw
+
+    for scan in scans.values():
+        idx = np.unique(np.linspace(0, len(scan) - 1, min(frames_per_scan, len(scan))).round().astype(int))
+        if any(np.isfinite(cache.depth(scan[i], size)).any() for i in idx):
+            continue
+        f = scan[int(idx[0])]
+        raw = read_depth_raw(f.depth_path).astype(np.float64)
+        finite = raw[np.isfinite(raw) & (raw != 0)]
+        rng = f"{finite.min():g}..{finite.max():g}" if finite.size else "all zero / non-finite"
+        raise ScanError(
+            f"{f.depth_path}: no valid ground-truth depth in {len(idx)} frames of scan {scan.name}: raw values "
+            f"{rng}, divided by depth_scale {f.depth_scale:g} must fall in (0.001, 10) m; is the depth scale right?")
+
+
 class _ResumableLoader(DataLoader):
     """A DataLoader over a :class:`~simplerecon.training.data.ResumableSampler`.
 
@@ -375,40 +480,51 @@ class DepthDataModule(pl.LightningDataModule):
         self.val_set = None
 
     def _tuples(self, scans, path, kind: str):
-        from simplerecon.data.tuples import make_tuples, read_tuples
+        from simplerecon.data.tuples import make_tuples
 
         n_src = self.cfg.data.num_views - 1
         if path:
-            tuples = [t for t in read_tuples(path) if t.scan in scans]
-            if not tuples:
-                from simplerecon.data.scan import ScanError
-
-                raise ScanError(f"{path}: no tuple refers to the scans found ({', '.join(list(scans)[:3])}, ...)")
-            return tuples
+            return _usable_file_tuples(path, scans)
         out = []
         for s in scans.values():
             out.extend(make_tuples(s, kind, num_sources=n_src, seed=self.cfg.seed))
         return out
 
+    def _scans(self, root: str, names: list[str] | None, tuple_path: str | None) -> dict[str, Any]:
+        """The scans to train / validate on: ``names``, else those a tuple file names (when they are
+        folders under ``root``), else every scan under ``root``."""
+        if not names and tuple_path:
+            from simplerecon.data.tuples import read_tuples
+
+            named = sorted({t.scan for t in read_tuples(tuple_path)})
+            present = [n for n in named if (Path(root) / n).is_dir()]
+            if present:
+                names = present
+        return load_scans(root, names, self.cfg.data.format)
+
     def setup(self, stage: str | None = None) -> None:
+        from simplerecon.data.scan import ScanError
         from simplerecon.training.data import FrameCache, TupleDataset
 
         d = self.cfg.data
         cache = FrameCache(d.cache_dir)
+        depth_size = (self.image_size[0] // 2, self.image_size[1] // 2)
         if self.train_set is None and stage in (None, "fit"):
-            scans = load_scans(d.train_root, d.train_scans, d.format)
+            scans = self._scans(d.train_root, d.train_scans, d.train_tuples)
+            check_depth_targets(scans, cache, depth_size)
             tuples = self._tuples(scans, d.train_tuples, "train")
             if not tuples:
-                from simplerecon.data.scan import ScanError
-
                 raise ScanError(f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)")
             self.train_set = TupleDataset(
                 scans, tuples, self.image_size, d.num_views, train=True,
                 color_jitter=d.color_jitter, flip_prob=d.flip_prob, cache=cache,
             )
         if self.val_set is None and d.val_root and stage in (None, "fit", "validate"):
-            scans = load_scans(d.val_root, d.val_scans, d.format)
+            scans = self._scans(d.val_root, d.val_scans, d.val_tuples)
+            check_depth_targets(scans, cache, depth_size)
             tuples = self._tuples(scans, d.val_tuples, "default")
+            if not tuples:
+                raise ScanError(f"{d.val_root}: validation found no tuples (too few frames in its scans)")
             if len(tuples) > d.max_val_tuples:
                 idx = np.linspace(0, len(tuples) - 1, d.max_val_tuples).round().astype(int)
                 tuples = [tuples[i] for i in idx]

@@ -38,7 +38,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
     import pytorch_lightning as pl
     from pytorch_lightning.loggers import TensorBoardLogger
 
-    from simplerecon.training.module import make_callbacks
+    from simplerecon.training.module import AtomicCheckpointIO, make_callbacks
 
     run = Path(cfg.out_dir)
     has_val = bool(cfg.data.val_root)
@@ -51,6 +51,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         strategy=cfg.strategy,
         precision=resolve_precision(cfg),
         callbacks=[*make_callbacks(cfg, run / "checkpoints", lr_monitor=logger), *extra_callbacks],
+        plugins=[AtomicCheckpointIO()],
         logger=TensorBoardLogger(str(run), name="tensorboard", version="") if logger else False,
         log_every_n_steps=max(1, cfg.log_every),
         val_check_interval=cfg.val_interval if has_val else None,
@@ -80,6 +81,65 @@ def find_resume_checkpoint(cfg: TrainConfig, resume: str | None) -> str | None:
     return str(p)
 
 
+def _is_rank_zero() -> bool:
+    """True unless this process was launched as another rank of a distributed run."""
+    return all(os.environ.get(k, "0") == "0" for k in ("RANK", "LOCAL_RANK", "NODE_RANK"))
+
+
+def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
+    """Before a fresh run: move an earlier run's best / last / snapshot checkpoints from ``ckpt_dir`` into
+    ``ckpt_dir/earlier-<UTC time>/``, so the new run never exports or averages the old model. Returns it."""
+    from simplerecon.training.module import SnapshotCheckpoints
+
+    if not ckpt_dir.is_dir():
+        return None
+    old = [p for p in (ckpt_dir / "best.ckpt", ckpt_dir / "last.ckpt") if p.is_file()]
+    old += sorted(ckpt_dir.glob(SnapshotCheckpoints.pattern))
+    if not old:
+        return None
+    import time
+
+    dest = ckpt_dir / time.strftime("earlier-%Y%m%d-%H%M%S", time.gmtime())
+    dest.mkdir(exist_ok=True)
+    for p in old:
+        p.replace(dest / p.name)
+    log.warning("fresh run: moved %d checkpoint(s) of an earlier run in %s to %s", len(old), ckpt_dir, dest)
+    return dest
+
+
+def _read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict:
+    """``torch.load`` of a training checkpoint (tensors and plain values only, memory-mapped), or a
+    ValueError naming the file."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # truncated zip, not a torch file, foreign pickled objects, ...
+        raise ValueError(f"{path}: unreadable {what} ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+
+
+def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
+    """Refuse, naming the file and the differing settings, a checkpoint that cannot continue ``model``:
+    unreadable (e.g. cut off by a kill while written) or made for another architecture."""
+    from simplerecon.training.module import build_model_for
+
+    ck = _read_checkpoint(ckpt, "checkpoint to resume from")
+    hint = "start over with --fresh, use another --out, or pick a snapshot with --resume"
+    stored = ck.get("hyper_parameters", {}).get("config")
+    if stored is None:
+        raise ConfigError(f"{ckpt}: not a simplerecon training checkpoint (no config); {hint}")
+    try:
+        old = getattr(build_model_for(config_from_dict(stored)), "config", None)
+    except (ValueError, TypeError) as e:
+        log.warning("%s: cannot rebuild the stored model config (%s); not checked", ckpt, e)
+        return
+    new = getattr(model, "config", None)
+    if old is not None and new is not None and old != new:
+        import dataclasses
+
+        diff = [f"{f.name} {getattr(old, f.name)!r} -> {getattr(new, f.name)!r}" for f in dataclasses.fields(old)
+                if getattr(old, f.name) != getattr(new, f.name)]
+        raise ConfigError(f"{ckpt}: holds a model with other settings ({'; '.join(diff)}); {hint}")
+
+
 class TrainingStopped(Exception):
     """The run was stopped by SIGTERM after ``step`` steps; ``checkpoint`` resumes it."""
 
@@ -99,7 +159,10 @@ def train(
 ):
     """Train ``cfg`` (resuming per :func:`find_resume_checkpoint`); returns the Lightning trainer.
 
-    A run with nothing to resume starts from ``cfg.init_weights`` when set (fresh optimiser).
+    A run with nothing to resume starts from ``cfg.init_weights`` when set (fresh optimiser); the
+    checkpoints of an earlier run in the same folder are moved to ``checkpoints/earlier-<time>/`` first.
+    A checkpoint to resume that is unreadable or holds another architecture is refused (ConfigError
+    naming the file and the differing settings).
 
     After training, rank 0 exports the best checkpoint (or the last without validation) to
     ``out_dir/model.safetensors`` when ``export``. SIGTERM stops the run after the current step with
@@ -112,27 +175,33 @@ def train(
     from simplerecon.training.module import DepthDataModule, DepthTrainingModule, SnapshotCheckpoints
 
     cfg.validate()
+    if cfg.accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"accelerator {cfg.accelerator!r}: no CUDA device is visible to torch (use cpu or auto)")
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     run = Path(cfg.out_dir)
     ckpt = find_resume_checkpoint(cfg, resume)
-    stale = sorted((run / "checkpoints").glob(SnapshotCheckpoints.pattern)) if not ckpt else []
-    if stale:
-        # a new run would mix its snapshots with these in `--export checkpoints/snapshot-*.ckpt`
-        raise ConfigError(f"{run / 'checkpoints'}: holds {len(stale)} snapshot(s) of an earlier run "
-                          f"({stale[0].name} ...); move them away or train into another --out")
+    if not ckpt and _is_rank_zero():
+        _move_earlier_checkpoints(run / "checkpoints")
     run.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run / "config.json")
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = DepthTrainingModule(cfg.to_dict())
     if ckpt:
+        _check_resume_checkpoint(ckpt, module.model)
         log.info("resuming from %s", ckpt)
     elif cfg.init_weights:
         from simplerecon.training.init import init_from_weights
 
         init_from_weights(module.model, cfg.init_weights)
     dm = DepthDataModule(cfg, module.model.image_size)
-    trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
+    from lightning_fabric.utilities.exceptions import MisconfigurationException
+
+    try:
+        trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
+    except MisconfigurationException as e:  # accelerator / devices / strategy Lightning cannot set up
+        raise ConfigError(f"trainer settings (accelerator {cfg.accelerator!r}, devices {cfg.devices!r}, "
+                          f"strategy {cfg.strategy!r}): {e}") from None
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
     except SIGTERMException:
@@ -179,7 +248,7 @@ def _model_from_checkpoint(ckpt_path: str | Path):
     ckpt_path = Path(ckpt_path)
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"{ckpt_path}: checkpoint not found")
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ck = _read_checkpoint(ckpt_path)
     hp = ck.get("hyper_parameters", {})
     if "config" not in hp:
         raise ValueError(f"{ckpt_path}: not a simplerecon training checkpoint (no config in hyper_parameters)")
