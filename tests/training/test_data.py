@@ -118,6 +118,15 @@ def test_disk_cache_roundtrip(scan, tmp_path):
     assert d1.shape == (32, 48) and np.allclose(d1, f.load_depth((48, 32))[0], equal_nan=True)
 
 
+def test_memory_cache_keeps_to_its_byte_budget(scan):
+    one = FrameCache().color(scan.frames[0], SIZE).nbytes  # 96 x 64 x 3
+    cache = FrameCache(max_bytes=3 * one)
+    for f in scan.frames[:5]:
+        cache.color(f, SIZE)
+    assert len(cache._mem) == 3 and cache._mem_bytes == 3 * one  # the two oldest were evicted
+    assert all(cache._key("c", f.color_path, SIZE) in cache._mem for f in scan.frames[2:5])
+
+
 def test_bad_tuples_give_clear_errors(scan):
     with pytest.raises(ScanError, match="no \\(valid\\) frame 999"):
         _ds(scan, [FrameTuple(scan.name, "999", ("1",))])
@@ -231,3 +240,36 @@ def test_tuple_file_lines_with_missing_frames_are_skipped_and_named(scan, tmp_pa
     p.write_text(f"{scan.name} 999 {ids[2]}\n")
     with pytest.raises(ScanError, match=f"{p}: no usable tuple; {p}:1: scan {scan.name} has no valid frame 999"):
         _usable_file_tuples(p, {scan.name: scan})
+
+
+def test_long_tuples_are_cut_to_their_first_sources_then_sorted(scan):
+    """As the official loader: truncate to num_views - 1 sources as listed, then order by pose distance."""
+    ids = scan.frame_ids
+    ds = _ds(scan, [FrameTuple(scan.name, ids[4], (ids[9], ids[3], ids[5], ids[6]))], train=False)
+    got = [f.frame_id for f in ds.frames_of(0)]
+    assert got == [ids[4], ids[3], ids[9]]  # 5 and 6 are nearer but not among the first two listed
+    unsorted = _ds(scan, [FrameTuple(scan.name, ids[4], (ids[9], ids[3], ids[5]))], train=False, sort_sources=False)
+    assert [f.frame_id for f in unsorted.frames_of(0)] == [ids[4], ids[9], ids[3]]
+
+
+def test_a_tuple_file_loads_only_the_scans_it_names(room_root, tmp_path):
+    """An unrelated broken scan under the data folder does not stop training on a tuple file."""
+    from simplerecon.data.tuples import write_tuples
+    from simplerecon.training.config import DataConfig, TrainConfig
+    from simplerecon.training.module import DepthDataModule
+
+    root = tmp_path / "scans"
+    root.mkdir()
+    (root / "scene0000_00").symlink_to(room_root / "scene0000_00")
+    broken = root / "scene0001_00" / "sensor_data"
+    broken.mkdir(parents=True)
+    (broken / "frame-000000.color.jpg").write_bytes(b"not an image")
+    scan = load_scan(root / "scene0000_00")
+    ids = scan.frame_ids
+    tuples = write_tuples(tmp_path / "t.txt", [FrameTuple("scene0000_00", ids[4], (ids[2], ids[6]))])
+    cfg = TrainConfig(data=DataConfig(train_root=str(root), train_tuples=str(tuples), num_views=3, num_workers=0))
+    dm = DepthDataModule(cfg, SIZE)
+    dm.setup("fit")
+    assert len(dm.train_set) == 1 and list(dm.train_set.scans) == ["scene0000_00"]
+    with pytest.raises(ScanError, match="scene0001_00"):  # without the tuple file every scan is read
+        DepthDataModule(TrainConfig(data=DataConfig(train_root=str(root), num_views=3)), SIZE).setup("fit")

@@ -43,7 +43,7 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
 from simplerecon.data.scan import Frame, Scan, ScanError
-from simplerecon.geometry import flip_K, flip_pose, pose_distance, relative_pose
+from simplerecon.geometry import flip_K, flip_pose
 from simplerecon.io import atomic_path
 from simplerecon.model.depth_model import normalize_images, order_sources
 
@@ -61,18 +61,21 @@ TupleSpec = tuple[str, str, Sequence[str]]
 
 
 class FrameCache:
-    """Resized colour / depth frames, cached on disk (``cache_dir``) or in memory (LRU).
+    """Resized colour / depth frames, cached on disk (``cache_dir``) or in memory (LRU, at most
+    ``max_items`` entries and ``max_bytes`` bytes per process).
 
     Disk entries are ``.npy`` files keyed by the source path, its modification time and the
     target size, written atomically, so several workers and processes can share one folder.
     """
 
-    def __init__(self, cache_dir: str | os.PathLike | None = None, max_items: int = 4096):
+    def __init__(self, cache_dir: str | os.PathLike | None = None, max_items: int = 4096, max_bytes: int = 1 << 30):
         self.dir = Path(cache_dir) if cache_dir else None
         if self.dir is not None:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.max_items = max_items
+        self.max_bytes = max_bytes  # per process (each DataLoader worker holds its own in-memory cache)
         self._mem: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._mem_bytes = 0
 
     def _key(self, kind: str, path: Path, size: tuple[int, int]) -> str:
         try:
@@ -89,8 +92,9 @@ class FrameCache:
                 return self._mem[key]
             arr = make()
             self._mem[key] = arr
-            if len(self._mem) > self.max_items:
-                self._mem.popitem(last=False)
+            self._mem_bytes += arr.nbytes
+            while len(self._mem) > 1 and (len(self._mem) > self.max_items or self._mem_bytes > self.max_bytes):
+                self._mem_bytes -= self._mem.popitem(last=False)[1].nbytes
             return arr
         p = self.dir / key[:8] / f"{key}.npy"
         if p.is_file():
@@ -226,20 +230,18 @@ class TupleDataset(Dataset):
     def frames_of(self, i: int) -> list[Frame]:
         """The frames of item ``i``: reference first, then ``num_views - 1`` sources in model order.
 
-        With ``sort_sources`` the nearest sources (DVMVS pose distance) are kept and ordered by
-        ``simplerecon.model.depth_model.order_sources`` (short tuples repeat their best sources);
-        otherwise the first ``num_views - 1`` sources are used as listed.
+        A tuple with more sources than ``num_views - 1`` is cut to its first ones, as listed (the
+        official loader's truncation). With ``sort_sources`` they are then ordered by
+        ``simplerecon.model.depth_model.order_sources`` (ascending DVMVS pose distance; short tuples
+        repeat their best sources); otherwise used as listed, repeated cyclically if short.
         """
         scan_name, ref, srcs = self.items[i]
         scan = self.scans[scan_name]
         ref_f = scan.frames[ref]
-        src_f = [scan.frames[s] for s in srcs]
         n = self.num_views - 1
+        src_f = [scan.frames[s] for s in srcs[:n]]
         if not self.sort_sources:
             return [ref_f] + [src_f[j % len(src_f)] for j in range(n)]
-        if len(src_f) > n:
-            dist = [float(pose_distance(relative_pose(ref_f.world_T_cam, f.world_T_cam))[0]) for f in src_f]
-            src_f = [src_f[j] for j in sorted(np.argsort(dist, kind="stable")[:n])]
         order = order_sources(ref_f.world_T_cam, np.stack([f.world_T_cam for f in src_f]), n)
         return [ref_f] + [src_f[j] for j in order]
 

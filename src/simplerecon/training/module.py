@@ -180,16 +180,21 @@ class DepthTrainingModule(pl.LightningModule):
             self._log_images("val", batch, out)
 
     def on_validation_epoch_end(self) -> None:
-        from simplerecon.evaluation import average_frames
+        from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS
 
-        if not self._val_metrics:
-            return
-        avg = average_frames(self._val_metrics)
+        # Sums and counts of finite per-frame values, reduced over ranks: every rank logs the same keys
+        # and values (a rank whose frames lack a metric must not skip a collective the others make).
+        frames = self._val_metrics
         self._val_metrics = []
-        vals = {f"val_metrics/{k}": float(v) for k, v in avg.items() if k != "n_frames" and math.isfinite(v)}
+        sums = torch.tensor([[sum(m[k] for m in frames if math.isfinite(m.get(k, math.nan))),
+                              sum(1 for m in frames if math.isfinite(m.get(k, math.nan)))] for k in DEPTH_METRIC_KEYS],
+                            dtype=torch.float64, device=self.device)
+        if self.trainer.world_size > 1:
+            sums = self.trainer.strategy.reduce(sums, reduce_op="sum")
+        vals = {f"val_metrics/{k}": float(s / n) for k, (s, n) in zip(DEPTH_METRIC_KEYS, sums.tolist()) if n > 0}
         if vals:
-            dev = self.device
-            self.log_dict({k: torch.tensor(v, device=dev) for k, v in vals.items()}, sync_dist=True)
+            self.log_dict({k: torch.tensor(v, device=self.device) for k, v in vals.items()}, sync_dist=False,
+                          rank_zero_only=False)
 
     def _log_images(self, phase: str, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> None:
         logger = self.logger
@@ -552,7 +557,10 @@ class DepthDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         bs = self.cfg.data.batch_size
-        return self._loader(self.train_set, bs, True, len(self.train_set) >= bs)
+        trainer = getattr(self, "trainer", None)
+        world = trainer.world_size if trainer is not None else 1
+        # each rank sees ceil(n / world) tuples: drop a short last batch only if a full one remains
+        return self._loader(self.train_set, bs, True, -(-len(self.train_set) // world) >= bs)
 
     def val_dataloader(self) -> DataLoader:
         if self.val_set is None:
