@@ -67,11 +67,13 @@ def test_lite_prior_imagenet_init_copies_every_backbone_tensor():
 
 def test_config_values_are_type_checked_and_converted():
     cfg = apply_overrides(TrainConfig(), ["lr_steps=5000", "max_steps=1e5", "data.train_scans=scene0000_00",
-                                          "lr=1", "loss_weights={\"mv\": 1}"]).validate()
+                                          "lr=1", "loss_weights={\"mv\": 1}", "precision=16",
+                                          "channels_last=0"]).validate()
+    assert cfg.precision == 16 and cfg.channels_last is False
     assert cfg.lr_steps == [5000] and cfg.max_steps == 100000 and isinstance(cfg.max_steps, int)
     assert cfg.data.train_scans == ["scene0000_00"] and cfg.lr == 1.0 and cfg.loss_weights == {"mv": 1.0}
     bad = {"loss_weights=0.2": "loss_weights: expected dict", "data.batch_size=abc": "data.batch_size: expected int",
-           "data.num_views=2.5": "data.num_views: expected int", "image_prior_flip=1": "image_prior_flip: expected bool",
+           "data.num_views=2.5": "data.num_views: expected int", "image_prior_flip=2": "image_prior_flip: expected bool",
            "lr_steps=[1,\"x\"]": r"lr_steps\[1\]: expected int", "val_interval=0": "val_interval must be >= 1",
            "data=5": "data: expected a section", "data.max_val_tuples=0": "max_val_tuples >= 1"}
     for override, msg in bad.items():

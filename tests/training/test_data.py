@@ -179,35 +179,47 @@ def test_item_seed_fixes_flip_and_jitter(room_root):
 
 
 def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
-    """Raw Kinect depth (focal 585) read by the 7-Scenes reader becomes a target pixel for pixel with the
-    colour image (focal 525): equal to the depth rendered through the colour camera."""
-    from simplerecon.data.formats.sevenscenes import SEVENSCENES_K, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE
+    """Raw Kinect depth (its own camera: focal 585, 2.6 cm and 0.5 degrees from the colour camera) read by
+    the 7-Scenes reader becomes a target pixel for pixel with the colour image (focal 525): equal to the
+    depth rendered through the colour camera."""
+    from simplerecon.data.formats.sevenscenes import (SEVENSCENES_COLOR_T_DEPTH, SEVENSCENES_K,
+                                                      SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE)
     from simplerecon.data.formats.writers import write_sevenscenes
-    from simplerecon.data.scan import register_depth
+    from simplerecon.data.scan import register_depth, register_depth_grid
     from simplerecon.geometry import scale_intrinsics
 
     look_at, render = room_render
     size = (160, 120)
     Kc = scale_intrinsics(SEVENSCENES_K, SEVENSCENES_SIZE, size)
-    Kd = SEVENSCENES_RAW_DEPTH_K  # the depth file at its full 640x480
-    T = look_at(np.array([-1.2, 0.4, 0.2]), np.array([2.0, -0.3, -0.4]))
+    T = look_at(np.array([-1.6, 0.4, 0.2]), np.array([2.0, -0.3, -0.4]))
     color, _ = render(T, Kc, size)
-    _, depth_raw = render(T, Kd, SEVENSCENES_SIZE)
+    world_T_depth = T @ SEVENSCENES_COLOR_T_DEPTH
+    _, depth_raw = render(world_T_depth, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE)  # the depth file, 640x480
     d = write_sevenscenes(tmp_path, "chess", "seq-01", [color], T[None], [depth_raw], projected=False)
     frame = load_scan(d)[0]
-    assert frame.depth_K is not None
-    out = (80, 60)
-    want = render(T, scale_intrinsics(Kc, size, out), out)[1]  # through the colour camera, at the target size
-    for got in (frame.load_depth(out, in_color=True)[0], FrameCache().depth(frame, out)):
+    assert frame.depth_K is not None and np.allclose(frame.world_T_depth_cam, world_T_depth)
+    for out in ((80, 60), (640, 480)):  # coarser than the depth map, and finer (no pinholes)
+        want = render(T, scale_intrinsics(Kc, size, out), out)[1]  # through the colour camera
+        got = frame.load_depth(out, in_color=True)[0]
+        if out == (80, 60):
+            assert np.array_equal(got, FrameCache().depth(frame, out), equal_nan=True)  # the training target
         ok = np.isfinite(got)
-        # the depth camera's narrower view (longer focal) covers the centre (525/585)² of the colour image
-        assert ok.mean() == pytest.approx((525 / 585) ** 2, abs=0.02) and not ok[0].any() and ok[30, 40]
+        # the depth camera's narrower view (longer focal) covers about (525/585)² of the colour image
+        assert ok.mean() == pytest.approx((525 / 585) ** 2, abs=0.03) and ok[out[1] // 2, out[0] // 2]
         rel = np.abs(got[ok] - want[ok]) / want[ok]
-        assert np.median(rel) < 1e-3 and np.mean(rel > 0.02) < 0.01, (np.median(rel), np.mean(rel > 0.02))
-    unregistered = frame.load_depth(out)[0]
-    assert np.mean(np.abs(unregistered - want) / want > 0.02) > 0.1  # what training on it used to see
-    # the pure resampling: the same camera gives back the same depth
-    assert np.array_equal(register_depth(depth_raw, Kd, Kd, SEVENSCENES_SIZE), depth_raw)
+        assert np.median(rel) < 1e-3 and np.mean(rel > 0.02) < 0.01, (out, np.median(rel), np.mean(rel > 0.02))
+        inner = ok.copy()
+        inner[: out[1] // 6], inner[-out[1] // 6:], inner[:, : out[0] // 6], inner[:, -out[0] // 6:] = 0, 0, 0, 0
+        assert ok[inner > 0].all() if inner.any() else True  # no holes inside the covered part
+    # without the 2.6 cm offset and the focal change (the depth map as it is) the pairing is wrong
+    unregistered = frame.load_depth((80, 60))[0]
+    want = render(T, scale_intrinsics(Kc, size, (80, 60)), (80, 60))[1]
+    assert np.mean(np.abs(unregistered - want) / want > 0.02) > 0.1
+    same_centre = register_depth(depth_raw, SEVENSCENES_RAW_DEPTH_K, scale_intrinsics(Kc, size, (80, 60)), (80, 60))
+    assert np.nanmedian(np.abs(same_centre - want) / want) > np.median(rel)  # the offset matters
+    # the splat onto the depth camera's own grid gives back the same depth
+    assert np.array_equal(register_depth_grid(depth_raw, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_RAW_DEPTH_K,
+                                              SEVENSCENES_SIZE, None), depth_raw)
 
 
 def test_depth_targets_without_valid_pixels_are_refused(scan):

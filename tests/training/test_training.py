@@ -421,6 +421,23 @@ def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file,
         train(more, resume="auto", logger=False, export=False)
 
 
+def test_resume_after_a_session_shorter_than_the_checkpoint_interval_is_exact(room_root, tuple_file, tmp_path):
+    """The end-of-run last.ckpt of a session with no periodic checkpoint continues like any other."""
+    torch.set_num_threads(1)
+    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+                  image_prior_flip=True, checkpoint_every=4)
+    ref = train(tiny_config(room_root, tmp_path / "ref", max_steps=6, **common), resume=None, logger=False,
+                export=False)
+    first = train(tiny_config(room_root, tmp_path / "run", max_steps=2, **common), resume="auto", logger=False,
+                  export=False)
+    assert first.global_step == 2
+    resumed = train(tiny_config(room_root, tmp_path / "run", max_steps=6, **common), resume="auto", logger=False,
+                    export=False)
+    assert resumed.global_step == 6
+    w_ref, w_res = _weights(ref), _weights(resumed)
+    assert max(float((w_ref[k].float() - w_res[k].float()).abs().max()) for k in w_ref) < 1e-5
+
+
 def test_checkpoint_writes_are_atomic(tmp_path):
     from simplerecon.training.module import AtomicCheckpointIO
 

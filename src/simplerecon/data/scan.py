@@ -56,6 +56,8 @@ class Frame:
         depth_scale: raw depth units per metre (e.g. 1000 for uint16 mm).
         depth_K: optional 3×3 intrinsics of the depth map at ``depth_K_size``; when None the
             depth map is assumed registered to colour and ``K``/``K_size`` are used.
+        color_T_depth: optional 4×4 rigid transform from depth-camera to colour-camera points
+            (metres) for a depth map with its own camera (``depth_K``); None: the same centre.
         index: position of the frame in the capture, counting frames that were dropped
             (ScanNet: the frame number). Used to detect gaps (lost tracking); None means
             "same as the position in :attr:`Scan.frames`".
@@ -71,6 +73,14 @@ class Frame:
     depth_K: np.ndarray | None = None
     depth_K_size: Size | None = None
     index: int | None = None
+    color_T_depth: np.ndarray | None = None
+
+    @property
+    def world_T_depth_cam(self) -> np.ndarray:
+        """4×4 pose of the depth camera: ``world_T_cam`` composed with ``color_T_depth`` (if any)."""
+        if self.color_T_depth is None:
+            return self.world_T_cam
+        return self.world_T_cam @ np.asarray(self.color_T_depth, dtype=np.float64)
 
     def K_at(self, size: Size) -> np.ndarray:
         """3×3 colour intrinsics rescaled to an image of ``size`` = (width, height)."""
@@ -97,14 +107,15 @@ class Frame:
 
         Resized with nearest neighbour. Valid means ``min_depth < d < max_depth`` (the official
         ScanNet rule is 1e-3 < d < 10 m). ``in_color``: a depth map with its own intrinsics
-        (``depth_K``) is resampled into the colour camera (:func:`register_depth`), pixel for pixel
-        with the colour image; ``size`` then defaults to ``K_size`` and the colour K is returned.
+        (``depth_K``, ``color_T_depth``) is re-projected into the colour camera (:func:`register_depth`),
+        pixel for pixel with the colour image; ``size`` then defaults to ``K_size`` and the colour K is
+        returned.
         This is what training targets and depth metrics need.
         """
         if in_color and self.depth_K is not None:
             raw, K_native = self.load_depth(None, min_depth, max_depth)
             size = tuple(size) if size is not None else tuple(self.K_size)
-            return register_depth(raw, K_native, self.K_at(size), size), self.K_at(size)
+            return register_depth(raw, K_native, self.K_at(size), size, self.color_T_depth), self.K_at(size)
         if self.depth_path is None:
             raise ScanError(f"frame {self.frame_id}: no depth file in this scan ({self.color_path.parent})")
         K0, size0 = (self.depth_K, self.depth_K_size) if self.depth_K is not None else (self.K, self.K_size)
@@ -132,26 +143,62 @@ def resize_nearest(img: np.ndarray, size: Size) -> np.ndarray:
     return img[ys][:, xs]
 
 
-def register_depth(depth_hw: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, size: Size) -> np.ndarray:
-    """Depth [H, W] of a depth camera resampled into a colour camera at the same pose.
+def register_depth(
+    depth_hw: np.ndarray,
+    K_depth: np.ndarray,
+    K_color: np.ndarray,
+    size: Size,
+    color_T_depth: np.ndarray | None = None,
+) -> np.ndarray:
+    """Depth [H, W] (metres, NaN invalid) of a depth camera re-projected into a colour camera.
 
-    The two cameras share a centre (the model the 7-Scenes reader uses for raw Kinect depth: depth focal
-    585, colour 525), so the mapping between their pixels is a 2D affine map that keeps depth: for each
-    colour pixel centre (+0.5) of an image of ``size`` = (width, height) with intrinsics ``K_color``
-    (3×3, at ``size``), the depth pixel seen through the same ray (``K_depth``, at the depth map's own
-    size) is taken, nearest neighbour. Colour pixels outside the depth image are NaN.
+    Every valid depth pixel (centre at +0.5, intrinsics ``K_depth`` at the depth map's own size) is
+    back-projected, moved by ``color_T_depth`` (4×4 rigid, depth-camera points to colour-camera
+    points, metres; None = the same centre and axes) and projected with ``K_color`` (3×3, for an image
+    of ``size`` = (width, height)); each colour pixel keeps the nearest surface (z-buffer) and its
+    z-depth in the colour camera. Pixels nothing lands on are NaN.
+
+    The splat is made on a colour grid a little coarser than the depth samples (0.9 colour pixels per
+    depth pixel: no pinholes, and each cell's nearest surface is that of about one depth pixel, as the
+    official preprocessing at 640×480 with focal 525 vs 585), then resized to ``size`` with nearest
+    neighbour, so a small target samples the surface at its pixel centres rather than the nearest
+    point of a whole footprint.
     """
     H, W = depth_hw.shape[:2]
-    w, h = size
+    w, h = int(size[0]), int(size[1])
     Kc, Kd = np.asarray(K_color, np.float64)[:3, :3], np.asarray(K_depth, np.float64)[:3, :3]
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = np.linalg.solve(Kc, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
-    pd = Kd @ rays
-    x, y = np.floor(pd[0] / pd[2]).astype(np.int64), np.floor(pd[1] / pd[2]).astype(np.int64)
-    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    out = np.full(w * h, np.nan, dtype=np.float32)
-    out[inside] = depth_hw[y[inside], x[inside]]
-    return out.reshape(h, w)
+    density = max(Kc[0, 0] / Kd[0, 0], Kc[1, 1] / Kd[1, 1])  # colour pixels per depth pixel
+    sw, sh = max(1, round(0.9 * w / density)), max(1, round(0.9 * h / density))
+    if (sw, sh) != (w, h):
+        grid = register_depth_grid(depth_hw, Kd, scale_intrinsics(Kc, (w, h), (sw, sh)), (sw, sh), color_T_depth)
+        return resize_nearest(grid, (w, h))
+    return register_depth_grid(depth_hw, Kd, Kc, (w, h), color_T_depth)
+
+
+def register_depth_grid(
+    depth_hw: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, size: Size, color_T_depth: np.ndarray | None
+) -> np.ndarray:
+    """The z-buffered splat of :func:`register_depth` onto exactly the grid ``size`` (may leave holes
+    where that grid is finer than the depth samples)."""
+    w, h = int(size[0]), int(size[1])
+    Kc, Kd = np.asarray(K_color, np.float64)[:3, :3], np.asarray(K_depth, np.float64)[:3, :3]
+    v, u = np.nonzero(np.isfinite(depth_hw) & (depth_hw > 0))
+    z = depth_hw[v, u].astype(np.float64)
+    pts = np.linalg.solve(Kd, np.stack([u + 0.5, v + 0.5, np.ones_like(z)])) * z
+    if color_T_depth is not None:
+        T = np.asarray(color_T_depth, np.float64)
+        pts = T[:3, :3] @ pts + T[:3, 3:4]
+    pix = Kc @ pts
+    zc = pts[2]
+    front = zc > 1e-6
+    x = np.floor(pix[0, front] / zc[front]).astype(np.int64)
+    y = np.floor(pix[1, front] / zc[front]).astype(np.int64)
+    zc = zc[front]
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    out = np.full(w * h, np.inf)
+    np.minimum.at(out, y[inside] * w + x[inside], zc[inside])
+    out[~np.isfinite(out)] = np.nan
+    return out.reshape(h, w).astype(np.float32)
 
 
 def read_text_file(path: Path, what: str) -> str:

@@ -86,7 +86,7 @@ def scan_cameras(scan, frame_stride: int = 1):
     out = []
     for f in list(scan.frames)[:: max(1, int(frame_stride))]:
         if f.depth_K is not None:
-            out.append((np.asarray(f.depth_K), f.world_T_cam, tuple(f.depth_K_size)))
+            out.append((np.asarray(f.depth_K), f.world_T_depth_cam, tuple(f.depth_K_size)))
         else:
             out.append((np.asarray(f.K), f.world_T_cam, tuple(f.K_size)))
     return out

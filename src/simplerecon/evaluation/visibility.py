@@ -203,9 +203,9 @@ class VisibilityVolume:
                 from simplerecon.geometry import scale_intrinsics
 
                 K = scale_intrinsics(K, f.depth_K_size or f.K_size, sz)
-                depths.append(caster.render_depth(K, f.world_T_cam, sz))
+                depths.append(caster.render_depth(K, f.world_T_depth_cam, sz))
                 Ks.append(K)
-                poses.append(f.world_T_cam)
+                poses.append(f.world_T_depth_cam)
         else:
             if not scan.has_depth:
                 raise ScanError(f"{scan.root}: scan {scan.name} has no GT depth maps for a visibility volume")
@@ -213,7 +213,7 @@ class VisibilityVolume:
                 d, K = f.load_depth(size=size)
                 depths.append(d)
                 Ks.append(K)
-                poses.append(f.world_T_cam)
+                poses.append(f.world_T_depth_cam)  # the depth map's own camera
 
         if mesh is not None and len(mesh.vertices):
             lo, hi = mesh.bounds[0] - padding, mesh.bounds[1] + padding

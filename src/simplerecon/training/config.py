@@ -115,7 +115,7 @@ class TrainConfig:
     max_steps: int = 110000
     image_prior_flip: bool = True
     loss_weights: dict[str, float] = field(default_factory=lambda: {"grad": 1.0, "normals": 1.0, "mv": 0.2})
-    precision: str = "auto"
+    precision: str | int = "auto"
     accelerator: str = "auto"
     devices: Any = "auto"
     num_nodes: int = 1
@@ -144,9 +144,12 @@ class TrainConfig:
         """
         _check_types(self, "")
         _check_types(self.data, "data.")
-        for k in ("val_interval", "val_batches", "log_every", "checkpoint_every"):
+        for k in ("val_interval", "val_batches"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        for k in ("log_every", "checkpoint_every"):  # 0 = every step, as 1
+            if getattr(self, k) < 0:
+                raise ConfigError(f"{k} must be >= 0, got {getattr(self, k)}")
         if self.image_log_every < 0 or self.threads < 0 or self.num_nodes < 1:
             raise ConfigError("image_log_every and threads must be >= 0, num_nodes >= 1")
         if self.data.num_workers < 0 or self.data.max_val_tuples < 1:
@@ -198,6 +201,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is bool:
         if isinstance(value, bool):
             return value
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
     elif tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value

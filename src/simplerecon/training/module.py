@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 from torch.utils.data import DataLoader
 
@@ -39,6 +40,7 @@ __all__ = [
     "RNGStateCallback",
     "SnapshotCheckpoints",
     "FinalCheckpoint",
+    "LastCheckpoint",
     "AtomicCheckpointIO",
     "make_callbacks",
     "build_model_for",
@@ -96,10 +98,6 @@ class DepthTrainingModule(pl.LightningModule):
             enc = _image_encoder(self.model)
             if enc is not None:
                 init_from_lite0_imagenet(enc)
-        elif model is None and not self.cfg.init_weights:
-            log.warning("preset %s: its image prior (%s) starts from random weights: offline ImageNet weights exist "
-                        "only for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts "
-                        "from a trained model instead", self.cfg.preset, self._encoder_name())
         if self.cfg.channels_last:
             # (in place: parameters keep their identity; checkpoints store values, any layout loads)
             self.model.to(memory_format=torch.channels_last)
@@ -112,7 +110,6 @@ class DepthTrainingModule(pl.LightningModule):
         if self.cfg.image_prior_flip and not self._prior_flip_ok:
             log.warning("model forward has no flip_prior argument; image-prior flip disabled")
         self._val_metrics: list[dict[str, float]] = []
-        self._no_gt_batches = 0
 
     def _encoder_name(self) -> str | None:
         c = getattr(self.model, "config", None)
@@ -149,11 +146,6 @@ class DepthTrainingModule(pl.LightningModule):
         losses = self._losses(batch, out)
         B = batch["images_v3hw"].shape[0]
         step = self.global_step
-        if not bool(torch.isfinite(batch["depth_v1hw"][:, 0]).any()):
-            self._no_gt_batches += 1  # such a batch gives loss 0: say so, but not every time
-            if self._no_gt_batches in (1, 10, 100, 1000, 10000):
-                log.warning("step %d: %d training batch(es) so far had no valid ground-truth depth in their "
-                            "reference frames (loss 0, nothing learned)", step, self._no_gt_batches)
         if step % max(1, self.cfg.log_every) == 0:
             if self.global_rank == 0:
                 log.info("step %d  loss %.4f  (ms %.4f grad %.4f normals %.4f mv %.4f)", step,
@@ -192,9 +184,8 @@ class DepthTrainingModule(pl.LightningModule):
         if self.trainer.world_size > 1:
             sums = self.trainer.strategy.reduce(sums, reduce_op="sum")
         vals = {f"val_metrics/{k}": float(s / n) for k, (s, n) in zip(DEPTH_METRIC_KEYS, sums.tolist()) if n > 0}
-        if vals:
-            self.log_dict({k: torch.tensor(v, device=self.device) for k, v in vals.items()}, sync_dist=False,
-                          rank_zero_only=False)
+        if vals and self.global_rank == 0:  # identical on every rank: log once
+            self.log_dict({k: torch.tensor(v, device=self.device) for k, v in vals.items()}, rank_zero_only=True)
 
     def _log_images(self, phase: str, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> None:
         logger = self.logger
@@ -333,15 +324,24 @@ class SnapshotCheckpoints(pl.Callback):
             tmp.replace(final)
 
 
+class LastCheckpoint(ModelCheckpoint):
+    """``ModelCheckpoint`` for ``last.ckpt`` without Lightning's end-of-fit save: that one (written when the
+    callback saved nothing in this session) records the epoch as finished, so a run resumed from it would
+    start a new epoch instead of continuing the data order. :class:`FinalCheckpoint` saves the end."""
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        pass
+
+
 def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
     """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, at the end,
     and when stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
     LR monitor."""
-    from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
+    from pytorch_lightning.callbacks import LearningRateMonitor
 
     cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir),
                                FinalCheckpoint(ckpt_dir, cfg.checkpoint_every)]
-    last = ModelCheckpoint(
+    last = LastCheckpoint(
         dirpath=str(ckpt_dir),
         filename="step-{step}",
         save_top_k=0,
@@ -393,8 +393,9 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
     return scans
 
 
-def _usable_file_tuples(path: str | Path, scans: dict[str, Any]) -> list:
-    """The tuples of a tuple file whose scan is loaded and whose frames it has.
+def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: int | None = None) -> list:
+    """The tuples of a tuple file whose scan is loaded and whose frames it has (of the sources, only the
+    first ``num_sources`` are used, so only those are needed).
 
     Lines naming frames a scan lacks (e.g. dropped by the reader for a missing image or an invalid
     pose) are skipped with one warning that counts them and quotes the first as ``file:line``; a file
@@ -404,13 +405,14 @@ def _usable_file_tuples(path: str | Path, scans: dict[str, Any]) -> list:
     from simplerecon.data.tuples import read_tuples_numbered
 
     kept, bad, other_scans = [], [], 0
+    ids: dict[str, set[str]] = {}
     for n, t in read_tuples_numbered(path):
         scan = scans.get(t.scan)
         if scan is None:
             other_scans += 1
             continue
-        ids = set(scan.frame_ids)
-        absent = [f for f in (t.ref, *t.sources) if f not in ids]
+        have = ids.setdefault(t.scan, set(scan.frame_ids))
+        absent = [f for f in (t.ref, *t.sources[:num_sources]) if f not in have]
         if absent:
             why = dict(scan.dropped).get(absent[0])
             bad.append(f"{path}:{n}: scan {t.scan} has no valid frame {absent[0]}" + (f" (dropped: {why})" if why else ""))
@@ -483,13 +485,14 @@ class DepthDataModule(pl.LightningDataModule):
         self.image_size = image_size
         self.train_set = None
         self.val_set = None
+        self._no_gt_batches = 0
 
     def _tuples(self, scans, path, kind: str):
         from simplerecon.data.tuples import make_tuples
 
         n_src = self.cfg.data.num_views - 1
         if path:
-            return _usable_file_tuples(path, scans)
+            return _usable_file_tuples(path, scans, n_src)
         out = []
         for s in scans.values():
             out.extend(make_tuples(s, kind, num_sources=n_src, seed=self.cfg.seed))
@@ -534,6 +537,18 @@ class DepthDataModule(pl.LightningDataModule):
                 idx = np.linspace(0, len(tuples) - 1, d.max_val_tuples).round().astype(int)
                 tuples = [tuples[i] for i in idx]
             self.val_set = TupleDataset(scans, tuples, self.image_size, d.num_views, train=False, cache=cache)
+
+    def on_before_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        # on the CPU copy, so that the check costs no device synchronisation
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.training and isinstance(batch, dict) and "depth_v1hw" in batch:
+            if not bool(torch.isfinite(batch["depth_v1hw"][:, 0]).any()):
+                self._no_gt_batches += 1  # such a batch gives loss 0: say so, but not every time
+                if self._no_gt_batches in (1, 10, 100, 1000, 10000):
+                    log.warning("step %d: %d training batch(es) so far had no valid ground-truth depth in "
+                                "their reference frames (loss 0, nothing learned)", trainer.global_step,
+                                self._no_gt_batches)
+        return batch
 
     def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
         from simplerecon.training.data import ResumableSampler

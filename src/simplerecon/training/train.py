@@ -82,8 +82,10 @@ def find_resume_checkpoint(cfg: TrainConfig, resume: str | None) -> str | None:
 
 
 def _is_rank_zero() -> bool:
-    """True unless this process was launched as another rank of a distributed run."""
-    return all(os.environ.get(k, "0") == "0" for k in ("RANK", "LOCAL_RANK", "NODE_RANK"))
+    """True unless this process was launched as another rank of a distributed run (torchrun, Lightning's
+    ddp launcher, SLURM, LSF/JSM)."""
+    keys = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
+    return all(os.environ.get(k, "0") == "0" for k in keys)
 
 
 def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
@@ -99,10 +101,19 @@ def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
         return None
     import time
 
-    dest = ckpt_dir / time.strftime("earlier-%Y%m%d-%H%M%S", time.gmtime())
-    dest.mkdir(exist_ok=True)
+    stamp = time.strftime("earlier-%Y%m%d-%H%M%S", time.gmtime())
+    for i in range(1000):  # a new folder even for two fresh runs within one second
+        dest = ckpt_dir / (stamp if i == 0 else f"{stamp}-{i}")
+        try:
+            dest.mkdir()
+            break
+        except FileExistsError:
+            continue
     for p in old:
-        p.replace(dest / p.name)
+        try:
+            p.replace(dest / p.name)
+        except FileNotFoundError:  # moved meanwhile by another process of the same launch
+            pass
     log.warning("fresh run: moved %d checkpoint(s) of an earlier run in %s to %s", len(old), ckpt_dir, dest)
     return dest
 
@@ -132,12 +143,15 @@ def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
         log.warning("%s: cannot rebuild the stored model config (%s); not checked", ckpt, e)
         return
     new = getattr(model, "config", None)
-    if old is not None and new is not None and old != new:
+    if old is not None and new is not None:
         import dataclasses
 
+        # the input size may change (its buffers follow the config); the weights' shapes may not
+        free = {"image_width", "image_height"}
         diff = [f"{f.name} {getattr(old, f.name)!r} -> {getattr(new, f.name)!r}" for f in dataclasses.fields(old)
-                if getattr(old, f.name) != getattr(new, f.name)]
-        raise ConfigError(f"{ckpt}: holds a model with other settings ({'; '.join(diff)}); {hint}")
+                if f.name not in free and getattr(old, f.name) != getattr(new, f.name)]
+        if diff:
+            raise ConfigError(f"{ckpt}: holds a model with other settings ({'; '.join(diff)}); {hint}")
 
 
 class TrainingStopped(Exception):
@@ -194,6 +208,10 @@ def train(
         from simplerecon.training.init import init_from_weights
 
         init_from_weights(module.model, cfg.init_weights)
+    elif getattr(getattr(module.model, "config", None), "image_encoder", None) != "efficientnet_lite0":
+        log.warning("preset %s: its image prior starts from random weights: offline ImageNet weights exist only "
+                    "for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts from a "
+                    "trained model instead", cfg.preset)
     dm = DepthDataModule(cfg, module.model.image_size)
     from lightning_fabric.utilities.exceptions import MisconfigurationException
 

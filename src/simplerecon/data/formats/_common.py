@@ -70,6 +70,7 @@ def build_frames(
     depth_K: np.ndarray | None = None,
     depth_K_size: Size | None = None,
     pose_transform: Callable[[np.ndarray], np.ndarray] | None = None,
+    color_T_depth: np.ndarray | None = None,
 ) -> tuple[list[Frame], list[tuple[str, str]]]:
     """Validate entries into :class:`Frame` s; returns (frames, dropped (frame_id, reason)).
 
@@ -115,6 +116,7 @@ def build_frames(
                 depth_K=depth_K,
                 depth_K_size=depth_K_size,
                 index=e.index,
+                color_T_depth=color_T_depth,
             )
         )
     return frames, dropped

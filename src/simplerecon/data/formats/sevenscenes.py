@@ -9,8 +9,9 @@ As the official loader does, poses are rotated into a ScanNet-like z-up world:
 ``world_T_cam ← [Rx(π/2) 0; 0 1] · world_T_cam``. Colour intrinsics are fixed:
 fx = fy = 525, cx = 320, cy = 240 at 640×480. ``.depth.proj.png`` is registered to colour
 and uses the same K; the raw ``.depth.png`` (used only when no ``.depth.proj.png`` exists) is
-given the depth camera's K (fx = fy = 585, cx = 320, cy = 240) and is *not* registered to
-colour (the small depth→colour offset is ignored).
+given the depth camera's K (fx = fy = 585, cx = 320, cy = 240) and the published depth→colour
+transform (``Frame.color_T_depth``); ``Frame.load_depth(in_color=True)`` re-projects it into the
+colour camera as the official preprocessing does (training targets and depth metrics use that).
 """
 
 from __future__ import annotations
@@ -29,6 +30,16 @@ SEVENSCENES_K = make_K(525.0, 525.0, 320.0, 240.0, size4=False)
 SEVENSCENES_RAW_DEPTH_K = make_K(585.0, 585.0, 320.0, 240.0, size4=False)
 SEVENSCENES_SIZE = (640, 480)
 SEVENSCENES_DEPTH_SCALE = 1000.0
+
+#: Depth-camera to colour-camera transform of the 7-Scenes Kinect (metres), the published calibration
+#: (projet.liris.cnrs.fr/voir/activities-dataset/kinect-calibration.html) with which the official
+#: preprocessing re-projects raw depth into the RGB camera: ~0.5 degrees and 2.6 cm.
+SEVENSCENES_COLOR_T_DEPTH = np.array([
+    [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+    [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+    [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+    [0.0, 0.0, 0.0, 1.0],
+])
 
 #: World rotation applied to every pose (ScanNet-like z-up world), 4×4.
 WORLD_ROTATION = np.eye(4)
@@ -82,6 +93,7 @@ def read_sevenscenes(path: Path) -> Scan:
         depth_scale=SEVENSCENES_DEPTH_SCALE,
         depth_K=None if use_proj else SEVENSCENES_RAW_DEPTH_K,
         depth_K_size=None if use_proj else SEVENSCENES_SIZE,
+        color_T_depth=None if use_proj else SEVENSCENES_COLOR_T_DEPTH,
         pose_transform=lambda T: WORLD_ROTATION @ T,
     )
     return assemble_scan(name, path, frames, dropped, "7scenes")
