@@ -108,3 +108,25 @@ def test_cli_bad_checkpoint_and_devices_are_one_line_errors(tmp_path, capsys):
     assert "lr_steps: expected list[int], got '[1,x]'" in capsys.readouterr().err
     assert main(["train", "--validate", str(junk)]) == 2
     assert "--validate needs --val-data" in capsys.readouterr().err
+
+
+def test_shipped_data_configs_load_and_apply(tmp_path):
+    import argparse
+
+    from simplerecon.training.cli import add_parser, build_config
+    from simplerecon.training.config import DataConfig, data_config_names, load_data_config
+
+    assert {"scannet", "7scenes", "synthetic"} <= set(data_config_names())
+    for name in data_config_names():
+        DataConfig(**load_data_config(name))  # every shipped one holds only DataConfig fields
+    assert load_data_config("scannet")["format"] == "scannet" and load_data_config("scannet")["batch_size"] == 16
+    p = argparse.ArgumentParser()
+    add_parser(p.add_subparsers())
+    args = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--data-config", "7scenes"]
+    cfg = build_config(p.parse_args(args + ["--batch-size", "3"]))
+    assert cfg.data.format == "7scenes" and cfg.data.batch_size == 3  # flags apply after the data config
+    mine = tmp_path / "mine.json"
+    mine.write_text(json.dumps({"_about": "x", "num_views": 4, "batchsize": 2}))
+    with pytest.raises(ConfigError, match=r"unknown data config keys \['batchsize'\]"):
+        load_data_config(mine)
+    assert main(args[:-1] + ["nope"]) == 2

@@ -5,6 +5,8 @@ Examples::
     simplerecon train --data data_cache/synth_train --val-data data_cache/synth_test --out runs/lite
     simplerecon train --data D --preset hero --steps 110000 --devices 2 --strategy ddp --out runs/hero
     simplerecon train --data D --out runs/lite --set data.batch_size=4 --set lr_steps=[7000,8000]
+    simplerecon train --data-config scannet --data scans/ --train-tuples train_eight_view_deepvmvs.txt \
+        --preset hero --out runs/hero
 
 Running the same command again resumes from ``OUT/checkpoints/last.ckpt``. ``--export CKPT``
 only writes the model of a checkpoint in the project format (``--to PATH``); ``--export A B C``
@@ -54,6 +56,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--init-weights", metavar="PATH",
                    help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser")
     p.add_argument("--config", help="JSON config to start from (e.g. OUT/config.json)")
+    p.add_argument("--data-config", metavar="NAME|FILE",
+                   help="data settings: a shipped config (scannet, 7scenes, synthetic) or a JSON file of data.* "
+                        "fields; applied after --config, before the other flags")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config value, dotted key, JSON value")
     p.add_argument("--fresh", action="store_true", help="do not resume from OUT/checkpoints/last.ckpt")
     p.add_argument("--resume", help="checkpoint to resume from (default: OUT/checkpoints/last.ckpt if present)")
@@ -83,6 +88,11 @@ def build_config(args: argparse.Namespace, need_train_data: bool = True):
                 raise UserError(f"{path}: not valid JSON ({e})") from None
         else:
             cfg = TrainConfig()
+        if args.data_config:
+            from simplerecon.training.config import load_data_config
+
+            for k, v in load_data_config(args.data_config).items():
+                setattr(cfg.data, k, v)
         d = cfg.data
         if args.data:
             d.train_root = args.data

@@ -298,6 +298,39 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     return TrainConfig(data=DataConfig(**data), **d)
 
 
+_DATA_CONFIG_DIR = Path(__file__).with_name("data_configs")
+
+
+def data_config_names() -> list[str]:
+    """Names of the data configs shipped with the package (``training/data_configs/<name>.json``)."""
+    return sorted(p.stem for p in _DATA_CONFIG_DIR.glob("*.json"))
+
+
+def load_data_config(name_or_path: str | Path) -> dict[str, Any]:
+    """The :class:`DataConfig` fields of a shipped data config (by name, e.g. ``"scannet"``) or of a JSON
+    file. Keys starting with ``_`` are comments; any other unknown key is a :class:`ConfigError`."""
+    p = Path(name_or_path)
+    if not p.suffix and (_DATA_CONFIG_DIR / f"{p.name}.json").is_file():
+        p = _DATA_CONFIG_DIR / f"{p.name}.json"
+    if not p.is_file():
+        raise ConfigError(f"data config {str(name_or_path)!r} not found (shipped: {', '.join(data_config_names())}; "
+                          "or a path to a JSON file)")
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: not valid JSON ({e})") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"{p}: a data config must be a JSON object of data settings")
+    d = {k: v for k, v in d.items() if not k.startswith("_")}
+    unknown = set(d) - {f.name for f in dataclasses.fields(DataConfig)}
+    if unknown:
+        raise ConfigError(f"{p}: unknown data config keys {sorted(unknown)}")
+    return d
+
+
+__all__ += ["data_config_names", "load_data_config"]
+
+
 def save_config(cfg: TrainConfig, path: str | Path) -> None:
     """Write the config as JSON atomically."""
     from simplerecon.io import atomic_write_json
