@@ -186,7 +186,7 @@ def train(
     import pytorch_lightning as pl
     from pytorch_lightning.utilities.exceptions import SIGTERMException
 
-    from simplerecon.training.module import DepthDataModule, DepthTrainingModule, SnapshotCheckpoints
+    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
 
     cfg.validate()
     if cfg.accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
