@@ -456,3 +456,20 @@ def test_gpu_accelerator_without_cuda_is_a_config_error(room_root, tmp_path):
 
     with pytest.raises(ConfigError, match="no CUDA device"):
         train(tiny_config(room_root, tmp_path / "g", accelerator="gpu", max_steps=1), resume=None, logger=False)
+
+
+def test_mixed_precision_steps_run_on_the_cpu(room_root, tuple_file, tmp_path):
+    """bf16 autocast on the CPU exercises the reduced-precision code paths that 16-mixed uses on a GPU
+    (forward under autocast, losses, validation, export back to float32)."""
+    torch.set_num_threads(1)
+    cfg = tiny_config(room_root, tmp_path / "bf16", data={"train_tuples": str(tuple_file), "val_root": str(room_root),
+                                                          "max_val_tuples": 2, "val_batch_size": 1},
+                      max_steps=3, precision="bf16-mixed", val_interval=2, val_batches=1)
+    t = train(cfg, resume=None, logger=False, export=True)
+    assert t.global_step == 3
+    m = t.callback_metrics
+    assert 0 < float(m["val/loss"]) < 100 and 0 <= float(m["val_metrics/abs_rel"]) < 10
+    from simplerecon.model import load_model
+
+    model = load_model(tmp_path / "bf16" / "model.safetensors")
+    assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
