@@ -473,3 +473,19 @@ def test_mixed_precision_steps_run_on_the_cpu(room_root, tuple_file, tmp_path):
 
     model = load_model(tmp_path / "bf16" / "model.safetensors")
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
+
+
+@pytest.mark.parametrize("preset", ["hero", "dot_product"])
+def test_official_presets_train_and_export(preset, room_root, tuple_file, tmp_path):
+    """The official architectures (EfficientNetV2-S prior; metadata MLP or dot-product volume) take
+    training steps end to end and export a model of their preset."""
+    torch.set_num_threads(1)
+    cfg = tiny_config(room_root, tmp_path / preset, data={"train_tuples": str(tuple_file)}, max_steps=2,
+                      preset=preset, model_overrides={"num_planes": 8})
+    t = train(cfg, resume=None, logger=False, export=True)
+    assert t.global_step == 2
+    from simplerecon.model import load_model
+
+    m = load_model(tmp_path / preset / "model.safetensors")
+    assert m.config.image_encoder == "tf_efficientnetv2_s" and m.config.num_planes == 8
+    assert (m.config.volume == "dot_product") == (preset == "dot_product")
