@@ -168,6 +168,10 @@ def test_sevenscenes_world_rotation_and_fixed_intrinsics(tmp_path):
     assert f.depth_path.name.endswith(".depth.proj.png") and f.depth_K is None
     img, Ks = f.load_color((W, H), resample="bicubic")
     assert img.shape == (H, W, 3)
+    # the official 7-Scenes loader resizes bicubic: so does this reader by default (others: bilinear)
+    assert f.color_resample == "bicubic" and np.array_equal(f.load_color((W // 2, H // 2))[0],
+                                                            f.load_color((W // 2, H // 2), resample="bicubic")[0])
+    assert not np.array_equal(f.load_color((W // 2, H // 2))[0], f.load_color((W // 2, H // 2), resample="bilinear")[0])
     np.testing.assert_allclose(Ks[0, 0], 525 * W / 640)
     np.testing.assert_allclose(f.load_depth((W, H))[0], 1.0, atol=1e-6)
 

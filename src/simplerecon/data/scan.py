@@ -56,6 +56,8 @@ class Frame:
         depth_scale: raw depth units per metre (e.g. 1000 for uint16 mm).
         depth_K: optional 3×3 intrinsics of the depth map at ``depth_K_size``; when None the
             depth map is assumed registered to colour and ``K``/``K_size`` are used.
+        color_resample: how :meth:`load_color` resizes by default ("bilinear"; the official 7-Scenes
+            loader resizes with "bicubic").
         color_T_depth: optional 4×4 rigid transform from depth-camera to colour-camera points
             (metres) for a depth map with its own camera (``depth_K``); None: the same centre.
         index: position of the frame in the capture, counting frames that were dropped
@@ -74,6 +76,7 @@ class Frame:
     depth_K_size: Size | None = None
     index: int | None = None
     color_T_depth: np.ndarray | None = None
+    color_resample: str = "bilinear"
 
     @property
     def world_T_depth_cam(self) -> np.ndarray:
@@ -86,15 +89,16 @@ class Frame:
         """3×3 colour intrinsics rescaled to an image of ``size`` = (width, height)."""
         return scale_intrinsics(self.K, self.K_size, size)
 
-    def load_color(self, size: Size | None = None, resample: str = "bilinear") -> tuple[np.ndarray, np.ndarray]:
+    def load_color(self, size: Size | None = None, resample: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Colour image as uint8 [H, W, 3] RGB and its 3×3 intrinsics.
 
         ``size`` = (width, height); None keeps ``K_size`` (the calibrated resolution), resizing the
-        file if its native size differs.
+        file if its native size differs. ``resample`` None: the frame's ``color_resample``.
         """
         size = tuple(size) if size is not None else tuple(self.K_size)
         img = read_color(self.color_path)
         if img.shape[1] != size[0] or img.shape[0] != size[1]:
+            resample = resample or self.color_resample
             if resample not in _RESAMPLE:
                 raise ValueError(f"unknown resample mode {resample!r}; use one of {sorted(_RESAMPLE)}")
             img = np.asarray(Image.fromarray(img).resize(size, _RESAMPLE[resample]))

@@ -109,7 +109,8 @@ class FrameCache:
 
     def color(self, frame: Frame, size: tuple[int, int]) -> np.ndarray:
         """uint8 [h, w, 3] colour of ``frame`` at ``size`` = (w, h)."""
-        return self._get(self._key("c", frame.color_path, size), lambda: frame.load_color(size)[0])
+        kind = "c" if frame.color_resample == "bilinear" else f"c{frame.color_resample}"  # keep modes apart
+        return self._get(self._key(kind, frame.color_path, size), lambda: frame.load_color(size)[0])
 
     def depth(self, frame: Frame, size: tuple[int, int]) -> np.ndarray:
         """float32 [h, w] depth (m, NaN invalid) of ``frame`` at ``size`` = (w, h)."""

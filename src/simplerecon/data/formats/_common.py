@@ -71,6 +71,7 @@ def build_frames(
     depth_K_size: Size | None = None,
     pose_transform: Callable[[np.ndarray], np.ndarray] | None = None,
     color_T_depth: np.ndarray | None = None,
+    color_resample: str = "bilinear",
 ) -> tuple[list[Frame], list[tuple[str, str]]]:
     """Validate entries into :class:`Frame` s; returns (frames, dropped (frame_id, reason)).
 
@@ -117,6 +118,7 @@ def build_frames(
                 depth_K_size=depth_K_size,
                 index=e.index,
                 color_T_depth=color_T_depth,
+                color_resample=color_resample,
             )
         )
     return frames, dropped
