@@ -291,11 +291,16 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     data = d.pop("data", {})
     if not isinstance(data, dict):
         raise ConfigError(f"data: expected an object of data settings, got {data!r}")
-    for cls, values, prefix in ((TrainConfig, d, ""), (DataConfig, data, "data.")):
-        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"unknown config keys {sorted(prefix + k for k in unknown)}")
+    _refuse_unknown(TrainConfig, d, "unknown config keys", "")
+    _refuse_unknown(DataConfig, data, "unknown config keys", "data.")
     return TrainConfig(data=DataConfig(**data), **d)
+
+
+def _refuse_unknown(cls: type, values: dict[str, Any], what: str, prefix: str) -> None:
+    """:class:`ConfigError` ``"<what> [<prefix>key, ...]"`` for keys of ``values`` that are no field of ``cls``."""
+    unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ConfigError(f"{what} {sorted(prefix + k for k in unknown)}")
 
 
 _DATA_CONFIG_DIR = Path(__file__).with_name("data_configs")
@@ -322,9 +327,7 @@ def load_data_config(name_or_path: str | Path) -> dict[str, Any]:
     if not isinstance(d, dict):
         raise ConfigError(f"{p}: a data config must be a JSON object of data settings")
     d = {k: v for k, v in d.items() if not k.startswith("_")}
-    unknown = set(d) - {f.name for f in dataclasses.fields(DataConfig)}
-    if unknown:
-        raise ConfigError(f"{p}: unknown data config keys {sorted(unknown)}")
+    _refuse_unknown(DataConfig, d, f"{p}: unknown data config keys", "")
     return d
 
 

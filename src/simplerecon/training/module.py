@@ -44,6 +44,7 @@ __all__ = [
     "AtomicCheckpointIO",
     "make_callbacks",
     "build_model_for",
+    "model_config_for",
     "lr_factor",
     "load_scans",
 ]
@@ -56,9 +57,9 @@ def lr_factor(step: int, lr_steps: list[int], gamma: float) -> float:
     return float(gamma ** sum(1 for s in lr_steps if step >= s))
 
 
-def build_model_for(cfg: TrainConfig) -> torch.nn.Module:
-    """The DepthModel of ``cfg.preset`` with ``cfg.model_overrides`` (and the data image size)."""
-    from simplerecon.model import build_model
+def model_config_for(cfg: TrainConfig):
+    """The ``ModelConfig`` of ``cfg.preset`` with ``cfg.model_overrides`` (and the data image size)."""
+    from simplerecon.model import get_preset
 
     overrides = dict(cfg.model_overrides)
     if cfg.data.image_width is not None:
@@ -66,7 +67,14 @@ def build_model_for(cfg: TrainConfig) -> torch.nn.Module:
     if cfg.data.image_height is not None:
         overrides.setdefault("image_height", cfg.data.image_height)
     overrides.setdefault("num_views", cfg.data.num_views)
-    return build_model(cfg.preset, **overrides)
+    return get_preset(cfg.preset, **overrides)
+
+
+def build_model_for(cfg: TrainConfig) -> torch.nn.Module:
+    """The DepthModel of :func:`model_config_for` ``(cfg)`` (random weights, eval mode)."""
+    from simplerecon.model import build_model
+
+    return build_model(model_config_for(cfg))
 
 
 def _image_encoder(model: torch.nn.Module) -> torch.nn.Module | None:
@@ -393,20 +401,22 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
     return scans
 
 
-def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: int | None = None) -> list:
+def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: int | None = None,
+                        numbered: list | None = None) -> list:
     """The tuples of a tuple file whose scan is loaded and whose frames it has (of the sources, only the
     first ``num_sources`` are used, so only those are needed).
 
     Lines naming frames a scan lacks (e.g. dropped by the reader for a missing image or an invalid
     pose) are skipped with one warning that counts them and quotes the first as ``file:line``; a file
-    with nothing usable is a :class:`ScanError` that does the same.
+    with nothing usable is a :class:`ScanError` that does the same. ``numbered``: the file's
+    ``read_tuples_numbered`` lines when already read.
     """
     from simplerecon.data.scan import ScanError
     from simplerecon.data.tuples import read_tuples_numbered
 
     kept, bad, other_scans = [], [], 0
     ids: dict[str, set[str]] = {}
-    for n, t in read_tuples_numbered(path):
+    for n, t in numbered if numbered is not None else read_tuples_numbered(path):
         scan = scans.get(t.scan)
         if scan is None:
             other_scans += 1
@@ -486,13 +496,22 @@ class DepthDataModule(pl.LightningDataModule):
         self.train_set = None
         self.val_set = None
         self._no_gt_batches = 0
+        self._file_tuples: dict[str, list] = {}
+
+    def _read_tuple_file(self, path: str) -> list:
+        """``read_tuples_numbered(path)``, read once (it chooses the scans and then gives the tuples)."""
+        if path not in self._file_tuples:
+            from simplerecon.data.tuples import read_tuples_numbered
+
+            self._file_tuples[path] = read_tuples_numbered(path)
+        return self._file_tuples[path]
 
     def _tuples(self, scans, path, kind: str):
         from simplerecon.data.tuples import make_tuples
 
         n_src = self.cfg.data.num_views - 1
         if path:
-            return _usable_file_tuples(path, scans, n_src)
+            return _usable_file_tuples(path, scans, n_src, self._read_tuple_file(path))
         out = []
         for s in scans.values():
             out.extend(make_tuples(s, kind, num_sources=n_src, seed=self.cfg.seed))
@@ -502,9 +521,7 @@ class DepthDataModule(pl.LightningDataModule):
         """The scans to train / validate on: ``names``, else those a tuple file names (when they are
         folders under ``root``), else every scan under ``root``."""
         if not names and tuple_path:
-            from simplerecon.data.tuples import read_tuples
-
-            named = sorted({t.scan for t in read_tuples(tuple_path)})
+            named = sorted({t.scan for _, t in self._read_tuple_file(tuple_path)})
             present = [n for n in named if (Path(root) / n).is_dir()]
             if present:
                 names = present

@@ -119,18 +119,21 @@ def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
 
 
 def _read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict:
-    """``torch.load`` of a training checkpoint (tensors and plain values only, memory-mapped), or a
-    ValueError naming the file."""
+    """A training checkpoint read safely (``simplerecon.model.checkpoints.read_checkpoint``), or a
+    ValueError naming the file as an unreadable ``what`` (truncated, not a torch file, ...)."""
+    from simplerecon.model.checkpoints import CheckpointError, read_checkpoint
+
     try:
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as e:  # truncated zip, not a torch file, foreign pickled objects, ...
-        raise ValueError(f"{path}: unreadable {what} ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        return read_checkpoint(path)
+    except CheckpointError as e:
+        reason = str(e).removeprefix(f"{path}: ")
+        raise ValueError(f"{path}: unreadable {what} ({reason})") from None
 
 
 def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
     """Refuse, naming the file and the differing settings, a checkpoint that cannot continue ``model``:
     unreadable (e.g. cut off by a kill while written) or made for another architecture."""
-    from simplerecon.training.module import build_model_for
+    from simplerecon.training.module import model_config_for
 
     ck = _read_checkpoint(ckpt, "checkpoint to resume from")
     hint = "start over with --fresh, use another --out, or pick a snapshot with --resume"
@@ -138,7 +141,7 @@ def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
     if stored is None:
         raise ConfigError(f"{ckpt}: not a simplerecon training checkpoint (no config); {hint}")
     try:
-        old = getattr(build_model_for(config_from_dict(stored)), "config", None)
+        old = model_config_for(config_from_dict(stored))
     except (ValueError, TypeError) as e:
         log.warning("%s: cannot rebuild the stored model config (%s); not checked", ckpt, e)
         return

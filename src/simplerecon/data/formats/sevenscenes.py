@@ -7,7 +7,8 @@ one sequence, named ``"<scene>/seq-XX"``; frame ids are the six digits ("000000"
 
 As the official loader does, poses are rotated into a ScanNet-like z-up world:
 ``world_T_cam ← [Rx(π/2) 0; 0 1] · world_T_cam``. Colour intrinsics are fixed:
-fx = fy = 525, cx = 320, cy = 240 at 640×480; colour is resized bicubic, as the official loader. ``.depth.proj.png`` is registered to colour
+fx = fy = 525, cx = 320, cy = 240 at 640×480; colour is resized bicubic, as the official loader.
+``.depth.proj.png`` is registered to colour
 and uses the same K; the raw ``.depth.png`` (used only when no ``.depth.proj.png`` exists) is
 given the depth camera's K (fx = fy = 585, cx = 320, cy = 240) and the published depth→colour
 transform (``Frame.color_T_depth``); ``Frame.load_depth(in_color=True)`` re-projects it into the
