@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from simplerecon.geometry import (
+from simplerecon.core.geometry import (
     backproject_depth,
     flip_K,
     flip_pose,
@@ -192,7 +192,7 @@ def test_fast_vector_helpers_match_torch_functional():
     stay zero (the eps clamp)."""
     import torch.nn.functional as F
 
-    from simplerecon.geometry import cosine_similarity, normalize_vectors, vector_norm
+    from simplerecon.core.geometry import cosine_similarity, normalize_vectors, vector_norm
 
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2, 7, 3, 50, generator=g, dtype=torch.float64)

@@ -1,4 +1,4 @@
-"""simplerecon.io: atomic writes (temp file in the same folder, then os.replace)."""
+"""simplerecon.core.io: atomic writes (temp file in the same folder, then os.replace)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import stat
 import numpy as np
 import pytest
 
-from simplerecon.io import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text, file_mode
+from simplerecon.core.io import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text, file_mode
 
 
 def _mode(p) -> int:
@@ -110,7 +110,7 @@ def test_permissions_other_umask(tmp_path):
 
 
 def test_public_names_reexported():
-    import simplerecon.io as sio
+    import simplerecon.core.io as sio
     from simplerecon.data.synthetic.writer import atomic_write_bytes as w
     from simplerecon.viz import atomic_write_bytes as v2
     from simplerecon.viz.report import atomic_write_bytes as v

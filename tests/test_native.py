@@ -1,4 +1,4 @@
-"""simplerecon.native: kernels build once into the cache, and every failure means "use torch"."""
+"""simplerecon.core.native: kernels build once into the cache, and every failure means "use torch"."""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ from simplerecon.data.formats.writers import (
     write_sevenscenes,
 )
 from simplerecon.data.scan import FrameDroppedWarning, ScanError
-from simplerecon.geometry import make_K, rotation_matrix
+from simplerecon.core.geometry import make_K, rotation_matrix
 
 W, H = 16, 12
 K = make_K(10.0, 11.0, 8.0, 6.0, size4=False)

@@ -17,7 +17,7 @@ from simplerecon.data.keyframes import (
     penalty,
     select_sources,
 )
-from simplerecon.geometry import rotation_matrix
+from simplerecon.core.geometry import rotation_matrix
 
 
 def at_x(x):

@@ -20,7 +20,7 @@ from simplerecon.data.scan import (
     read_pose_file,
     resize_nearest,
 )
-from simplerecon.geometry import make_K
+from simplerecon.core.geometry import make_K
 
 
 def _frame(tmp_path, depth=None, depth_scale=1000.0, **kw):

@@ -16,7 +16,7 @@ from simplerecon import load_scan
 from simplerecon.data.synthetic import generate_scan, scannet_intrinsics
 from simplerecon.data.synthetic.room import make_room
 from simplerecon.data.synthetic.trajectory import free_space, make_trajectory
-from simplerecon.geometry import relative_pose, reproject_depth
+from simplerecon.core.geometry import relative_pose, reproject_depth
 
 
 def _digest(folder: Path) -> dict[str, str]:

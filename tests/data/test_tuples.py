@@ -22,7 +22,7 @@ from simplerecon.data.tuples import (
     train_tuples,
     write_tuples,
 )
-from simplerecon.geometry import make_K
+from simplerecon.core.geometry import make_K
 
 
 def line_scan(n, step, name="s", indices=None):

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 from eval_scene import grid_plane
 
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import ScanError
 from simplerecon.evaluation import MESH_METRIC_KEYS, VisibilityVolume, mesh_metrics
 from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh, point_metrics, sample_surface
 

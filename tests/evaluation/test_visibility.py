@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import ScanError
 from simplerecon.evaluation import MeshRaycaster, VisibilityVolume
 
 K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])  # 64 x 48

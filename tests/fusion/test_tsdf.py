@@ -12,7 +12,7 @@ from simplerecon.fusion import TSDFFuser
 from simplerecon.fusion.blocks import decode_keys, encode_keys
 from simplerecon.fusion.meshing import cube_mask_observed, marching_cubes_volume
 from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
-from simplerecon.geometry import invert_pose
+from simplerecon.core.geometry import invert_pose
 
 from fusion_scene import look_at, observed_points
 
@@ -484,7 +484,7 @@ def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene, kernel)
     import shutil
 
     from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
-    from simplerecon.native import kernels_enabled
+    from simplerecon.core.native import kernels_enabled
 
     if kernel:
         if not kernels_enabled() or not (shutil.which("cc") or shutil.which("gcc")):

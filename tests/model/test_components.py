@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from simplerecon import geometry
+from simplerecon.core import geometry
 from simplerecon.model import build_model
 from simplerecon.model.cost_volume import DotProductVolume, FeatureVolume, mlp_input_width
 from simplerecon.model.encoders import BlurPool, MatchingEncoder

@@ -126,7 +126,7 @@ def test_fast_cost_volume_matches_straightforward(volumes):
 def test_world_frame_invariance(hero, inputs, feats, volumes):
     """Only relative poses matter: a rigid change of world frame leaves the cost volume unchanged;
     a wrong pose convention (cam_T_world passed as world_T_cam) changes it a lot."""
-    from simplerecon.geometry import rotation_matrix
+    from simplerecon.core.geometry import rotation_matrix
 
     model, _ = hero
     _, K, T = inputs

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from simplerecon import geometry
+from simplerecon.core import geometry
 from simplerecon.model import MatchingFeatureCache, build_model, order_sources, prepare_image
 
 torch.set_num_threads(2)

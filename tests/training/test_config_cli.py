@@ -86,7 +86,7 @@ def test_config_values_are_type_checked_and_converted():
 
 
 def test_cli_config_file_keeps_its_preset_unless_a_flag_overrides_it(tmp_path):
-    from simplerecon.training.cli import add_parser, build_config
+    from simplerecon.cli.train import add_parser, build_config
     import argparse
 
     p = argparse.ArgumentParser()
@@ -113,7 +113,7 @@ def test_cli_bad_checkpoint_and_devices_are_one_line_errors(tmp_path, capsys):
 def test_shipped_data_configs_load_and_apply(tmp_path):
     import argparse
 
-    from simplerecon.training.cli import add_parser, build_config
+    from simplerecon.cli.train import add_parser, build_config
     from simplerecon.training.config import DataConfig, data_config_names, load_data_config
 
     assert {"scannet", "7scenes", "synthetic"} <= set(data_config_names())

@@ -6,9 +6,9 @@ import torch
 import torch.nn.functional as F
 
 from simplerecon.data.formats import load_scan
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import ScanError
 from simplerecon.data.tuples import FrameTuple
-from simplerecon.geometry import backproject_depth, reproject_depth
+from simplerecon.core.geometry import backproject_depth, reproject_depth
 from simplerecon.training.data import FrameCache, TupleDataset, flip_K, flip_pose
 
 SIZE = (96, 64)
@@ -186,7 +186,7 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
                                                       SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE)
     from simplerecon.data.formats.writers import write_sevenscenes
     from simplerecon.data.scan import register_depth, register_depth_grid
-    from simplerecon.geometry import scale_intrinsics
+    from simplerecon.core.geometry import scale_intrinsics
 
     look_at, render = room_render
     size = (160, 120)

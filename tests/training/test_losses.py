@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from simplerecon.geometry import make_K
+from simplerecon.core.geometry import make_K
 from simplerecon.training.losses import (
     LossWeights,
     blur_pool,

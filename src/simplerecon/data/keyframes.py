@@ -4,7 +4,7 @@ Rules (DeepVideoMVS, as used by SimpleRecon; poses are ``world_T_cam``, camera-t
 
 * Pose distance of a candidate to a reference: relative pose T = ref⁻¹·cand,
   t = ‖t_T‖ (metres), R = √(2(1 − min(3, tr R_T)/3)), combined = √(t² + R²)
-  (:func:`simplerecon.geometry.pose_distance`).
+  (:func:`simplerecon.core.geometry.pose_distance`).
 * **Keyframe**: the first frame (after a start or reset), then every frame whose combined
   distance to the *last keyframe* is ≥ ``keyframe_distance`` (0.1). The buffer keeps the last
   ``buffer_size`` (30) keyframes.
@@ -29,7 +29,7 @@ from typing import Hashable, NamedTuple, Sequence
 
 import numpy as np
 
-from simplerecon.geometry import pairwise_pose_measures
+from simplerecon.core.geometry import pairwise_pose_measures
 
 KEYFRAME_DISTANCE = 0.1
 BUFFER_SIZE = 30

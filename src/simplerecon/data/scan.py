@@ -20,26 +20,15 @@ from typing import Iterator, Sequence
 import numpy as np
 from PIL import Image
 
-from simplerecon.geometry import scale_intrinsics
+from simplerecon.core.errors import FrameDroppedWarning, ScanError
+from simplerecon.core.geometry import scale_intrinsics
+from simplerecon.core.image import RESAMPLE, Size, read_depth_raw, resize_color, resize_nearest
 
 log = logging.getLogger(__name__)
 
-Size = tuple[int, int]  # (width, height)
+__all__ = ["Frame", "Scan", "ScanError", "FrameDroppedWarning", "Size", "resize_nearest", "read_depth_raw"]
 
 
-class ScanError(ValueError):
-    """A capture that cannot be used; the message names the file and the problem."""
-
-
-class FrameDroppedWarning(UserWarning):
-    """A single frame of a scan was unusable and has been excluded."""
-
-
-_RESAMPLE = {
-    "nearest": Image.Resampling.NEAREST,
-    "bilinear": Image.Resampling.BILINEAR,
-    "bicubic": Image.Resampling.BICUBIC,
-}
 
 
 @dataclass(frozen=True)
@@ -98,10 +87,7 @@ class Frame:
         size = tuple(size) if size is not None else tuple(self.K_size)
         img = read_color(self.color_path)
         if img.shape[1] != size[0] or img.shape[0] != size[1]:
-            resample = resample or self.color_resample
-            if resample not in _RESAMPLE:
-                raise ValueError(f"unknown resample mode {resample!r}; use one of {sorted(_RESAMPLE)}")
-            img = np.asarray(Image.fromarray(img).resize(size, _RESAMPLE[resample]))
+            img = resize_color(img, size, resample or self.color_resample)
         return img, self.K_at(size)
 
     def load_depth(
@@ -134,17 +120,6 @@ class Frame:
         return depth, scale_intrinsics(K0, size0, size)
 
 
-def resize_nearest(img: np.ndarray, size: Size) -> np.ndarray:
-    """Nearest-neighbour resize of [H, W, ...] to ``size`` = (width, height), pixel-centre aligned.
-
-    Sample for output pixel x is floor((x + 0.5) · W_in / W_out), the same as PyTorch
-    ``interpolate(mode="nearest-exact")`` and PIL's NEAREST.
-    """
-    H, W = img.shape[:2]
-    w, h = size
-    ys = np.minimum(((np.arange(h) + 0.5) * (H / h)).astype(np.int64), H - 1)
-    xs = np.minimum(((np.arange(w) + 0.5) * (W / w)).astype(np.int64), W - 1)
-    return img[ys][:, xs]
 
 
 def register_depth(
@@ -227,23 +202,6 @@ def read_color(path: Path) -> np.ndarray:
         raise ScanError(f"{path}: cannot read colour image ({type(e).__name__}: {e})") from None
 
 
-def read_depth_raw(path: Path) -> np.ndarray:
-    """Read a depth image (16-bit PNG, or .npy / .exr-free float formats) as an array [H, W]."""
-    path = Path(path)
-    try:
-        if path.suffix == ".npy":
-            arr = np.load(path)
-        else:
-            with Image.open(path) as im:
-                im.load()
-                arr = np.asarray(im)
-    except FileNotFoundError:
-        raise ScanError(f"{path}: depth image not found") from None
-    except Exception as e:
-        raise ScanError(f"{path}: cannot read depth image ({type(e).__name__}: {e})") from None
-    if arr.ndim != 2:
-        raise ScanError(f"{path}: depth image must have one channel, got shape {arr.shape}")
-    return arr
 
 
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:

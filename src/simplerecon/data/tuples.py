@@ -45,8 +45,8 @@ from simplerecon.data.keyframes import (
     select_sources,
 )
 from simplerecon.data.scan import Scan, ScanError, read_text_file
-from simplerecon.geometry import pairwise_pose_measures
-from simplerecon.io import atomic_write_text
+from simplerecon.core.geometry import pairwise_pose_measures
+from simplerecon.core.io import atomic_write_text
 
 TUPLE_TYPES = ("default", "dense", "offline", "dense_offline", "train")
 FILL_WINDOW = 30

@@ -27,7 +27,7 @@ import logging
 
 import numpy as np
 
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import ScanError
 from simplerecon.evaluation.mesh import empty_prediction_metrics, load_mesh, point_metrics
 from simplerecon.evaluation.raycast import MeshRaycaster
 

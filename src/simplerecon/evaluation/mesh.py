@@ -30,7 +30,8 @@ from typing import Union
 
 import numpy as np
 
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import ScanError
+from simplerecon.core.mesh import MeshLike, load_mesh, sample_surface, subdivide_mesh  # re-exported here
 
 log = logging.getLogger(__name__)
 
@@ -54,90 +55,12 @@ TF_VISIBILITY_THRESHOLD = 1.0 - 1e-5
 #: DoubleTake keeps a point if interpolated visibility > this.
 DT_VISIBILITY_THRESHOLD = 0.5
 
-MeshLike = Union[str, Path, "trimesh.Trimesh"]  # noqa: F821
 
 
-def load_mesh(mesh: MeshLike, what: str = "mesh", missing_ok: bool = False):
-    """Read a mesh (PLY/OBJ/...) as a ``trimesh.Trimesh`` without any processing.
-
-    Vertices are kept exactly as stored (``process=False``: no merging or reordering); a file
-    holding only points gives a Trimesh with zero faces. ``trimesh.Trimesh`` input is returned as
-    is. A missing file returns None if ``missing_ok`` else raises :class:`ScanError`; an
-    unreadable one always raises :class:`ScanError` naming the file.
-    """
-    import trimesh
-
-    if isinstance(mesh, trimesh.Trimesh):
-        return mesh
-    if isinstance(mesh, trimesh.PointCloud):
-        return trimesh.Trimesh(vertices=np.asarray(mesh.vertices), faces=np.zeros((0, 3), np.int64), process=False)
-    path = Path(mesh)
-    if not path.is_file():
-        if missing_ok:
-            return None
-        raise ScanError(f"{path}: {what} not found")
-    try:
-        obj = trimesh.load(path, process=False)
-    except Exception as e:
-        raise ScanError(f"{path}: cannot read {what} ({type(e).__name__}: {e})") from None
-    if isinstance(obj, trimesh.Scene):
-        geoms = [g for g in obj.geometry.values() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
-        if not geoms:
-            return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)
-        obj = trimesh.util.concatenate([load_mesh(g) for g in geoms]) if len(geoms) > 1 else geoms[0]
-    if isinstance(obj, trimesh.PointCloud):
-        return load_mesh(obj)
-    if not isinstance(obj, trimesh.Trimesh):
-        raise ScanError(f"{path}: {what} is a {type(obj).__name__}, not a mesh or point cloud")
-    return obj
 
 
-def subdivide_mesh(mesh, max_edge: float, max_iter: int = 16):
-    """``mesh`` with edges split until none is longer than ``max_edge`` metres (a copy).
-
-    Vertex-based metrics use GT vertices as the GT points, so coarse triangles (a wall of two) must
-    be split first. Vertex colours, if any, become per new face the colour of the parent face's
-    first vertex.
-    """
-    import trimesh
-
-    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
-    v2, f2, parent = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=max_iter, return_index=True)
-    colours = None
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        src = np.asarray(mesh.visual.vertex_colors)
-        colours = np.zeros((len(v2), src.shape[1]), src.dtype)
-        colours[f2.ravel()] = np.repeat(src[f[parent, 0]], 3, axis=0)
-    return trimesh.Trimesh(v2, f2, vertex_colors=colours, process=False)
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
-    """``n_points`` points [N, 3] uniformly distributed over a triangle surface (area-weighted).
-
-    Triangles are drawn with probability proportional to area, barycentric coordinates with the
-    square-root rule, all from ``numpy.random.default_rng(seed)``: identical output for identical
-    input. Degenerate triangles are never drawn. Returns [0, 3] if the total area is zero.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    if len(f) == 0 or n_points <= 0:
-        return np.zeros((0, 3))
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    area[~np.isfinite(area)] = 0.0
-    cdf = np.cumsum(area)
-    total = cdf[-1]
-    if not total > 0:
-        return np.zeros((0, 3))
-    rng = np.random.default_rng(seed)
-    tri = np.searchsorted(cdf, rng.random(n_points) * total, side="right")
-    tri = np.minimum(tri, len(f) - 1)
-    r1 = np.sqrt(rng.random(n_points))
-    r2 = rng.random(n_points)
-    wa = 1.0 - r1
-    wb = r1 * (1.0 - r2)
-    wc = r1 * r2
-    return wa[:, None] * a[tri] + wb[:, None] * b[tri] + wc[:, None] * c[tri]
 
 
 def nn_distances(query_n3: np.ndarray, ref_m3: np.ndarray, clamp: float | None = 1.0) -> np.ndarray:

@@ -28,9 +28,10 @@ from typing import Sequence
 
 import numpy as np
 
-from simplerecon.data.scan import ScanError
-from simplerecon.geometry import invert_pose
-from simplerecon.io import atomic_path
+from simplerecon.core.errors import ScanError
+from simplerecon.core.geometry import invert_pose
+from simplerecon.core.io import atomic_path
+from simplerecon.core.mesh import crop_to_observed, observed_vertex_mask  # re-exported here
 
 __all__ = ["VisibilityVolume", "observed_vertex_mask", "crop_to_observed"]
 
@@ -177,7 +178,7 @@ class VisibilityVolume:
             voxel_size, margin: see :meth:`from_depth_maps`.
             frame_stride: use every n-th frame (1 = all, the protocol).
         """
-        from simplerecon.evaluation.mesh import load_mesh
+        from simplerecon.core.mesh import load_mesh
 
         if source not in ("depth", "mesh"):
             raise ValueError(f"source must be 'depth' or 'mesh', got {source!r}")
@@ -200,7 +201,7 @@ class VisibilityVolume:
             for f in frames:
                 sz = tuple(size) if size is not None else tuple(f.depth_K_size or f.K_size)
                 K = (f.depth_K if f.depth_K is not None else f.K)
-                from simplerecon.geometry import scale_intrinsics
+                from simplerecon.core.geometry import scale_intrinsics
 
                 K = scale_intrinsics(K, f.depth_K_size or f.K_size, sz)
                 depths.append(caster.render_depth(K, f.world_T_depth_cam, sz))
@@ -319,94 +320,4 @@ def _depth_bounds(depths, Ks, poses) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def observed_vertex_mask(
-    vertices_n3: np.ndarray,
-    depths: Sequence[np.ndarray],
-    Ks: Sequence[np.ndarray],
-    world_T_cams: Sequence[np.ndarray],
-    abs_tol: float = 0.03,
-    rel_tol: float = 0.01,
-) -> np.ndarray:
-    """Which surface points some depth map saw: [N] bool.
 
-    A point X (world metres) is observed by a camera if z > 0, its pixel floor(K X / z) is in the
-    image, the depth d there is valid and |z - d| <= abs_tol + rel_tol * d (the point is *on* the
-    observed surface, not behind or in front of it).
-
-    Args:
-        vertices_n3: world points [N, 3] (m).
-        depths: per camera z-depth [H, W] (m; NaN / <= 0 invalid).
-        Ks: per camera 3x3 (or 4x4) intrinsics at the depth resolution (pixel centres at +0.5).
-        world_T_cams: per camera 4x4 camera -> world poses.
-        abs_tol, rel_tol: depth agreement tolerance, metres and fraction of the depth.
-    """
-    if not (len(depths) == len(Ks) == len(world_T_cams)):
-        raise ValueError("depths, Ks and world_T_cams must have the same length")
-    X = np.asarray(vertices_n3, dtype=np.float64).reshape(-1, 3)
-    seen = np.zeros(len(X), dtype=bool)
-    Xh = np.concatenate([X, np.ones((len(X), 1))], 1).astype(np.float32)
-    for depth, K, T in zip(depths, Ks, world_T_cams):
-        todo = np.flatnonzero(~seen)
-        if len(todo) == 0:
-            break
-        T = np.asarray(T, dtype=np.float64)
-        if not np.isfinite(T).all():  # a lost-tracking pose observes nothing
-            continue
-        d = np.asarray(depth, dtype=np.float32)
-        H, W = d.shape
-        P = (np.asarray(K, dtype=np.float64)[:3, :3] @ invert_pose(T)[:3]).astype(np.float32)
-        cam = Xh[todo] @ P.T
-        z = cam[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u = np.floor(cam[:, 0] / zs)
-        v = np.floor(cam[:, 1] / zs)
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        pix = (np.clip(v, 0, H - 1) * W + np.clip(u, 0, W - 1)).astype(np.int64)
-        dp = d.reshape(-1)[pix]
-        ok = inside & np.isfinite(dp) & (dp > 0)
-        ok &= np.abs(z - np.where(ok, dp, 0)) <= abs_tol + rel_tol * np.where(ok, dp, 0)
-        seen[todo[ok]] = True
-    return seen
-
-
-def crop_to_observed(
-    mesh,
-    depths: Sequence[np.ndarray],
-    Ks: Sequence[np.ndarray],
-    world_T_cams: Sequence[np.ndarray],
-    max_edge: float | None = 0.05,
-    abs_tol: float = 0.03,
-    rel_tol: float = 0.01,
-):
-    """The part of a complete GT mesh that the depth maps observed (a ScanNet-like GT mesh).
-
-    The mesh is first subdivided to edges of at most ``max_edge`` metres (None: as it is), then a
-    face is kept when at least two of its vertices pass :func:`observed_vertex_mask`; unused
-    vertices are dropped. Vertex colours are kept.
-
-    Args:
-        mesh: ``trimesh.Trimesh`` (world metres).
-        depths, Ks, world_T_cams: the capture's GT depth maps, intrinsics and camera -> world poses.
-
-    Returns:
-        ``trimesh.Trimesh`` (possibly empty if nothing was observed).
-    """
-    import trimesh
-
-    from simplerecon.evaluation.mesh import subdivide_mesh
-
-    if max_edge:
-        mesh = subdivide_mesh(mesh, max_edge)
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    colours = np.asarray(mesh.visual.vertex_colors) if getattr(mesh.visual, "kind", None) == "vertex" else None
-    seen = observed_vertex_mask(v, depths, Ks, world_T_cams, abs_tol=abs_tol, rel_tol=rel_tol)
-    keep_f = seen[f].sum(1) >= 2
-    f = f[keep_f]
-    used = np.unique(f)
-    remap = np.full(len(v), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    out = trimesh.Trimesh(v[used], remap[f], process=False,
-                          vertex_colors=None if colours is None else colours[used])
-    return out

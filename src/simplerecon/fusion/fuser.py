@@ -14,8 +14,8 @@ import trimesh
 from simplerecon.data.scan import resize_nearest
 from simplerecon.fusion.blocks import BlockDump
 from simplerecon.fusion.meshing import BlockMesher, save_mesh_ply
-from simplerecon.geometry import invert_pose
-from simplerecon.io import atomic_write_bytes
+from simplerecon.core.geometry import invert_pose
+from simplerecon.core.io import atomic_write_bytes
 
 __all__ = ["TSDFFuser", "BACKENDS"]
 
@@ -158,7 +158,7 @@ class TSDFFuser:
             depth_hw: [H, W] z-depth in metres (NumPy or torch; [1, H, W] / [1, 1, H, W] accepted);
                 NaN, inf, 0 and negative values mean "no measurement".
             K_33: 3x3 (or 4x4) pinhole intrinsics at the depth map's resolution, pixel centres at
-                (u + 0.5, v + 0.5) as in :mod:`simplerecon.geometry`.
+                (u + 0.5, v + 0.5) as in :mod:`simplerecon.core.geometry`.
             world_T_cam_44: 4x4 camera-to-world pose (X_w = world_T_cam @ X_c), OpenCV axes.
             color_hw3: optional RGB image, uint8 0..255 or float 0..1, [H', W', 3]; resized
                 (nearest) to the depth resolution if needed.

@@ -23,7 +23,7 @@ import trimesh
 from skimage import measure
 
 from simplerecon.fusion.blocks import decode_keys, encode_keys
-from simplerecon.io import atomic_write_bytes
+from simplerecon.core.io import atomic_write_bytes
 
 __all__ = [
     "marching_cubes_volume",

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from simplerecon.fusion.meshing import write_ply
-from simplerecon.geometry import invert_pose, pixel_grid, pose_distance, relative_pose
+from simplerecon.core.geometry import invert_pose, pixel_grid, pose_distance, relative_pose
 
 __all__ = ["fuse_point_cloud", "voxel_downsample", "save_point_cloud_ply"]
 

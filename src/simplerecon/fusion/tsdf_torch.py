@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
-from simplerecon.native import load_kernel, run_parallel
+from simplerecon.core.native import load_kernel, run_parallel
 
 __all__ = ["TorchTSDFVolume"]
 
@@ -49,7 +49,7 @@ _MAX_BINS = 1 << 22  # largest bincount used for block deduplication (else: torc
 _NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
 
-# CPU kernels (simplerecon.native), used when a C compiler is available: the per-voxel update as
+# CPU kernels (simplerecon.core.native), used when a C compiler is available: the per-voxel update as
 # one vectorised loop with the same float32 arithmetic as ``_update_blocks`` (official rule, nearest
 # pixel; without its ~40 tensor passes), and block allocation with the boxes of ``_touched_blocks``.
 # Both give bit-identical volumes to the tensor ops (tests/fusion/test_tsdf.py).

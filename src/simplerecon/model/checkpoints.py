@@ -28,6 +28,7 @@ from typing import Any, Mapping, Optional, Union
 
 import torch
 
+from simplerecon.core.errors import CheckpointError
 from simplerecon.model.depth_model import DepthModel
 from simplerecon.model.presets import PRESET_ALIASES, PRESETS, ModelConfig, get_preset
 
@@ -36,9 +37,6 @@ __all__ = ["CheckpointError", "OfficialOptions", "build_model", "load_model", "s
 
 FORMAT_TAG = "simplerecon-model-v1"
 
-
-class CheckpointError(ValueError):
-    """A checkpoint could not be read or does not fit the architecture (message names the source)."""
 
 
 def build_model(config: Union[str, ModelConfig] = "hero", device: Union[str, torch.device] = "cpu", **overrides: Any) -> DepthModel:
@@ -388,7 +386,7 @@ def save_model(model: DepthModel, path: Union[str, os.PathLike]) -> Path:
     """
     from safetensors.torch import save_file
 
-    from simplerecon.io import atomic_path, atomic_write_text
+    from simplerecon.core.io import atomic_path, atomic_write_text
 
     path = Path(path)
     folder_mode = path.suffix != ".safetensors"

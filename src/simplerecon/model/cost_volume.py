@@ -33,8 +33,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from simplerecon import geometry
-from simplerecon.native import load_kernel, run_parallel
+from simplerecon.core import geometry
+from simplerecon.core.native import load_kernel, run_parallel
 
 __all__ = ["BackprojectBuffer", "ProjectBuffer", "DotProductVolume", "FeatureVolume", "mlp_input_width"]
 
@@ -502,7 +502,7 @@ class FeatureVolume(_PlaneSweep):
 # Fused dot-product warp kernel (CPU): bilinear warp of channels-last source features, dot product
 # with the reference features, source mask and sum over sources in one pass, so the sampled features
 # are never materialised. Plain C compiled once with the system C compiler and loaded with ctypes
-# (:mod:`simplerecon.native`); without a compiler (or with SIMPLERECON_NO_CKERNEL=1) the torch
+# (:mod:`simplerecon.core.native`); without a compiler (or with SIMPLERECON_NO_CKERNEL=1) the torch
 # implementation is used.
 
 _DOT_KERNEL_SRC = r"""

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from simplerecon import geometry
+from simplerecon.core import geometry
 from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
 from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
 from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
@@ -511,7 +511,7 @@ class DepthModel(nn.Module):
         """Batched :meth:`predict`: B references, each with its own list of sources (B results, leading B).
 
         ``flip_average``: also run every tuple mirrored left-right (images flipped, ``cx`` and the poses
-        mirrored with :func:`~simplerecon.geometry.flip_K` / :func:`~simplerecon.geometry.flip_pose`, the
+        mirrored with :func:`~simplerecon.core.geometry.flip_K` / :func:`~simplerecon.core.geometry.flip_pose`, the
         geometry the training flip uses), flip that depth back and return the geometric mean of the two
         depths (the network regresses log depth). Twice the compute. ``argmax_depth`` and ``mask`` are the
         unflipped pass's; ``outputs`` holds both passes (first B unflipped).

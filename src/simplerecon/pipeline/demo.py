@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from simplerecon.cli import UserError
+from simplerecon.core.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
     import trimesh
 
     from simplerecon.data.scan import resize_nearest
-    from simplerecon.evaluation.mesh import load_mesh
+    from simplerecon.core.mesh import load_mesh
     from simplerecon.pipeline.reconstruct import DEPTH_VMAX, latency_stats
     from simplerecon.viz import (
         HtmlReport,

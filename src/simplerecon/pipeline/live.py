@@ -86,7 +86,7 @@ class LiveReconstructor:
     def _resize(self, image: np.ndarray, K_33: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from PIL import Image
 
-        from simplerecon.geometry import scale_intrinsics
+        from simplerecon.core.geometry import scale_intrinsics
 
         h, w = image.shape[:2]
         if (w, h) == self.size:

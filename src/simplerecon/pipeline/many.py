@@ -23,8 +23,8 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
-from simplerecon.cli import UserError
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import UserError
+from simplerecon.core.errors import ScanError
 from simplerecon.pipeline.reconstruct import atomic_write_json, depth_file_stem, format_table
 
 log = logging.getLogger(__name__)
@@ -270,7 +270,7 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     table = format_table(rows + ([mean_row] if len(rows) > 1 else []), cols)
     result["rows"] = rows
     atomic_write_json(out_root / "scores.json", result)
-    from simplerecon.io import atomic_write_bytes
+    from simplerecon.core.io import atomic_write_bytes
 
     atomic_write_bytes(out_root / "summary.txt", (table + "\n").encode())
     result["table"] = table

@@ -34,8 +34,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 from PIL import Image
 
-import simplerecon.io as _io
-from simplerecon.cli import UserError
+import simplerecon.core.io as _io
+from simplerecon.core.errors import UserError
 from simplerecon.data.scan import FrameDroppedWarning, Scan, ScanError
 
 log = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ DEPTH_VMAX = 5.0
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as JSON (NaN written as null) atomically (:func:`simplerecon.io.atomic_write_json`)."""
+    """Write ``obj`` as JSON (NaN written as null) atomically (:func:`simplerecon.core.io.atomic_write_json`)."""
     return _io.atomic_write_json(path, _jsonable(obj), indent=2)
 
 

@@ -10,6 +10,7 @@ Overrides use dotted keys, e.g. ``data.batch_size=4`` or ``lr_steps=[700,800]``
 
 from __future__ import annotations
 
+from simplerecon.core.errors import ConfigError
 import dataclasses
 import json
 import math
@@ -21,9 +22,6 @@ from typing import Any, Sequence
 
 __all__ = ["DataConfig", "TrainConfig", "apply_overrides", "config_from_dict", "ConfigError"]
 
-
-class ConfigError(ValueError):
-    """A bad configuration value (message names the key)."""
 
 
 @dataclass
@@ -336,7 +334,7 @@ __all__ += ["data_config_names", "load_data_config"]
 
 def save_config(cfg: TrainConfig, path: str | Path) -> None:
     """Write the config as JSON atomically."""
-    from simplerecon.io import atomic_write_json
+    from simplerecon.core.io import atomic_write_json
 
     atomic_write_json(path, cfg.to_dict(), indent=2)
 

@@ -43,8 +43,8 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
 from simplerecon.data.scan import Frame, Scan, ScanError
-from simplerecon.geometry import flip_K, flip_pose
-from simplerecon.io import atomic_path
+from simplerecon.core.geometry import flip_K, flip_pose
+from simplerecon.core.io import atomic_path
 from simplerecon.model.depth_model import normalize_images, order_sources
 
 __all__ = [

@@ -9,6 +9,7 @@ they are matched *in order*, checking every shape; the classifier head (``_conv_
 
 from __future__ import annotations
 
+from simplerecon.core.errors import WeightsUnavailable
 import logging
 from pathlib import Path
 
@@ -28,9 +29,6 @@ log = logging.getLogger(__name__)
 
 _HEAD_PREFIXES = ("_conv_head.", "_bn1.", "_fc.")
 
-
-class WeightsUnavailable(RuntimeError):
-    """The ImageNet weight package is not installed or its file is unusable."""
 
 
 def lite0_imagenet_state_dict() -> dict[str, torch.Tensor]:

@@ -23,7 +23,7 @@ from typing import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
-from simplerecon.geometry import backproject_depth, invert_pose, normals_from_depth, project_points, sobel_gradients
+from simplerecon.core.geometry import backproject_depth, invert_pose, normals_from_depth, project_points, sobel_gradients
 
 __all__ = [
     "LossWeights",
@@ -129,7 +129,7 @@ def gradient_loss(depth_pred_b1hw: torch.Tensor, depth_gt_b1hw: torch.Tensor, nu
 def normals_loss(normals_pred_b3hw: torch.Tensor, normals_gt_b3hw: torch.Tensor) -> torch.Tensor:
     """Paper Eq. 4: mean over pixels with both normals finite of 0.5 · (1 - n̂·n). Scalar.
 
-    Normals are unit vectors [B, 3, H, W] (e.g. :func:`simplerecon.geometry.normals_from_depth`).
+    Normals are unit vectors [B, 3, H, W] (e.g. :func:`simplerecon.core.geometry.normals_from_depth`).
     """
     m = torch.isfinite(normals_gt_b3hw).all(1, keepdim=True) & torch.isfinite(normals_pred_b3hw).all(1, keepdim=True)
     zero = torch.zeros_like(normals_gt_b3hw)

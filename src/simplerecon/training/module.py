@@ -384,7 +384,7 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
 def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> dict[str, Any]:
     """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name."""
     from simplerecon.data.formats import list_scans, load_scan
-    from simplerecon.data.scan import ScanError
+    from simplerecon.core.errors import ScanError
 
     root = Path(root)
     paths = [root / n for n in names] if names else list_scans(root)
@@ -411,7 +411,7 @@ def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: in
     with nothing usable is a :class:`ScanError` that does the same. ``numbered``: the file's
     ``read_tuples_numbered`` lines when already read.
     """
-    from simplerecon.data.scan import ScanError
+    from simplerecon.core.errors import ScanError
     from simplerecon.data.tuples import read_tuples_numbered
 
     kept, bad, other_scans = [], [], 0
@@ -528,7 +528,7 @@ class DepthDataModule(pl.LightningDataModule):
         return load_scans(root, names, self.cfg.data.format)
 
     def setup(self, stage: str | None = None) -> None:
-        from simplerecon.data.scan import ScanError
+        from simplerecon.core.errors import ScanError
         from simplerecon.training.data import FrameCache, TupleDataset
 
         d = self.cfg.data

@@ -176,7 +176,7 @@ def normals_to_rgb(normals_3hw: np.ndarray) -> np.ndarray:
 
     Uses the usual normal-map look (OpenGL axes, z towards the viewer): colour =
     ((−n_x, n_y, n_z) + 1) / 2 · 255. A wall facing the camera has n = (0, 0, 1) in the
-    convention of :func:`simplerecon.geometry.normals_from_depth` and is drawn (128, 128, 255);
+    convention of :func:`simplerecon.core.geometry.normals_from_depth` and is drawn (128, 128, 255);
     a floor seen by a level camera (n = (0, 1, 0), y down) is drawn (128, 255, 128).
     Non-finite normals are black.
     """
@@ -192,9 +192,9 @@ def normals_to_rgb(normals_3hw: np.ndarray) -> np.ndarray:
 def depth_normals_rgb(depth_hw: np.ndarray, K_33: np.ndarray) -> np.ndarray:
     """Normal map of a depth map [H, W] (metres, NaN invalid) with intrinsics K [3, 3] at its size.
 
-    Normals come from :func:`simplerecon.geometry.normals_from_depth` (blurred depth, camera frame).
+    Normals come from :func:`simplerecon.core.geometry.normals_from_depth` (blurred depth, camera frame).
     """
-    from simplerecon.geometry import normals_from_depth
+    from simplerecon.core.geometry import normals_from_depth
 
     d = torch.from_numpy(np.asarray(depth_hw, np.float32))[None, None]
     K = np.eye(4)

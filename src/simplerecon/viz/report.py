@@ -16,7 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 from PIL import Image
 
-from simplerecon.io import atomic_write_bytes  # re-exported (public name of this module)
+from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module)
 
 __all__ = ["HtmlReport", "png_bytes", "save_png", "atomic_write_bytes"]
 

@@ -9,7 +9,7 @@ from typing import Iterable
 
 import numpy as np
 
-from simplerecon.io import atomic_path
+from simplerecon.core.io import atomic_path
 
 __all__ = ["write_video", "has_mp4_writer"]
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from simplerecon.data.formats._common import FrameEntry, build_frames, list_files
 from simplerecon.data.scan import Scan, ScanError, assemble_scan
-from simplerecon.geometry import make_K, rotation_matrix
+from simplerecon.core.geometry import make_K, rotation_matrix
 
 SEVENSCENES_K = make_K(525.0, 525.0, 320.0, 240.0, size4=False)
 SEVENSCENES_RAW_DEPTH_K = make_K(585.0, 585.0, 320.0, 240.0, size4=False)

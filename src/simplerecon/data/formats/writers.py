@@ -16,8 +16,9 @@ from typing import Sequence
 import numpy as np
 from PIL import Image
 
-from simplerecon.geometry import invert_pose
-from simplerecon.io import atomic_path, atomic_write_text
+from simplerecon.core.geometry import invert_pose
+from simplerecon.core.image import depth_to_uint16, write_depth_png  # re-exported here
+from simplerecon.core.io import atomic_path, atomic_write_text
 
 
 def write_text(path: Path, text: str) -> None:
@@ -41,18 +42,8 @@ def write_image(path: Path, img: np.ndarray) -> None:
         im.save(tmp, format=fmt, **opts)
 
 
-def depth_to_uint16(depth_m: np.ndarray, depth_scale: float = 1000.0) -> np.ndarray:
-    """Metres (NaN/<=0 invalid) to uint16 in ``depth_scale`` units per metre, 0 = invalid."""
-    d = np.asarray(depth_m, dtype=np.float64) * depth_scale
-    d = np.where(np.isfinite(d) & (d > 0), np.round(d), 0)
-    return np.clip(d, 0, 65535).astype(np.uint16)
 
 
-def write_depth_png(path: Path, depth_m: np.ndarray, depth_scale: float = 1000.0) -> None:
-    """Write depth (metres) as a 16-bit PNG."""
-    im = Image.fromarray(depth_to_uint16(depth_m, depth_scale))
-    with atomic_path(path) as tmp:
-        im.save(tmp, format="PNG")
 
 
 def _K44(K: np.ndarray) -> np.ndarray:

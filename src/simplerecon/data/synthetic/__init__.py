@@ -35,7 +35,7 @@ def scene_name(seed: int) -> str:
 def scannet_intrinsics(width: int, height: int, focal_640: float = SCANNET_FOCAL_640) -> np.ndarray:
     """ScanNet-like 3×3 pinhole K (pixels) for ``width`` × ``height``: fx = focal·W/640,
     fy = focal·H/480, principal point at the image centre (pixel-corner origin)."""
-    from simplerecon.geometry import make_K
+    from simplerecon.core.geometry import make_K
 
     return make_K(focal_640 * width / 640.0, focal_640 * height / 480.0, width / 2.0, height / 2.0, size4=False)
 
@@ -176,7 +176,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     import json
     from dataclasses import asdict
 
-    from simplerecon.io import atomic_write_bytes
+    from simplerecon.core.io import atomic_write_bytes
 
     scene_dir = Path(out_root) / scene_name(cfg.seed)
     settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}
@@ -229,8 +229,8 @@ def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None)
 
     from simplerecon.data.formats import load_scan
     from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
-    from simplerecon.evaluation.visibility import crop_to_observed
-    from simplerecon.io import atomic_write_bytes
+    from simplerecon.core.mesh import crop_to_observed
+    from simplerecon.core.io import atomic_write_bytes
 
     scene_dir = Path(scene_dir)
     scan = load_scan(scene_dir, format="scannet")

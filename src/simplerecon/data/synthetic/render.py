@@ -24,7 +24,7 @@ import os
 import numpy as np
 
 from simplerecon.data.synthetic.room import Room
-from simplerecon.geometry import invert_pose
+from simplerecon.core.geometry import invert_pose
 
 __all__ = ["Renderer", "make_renderer", "camera_effects", "available_backends"]
 

@@ -20,7 +20,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from simplerecon.data.synthetic.room import Box3, Room
-from simplerecon.geometry import rotation_matrix
+from simplerecon.core.geometry import rotation_matrix
 
 __all__ = ["FreeSpace", "free_space", "make_trajectory", "look_at"]
 

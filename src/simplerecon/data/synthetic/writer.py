@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from simplerecon.io import atomic_write_bytes  # re-exported (public name of this module)
+from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module)
 
 __all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name", "full_mesh_path", "gt_mesh_path"]
 
@@ -113,7 +113,7 @@ def write_mesh(scene_dir: Path, mesh, max_edge: float | None = 0.1) -> Path:
     at most ``max_edge`` metres so that vertex-based metrics see the whole surface."""
     import trimesh
 
-    from simplerecon.evaluation.mesh import subdivide_mesh
+    from simplerecon.core.mesh import subdivide_mesh
 
     if max_edge:
         mesh = subdivide_mesh(mesh, max_edge)

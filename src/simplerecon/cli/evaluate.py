@@ -80,7 +80,7 @@ def _write_outputs(out_dir: Path, stem: str, result: dict, table: str) -> tuple[
 
 
 def _pair(preds: list[Path], others: list[Path] | None, name: str, allow_broadcast_one: bool = True) -> list:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
 
     if others is None:
         return [None] * len(preds)
@@ -96,7 +96,7 @@ def _read_pred_depth(path: Path):
     import numpy as np
     from PIL import Image
 
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
 
     try:
         if path.suffix == ".npz":
@@ -136,7 +136,7 @@ def _pred_files(pred_dir: Path) -> dict[str, Path]:
 
 
 def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.evaluation.depth import depth_metrics
 
     if not pred_dir.is_dir():
@@ -181,7 +181,7 @@ def _depth_table(res: dict) -> str:
 
 
 def _run_depth(args) -> int:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.data.formats import list_scans, load_scan
     from simplerecon.evaluation.depth import average_scenes
 
@@ -228,7 +228,7 @@ def _find_gt(gt_dir: Path, scene: str) -> Path | None:
 
 def _mesh_jobs(args) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
     """(scene, pred, gt, scan_path, visibility) for every scene to evaluate."""
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
 
     scans = _pair(args.pred, args.scan, "scan")
     vis = _pair(args.pred, args.visibility, "visibility")
@@ -280,7 +280,7 @@ def _mesh_table(res: dict, protocol: str) -> str:
 
 
 def _run_mesh(args) -> int:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.data.formats import load_scan
     from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh
 

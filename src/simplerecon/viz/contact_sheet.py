@@ -1,6 +1,6 @@
 """Contact sheet of synthetic scans: colour and colourised depth of a few frames per scene.
 
-    python -m simplerecon.data.synthetic.sheet OUT.png [--scenes 4] [--seed 0] [--frames 120]
+    python -m simplerecon.viz.contact_sheet OUT.png [--scenes 4] [--seed 0] [--frames 120]
 
 generates the scenes (in a temporary folder, 320x240) and writes the sheet atomically.
 """
@@ -20,7 +20,7 @@ from PIL import Image
 def contact_sheet(scan_dirs: Sequence[Path], frames_per_scan: int = 3, thumb: tuple[int, int] = (256, 192), max_depth: float = 6.0) -> np.ndarray:
     """uint8 RGB image: one row per scan, ``frames_per_scan`` (colour | depth) pairs spread
     over the scan; depth colourised on a fixed 0..``max_depth`` m scale (turbo)."""
-    from simplerecon import load_scan
+    from simplerecon.data.formats import load_scan
     from simplerecon.viz.colormaps import depth_to_rgb, label_image
 
     rows = []
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-scan", type=int, default=3)
     args = ap.parse_args(argv)
     from simplerecon.data.synthetic import SynthConfig, run_jobs
-    from simplerecon.io import atomic_write_bytes
+    from simplerecon.core.io import atomic_write_bytes
 
     with tempfile.TemporaryDirectory() as tmp:
         cfgs = [SynthConfig(args.seed + k, args.frames, 320, 240) for k in range(args.scenes)]

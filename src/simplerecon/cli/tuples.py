@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     import warnings
     from pathlib import Path
 
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.data.formats import detect_format, list_scans, load_scan
     from simplerecon.data.scan import FrameDroppedWarning
     from simplerecon.data.tuples import make_tuples, write_tuples

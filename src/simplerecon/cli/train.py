@@ -74,7 +74,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def build_config(args: argparse.Namespace, need_train_data: bool = True):
     """TrainConfig from the parsed arguments (``--config`` file, then flags, then ``--set``).
     ``need_train_data=False`` (``--validate``): only the validation data is required."""
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.training.config import ConfigError, TrainConfig, apply_overrides, config_from_dict
 
     try:
@@ -154,7 +154,7 @@ def build_config(args: argparse.Namespace, need_train_data: bool = True):
 
 
 def run(args: argparse.Namespace) -> int:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
 
     if args.export:
         from simplerecon.training.train import export_checkpoint

@@ -1,8 +1,10 @@
 """The ``simplerecon`` console command.
 
 Each subcommand lives in its own module that defines ``add_parser(subparsers)``; the parser
-it adds sets ``func`` (called with the parsed namespace, returning an exit code). Modules keep
-heavy imports inside ``func`` so ``simplerecon --help`` is instant.
+it adds sets ``func`` (called with the parsed namespace, returning an exit code). Command modules import
+only argparse and config dataclasses at the top and the heavy layers inside ``func``, so
+``simplerecon --help`` does not import torch. Errors of the package's hierarchy
+(:class:`~simplerecon.core.errors.SimpleReconError`) become one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -18,22 +20,20 @@ import importlib
 import logging
 import sys
 
-from simplerecon.data.scan import ScanError
+from simplerecon.core.errors import SimpleReconError, UserError
+
+__all__ = ["COMMANDS", "UserError", "build_parser", "main"]
 
 # name -> module; order is the order of ``--help``.
 COMMANDS: dict[str, str] = {
-    "demo": "simplerecon.pipeline.demo_cli",
-    "reconstruct": "simplerecon.pipeline.reconstruct_cli",
-    "live": "simplerecon.pipeline.live_cli",
-    "synth": "simplerecon.data.synthetic.cli",
-    "tuples": "simplerecon.data.tuples_cli",
-    "evaluate": "simplerecon.evaluation.cli",
-    "train": "simplerecon.training.cli",
+    "demo": "simplerecon.cli.demo",
+    "reconstruct": "simplerecon.cli.reconstruct",
+    "live": "simplerecon.cli.live",
+    "synth": "simplerecon.cli.synth",
+    "tuples": "simplerecon.cli.tuples",
+    "evaluate": "simplerecon.cli.evaluate",
+    "train": "simplerecon.cli.train",
 }
-
-
-class UserError(Exception):
-    """An error caused by the user's input: printed as one line, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         return int(args.func(args) or 0)
-    except (UserError, ScanError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
+    except (SimpleReconError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
         print(f"simplerecon {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -32,9 +32,9 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.data.formats import load_scan
-    from simplerecon.data.scan import ScanError
+    from simplerecon.core.errors import ScanError
     from simplerecon.pipeline.live import LiveReconstructor
     from simplerecon.pipeline.reconstruct import (
         check_output_dir,

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.data.synthetic import SCANNET_FOCAL_640, SynthConfig, run_jobs
 
     if args.scenes < 1:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from simplerecon.cli import UserError
+from simplerecon.core.errors import UserError
 
 
 def _positive_float(s: str) -> float:

@@ -24,7 +24,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from simplerecon.cli import UserError
+    from simplerecon.core.errors import UserError
     from simplerecon.pipeline.demo import DEMO_FRAMES, DEMO_SIZE, run_demo
     from simplerecon.pipeline.reconstruct import configure_threads, format_table
 
