@@ -34,12 +34,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
     args = ap.parse_args()
+    from simplerecon.core.geometry import make_K, pose_distance, relative_pose, rotation_matrix
     from simplerecon.data.formats import load_scan
     from simplerecon.data.formats.writers import write_scannet
     from simplerecon.data.keyframes import select_sources
     from simplerecon.data.scan import read_color, read_depth_raw
     from simplerecon.data.tuples import dense_tuples
-    from simplerecon.geometry import make_K, pose_distance, relative_pose, rotation_matrix
 
     n = args.frames
     rng = np.random.default_rng(0)

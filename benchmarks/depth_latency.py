@@ -43,9 +43,9 @@ REFERENCE_CPU = {"hero": 13.9, "hero_fast_official": 11.8, "dot_product": 3.1}  
 
 
 def _load(preset: str, device: str):
-    import torch
 
     from fixture_weights import load_fixture, normalised_images, official_state_dict
+
     from simplerecon.model import build_model, load_model
 
     fx = load_fixture()
@@ -56,7 +56,11 @@ def _load(preset: str, device: str):
         model = build_model("dot_product", device=device)
         model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("cost_volume.mlp")})
     I = fx["inputs"]
-    inputs = (normalised_images(I["images_u8"])[None].to(device), I["K_full"][None].to(device), I["world_T_cam"][None].to(device))
+    inputs = (
+        normalised_images(I["images_u8"])[None].to(device),
+        I["K_full"][None].to(device),
+        I["world_T_cam"][None].to(device),
+    )
     return model, inputs
 
 
@@ -102,8 +106,11 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
         cpu_times.append(time.process_time() - c0)
-    peak = (torch.cuda.max_memory_allocated() / 1024**3) if device == "cuda" else (
-        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2)
+    peak = (
+        (torch.cuda.max_memory_allocated() / 1024**3)
+        if device == "cuda"
+        else (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2)
+    )
     cache = Path(os.environ.get("SR_BENCH_CACHE", "/tmp")) / f"sr_bench_ref_{preset}_{device}.pt"
     if path == "straightforward" and precision == "fp32":
         ref = {k: out[k].float().cpu() for k in ("log_depth_s0", "argmax_depth")}
@@ -115,9 +122,19 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
             ref = model(images, K, T, fast=False)
     err = (out["log_depth_s0"].float().cpu() - ref["log_depth_s0"].cpu()).abs().max().item()
     arg = (out["argmax_depth"].cpu() == ref["argmax_depth"].cpu()).float().mean().item()
-    return {"preset": preset, "path": path, "precision": precision, "device": device, "latency_s": sorted(times)[len(times) // 2],
-            "cpu_s": sorted(cpu_times)[len(cpu_times) // 2], "load1": os.getloadavg()[0],
-            "peak_gb": peak, "rss_before_gb": rss0, "max_abs_dlogdepth": err, "argmax_equal": arg}
+    return {
+        "preset": preset,
+        "path": path,
+        "precision": precision,
+        "device": device,
+        "latency_s": sorted(times)[len(times) // 2],
+        "cpu_s": sorted(cpu_times)[len(cpu_times) // 2],
+        "load1": os.getloadavg()[0],
+        "peak_gb": peak,
+        "rss_before_gb": rss0,
+        "max_abs_dlogdepth": err,
+        "argmax_equal": arg,
+    }
 
 
 def main() -> int:
@@ -127,10 +144,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--presets", default="hero,dot_product")
     ap.add_argument("--skip-straightforward", action="store_true", help="omit the slow baseline rows")
-    ap.add_argument("--rows", default=None,
-                    help="only these rows, e.g. 'hero:straightforward:fp32,hero:fast:fp32' (PRESET:PATH:PRECISION)")
-    ap.add_argument("--baseline-src", default=None,
-                    help="directory whose src/ holds a baseline simplerecon: each row also runs with it (same run)")
+    ap.add_argument(
+        "--rows",
+        default=None,
+        help="only these rows, e.g. 'hero:straightforward:fp32,hero:fast:fp32' (PRESET:PATH:PRECISION)",
+    )
+    ap.add_argument(
+        "--baseline-src",
+        default=None,
+        help="directory whose src/ holds a baseline simplerecon: each row also runs with it (same run)",
+    )
     ap.add_argument("--one", nargs=3, metavar=("PRESET", "PATH", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -139,7 +162,13 @@ def main() -> int:
     if args.device == "cpu":
         paths = [("straightforward", "fp32"), ("fast", "fp32"), ("fast", "bf16"), ("streaming", "fp32")]
     else:
-        paths = [("straightforward", "fp32"), ("fast", "fp32"), ("fast", "fp16"), ("fast", "bf16"), ("streaming", "fp16")]
+        paths = [
+            ("straightforward", "fp32"),
+            ("fast", "fp32"),
+            ("fast", "fp16"),
+            ("fast", "bf16"),
+            ("streaming", "fp16"),
+        ]
     if args.skip_straightforward:
         paths = [p for p in paths if p[0] != "straightforward"]
     todo = [(preset, path, prec) for preset in args.presets.split(",") for path, prec in paths]
@@ -149,19 +178,37 @@ def main() -> int:
     rows, base_rows = [], {}
 
     def measure(preset, path, prec, src=None):
-        cmd = [sys.executable, __file__, "--device", args.device, "--threads", str(args.threads),
-               "--repeats", str(args.repeats), "--one", preset, path, prec]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--device",
+            args.device,
+            "--threads",
+            str(args.threads),
+            "--repeats",
+            str(args.repeats),
+            "--one",
+            preset,
+            path,
+            prec,
+        ]
         env = {**os.environ, "HF_HUB_OFFLINE": "1"}
         if src is not None:
             env["PYTHONPATH"] = os.pathsep.join([str(Path(src) / "src"), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
             env["SR_BENCH_CACHE"] = str(Path(src))  # its own straightforward reference
         res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if res.returncode != 0:
-            print(f"{preset} {path} {prec}{' (baseline)' if src else ''}: failed\n{res.stderr[-2000:]}", file=sys.stderr)
+            print(
+                f"{preset} {path} {prec}{' (baseline)' if src else ''}: failed\n{res.stderr[-2000:]}", file=sys.stderr
+            )
             return None
         r = json.loads(res.stdout.strip().splitlines()[-1])
-        print(f"  measured {preset} {path} {prec}{' (baseline)' if src else ''}: {r['latency_s']:.3f} s, "
-              f"CPU {r['cpu_s']:.2f} s", file=sys.stderr, flush=True)
+        print(
+            f"  measured {preset} {path} {prec}{' (baseline)' if src else ''}: {r['latency_s']:.3f} s, "
+            f"CPU {r['cpu_s']:.2f} s",
+            file=sys.stderr,
+            flush=True,
+        )
         return r
 
     for preset, path, prec in todo:
@@ -176,13 +223,19 @@ def main() -> int:
 
     dev_name = torch.cuda.get_device_name(0) if args.device == "cuda" else f"CPU, {args.threads} threads"
     load_after = os.getloadavg()
-    print(f"\nSimpleRecon depth latency, 512x384, 8 views, batch 1, {dev_name}, median of {args.repeats}; "
-          f"load average (1/5/15 min) before {'/'.join(f'{x:.1f}' for x in load_before)}, "
-          f"after {'/'.join(f'{x:.1f}' for x in load_after)}\n")
-    print("CPU s: process CPU time of the forward (all threads); under load, wall time inflates but CPU time much less.\n")
+    print(
+        f"\nSimpleRecon depth latency, 512x384, 8 views, batch 1, {dev_name}, median of {args.repeats}; "
+        f"load average (1/5/15 min) before {'/'.join(f'{x:.1f}' for x in load_before)}, "
+        f"after {'/'.join(f'{x:.1f}' for x in load_after)}\n"
+    )
+    print(
+        "CPU s: process CPU time of the forward (all threads); under load, wall time inflates but CPU time much less.\n"
+    )
     extra_h = " baseline latency (s) | baseline CPU s | speed-up vs baseline |" if base_rows else ""
-    print("| model | path | precision | latency (s) | vs straightforward | CPU s | load (1 min) | peak mem (GB) "
-          f"| max abs Δ log depth vs fp32 | argmax equal |{extra_h}")
+    print(
+        "| model | path | precision | latency (s) | vs straightforward | CPU s | load (1 min) | peak mem (GB) "
+        f"| max abs Δ log depth vs fp32 | argmax equal |{extra_h}"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if base_rows else ""))
     for r in rows:
         base = next((b for b in rows if b["preset"] == r["preset"] and b["path"] == "straightforward"), None)
@@ -191,14 +244,24 @@ def main() -> int:
         extra = ""
         if base_rows:
             b = base_rows.get((r["preset"], r["path"], r["precision"]))
-            extra = (f" {b['latency_s']:.3f} | {b['cpu_s']:.2f} | {b['latency_s'] / r['latency_s']:.2f}x wall, "
-                     f"{b['cpu_s'] / r['cpu_s']:.2f}x CPU |") if b else " - | - | - |"
-        print(f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['cpu_s']:.2f} "
-              f"| {r['load1']:.1f} | {r['peak_gb']:.2f} ({mem_kind}) "
-              f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |{extra}")
+            extra = (
+                (
+                    f" {b['latency_s']:.3f} | {b['cpu_s']:.2f} | {b['latency_s'] / r['latency_s']:.2f}x wall, "
+                    f"{b['cpu_s'] / r['cpu_s']:.2f}x CPU |"
+                )
+                if b
+                else " - | - | - |"
+            )
+        print(
+            f"| {r['preset']} | {r['path']} | {r['precision']} | {r['latency_s']:.3f} | {ratio} | {r['cpu_s']:.2f} "
+            f"| {r['load1']:.1f} | {r['peak_gb']:.2f} ({mem_kind}) "
+            f"| {r['max_abs_dlogdepth']:.2e} | {100 * r['argmax_equal']:.2f} % |{extra}"
+        )
     if args.device == "cpu":
-        print(f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "
-              f"its fast path {REFERENCE_CPU['hero_fast_official']} s, dot-product {REFERENCE_CPU['dot_product']} s.")
+        print(
+            f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "
+            f"its fast path {REFERENCE_CPU['hero_fast_official']} s, dot-product {REFERENCE_CPU['dot_product']} s."
+        )
     return 0
 
 

@@ -40,8 +40,14 @@ def main() -> None:
             for tup in default_tuples(scan)[:: args.every]:
                 fr = [scan[scan.index_of(i)] for i in (tup.ref, *tup.sources)]
                 col = [f.load_color(model.image_size) for f in fr]
-                inputs = (np.asarray(col[0][0]), col[0][1], fr[0].world_T_cam, [np.asarray(c) for c, _ in col[1:]],
-                          np.stack([k for _, k in col[1:]]), np.stack([f.world_T_cam for f in fr[1:]]))
+                inputs = (
+                    np.asarray(col[0][0]),
+                    col[0][1],
+                    fr[0].world_T_cam,
+                    [np.asarray(c) for c, _ in col[1:]],
+                    np.stack([k for _, k in col[1:]]),
+                    np.stack([f.world_T_cam for f in fr[1:]]),
+                )
                 with torch.inference_mode():
                     a = model.predict(*inputs, fast=False)
                     b = model.predict(*inputs, fast=True)

@@ -7,7 +7,7 @@ repeat, the per-frame time the mean of those over all frames after two warm-up f
 other jobs on a shared machine: a burst of load hits both backends, and the best repeat drops it).
 Memory is the voxel storage each backend holds at the end; mesh extraction is a full (cold)
 extraction, and an incremental one after one more frame. The dense reference runs once. On CPU the
-torch backend's voxel update is a C loop when a compiler is available (``simplerecon.native``);
+torch backend's voxel update is a C loop when a compiler is available (``simplerecon.core.native``);
 "torch ops" times the same backend with its tensor-op update (the path a GPU runs).
 
 ``--threads``: ``torch.set_num_threads`` (torch's intra-op threads). Open3D's kernels have their
@@ -33,10 +33,10 @@ import torch
 import trimesh
 
 from simplerecon import load_scan
+from simplerecon.core.geometry import invert_pose
 from simplerecon.data.synthetic import generate_scan
 from simplerecon.fusion import TSDFFuser
 from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
-from simplerecon.geometry import invert_pose
 
 
 def _sync(device: str) -> None:
@@ -83,12 +83,16 @@ def time_interleaved(fusers: dict, frames, device: str, repeats: int) -> tuple[d
                 wall[k][i] = min(wall[k][i], time.perf_counter() - t0)
                 cpu[k][i] = min(cpu[k][i], time.process_time() - c0)
         last = live
-    return ({k: 1000 * float(v.mean()) for k, v in wall.items()},
-            {k: 1000 * float(v.mean()) for k, v in cpu.items()}, last)
+    return (
+        {k: 1000 * float(v.mean()) for k, v in wall.items()},
+        {k: 1000 * float(v.mean()) for k, v in cpu.items()},
+        last,
+    )
 
 
 def run(frames, bounds, voxel: float, device: str, o3d_device: str, repeats: int = 3) -> dict:
     out = {}
+
     def ops_only():  # the torch backend without its C voxel-update kernel (the GPU code path)
         f = TSDFFuser(voxel_size=voxel, backend="torch", device=device)
         f.volume.use_kernel = False
@@ -160,12 +164,32 @@ def main(argv=None) -> int:
     except ImportError:
         o3d_device = "cpu"
     dev_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} threads"
-    print(f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
-          f"({dev_name}), Open3D on {o3d_device}; {args.repeats} interleaved repeats; "
-          f"load average {os.getloadavg()[0]:.2f} at start")
-    cols = ["depth", "voxel", "torch ms", "o3d ms", "dense ms", "torch/o3d", "torch ops ms", "dense/torch", "torch cpu ms",
-            "o3d cpu ms", "cpu torch/o3d", "torch MB", "o3d MB",
-            "dense MB", "blocks", "mesh torch ms", "inc mesh ms", "mesh o3d-native ms", "mesh dense ms"]
+    print(
+        f"# TSDF fusion benchmark: {len(scan.frames)} frames of {scan.name}; torch/dense on {args.device} "
+        f"({dev_name}), Open3D on {o3d_device}; {args.repeats} interleaved repeats; "
+        f"load average {os.getloadavg()[0]:.2f} at start"
+    )
+    cols = [
+        "depth",
+        "voxel",
+        "torch ms",
+        "o3d ms",
+        "dense ms",
+        "torch/o3d",
+        "torch ops ms",
+        "dense/torch",
+        "torch cpu ms",
+        "o3d cpu ms",
+        "cpu torch/o3d",
+        "torch MB",
+        "o3d MB",
+        "dense MB",
+        "blocks",
+        "mesh torch ms",
+        "inc mesh ms",
+        "mesh o3d-native ms",
+        "mesh dense ms",
+    ]
     rows = []
     for size in [(256, 192), (640, 480)]:
         frames = []
@@ -174,15 +198,29 @@ def main(argv=None) -> int:
             frames.append((d, K, fr.world_T_cam))
         for voxel in (0.04, 0.02):
             r = run(frames, bounds, voxel, args.device, o3d_device, args.repeats)
-            rows.append([
-                f"{size[0]}x{size[1]}", f"{voxel * 100:.0f} cm", f"{r['torch_ms']:.1f}", f"{r['o3d_ms']:.1f}",
-                f"{r['dense_ms']:.1f}", f"{r['torch_ms'] / r['o3d_ms']:.2f}", f"{r['ops_ms']:.1f}",
-                f"{r['dense_ms'] / r['torch_ms']:.2f}",
-                f"{r['torch_cpu_ms']:.1f}", f"{r['o3d_cpu_ms']:.1f}", f"{r['torch_cpu_ms'] / r['o3d_cpu_ms']:.2f}",
-                f"{r['torch_MB']:.1f}", f"{r['o3d_MB']:.1f}", f"{r['dense_MB']:.1f}", str(r["blocks"]),
-                f"{r['torch_mesh_ms']:.0f}", f"{r['torch_inc_mesh_ms']:.0f}", f"{r['o3d_native_mesh_ms']:.0f}",
-                f"{r['dense_mesh_ms']:.0f}",
-            ])
+            rows.append(
+                [
+                    f"{size[0]}x{size[1]}",
+                    f"{voxel * 100:.0f} cm",
+                    f"{r['torch_ms']:.1f}",
+                    f"{r['o3d_ms']:.1f}",
+                    f"{r['dense_ms']:.1f}",
+                    f"{r['torch_ms'] / r['o3d_ms']:.2f}",
+                    f"{r['ops_ms']:.1f}",
+                    f"{r['dense_ms'] / r['torch_ms']:.2f}",
+                    f"{r['torch_cpu_ms']:.1f}",
+                    f"{r['o3d_cpu_ms']:.1f}",
+                    f"{r['torch_cpu_ms'] / r['o3d_cpu_ms']:.2f}",
+                    f"{r['torch_MB']:.1f}",
+                    f"{r['o3d_MB']:.1f}",
+                    f"{r['dense_MB']:.1f}",
+                    str(r["blocks"]),
+                    f"{r['torch_mesh_ms']:.0f}",
+                    f"{r['torch_inc_mesh_ms']:.0f}",
+                    f"{r['o3d_native_mesh_ms']:.0f}",
+                    f"{r['dense_mesh_ms']:.0f}",
+                ]
+            )
             print("  done", rows[-1][:2], file=sys.stderr, flush=True)
     widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(cols)]
     print("| " + " | ".join(c.ljust(w) for c, w in zip(cols, widths)) + " |")
@@ -192,7 +230,9 @@ def main(argv=None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
     print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). 'torch ops': the torch backend")
     print("without its C voxel-update kernel (CPU only; the code path a GPU runs). torch MB / o3d MB: allocated")
-    print("voxel storage (capacity; torch: + block index and work buffers); 'inc mesh': extraction after one more frame.")
+    print(
+        "voxel storage (capacity; torch: + block index and work buffers); 'inc mesh': extraction after one more frame."
+    )
     if tmp is not None:
         tmp.cleanup()
     return 0

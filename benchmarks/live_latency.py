@@ -66,15 +66,27 @@ def main(argv=None) -> int:
     for label, lat in (("recompute features (baseline)", base), ("feature cache (new)", new)):
         for stage in ("depth", "fusion", "mesh_update"):
             s = lat[stage]
-            rows.append({"run": label, "stage": stage, "n": s["n"], "p50_ms": s["p50_ms"], "p95_ms": s["p95_ms"],
-                         "mean_ms": s["mean_ms"]})
-    print(f"model {model.config.name} {model.image_size[0]}x{model.image_size[1]}, {model.config.num_views} views; "
-          f"scan {len(frames)} frames {w}x{h}, {new['keyframes']} keyframes; device {args.device}, "
-          f"{args.threads} threads")
+            rows.append(
+                {
+                    "run": label,
+                    "stage": stage,
+                    "n": s["n"],
+                    "p50_ms": s["p50_ms"],
+                    "p95_ms": s["p95_ms"],
+                    "mean_ms": s["mean_ms"],
+                }
+            )
+    print(
+        f"model {model.config.name} {model.image_size[0]}x{model.image_size[1]}, {model.config.num_views} views; "
+        f"scan {len(frames)} frames {w}x{h}, {new['keyframes']} keyframes; device {args.device}, "
+        f"{args.threads} threads"
+    )
     print(format_table(rows, ["run", "stage", "n", "p50_ms", "p95_ms", "mean_ms"]))
     if base["depth"]["n"] and new["depth"]["n"]:
-        print(f"depth p50 speed-up with the feature cache: {base['depth']['p50_ms'] / new['depth']['p50_ms']:.2f}x "
-              f"(mean {base['depth']['mean_ms'] / new['depth']['mean_ms']:.2f}x)")
+        print(
+            f"depth p50 speed-up with the feature cache: {base['depth']['p50_ms'] / new['depth']['p50_ms']:.2f}x "
+            f"(mean {base['depth']['mean_ms'] / new['depth']['mean_ms']:.2f}x)"
+        )
     return 0
 
 

@@ -74,7 +74,9 @@ def main() -> None:
     print(f"\n| method | best of {args.repeats} (s) | speed-up vs baseline | acc (cm) | comp (cm) | F |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, t, r in rows:
-        print(f"| {name} | {t:.2f} | {base / t:.2f}x | {100 * r['acc']:.3f} | {100 * r['comp']:.3f} | {r['fscore']:.3f} |")
+        print(
+            f"| {name} | {t:.2f} | {base / t:.2f}x | {100 * r['acc']:.3f} | {100 * r['comp']:.3f} | {r['fscore']:.3f} |"
+        )
     ours = rows[-1][1]
     print(f"\ntarget < 10 s: {'met' if ours < 10 else 'NOT met'} ({ours:.2f} s)")
 

@@ -40,7 +40,16 @@ def bench(backend: str, width: int, height: int, frames: int, seed: int, out: Pa
     cpu = (time.process_time() - c0) / frames
     sc.renderer.close()
     per = (t_frame + t_write) / frames
-    return {"what": backend, "size": f"{width}x{height}", "setup": setup, "frame": t_frame / frames, "write": t_write / frames, "cpu": cpu, "fps": 1.0 / per, "t300": setup + 300 * per}
+    return {
+        "what": backend,
+        "size": f"{width}x{height}",
+        "setup": setup,
+        "frame": t_frame / frames,
+        "write": t_write / frames,
+        "cpu": cpu,
+        "fps": 1.0 / per,
+        "t300": setup + 300 * per,
+    }
 
 
 def full_run(width: int, height: int, seed: int, out: Path) -> dict:
@@ -50,7 +59,16 @@ def full_run(width: int, height: int, seed: int, out: Path) -> dict:
     t0 = time.perf_counter()
     generate_scan(out / "full", seed, 300, width, height, workers=workers)
     t = time.perf_counter() - t0
-    return {"what": f"cli x{workers}", "size": f"{width}x{height}", "setup": float("nan"), "frame": float("nan"), "write": float("nan"), "cpu": float("nan"), "fps": 300 / t, "t300": t}
+    return {
+        "what": f"cli x{workers}",
+        "size": f"{width}x{height}",
+        "setup": float("nan"),
+        "frame": float("nan"),
+        "write": float("nan"),
+        "cpu": float("nan"),
+        "fps": 300 / t,
+        "t300": t,
+    }
 
 
 def main() -> None:
@@ -63,16 +81,22 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in ((512, 384), (640, 480)):
             for be in ("raycast", "gl"):
-                rows.append(bench(be, w, h, args.frames if be == "gl" else max(4, args.frames // 4), args.seed, Path(tmp)))
+                rows.append(
+                    bench(be, w, h, args.frames if be == "gl" else max(4, args.frames // 4), args.seed, Path(tmp))
+                )
         if args.full:
             rows.append(full_run(640, 480, args.seed, Path(tmp)))
     base = {r["size"]: r for r in rows if r["what"] == "raycast"}
     print(f"cpu cores: {os.cpu_count()}  load average at end: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
-    print(f"{'renderer':9} {'size':8} {'setup s':>8} {'frame ms':>9} {'write ms':>9} {'cpu ms':>7} {'frames/s':>9} {'300 fr s':>9} {'vs raycast':>10}")
+    print(
+        f"{'renderer':9} {'size':8} {'setup s':>8} {'frame ms':>9} {'write ms':>9} {'cpu ms':>7} {'frames/s':>9} {'300 fr s':>9} {'vs raycast':>10}"
+    )
     for r in rows:
         b = base.get(r["size"])
         ratio = f"{b['t300'] / r['t300']:.1f}x" if b else "-"
-        print(f"{r['what']:9} {r['size']:8} {r['setup']:8.2f} {r['frame'] * 1e3:9.1f} {r['write'] * 1e3:9.1f} {r['cpu'] * 1e3:7.0f} {r['fps']:9.2f} {r['t300']:9.1f} {ratio:>10}")
+        print(
+            f"{r['what']:9} {r['size']:8} {r['setup']:8.2f} {r['frame'] * 1e3:9.1f} {r['write'] * 1e3:9.1f} {r['cpu'] * 1e3:7.0f} {r['fps']:9.2f} {r['t300']:9.1f} {ratio:>10}"
+        )
     print("cpu ms = CPU time per frame, all threads of the process (less sensitive to other load than wall time)")
     print("frame = render + camera effects; 300 fr s = setup + 300 x (frame + write), one process (cli row: measured)")
     print("vs raycast: estimated 300-frame time of the raycast baseline / this row (same run, same machine)")

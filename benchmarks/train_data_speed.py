@@ -44,7 +44,7 @@ def main() -> None:
     t_ten = _time(on_tensor, a.reps)
     t_pil = _time(on_pil, a.reps)
     print(f"ColorJitter(0.2, 0.2, 0.2, 0.2) on one {w}x{h} frame, {a.threads} thread(s)")
-    print(f"| path | ms / frame | ratio |\n|---|---|---|")
+    print("| path | ms / frame | ratio |\n|---|---|---|")
     print(f"| tensor (baseline) | {t_ten:.2f} | 1.00 |")
     print(f"| PIL (used by TupleDataset) | {t_pil:.2f} | {t_ten / t_pil:.2f}x faster |")
 

@@ -19,7 +19,9 @@ import numpy as np
 from simplerecon.data.formats import load_scan
 
 
-def frame_stats(pred: np.ndarray, gt: np.ndarray, min_depth: float, max_depth: float) -> tuple[float, float, float] | None:
+def frame_stats(
+    pred: np.ndarray, gt: np.ndarray, min_depth: float, max_depth: float
+) -> tuple[float, float, float] | None:
     """(median log ratio, abs_rel, abs_rel after removing that median) of one frame; None if no valid pixel."""
     valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & np.isfinite(pred) & (pred > 0)
     if not valid.any():
@@ -58,7 +60,9 @@ def main(argv: list[str]) -> int:
     print("|---|---|---|---|---|---|")
     for name, r in list(rows.items()) + [("all", [x for v in rows.values() for x in v])]:
         r_ = np.array(r)
-        print(f"| {name} | {len(r_)} | {r_[:, 0].mean():+.4f} | {r_[:, 0].std():.4f} | {r_[:, 1].mean():.4f} | {r_[:, 2].mean():.4f} |")
+        print(
+            f"| {name} | {len(r_)} | {r_[:, 0].mean():+.4f} | {r_[:, 0].std():.4f} | {r_[:, 1].mean():.4f} | {r_[:, 2].mean():.4f} |"
+        )
     return 0
 
 

@@ -169,7 +169,9 @@ def test_normals_fronto_parallel_and_tilted_plane():
     invK = torch.tensor(np.linalg.inv(K)[None])
     flat = torch.full((1, 1, H, W), 2.0, dtype=torch.float64)
     n = normals_from_depth(flat, invK)
-    np.testing.assert_allclose(n[0, :, 3:-3, 3:-3].reshape(3, -1).T.numpy(), np.tile([0, 0, 1], ((H - 6) * (W - 6), 1)), atol=1e-6)
+    np.testing.assert_allclose(
+        n[0, :, 3:-3, 3:-3].reshape(3, -1).T.numpy(), np.tile([0, 0, 1], ((H - 6) * (W - 6), 1)), atol=1e-6
+    )
     # plane a x + c z = d with normal (a, 0, c): depth z = d / (a x' + c), x' the normalised ray
     a, c, d = 0.6, 0.8, 2.0
     u = (np.arange(W) + 0.5 - 8.0) / 10.0

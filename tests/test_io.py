@@ -31,7 +31,7 @@ def test_write_bytes_text_json_leave_no_temp(tmp_path):
     t = atomic_write_text(tmp_path / "sub" / "t.txt", "héllo\n")
     j = atomic_write_json(tmp_path / "sub" / "j.json", {"x": [1, 2]})
     assert a.read_bytes() == b"\x00\x01" and b.read_bytes() == b"abcd"
-    assert t.read_bytes() == "héllo\n".encode("utf-8")
+    assert t.read_bytes() == "héllo\n".encode()
     assert j.read_text() == json.dumps({"x": [1, 2]}, indent=2) + "\n" and json.loads(j.read_text()) == {"x": [1, 2]}
     assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["a.bin", "b.bin", "j.json", "t.txt"]
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ctypes
-import os
 import shutil
 
 import numpy as np
@@ -84,4 +83,3 @@ def test_unavailable_kernel_is_none_and_tsdf_falls_back(fresh, monkeypatch, how)
     w.integrate(depth, K, np.eye(4))
     n = v.n_blocks
     assert n == w.n_blocks and torch.equal(v.tw[:n], w.tw[:n]) and (v.weight[:n] > 0).sum() > 1000
-

@@ -8,6 +8,7 @@ import pytest
 from PIL import Image
 
 from simplerecon import load_scan as top_level_load_scan
+from simplerecon.core.geometry import make_K, rotation_matrix
 from simplerecon.data.formats import detect_format, list_scans, load_scan
 from simplerecon.data.formats.sevenscenes import WORLD_ROTATION
 from simplerecon.data.formats.writers import (
@@ -18,7 +19,6 @@ from simplerecon.data.formats.writers import (
     write_sevenscenes,
 )
 from simplerecon.data.scan import FrameDroppedWarning, ScanError
-from simplerecon.core.geometry import make_K, rotation_matrix
 
 W, H = 16, 12
 K = make_K(10.0, 11.0, 8.0, 6.0, size4=False)
@@ -169,8 +169,9 @@ def test_sevenscenes_world_rotation_and_fixed_intrinsics(tmp_path):
     img, Ks = f.load_color((W, H), resample="bicubic")
     assert img.shape == (H, W, 3)
     # the official 7-Scenes loader resizes bicubic: so does this reader by default (others: bilinear)
-    assert f.color_resample == "bicubic" and np.array_equal(f.load_color((W // 2, H // 2))[0],
-                                                            f.load_color((W // 2, H // 2), resample="bicubic")[0])
+    assert f.color_resample == "bicubic" and np.array_equal(
+        f.load_color((W // 2, H // 2))[0], f.load_color((W // 2, H // 2), resample="bicubic")[0]
+    )
     assert not np.array_equal(f.load_color((W // 2, H // 2))[0], f.load_color((W // 2, H // 2), resample="bilinear")[0])
     np.testing.assert_allclose(Ks[0, 0], 525 * W / 640)
     np.testing.assert_allclose(f.load_depth((W, H))[0], 1.0, atol=1e-6)

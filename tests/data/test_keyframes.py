@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from simplerecon.core.geometry import rotation_matrix
 from simplerecon.data.keyframes import (
     KeyframeBuffer,
     KeyframeSelector,
@@ -17,7 +18,6 @@ from simplerecon.data.keyframes import (
     penalty,
     select_sources,
 )
-from simplerecon.core.geometry import rotation_matrix
 
 
 def at_x(x):

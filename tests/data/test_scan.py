@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from simplerecon.core.geometry import make_K
 from simplerecon.data.scan import (
     Frame,
     FrameDroppedWarning,
@@ -20,7 +21,6 @@ from simplerecon.data.scan import (
     read_pose_file,
     resize_nearest,
 )
-from simplerecon.core.geometry import make_K
 
 
 def _frame(tmp_path, depth=None, depth_scale=1000.0, **kw):
@@ -178,7 +178,10 @@ def test_scan_container_and_drop_and_validate_files(tmp_path):
     with pytest.warns(FrameDroppedWarning, match="frame 1 dropped: bad"):
         s.drop("1", "bad")
     assert s.frame_ids == ["0", "2"] and s.index_of("2") == 1 and s.dropped == [("1", "bad")]
-    with pytest.warns(FrameDroppedWarning, match="missing colour image"), pytest.raises(ScanError, match="no usable frames"):
+    with (
+        pytest.warns(FrameDroppedWarning, match="missing colour image"),
+        pytest.raises(ScanError, match="no usable frames"),
+    ):
         s.validate_files()
 
 

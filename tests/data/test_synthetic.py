@@ -13,14 +13,18 @@ import torch
 import torch.nn.functional as F
 
 from simplerecon import load_scan
+from simplerecon.core.geometry import relative_pose, reproject_depth
 from simplerecon.data.synthetic import generate_scan, scannet_intrinsics
 from simplerecon.data.synthetic.room import make_room
 from simplerecon.data.synthetic.trajectory import free_space, make_trajectory
-from simplerecon.core.geometry import relative_pose, reproject_depth
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_scannet_layout_is_read_by_load_scan(synthetic_scan_dir):
@@ -28,7 +32,12 @@ def test_scannet_layout_is_read_by_load_scan(synthetic_scan_dir):
     assert scan.format == "scannet" and len(scan) == 30 and scan.name == "synth_00000"
     assert scan.gt_mesh_path is not None and scan.gt_mesh_path.name == "synth_00000_vh_clean_2.ply"
     meta = dict(line.split(" = ", 1) for line in (synthetic_scan_dir / "synth_00000.txt").read_text().splitlines())
-    assert (meta["colorWidth"], meta["colorHeight"], meta["depthWidth"], meta["depthHeight"]) == ("160", "120", "160", "120")
+    assert (meta["colorWidth"], meta["colorHeight"], meta["depthWidth"], meta["depthHeight"]) == (
+        "160",
+        "120",
+        "160",
+        "120",
+    )
     assert meta["numColorFrames"] == meta["numDepthFrames"] == "30"
     K4 = np.loadtxt(synthetic_scan_dir / "intrinsic" / "intrinsic_depth.txt")
     assert K4.shape == (4, 4)
@@ -75,7 +84,9 @@ def test_frames_are_geometrically_consistent(synthetic_scan_dir, gap):
         K4i, K4j = np.eye(4), np.eye(4)
         K4i[:3, :3], K4j[:3, :3] = Ki, Kj
         t = lambda a: torch.tensor(a, dtype=torch.float64)[None]  # noqa: E731
-        pix, z = reproject_depth(t(di)[:, None], t(np.linalg.inv(K4i)), t(scan[i].world_T_cam), t(K4j), t(scan[j].world_T_cam))
+        pix, z = reproject_depth(
+            t(di)[:, None], t(np.linalg.inv(K4i)), t(scan[i].world_T_cam), t(K4j), t(scan[j].world_T_cam)
+        )
         sampled = _bilinear_inverse_depth(t(dj)[0], pix[0])
         zz = z[0, 0]
         ok = torch.isfinite(sampled) & torch.isfinite(zz) & (zz > 0.1)
@@ -98,7 +109,9 @@ def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
     mesh = trimesh.load(scan.gt_mesh_path, process=False)
     assert len(mesh.faces) > 1000
     rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    rc.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
+    )
     for f in scan.frames[::10]:
         depth, K = f.load_depth()
         H, W = depth.shape
@@ -106,7 +119,9 @@ def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
         rays_c = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T  # z = 1
         d = rays_c @ f.world_T_cam[:3, :3].T
         o = np.broadcast_to(f.world_T_cam[:3, 3], d.shape)
-        t_hit = rc.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))["t_hit"].numpy().reshape(H, W)
+        t_hit = (
+            rc.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))["t_hit"].numpy().reshape(H, W)
+        )
         ok = np.isfinite(depth) & np.isfinite(t_hit)
         assert ok.mean() > 0.99
         diff = np.abs(t_hit[ok] - depth[ok])
@@ -120,9 +135,13 @@ def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
     assert full.area > 1.5 * mesh.area
     frames = scan.frames
     depths_Ks = [f.load_depth() for f in frames]
-    seen = observed_vertex_mask(mesh.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames])
+    seen = observed_vertex_mask(
+        mesh.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames]
+    )
     assert seen.mean() > 0.8  # faces need 2 of 3 seen vertices: border vertices may be unseen
-    seen_full = observed_vertex_mask(full.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames])
+    seen_full = observed_vertex_mask(
+        full.vertices, [d for d, _ in depths_Ks], [K for _, K in depths_Ks], [f.world_T_cam for f in frames]
+    )
     assert seen_full.mean() < 0.7
 
 
@@ -188,13 +207,37 @@ def test_cli_writes_scenes_and_rejects_bad_input(tmp_path, capsys):
     from simplerecon.cli import main
 
     out = tmp_path / "out"
-    assert main(["synth", str(out), "--scenes", "2", "--frames", "2", "--seed", "3", "--width", "48", "--height", "36", "--workers", "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                str(out),
+                "--scenes",
+                "2",
+                "--frames",
+                "2",
+                "--seed",
+                "3",
+                "--width",
+                "48",
+                "--height",
+                "36",
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert sorted(p.name for p in out.iterdir()) == ["synth_00003", "synth_00004"]
     assert load_scan(out / "synth_00004").frames[1].load_depth()[0].shape == (36, 48)
     assert main(["synth", str(out), "--frames", "0"]) == 2
     assert "n_frames must be >= 1" in capsys.readouterr().err
     # resuming with other settings would mix resolutions: refused with a one-line error
-    assert main(["synth", str(out), "--frames", "2", "--seed", "3", "--width", "64", "--height", "48", "--no-progress"]) == 2
+    assert (
+        main(["synth", str(out), "--frames", "2", "--seed", "3", "--width", "64", "--height", "48", "--no-progress"])
+        == 2
+    )
     assert "other settings" in capsys.readouterr().err
     (tmp_path / "foreign" / "synth_00000").mkdir(parents=True)
     (tmp_path / "foreign" / "synth_00000" / "notes.txt").write_text("mine")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from simplerecon.cli import main
+from simplerecon.core.geometry import make_K
 from simplerecon.data.formats.writers import write_scannet
 from simplerecon.data.scan import Frame, Scan, ScanError
 from simplerecon.data.tuples import (
@@ -22,7 +23,6 @@ from simplerecon.data.tuples import (
     train_tuples,
     write_tuples,
 )
-from simplerecon.core.geometry import make_K
 
 
 def line_scan(n, step, name="s", indices=None):
@@ -146,7 +146,10 @@ def test_make_tuples_unknown_type():
 
 
 def test_tuple_file_round_trip_and_errors(tmp_path):
-    t = [FrameTuple("scene0707_00", "10", tuple(str(i) for i in range(7))), FrameTuple("chess/seq-01", "000005", ("000001",) * 7)]
+    t = [
+        FrameTuple("scene0707_00", "10", tuple(str(i) for i in range(7))),
+        FrameTuple("chess/seq-01", "000005", ("000001",) * 7),
+    ]
     p = write_tuples(tmp_path / "out" / "test_eight_view_deepvmvs.txt", t)
     assert p.read_text().splitlines()[0] == "scene0707_00 10 0 1 2 3 4 5 6"
     assert read_tuples(p) == t and read_tuples(p, num_sources=7) == t

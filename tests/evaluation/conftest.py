@@ -1,5 +1,4 @@
 import pytest
-
 from eval_scene import grid_plane
 
 

@@ -87,7 +87,18 @@ def test_cli_mesh_protocols(tmp_path, capsys):
     shifted.vertices[:, 2] += 0.03
     shifted.export(tmp_path / "pred.ply")
     out = tmp_path / "out"
-    base = ["evaluate", "mesh", "--pred", str(tmp_path / "pred.ply"), "--gt", str(gt), "--out", str(out), "--n-points", "20000"]
+    base = [
+        "evaluate",
+        "mesh",
+        "--pred",
+        str(tmp_path / "pred.ply"),
+        "--gt",
+        str(gt),
+        "--out",
+        str(out),
+        "--n-points",
+        "20000",
+    ]
     assert main(base) == 0
     res = json.loads((out / "mesh_metrics_transformerfusion.json").read_text())
     assert res["scenes"]["pred"]["acc"] == pytest.approx(0.03, abs=1e-3)
@@ -102,5 +113,19 @@ def test_cli_mesh_protocols(tmp_path, capsys):
     capsys.readouterr()
     assert main(base + ["--protocol", "atlas"]) == 2
     assert "--scan" in capsys.readouterr().err
-    assert main(["evaluate", "mesh", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "no.ply"), "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "mesh",
+                "--pred",
+                str(tmp_path / "pred.ply"),
+                "--gt",
+                str(tmp_path / "no.ply"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     assert "no.ply" in capsys.readouterr().err

@@ -39,7 +39,9 @@ def test_volume_from_raycast_depth_marks_front_visible_and_back_not():
     depth = MeshRaycaster(wall()).render_depth(K, np.eye(4), SIZE)
     depth[:, :10] = np.nan  # invalid pixels see nothing
     vs = 0.05
-    vol = VisibilityVolume.from_depth_maps([depth], [K], [np.eye(4)], ((-1.0, -1.0, -0.5), (1.0, 1.0, 3.0)), voxel_size=vs)
+    vol = VisibilityVolume.from_depth_maps(
+        [depth], [K], [np.eye(4)], ((-1.0, -1.0, -0.5), (1.0, 1.0, 3.0)), voxel_size=vs
+    )
     assert vol.grid.dtype == bool and vol.voxel_size == pytest.approx(vs)
     np.testing.assert_allclose(vol.origin, [-1, -1, -0.5])
 
@@ -128,8 +130,11 @@ def test_crop_to_observed_keeps_the_seen_wall_only():
     assert crop.area == pytest.approx(1.28 * 1.92, rel=0.1)
     # the per-point rule: on the surface yes, 10 cm in front or behind it no, outside the image no
     pts = np.array([[0.5, 0.0, 2.0], [0.5, 0.0, 1.9], [0.5, 0.0, 2.1], [-0.5, 0.0, 2.0], [3.0, 0.0, 2.0]])
-    np.testing.assert_array_equal(observed_vertex_mask(pts, [depth], [K], [np.eye(4)]), [True, False, False, False, False])
+    np.testing.assert_array_equal(
+        observed_vertex_mask(pts, [depth], [K], [np.eye(4)]), [True, False, False, False, False]
+    )
     # a non-finite (lost tracking) pose observes nothing and is no error
     lost = np.full((4, 4), np.nan)
-    np.testing.assert_array_equal(observed_vertex_mask(pts, [depth, depth], [K, K], [lost, np.eye(4)]),
-                                  [True, False, False, False, False])
+    np.testing.assert_array_equal(
+        observed_vertex_mask(pts, [depth, depth], [K, K], [lost, np.eye(4)]), [True, False, False, False, False]
+    )

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from fusion_scene import make_scene
 
 torch.set_num_threads(1)  # the test machine is shared; one thread avoids OpenMP oversubscription

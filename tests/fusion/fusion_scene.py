@@ -28,8 +28,11 @@ def room_mesh() -> trimesh.Trimesh:
     """3.2 x 2.8 x 2.4 m room (walls, floor, ceiling) with three boxes; normals irrelevant."""
     parts = [trimesh.creation.box(extents=(3.2, 2.8, 2.4))]
     parts[0].apply_translation((0.0, 0.0, 1.2))
-    for ext, pos in [((0.6, 0.5, 0.7), (0.9, 0.7, 0.35)), ((0.4, 0.8, 1.0), (-1.0, -0.6, 0.5)),
-                     ((0.5, 0.5, 0.4), (0.3, -0.9, 0.2))]:
+    for ext, pos in [
+        ((0.6, 0.5, 0.7), (0.9, 0.7, 0.35)),
+        ((0.4, 0.8, 1.0), (-1.0, -0.6, 0.5)),
+        ((0.5, 0.5, 0.4), (0.3, -0.9, 0.2)),
+    ]:
         b = trimesh.creation.box(extents=ext)
         b.apply_translation(pos)
         parts.append(b)

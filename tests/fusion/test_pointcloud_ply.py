@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-import torch
-
-from simplerecon.fusion import TSDFFuser, fuse_point_cloud, save_mesh_ply, save_point_cloud_ply, voxel_downsample, write_ply
+from simplerecon.fusion import (
+    TSDFFuser,
+    fuse_point_cloud,
+    save_mesh_ply,
+    save_point_cloud_ply,
+    voxel_downsample,
+    write_ply,
+)
 
 
 def test_point_cloud_fusion_keeps_consistent_points_only(sweep_scene, tmp_path):

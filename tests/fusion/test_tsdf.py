@@ -6,15 +6,14 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from fusion_scene import look_at, observed_points
 from scipy.spatial import cKDTree
 
+from simplerecon.core.geometry import invert_pose
 from simplerecon.fusion import TSDFFuser
 from simplerecon.fusion.blocks import decode_keys, encode_keys
 from simplerecon.fusion.meshing import cube_mask_observed, marching_cubes_volume
 from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
-from simplerecon.core.geometry import invert_pose
-
-from fusion_scene import look_at, observed_points
 
 
 def sample(mesh: trimesh.Trimesh, n: int = 100_000) -> np.ndarray:
@@ -26,8 +25,14 @@ def prf(pred_pts: np.ndarray, gt_pts: np.ndarray, thr: float = 0.05) -> dict:
     d_pred, _ = cKDTree(gt_pts).query(pred_pts)
     d_gt, _ = cKDTree(pred_pts).query(gt_pts)
     p, r = float((d_pred < thr).mean()), float((d_gt < thr).mean())
-    return {"P": p, "R": r, "F": 2 * p * r / max(p + r, 1e-12), "acc": d_pred.mean(), "comp": d_gt.mean(),
-            "chamfer": 0.5 * (d_pred.mean() + d_gt.mean())}
+    return {
+        "P": p,
+        "R": r,
+        "F": 2 * p * r / max(p + r, 1e-12),
+        "acc": d_pred.mean(),
+        "comp": d_gt.mean(),
+        "chamfer": 0.5 * (d_pred.mean() + d_gt.mean()),
+    }
 
 
 def fuse(frames, backend="torch", **kw) -> TSDFFuser:
@@ -358,8 +363,11 @@ def test_torch_equals_dense_reference_many_frames(room_scene):
     assert w.max() > 0.06 and 0 < w[w > 0].min() < 0.05
 
 
-NEAR_VIEWS = [((1.35, 0.2, 1.0), (1.8, 0.3, 1.0)), ((1.3, -1.0, 1.2), (1.8, -1.3, 1.0)),
-              ((0.0, 0.0, 1.2), (1.0, 0.6, 0.9))]
+NEAR_VIEWS = [
+    ((1.35, 0.2, 1.0), (1.8, 0.3, 1.0)),
+    ((1.3, -1.0, 1.2), (1.8, -1.3, 1.0)),
+    ((0.0, 0.0, 1.2), (1.0, 0.6, 0.9)),
+]
 
 
 def test_torch_equals_dense_reference_near_camera_and_far_cut(room_scene):
@@ -483,8 +491,8 @@ def test_fast_update_is_bit_identical_to_plain_masked_update(room_scene, kernel)
     max-depth cut, NaN / inf / negative depth."""
     import shutil
 
-    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
     from simplerecon.core.native import kernels_enabled
+    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume, _update_kernel
 
     if kernel:
         if not kernels_enabled() or not (shutil.which("cc") or shutil.which("gcc")):
@@ -581,8 +589,10 @@ def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
     return len(blocks)
 
 
-@pytest.mark.parametrize("voxel, tile, kernel", [(0.04, None, True), (0.02, None, True), (0.04, 4, True),
-                                                 (0.02, 3, True), (0.04, None, False), (0.04, 4, False)])
+@pytest.mark.parametrize(
+    "voxel, tile, kernel",
+    [(0.04, None, True), (0.02, None, True), (0.04, 4, True), (0.02, 3, True), (0.04, None, False), (0.04, 4, False)],
+)
 def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel, tile, kernel):
     """Blocks are allocated along each pixel's viewing cone within [d - trunc, d + trunc] only, yet
     every voxel the official rule puts in the truncation band (weight > 0, |tsdf| < 1) lies in an

@@ -58,7 +58,7 @@ def test_official_lightning_checkpoint_loads_without_options_module(tmp_path, li
     p = tmp_path / "lite_model.ckpt"
     _write_official_ckpt(p, lite.state_dict())
     assert "options" not in sys.modules
-    with pytest.raises(Exception):  # the plain weights-only loader refuses it
+    with pytest.raises(pickle.UnpicklingError):  # the plain weights-only loader refuses it
         torch.load(p, weights_only=True)
     model = load_model(p)
     _same_weights(model, lite)
@@ -113,8 +113,8 @@ def test_float16_file_loads_exact_constant_buffers_and_keeps_learned_ones(tmp_pa
     sd[bn] = sd[bn] + 0.5  # a learned buffer that differs from a fresh model's
     half = {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
     f = save_model(lite, tmp_path / "x.safetensors")
-    from safetensors.torch import load_file, save_file
     from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
 
     with safe_open(str(f), "pt") as fh:
         meta = fh.metadata()
@@ -145,8 +145,11 @@ def test_other_architecture_lists_missing_and_unexpected_keys(lite):
     sd = dict(lite.state_dict())
     sd.pop("cost_volume_net.convs.conv_0.1.conv1.weight")
     sd["decoder.extra.weight"] = torch.zeros(3)
-    with pytest.raises(CheckpointError, match=r"1 missing keys \(cost_volume_net\.convs\.conv_0\.1\.conv1\.weight\).*"
-                                              r"1 unexpected keys \(decoder\.extra\.weight\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"1 missing keys \(cost_volume_net\.convs\.conv_0\.1\.conv1\.weight\).*"
+        r"1 unexpected keys \(decoder\.extra\.weight\)",
+    ):
         load_model(sd)
     with pytest.raises(CheckpointError, match="missing keys"):
         load_model({"fc.weight": torch.zeros(2, 2)})
@@ -185,7 +188,9 @@ def test_dot_product_preset_keys_and_inference():
         dot = DepthModel(get_preset("dot_product"))
     hk, dk = list(hero.state_dict()), list(dot.state_dict())
     assert len(hk) == 1127 and len(dk) == 1121
-    assert [k for k in hk if k not in dk] == [f"cost_volume.mlp.net.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")]
+    assert [k for k in hk if k not in dk] == [
+        f"cost_volume.mlp.net.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")
+    ]
     cfg = infer_config({k: torch.empty(v.shape, device="meta") for k, v in dot.state_dict().items()})
     assert cfg.volume == "dot_product" and cfg.name == "dot_product"
 

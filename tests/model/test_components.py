@@ -22,7 +22,9 @@ def _geometry(B=2, M=M, seed=0):
     for b in range(B):
         for k in range(1, M + 1):
             axis = torch.randn(3, generator=g).tolist()
-            Tw[b, k, :3, :3] = torch.from_numpy(geometry.rotation_matrix(axis, 0.08 * float(torch.rand(1, generator=g))))
+            Tw[b, k, :3, :3] = torch.from_numpy(
+                geometry.rotation_matrix(axis, 0.08 * float(torch.rand(1, generator=g)))
+            )
             Tw[b, k, :3, 3] = 0.15 * torch.randn(3, generator=g, dtype=torch.float64)
     cT = geometry.invert_pose(Tw)
     src_T_ref = (cT[:, 1:] @ Tw[:, :1]).float()
@@ -137,14 +139,16 @@ def test_fast_cost_volume_matches_straightforward(volume_cls):
 def test_fused_dot_kernel_matches_grid_sample_paths(channels):
     """The fused C dot-product kernel (fast CPU path) equals the per-plane grid_sample path and the chunked
     torch path, including sources behind the camera (masked) and samples outside the source image."""
+    import os
     import shutil
 
     from simplerecon.model import cost_volume as cvm
 
-    import os
-
-    if channels % 16 == 0 and (shutil.which("cc") is None and shutil.which("gcc") is None
-                               or os.environ.get("SIMPLERECON_NO_CKERNEL", "") in ("1", "true", "yes")):
+    if channels % 16 == 0 and (
+        shutil.which("cc") is None
+        and shutil.which("gcc") is None
+        or os.environ.get("SIMPLERECON_NO_CKERNEL", "") in ("1", "true", "yes")
+    ):
         pytest.skip("no C compiler / kernel disabled: the fast path uses the torch implementation")
     torch.manual_seed(3)
     vol = DotProductVolume(H, W, 12, 0.25, 5.0)
@@ -170,7 +174,9 @@ def test_fused_dot_kernel_matches_grid_sample_paths(channels):
     # the masked source contributes nothing: dropping it changes nothing
     keep = [k for k in range(M) if k != 1]
     with torch.inference_mode():
-        c3, _, _ = vol(ref[:1], src[:1, keep], src_T_ref[:1, keep], ref_T_src[:1, keep], K[:1, keep], invK[:1], fast=True)
+        c3, _, _ = vol(
+            ref[:1], src[:1, keep], src_T_ref[:1, keep], ref_T_src[:1, keep], K[:1, keep], invK[:1], fast=True
+        )
     assert (c3 - c2[:1]).abs().max().item() <= 1e-5 * scale
 
 
@@ -183,20 +189,36 @@ def test_feature_volume_width_and_mask_semantics():
     behind = torch.eye(4)[None, None].clone()
     behind[..., 2, 3] = 10.0  # src_T_ref: z_src = z_ref + 10 (source 10 m behind): all in front, near the centre
     with torch.no_grad():
-        _, _, m_ok = vol(torch.randn(1, C, H, W), torch.randn(1, 1, C, H, W), behind, torch.linalg.inv(behind), K,
-                         torch.linalg.inv(K[:, 0]), return_mask=True)
+        _, _, m_ok = vol(
+            torch.randn(1, C, H, W),
+            torch.randn(1, 1, C, H, W),
+            behind,
+            torch.linalg.inv(behind),
+            K,
+            torch.linalg.inv(K[:, 0]),
+            return_mask=True,
+        )
     assert m_ok.all()
     flipped = torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0]))[None, None]  # source looks backwards: z_src < 0
     with torch.no_grad():
-        _, _, m_bad = vol(torch.randn(1, C, H, W), torch.randn(1, 1, C, H, W), flipped, flipped, K,
-                          torch.linalg.inv(K[:, 0]), return_mask=True)
+        _, _, m_bad = vol(
+            torch.randn(1, C, H, W),
+            torch.randn(1, 1, C, H, W),
+            flipped,
+            flipped,
+            K,
+            torch.linalg.inv(K[:, 0]),
+            return_mask=True,
+        )
     assert not m_bad.any()
 
 
 def test_decoder_skipping_discarded_heads_is_exact():
     model = build_model("lite", image_width=128, image_height=96)
     enc_ch = model.encoder.num_ch_enc
-    feats = [torch.randn(1, enc_ch[0], 48, 64)] + [torch.randn(1, c, 24 >> i, 32 >> i) for i, c in enumerate(model.config.cv_channels)]
+    feats = [torch.randn(1, enc_ch[0], 48, 64)] + [
+        torch.randn(1, c, 24 >> i, 32 >> i) for i, c in enumerate(model.config.cv_channels)
+    ]
     with torch.no_grad():
         a = model.depth_decoder(feats, all_heads=True)
         b = model.depth_decoder(feats, all_heads=False)

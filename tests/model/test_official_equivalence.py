@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from fixture_weights import load_fixture, normalised_images, official_state_dict
+
 from simplerecon import load_model
 
 SCALES = (0, 1, 2, 3)
@@ -99,8 +99,14 @@ def volumes(hero, inputs, feats):
     model, _ = hero
     _, K, T = inputs
     geo = model.prepare_geometry(K, T)
-    args = (feats[:, 0], feats[:, 1:], geo["src_T_ref_bm44"], geo["ref_T_src_bm44"], geo["K_s1_bv44"][:, 1:],
-            geo["ref_invK_s1_b44"])
+    args = (
+        feats[:, 0],
+        feats[:, 1:],
+        geo["src_T_ref_bm44"],
+        geo["ref_T_src_bm44"],
+        geo["K_s1_bv44"][:, 1:],
+        geo["ref_invK_s1_b44"],
+    )
     with torch.inference_mode():
         return {fast: model.cost_volume(*args, return_mask=True, fast=fast) for fast in (False, True)}
 
@@ -137,8 +143,15 @@ def test_world_frame_invariance(hero, inputs, feats, volumes):
     for T2, same in (((G @ T.double()).float(), True), (torch.linalg.inv(T), False)):
         geo = model.prepare_geometry(K, T2)
         with torch.inference_mode():
-            cost, _, _ = model.cost_volume(feats[:, 0], feats[:, 1:], geo["src_T_ref_bm44"], geo["ref_T_src_bm44"],
-                                           geo["K_s1_bv44"][:, 1:], geo["ref_invK_s1_b44"], fast=True)
+            cost, _, _ = model.cost_volume(
+                feats[:, 0],
+                feats[:, 1:],
+                geo["src_T_ref_bm44"],
+                geo["ref_T_src_bm44"],
+                geo["K_s1_bv44"][:, 1:],
+                geo["ref_invK_s1_b44"],
+                fast=True,
+            )
         diff = (cost - ref).abs().max().item() / max(1.0, ref.abs().max().item())
         assert (diff <= 1e-4) if same else (diff > 1e-2), (same, diff)
 

@@ -75,13 +75,17 @@ def test_predict_matches_low_level_forward(model, frames, base_pred):
     assert pred.depth.shape == (48, 64) and pred.depth.dtype == torch.float32
     assert pred.argmax_depth.shape == (24, 32) and pred.mask.shape == (24, 32)
     # K of the output: 160x120 -> 64x48
-    assert pred.K[0, 0].item() == pytest.approx(140.0 * 64 / 160) and pred.K[1, 2].item() == pytest.approx(60.0 * 48 / 120)
+    assert pred.K[0, 0].item() == pytest.approx(140.0 * 64 / 160) and pred.K[1, 2].item() == pytest.approx(
+        60.0 * 48 / 120
+    )
     assert pred.K_argmax[0, 2].item() == pytest.approx(80.0 * 32 / 160)
     # sources sorted by pose distance (0.05, 0.1+rot, 0.22, 0.3) and padded to 7
     assert pred.source_order == [1, 1, 2, 2, 3, 3, 0]
     order = [0] + [1 + i for i in pred.source_order]
     images = torch.stack([prepare_image(imgs[i], (128, 96)) for i in order])[None]
-    Ks = torch.from_numpy(np.stack([geometry.scale_intrinsics(geometry.make_K(140.0, 141.0, 80.0, 60.0), (160, 120), (128, 96))] * 8))[None].float()
+    Ks = torch.from_numpy(
+        np.stack([geometry.scale_intrinsics(geometry.make_K(140.0, 141.0, 80.0, 60.0), (160, 120), (128, 96))] * 8)
+    )[None].float()
     Ts = torch.from_numpy(np.stack([ref_T] + [src_T[i - 1] for i in order[1:]]))[None].float()
     with torch.inference_mode():
         out = model(images, Ks, Ts)
@@ -93,8 +97,14 @@ def test_predict_batch_equals_single(model, frames):
     imgs, K, ref_T, src_T = frames
     one = model.predict(imgs[0], K, ref_T, imgs[1:3], [K, K], src_T[:2])
     two = model.predict(imgs[1], K, src_T[0], [imgs[0], imgs[3]], np.stack([K, K]), [ref_T, src_T[2]])
-    batch = model.predict_batch([imgs[0], imgs[1]], [K, K], [ref_T, src_T[0]], [imgs[1:3], [imgs[0], imgs[3]]],
-                                [[K, K], [K, K]], [src_T[:2], [ref_T, src_T[2]]])
+    batch = model.predict_batch(
+        [imgs[0], imgs[1]],
+        [K, K],
+        [ref_T, src_T[0]],
+        [imgs[1:3], [imgs[0], imgs[3]]],
+        [[K, K], [K, K]],
+        [src_T[:2], [ref_T, src_T[2]]],
+    )
     assert batch.depth.shape == (2, 48, 64)
     assert torch.allclose(batch.depth[0], one.depth, atol=1e-5, rtol=1e-5)
     assert torch.allclose(batch.depth[1], two.depth, atol=1e-5, rtol=1e-5)
@@ -108,7 +118,7 @@ def test_feature_cache_reuses_frames(model, frames, base_pred):
     cached = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, feature_cache=cache, frame_ids=[0, 1, 2, 3, 4])
     assert len(cache) == 5  # 5 distinct frames encoded once (8 views with repeats)
     assert torch.allclose(plain.depth, cached.depth, atol=1e-5, rtol=1e-5)
-    again = model.predict(imgs[2], K, src_T[1], [imgs[1]], [K], [src_T[0]], feature_cache=cache, frame_ids=[2, 1])
+    model.predict(imgs[2], K, src_T[1], [imgs[1]], [K], [src_T[0]], feature_cache=cache, frame_ids=[2, 1])
     assert len(cache) == 5  # both frames were cached
     feats = cache.get(2)
     assert feats.shape == (16, 24, 32)
@@ -132,8 +142,9 @@ def test_flip_average_is_geometric_mean_with_the_mirrored_tuple(model, frames):
         plain = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T)
         mirrored = [np.ascontiguousarray(im[:, ::-1]) for im in imgs]
         fK = geometry.flip_K(K, W)
-        flipped = model.predict(mirrored[0], fK, geometry.flip_pose(ref_T), mirrored[1:], [fK] * 4,
-                                [geometry.flip_pose(T) for T in src_T])
+        flipped = model.predict(
+            mirrored[0], fK, geometry.flip_pose(ref_T), mirrored[1:], [fK] * 4, [geometry.flip_pose(T) for T in src_T]
+        )
         avg = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True)
     finally:
         del model.forward
@@ -150,8 +161,9 @@ def test_flip_average_is_geometric_mean_with_the_mirrored_tuple(model, frames):
     assert (avg.depth - plain.depth).abs().max() > 1e-3  # the mirrored pass really changes the result
     assert torch.equal(avg.argmax_depth, plain.argmax_depth) and torch.equal(avg.K, plain.K)
     cache = MatchingFeatureCache(capacity=32)
-    cached = model.predict(imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True,
-                           feature_cache=cache, frame_ids=[0, 1, 2, 3, 4])
+    cached = model.predict(
+        imgs[0], K, ref_T, imgs[1:], [K] * 4, src_T, flip_average=True, feature_cache=cache, frame_ids=[0, 1, 2, 3, 4]
+    )
     assert len(cache) == 10  # plain and mirrored features kept apart
     assert torch.allclose(cached.depth, avg.depth, rtol=1e-5, atol=1e-5)
 

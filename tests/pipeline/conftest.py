@@ -94,8 +94,9 @@ class OracleModel:
         _, d = render_mesh(self.V, self.F, K, np.asarray(ref_world_T_cam), (ow, oh), return_depth=True)
         self.calls.append("x")
         z = torch.from_numpy(d)
-        return DepthPrediction(z, torch.from_numpy(K), z[::2, ::2], torch.from_numpy(K), None,
-                               list(range(len(src_images))))
+        return DepthPrediction(
+            z, torch.from_numpy(K), z[::2, ::2], torch.from_numpy(K), None, list(range(len(src_images)))
+        )
 
 
 @pytest.fixture

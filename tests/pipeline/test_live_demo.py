@@ -75,8 +75,17 @@ def test_demo_reduced_setting(tmp_path, tiny_weights, capsys, monkeypatch):
     k = min(4, scores["depth"]["n_frames"])
     n_img = len(re.findall(r'src="data:image/png;base64,', html))
     assert n_img == k * (1 + 3 + 1) + 3 + 3  # inputs, pred/GT/error, normals; mesh views of pred and GT
-    for needle in ("Input frames", "ground truth", "|error|", "Normals", "Mesh renders", "abs_rel", "fscore",
-                   "p50_ms", "p95_ms"):
+    for needle in (
+        "Input frames",
+        "ground truth",
+        "|error|",
+        "Normals",
+        "Mesh renders",
+        "abs_rel",
+        "fscore",
+        "p50_ms",
+        "p95_ms",
+    ):
         assert needle in html, needle
     assert k >= 2 and scores["mesh"] is not None
     # The synthetic scan is rendered once and then reused from the cache.

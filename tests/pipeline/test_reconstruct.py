@@ -39,8 +39,12 @@ def test_outputs_and_scores_with_exact_depth(tiny_scan_dir, tmp_path, oracle):
     assert len(mesh.faces) > 500
     pts = np.asarray(trimesh.load(out / "points.ply", process=False).vertices)
     # Distance of each fused point to the nearest wall / floor / ceiling of the 4 x 3 x 2.5 m room.
-    dist = np.min(np.abs(np.stack([pts[:, 0] - 2, pts[:, 0] + 2, pts[:, 1] - 1.5, pts[:, 1] + 1.5,
-                                   pts[:, 2], pts[:, 2] - 2.5], 1)), axis=1)
+    dist = np.min(
+        np.abs(
+            np.stack([pts[:, 0] - 2, pts[:, 0] + 2, pts[:, 1] - 1.5, pts[:, 1] + 1.5, pts[:, 2], pts[:, 2] - 2.5], 1)
+        ),
+        axis=1,
+    )
     assert len(pts) > 200 and np.percentile(dist, 95) < 0.03
     scores = json.loads((out / "scores.json").read_text())
     d, m = scores["depth"], scores["mesh"]
@@ -76,19 +80,36 @@ def test_trunc_voxels_reaches_the_fuser(tiny_scan_dir, tmp_path, oracle):
     single-walled mesh drops faces that touch unobserved voxels: fewer faces from the same exact depth."""
     faces = {}
     for t in (1.0, 3.0):
-        res = reconstruct_scan(load_scan(tiny_scan_dir), tmp_path / f"t{t}", oracle, evaluate=False, progress=False,
-                               trunc_voxels=t)
+        res = reconstruct_scan(
+            load_scan(tiny_scan_dir), tmp_path / f"t{t}", oracle, evaluate=False, progress=False, trunc_voxels=t
+        )
         faces[t] = res.mesh_faces
     assert 0 < faces[1.0] < 0.95 * faces[3.0]
     with pytest.raises(UserError, match="trunc_voxels"):
-        reconstruct_scan(load_scan(tiny_scan_dir), tmp_path / "bad", oracle, evaluate=False, progress=False,
-                         trunc_voxels=-1.0)
+        reconstruct_scan(
+            load_scan(tiny_scan_dir), tmp_path / "bad", oracle, evaluate=False, progress=False, trunc_voxels=-1.0
+        )
 
 
 def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
     out = tmp_path / "cli"
-    rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "5000", "--video", "--color", "--points", "--max-depth", "4"])
+    rc = main(
+        [
+            "reconstruct",
+            str(tiny_scan_dir),
+            "--out",
+            str(out),
+            "--weights",
+            str(tiny_weights),
+            "--mesh-eval-points",
+            "5000",
+            "--video",
+            "--color",
+            "--points",
+            "--max-depth",
+            "4",
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "scene_tiny" in text and "keyframes" in text and "mesh:" in text
@@ -111,13 +132,28 @@ def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsy
         assert 0 < mm["acc"] <= 1.0 and 0 < mm["comp"] <= 1.0
 
 
-def test_cli_flip_average_changes_the_depth_maps_and_resumes_only_its_own(tiny_scan_dir, tmp_path, tiny_weights,
-                                                                          capsys):
+def test_cli_flip_average_changes_the_depth_maps_and_resumes_only_its_own(
+    tiny_scan_dir, tmp_path, tiny_weights, capsys
+):
     """--flip-average reaches the model (same keyframes and sources, other depths); resume reuses only
     depth maps made with the same setting; the settings are recorded in summary.json."""
+
     def run(out, *extra):
-        assert main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
-                     "--no-eval", *extra]) == 0
+        assert (
+            main(
+                [
+                    "reconstruct",
+                    str(tiny_scan_dir),
+                    "--out",
+                    str(out),
+                    "--weights",
+                    str(tiny_weights),
+                    "--no-eval",
+                    *extra,
+                ]
+            )
+            == 0
+        )
         return json.loads((out / "summary.json").read_text())
 
     plain, flip = tmp_path / "plain", tmp_path / "flip"
@@ -231,16 +267,40 @@ def test_many_scans_one_folder_each_and_combined_table(dataset_root, tmp_path, t
     lst.write_text(f"{root}/scene_b\n# comment\n{root}/scene_a\n")
     assert [p.name for p in expand_scan_args([str(lst)])] == ["scene_b", "scene_a"]
     out = tmp_path / "out"
-    rc = main(["reconstruct", str(root), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "2000", "--tuples", "offline"])
+    rc = main(
+        [
+            "reconstruct",
+            str(root),
+            "--out",
+            str(out),
+            "--weights",
+            str(tiny_weights),
+            "--mesh-eval-points",
+            "2000",
+            "--tuples",
+            "offline",
+        ]
+    )
     assert rc == 0
     _check_combined(out, capsys.readouterr().out)
 
 
 def test_many_scans_worker_processes(dataset_root, tmp_path, tiny_weights, capsys):
     out = tmp_path / "out"
-    rc = main(["reconstruct", str(dataset_root), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "2000", "--workers", "2"])
+    rc = main(
+        [
+            "reconstruct",
+            str(dataset_root),
+            "--out",
+            str(out),
+            "--weights",
+            str(tiny_weights),
+            "--mesh-eval-points",
+            "2000",
+            "--workers",
+            "2",
+        ]
+    )
     assert rc == 0
     _check_combined(out, capsys.readouterr().out)
 
@@ -252,9 +312,24 @@ def test_many_scans_torchrun_two_ranks(dataset_root, tmp_path, tiny_weights):
 
     out = tmp_path / "out"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",  # free port
-           "-m", "simplerecon.cli", "reconstruct", str(dataset_root), "--out", str(out),
-           "--weights", str(tiny_weights), "--mesh-eval-points", "2000"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",  # free port
+        "-m",
+        "simplerecon.cli",
+        "reconstruct",
+        str(dataset_root),
+        "--out",
+        str(out),
+        "--weights",
+        str(tiny_weights),
+        "--mesh-eval-points",
+        "2000",
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr[-8000:]  # (the ranks' own errors come before torchrun's summary)
     combined = _check_combined(out, p.stdout)
@@ -291,9 +366,12 @@ def test_tuple_file(tiny_scan_dir, tmp_path, oracle):
     from simplerecon.data.tuples import FrameTuple, write_tuples
 
     scan = load_scan(tiny_scan_dir)
-    rows = [FrameTuple("scene_tiny", "6", ("5", "4", "3")), FrameTuple("scene_tiny", "9", ("8", "7", "6")),
-            FrameTuple("scene_tiny", "99", ("8", "7", "6")),  # frame not in the scan: skipped
-            FrameTuple("scene_other", "2", ("1", "0", "3"))]  # another scan: ignored
+    rows = [
+        FrameTuple("scene_tiny", "6", ("5", "4", "3")),
+        FrameTuple("scene_tiny", "9", ("8", "7", "6")),
+        FrameTuple("scene_tiny", "99", ("8", "7", "6")),  # frame not in the scan: skipped
+        FrameTuple("scene_other", "2", ("1", "0", "3")),
+    ]  # another scan: ignored
     tf = write_tuples(tmp_path / "test_tuples.txt", rows)
     with pytest.warns(UserWarning, match="1 tuples"):
         res = reconstruct_scan(scan, tmp_path / "out", oracle, tuples=tf, evaluate=False, progress=False)
@@ -304,8 +382,22 @@ def test_tuple_file(tiny_scan_dir, tmp_path, oracle):
 
 def test_depth_source_gt_fuses_ground_truth_not_the_model(tiny_scan_dir, tmp_path, tiny_weights, capsys):
     out = tmp_path / "gt"
-    rc = main(["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights),
-               "--mesh-eval-points", "20000", "--depth-source", "gt", "--max-depth", "4"])
+    rc = main(
+        [
+            "reconstruct",
+            str(tiny_scan_dir),
+            "--out",
+            str(out),
+            "--weights",
+            str(tiny_weights),
+            "--mesh-eval-points",
+            "20000",
+            "--depth-source",
+            "gt",
+            "--max-depth",
+            "4",
+        ]
+    )
     assert rc == 0
     assert not list((out / "depth").glob("*.npz"))  # nothing that a later run could resume as a prediction
     scores = json.loads((out / "scores.json").read_text())
@@ -326,7 +418,8 @@ def test_depth_source_gt_skips_a_corrupt_depth_file(scan_copy, tmp_path, oracle)
     bad = plan[1].ref
     (scan_copy / "sensor_data" / f"frame-{int(bad):06d}.depth.png").write_bytes(b"not a png")
     with pytest.warns(UserWarning, match="GT depth unreadable"):
-        res = reconstruct_scan(load_scan(scan_copy), tmp_path / "out", oracle, depth_source="gt",
-                               mesh_eval_points=5000, progress=False)
+        res = reconstruct_scan(
+            load_scan(scan_copy), tmp_path / "out", oracle, depth_source="gt", mesh_eval_points=5000, progress=False
+        )
     assert res.n_skipped == 1 and res.n_predicted == len(plan) - 1 and res.skipped[-1][0] == bad
     assert not oracle.calls  # GT depth only: the model is never run

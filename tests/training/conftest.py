@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simplerecon.data.formats.writers import write_scannet
 from simplerecon.core.geometry import make_K
+from simplerecon.data.formats.writers import write_scannet
 
 ROOM_LO = np.array([-2.0, -2.0, -1.2])
 ROOM_HI = np.array([2.0, 2.0, 1.4])

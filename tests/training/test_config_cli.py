@@ -10,8 +10,17 @@ from simplerecon.training.config import ConfigError, TrainConfig, apply_override
 
 
 def test_overrides_and_roundtrip():
-    cfg = apply_overrides(TrainConfig(), ["data.batch_size=4", "lr_steps=[700,800]", "lr=3e-4", "data.cache_dir=none",
-                                          "model_overrides.num_planes=16", "image_prior_flip=false"])
+    cfg = apply_overrides(
+        TrainConfig(),
+        [
+            "data.batch_size=4",
+            "lr_steps=[700,800]",
+            "lr=3e-4",
+            "data.cache_dir=none",
+            "model_overrides.num_planes=16",
+            "image_prior_flip=false",
+        ],
+    )
     assert cfg.data.batch_size == 4 and cfg.lr_steps == [700, 800] and cfg.lr == 3e-4
     assert cfg.data.cache_dir is None and cfg.model_overrides == {"num_planes": 16} and cfg.image_prior_flip is False
     back = config_from_dict(json.loads(json.dumps(cfg.to_dict())))
@@ -26,7 +35,14 @@ def test_overrides_and_roundtrip():
 
 def test_official_defaults():
     c = TrainConfig()
-    assert (c.lr, c.weight_decay, c.lr_steps, c.lr_gamma, c.max_steps, c.seed) == (1e-4, 1e-4, [70000, 80000], 0.1, 110000, 0)
+    assert (c.lr, c.weight_decay, c.lr_steps, c.lr_gamma, c.max_steps, c.seed) == (
+        1e-4,
+        1e-4,
+        [70000, 80000],
+        0.1,
+        110000,
+        0,
+    )
     assert c.data.num_views == 8 and c.data.batch_size == 16 and c.data.flip_prob == 0.5 and c.data.color_jitter == 0.2
     assert c.loss_weights == {"grad": 1.0, "normals": 1.0, "mv": 0.2}
 
@@ -66,16 +82,31 @@ def test_lite_prior_imagenet_init_copies_every_backbone_tensor():
 
 
 def test_config_values_are_type_checked_and_converted():
-    cfg = apply_overrides(TrainConfig(), ["lr_steps=5000", "max_steps=1e5", "data.train_scans=scene0000_00",
-                                          "lr=1", "loss_weights={\"mv\": 1}", "precision=16",
-                                          "channels_last=0"]).validate()
+    cfg = apply_overrides(
+        TrainConfig(),
+        [
+            "lr_steps=5000",
+            "max_steps=1e5",
+            "data.train_scans=scene0000_00",
+            "lr=1",
+            'loss_weights={"mv": 1}',
+            "precision=16",
+            "channels_last=0",
+        ],
+    ).validate()
     assert cfg.precision == 16 and cfg.channels_last is False
     assert cfg.lr_steps == [5000] and cfg.max_steps == 100000 and isinstance(cfg.max_steps, int)
     assert cfg.data.train_scans == ["scene0000_00"] and cfg.lr == 1.0 and cfg.loss_weights == {"mv": 1.0}
-    bad = {"loss_weights=0.2": "loss_weights: expected dict", "data.batch_size=abc": "data.batch_size: expected int",
-           "data.num_views=2.5": "data.num_views: expected int", "image_prior_flip=2": "image_prior_flip: expected bool",
-           "lr_steps=[1,\"x\"]": r"lr_steps\[1\]: expected int", "val_interval=0": "val_interval must be >= 1",
-           "data=5": "data: expected a section", "data.max_val_tuples=0": "max_val_tuples >= 1"}
+    bad = {
+        "loss_weights=0.2": "loss_weights: expected dict",
+        "data.batch_size=abc": "data.batch_size: expected int",
+        "data.num_views=2.5": "data.num_views: expected int",
+        "image_prior_flip=2": "image_prior_flip: expected bool",
+        'lr_steps=[1,"x"]': r"lr_steps\[1\]: expected int",
+        "val_interval=0": "val_interval must be >= 1",
+        "data=5": "data: expected a section",
+        "data.max_val_tuples=0": "max_val_tuples >= 1",
+    }
     for override, msg in bad.items():
         with pytest.raises(ConfigError, match=msg):
             apply_overrides(TrainConfig(), [override]).validate()
@@ -86,15 +117,21 @@ def test_config_values_are_type_checked_and_converted():
 
 
 def test_cli_config_file_keeps_its_preset_unless_a_flag_overrides_it(tmp_path):
-    from simplerecon.cli.train import add_parser, build_config
     import argparse
+
+    from simplerecon.cli.train import add_parser, build_config
 
     p = argparse.ArgumentParser()
     add_parser(p.add_subparsers())
     cfg_file = tmp_path / "config.json"
-    cfg_file.write_text(json.dumps({"preset": "hero", "data": {"train_root": str(tmp_path)}, "out_dir": str(tmp_path / "r")}))
+    cfg_file.write_text(
+        json.dumps({"preset": "hero", "data": {"train_root": str(tmp_path)}, "out_dir": str(tmp_path / "r")})
+    )
     assert build_config(p.parse_args(["train", "--config", str(cfg_file)])).preset == "hero"
-    assert build_config(p.parse_args(["train", "--config", str(cfg_file), "--preset", "dot_product"])).preset == "dot_product"
+    assert (
+        build_config(p.parse_args(["train", "--config", str(cfg_file), "--preset", "dot_product"])).preset
+        == "dot_product"
+    )
     assert build_config(p.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")])).preset == "lite"
 
 

@@ -5,10 +5,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from simplerecon.data.formats import load_scan
 from simplerecon.core.errors import ScanError
-from simplerecon.data.tuples import FrameTuple
 from simplerecon.core.geometry import backproject_depth, reproject_depth
+from simplerecon.data.formats import load_scan
+from simplerecon.data.tuples import FrameTuple
 from simplerecon.training.data import FrameCache, TupleDataset, flip_K, flip_pose
 
 SIZE = (96, 64)
@@ -71,8 +71,12 @@ def test_geometric_flip_keeps_geometry_consistent(scan):
     assert torch.allclose(b["K_v44"][:, 0, 2], SIZE[0] - a["K_v44"][:, 0, 2])
     assert np.allclose(np.linalg.det(b["world_T_cam_v44"][:, :3, :3].double().numpy()), -1.0, atol=1e-5)
     # the flipped camera sees the very same world points, in mirrored pixel order
-    pa = (a["world_T_cam_v44"][:1] @ backproject_depth(a["depth_v1hw"][:1], a["invK_s0_v44"][:1]))[0, :3].view(3, 32, 48)
-    pb = (b["world_T_cam_v44"][:1] @ backproject_depth(b["depth_v1hw"][:1], b["invK_s0_v44"][:1]))[0, :3].view(3, 32, 48)
+    pa = (a["world_T_cam_v44"][:1] @ backproject_depth(a["depth_v1hw"][:1], a["invK_s0_v44"][:1]))[0, :3].view(
+        3, 32, 48
+    )
+    pb = (b["world_T_cam_v44"][:1] @ backproject_depth(b["depth_v1hw"][:1], b["invK_s0_v44"][:1]))[0, :3].view(
+        3, 32, 48
+    )
     assert torch.allclose(pb, pa.flip(-1), atol=1e-4)
     # depth warped into a source with the flipped poses and intrinsics agrees with that source's depth
     ca, va = _consistency(a)
@@ -166,8 +170,15 @@ def test_resumable_sampler_shards_shuffles_and_starts_mid_epoch():
 def test_item_seed_fixes_flip_and_jitter(room_root):
     scan = load_scan(room_root / "scene0000_00")
     ids = scan.frame_ids
-    ds = TupleDataset({scan.name: scan}, [(scan.name, ids[4], [ids[2], ids[6]])], (64, 64), 3, train=True,
-                      color_jitter=0.3, flip_prob=0.5)
+    ds = TupleDataset(
+        {scan.name: scan},
+        [(scan.name, ids[4], [ids[2], ids[6]])],
+        (64, 64),
+        3,
+        train=True,
+        color_jitter=0.3,
+        flip_prob=0.5,
+    )
     a, b = ds[(0, 123)], ds[(0, 123)]
     assert torch.equal(a["images_v3hw"], b["images_v3hw"]) and bool(a["flipped"]) == bool(b["flipped"])
     torch.manual_seed(0)
@@ -182,11 +193,15 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
     """Raw Kinect depth (its own camera: focal 585, 2.6 cm and 0.5 degrees from the colour camera) read by
     the 7-Scenes reader becomes a target pixel for pixel with the colour image (focal 525): equal to the
     depth rendered through the colour camera."""
-    from simplerecon.data.formats.sevenscenes import (SEVENSCENES_COLOR_T_DEPTH, SEVENSCENES_K,
-                                                      SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE)
+    from simplerecon.core.geometry import scale_intrinsics
+    from simplerecon.data.formats.sevenscenes import (
+        SEVENSCENES_COLOR_T_DEPTH,
+        SEVENSCENES_K,
+        SEVENSCENES_RAW_DEPTH_K,
+        SEVENSCENES_SIZE,
+    )
     from simplerecon.data.formats.writers import write_sevenscenes
     from simplerecon.data.scan import register_depth, register_depth_grid
-    from simplerecon.core.geometry import scale_intrinsics
 
     look_at, render = room_render
     size = (160, 120)
@@ -209,7 +224,7 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
         rel = np.abs(got[ok] - want[ok]) / want[ok]
         assert np.median(rel) < 1e-3 and np.mean(rel > 0.02) < 0.01, (out, np.median(rel), np.mean(rel > 0.02))
         inner = ok.copy()
-        inner[: out[1] // 6], inner[-out[1] // 6:], inner[:, : out[0] // 6], inner[:, -out[0] // 6:] = 0, 0, 0, 0
+        inner[: out[1] // 6], inner[-out[1] // 6 :], inner[:, : out[0] // 6], inner[:, -out[0] // 6 :] = 0, 0, 0, 0
         assert ok[inner > 0].all() if inner.any() else True  # no holes inside the covered part
     # without the 2.6 cm offset and the focal change (the depth map as it is) the pairing is wrong
     unregistered = frame.load_depth((80, 60))[0]
@@ -218,8 +233,10 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
     same_centre = register_depth(depth_raw, SEVENSCENES_RAW_DEPTH_K, scale_intrinsics(Kc, size, (80, 60)), (80, 60))
     assert np.nanmedian(np.abs(same_centre - want) / want) > np.median(rel)  # the offset matters
     # the splat onto the depth camera's own grid gives back the same depth
-    assert np.array_equal(register_depth_grid(depth_raw, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_RAW_DEPTH_K,
-                                              SEVENSCENES_SIZE, None), depth_raw)
+    assert np.array_equal(
+        register_depth_grid(depth_raw, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_RAW_DEPTH_K, SEVENSCENES_SIZE, None),
+        depth_raw,
+    )
 
 
 def test_depth_targets_without_valid_pixels_are_refused(scan):
@@ -232,7 +249,9 @@ def test_depth_targets_without_valid_pixels_are_refused(scan):
 
     check_depth_targets({scan.name: scan}, FrameCache(), (48, 32))  # usable depth passes
     bad = Scan(scan.name, scan.root, [replace(f, depth_scale=1.0) for f in scan.frames])
-    with pytest.raises(ScanError, match=r"no valid ground-truth depth in 3 frames .* raw values \d+\.\.\d+, divided by depth_scale 1 ") as e:
+    with pytest.raises(
+        ScanError, match=r"no valid ground-truth depth in 3 frames .* raw values \d+\.\.\d+, divided by depth_scale 1 "
+    ) as e:
         check_depth_targets({bad.name: bad}, FrameCache(), (48, 32))
     assert str(bad.frames[0].depth_path) in str(e.value)
 
@@ -242,8 +261,9 @@ def test_tuple_file_lines_with_missing_frames_are_skipped_and_named(scan, tmp_pa
 
     ids = scan.frame_ids
     p = tmp_path / "tuples.txt"
-    p.write_text(f"# comment\n{scan.name} {ids[4]} {ids[2]} {ids[6]}\n{scan.name} {ids[5]} 999 {ids[7]}\n"
-                 f"other_scan 1 2 3\n")
+    p.write_text(
+        f"# comment\n{scan.name} {ids[4]} {ids[2]} {ids[6]}\n{scan.name} {ids[5]} 999 {ids[7]}\nother_scan 1 2 3\n"
+    )
     with caplog.at_level("WARNING"):
         kept = _usable_file_tuples(p, {scan.name: scan})
     assert kept == [FrameTuple(scan.name, ids[4], (ids[2], ids[6]))]

@@ -74,7 +74,9 @@ def test_normals_loss_hand_values():
     assert abs(normals_loss(pred, gt).item() - 0.25) < 1e-6
     ang = 0.3
     gt2 = torch.tensor([0.0, math.sin(ang), math.cos(ang)]).view(1, 3, 1, 1)
-    assert abs(normals_loss(torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1), gt2).item() - 0.5 * (1 - math.cos(ang))) < 1e-6
+    assert (
+        abs(normals_loss(torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1), gt2).item() - 0.5 * (1 - math.cos(ang))) < 1e-6
+    )
 
 
 def _mv_setup():
@@ -162,8 +164,15 @@ def test_losses_run_in_fp32_under_autocast():
     gt = torch.full((1, 1, H, W), 2.0)
     out = {f"log_depth_s{i}": torch.full((1, 1, H >> i, W >> i), math.log(2.2)) for i in range(4)}
     out["depth_s0"] = torch.exp(out["log_depth_s0"])
-    args = (out, gt, torch.linalg.inv(K), torch.eye(4)[None], gt[:, None].expand(1, 2, 1, H, W), K[:, None].expand(1, 2, 4, 4),
-            torch.eye(4).expand(1, 2, 4, 4))
+    args = (
+        out,
+        gt,
+        torch.linalg.inv(K),
+        torch.eye(4)[None],
+        gt[:, None].expand(1, 2, 1, H, W),
+        K[:, None].expand(1, 2, 4, 4),
+        torch.eye(4).expand(1, 2, 4, 4),
+    )
     plain = compute_losses(*args)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         mixed = compute_losses(*args)

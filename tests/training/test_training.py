@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import pytest
@@ -19,12 +20,31 @@ TINY = {"num_planes": 8, "cv_channels": [16, 32, 48, 64], "dec_channels": [16, 1
 
 
 def tiny_config(room_root: Path, out: Path, **kw) -> TrainConfig:
-    data = dict(train_root=str(room_root), num_views=3, image_width=64, image_height=64, batch_size=1,
-                num_workers=0, color_jitter=0.0, flip_prob=0.0)
+    data = dict(
+        train_root=str(room_root),
+        num_views=3,
+        image_width=64,
+        image_height=64,
+        batch_size=1,
+        num_workers=0,
+        color_jitter=0.0,
+        flip_prob=0.0,
+    )
     data.update(kw.pop("data", {}))
-    base = dict(model_overrides=dict(TINY), init_imagenet=False, image_prior_flip=False, lr=1e-3,
-                log_every=1, image_log_every=0, checkpoint_every=1000, val_interval=1000, out_dir=str(out),
-                threads=1, accelerator="cpu", devices=1)
+    base = dict(
+        model_overrides=dict(TINY),
+        init_imagenet=False,
+        image_prior_flip=False,
+        lr=1e-3,
+        log_every=1,
+        image_log_every=0,
+        checkpoint_every=1000,
+        val_interval=1000,
+        out_dir=str(out),
+        threads=1,
+        accelerator="cpu",
+        devices=1,
+    )
     base.update(kw)
     return TrainConfig(data=DataConfig(**data), **base)
 
@@ -91,8 +111,12 @@ def test_sigterm_writes_the_finished_step_and_resume_matches(room_root, tuple_fi
 
     torch.set_num_threads(1)
     # augmentation on, one worker process: order, flips and jitter must all come back the same
-    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5, "num_workers": 1},
-                  image_prior_flip=True, max_steps=5, checkpoint_every=1000)
+    common = dict(
+        data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5, "num_workers": 1},
+        image_prior_flip=True,
+        max_steps=5,
+        checkpoint_every=1000,
+    )
     ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
     cfg = tiny_config(room_root, tmp_path / "run", **common)
     with pytest.raises(TrainingStopped) as stop:
@@ -112,8 +136,13 @@ def _weights(trainer):
 
 def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     torch.set_num_threads(1)
-    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
-                  image_prior_flip=True, max_steps=8, lr_steps=[6], checkpoint_every=4)
+    common = dict(
+        data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+        image_prior_flip=True,
+        max_steps=8,
+        lr_steps=[6],
+        checkpoint_every=4,
+    )
     # uninterrupted reference run
     ref = train(tiny_config(room_root, tmp_path / "ref", **common), resume=None, logger=False, export=False)
     assert ref.global_step == 8
@@ -125,8 +154,12 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     ck = torch.load(last, map_location="cpu", weights_only=False)
     assert ck["global_step"] == 4 and "rng_states" in ck and ck["hyper_parameters"]["config"]["max_steps"] == 8
     assert ck["optimizer_states"][0]["state"]  # Adam moments saved
-    snap4 = torch.load(tmp_path / "run" / "checkpoints" / "snapshot-000004.ckpt", map_location="cpu", weights_only=False)
-    assert snap4["global_step"] == 4 and all(torch.equal(v, ck["state_dict"][k]) for k, v in snap4["state_dict"].items())
+    snap4 = torch.load(
+        tmp_path / "run" / "checkpoints" / "snapshot-000004.ckpt", map_location="cpu", weights_only=False
+    )
+    assert snap4["global_step"] == 4 and all(
+        torch.equal(v, ck["state_dict"][k]) for k, v in snap4["state_dict"].items()
+    )
     resumed = train(cfg, resume="auto", logger=False, export=True)
     assert resumed.global_step == 8
     # kept snapshots: the multiples of 2 from step 3 on (not 2), before and after the resume, no temp files
@@ -152,8 +185,9 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert torch.allclose(sd[k], w_res["model." + k])
     export_checkpoint(last, tmp_path / "exported_dir")
     assert (tmp_path / "exported_dir" / "model.safetensors").is_file()
-    vcfg = tiny_config(room_root, tmp_path / "val", data={"val_root": str(room_root), "max_val_tuples": 2,
-                                                            "val_batch_size": 1})
+    vcfg = tiny_config(
+        room_root, tmp_path / "val", data={"val_root": str(room_root), "max_val_tuples": 2, "val_batch_size": 1}
+    )
     metrics = validate(vcfg, last)
     assert metrics["global_step"] == 8  # last.ckpt of the finished run
     assert 0 < metrics["val/loss"] < 100 and 0 <= metrics["val_metrics/abs_rel"] < 10
@@ -174,8 +208,9 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     # a fresh run into the same folder first moves the earlier run's checkpoints aside, so it never
     # mixes its snapshots with them or exports them; 3 steps with a checkpoint every 4: the end is saved
     ckdir = tmp_path / "run" / "checkpoints"
-    fresh = train(tiny_config(room_root, tmp_path / "run", **{**common, "max_steps": 3}), resume=None,
-                  logger=False, export=True)
+    fresh = train(
+        tiny_config(room_root, tmp_path / "run", **{**common, "max_steps": 3}), resume=None, logger=False, export=True
+    )
     assert fresh.global_step == 3
     (earlier,) = ckdir.glob("earlier-*")
     assert sorted(p.name for p in earlier.iterdir()) == ["last.ckpt", *snaps]
@@ -205,8 +240,13 @@ class SaveRankWeights(pl.Callback):
 
 def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
     cfg = tiny_config(
-        room_root, tmp_path / "ddp", data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
-        max_steps=3, devices=2, strategy="ddp_spawn", image_prior_flip=True,
+        room_root,
+        tmp_path / "ddp",
+        data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+        max_steps=3,
+        devices=2,
+        strategy="ddp_spawn",
+        image_prior_flip=True,
     )
     train(cfg, resume=None, extra_callbacks=[SaveRankWeights(str(tmp_path))], logger=False, export=False)
     r0 = torch.load(tmp_path / "rank0.pt", weights_only=False)
@@ -233,8 +273,14 @@ def _fake_checkpoint(path: Path, cfg: TrainConfig, seed: int) -> dict[str, torch
         for p in model.parameters():
             p.normal_()
     sd = model.state_dict()
-    torch.save({"hyper_parameters": {"config": cfg.to_dict()}, "state_dict": {"model." + k: v for k, v in sd.items()},
-                "global_step": seed}, path)
+    torch.save(
+        {
+            "hyper_parameters": {"config": cfg.to_dict()},
+            "state_dict": {"model." + k: v for k, v in sd.items()},
+            "global_step": seed,
+        },
+        path,
+    )
     return sd
 
 
@@ -267,8 +313,19 @@ def test_averaging_checkpoints_of_different_architectures_names_the_file(room_ro
     _fake_checkpoint(tmp_path / "a.ckpt", cfg, seed=0)
     other = tiny_config(room_root, tmp_path / "run", model_overrides={**TINY, "num_planes": 4})
     _fake_checkpoint(tmp_path / "b.ckpt", other, seed=1)
-    assert main(["train", "--export", str(tmp_path / "a.ckpt"), str(tmp_path / "b.ckpt"),
-                 "--to", str(tmp_path / "x.safetensors")]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--export",
+                str(tmp_path / "a.ckpt"),
+                str(tmp_path / "b.ckpt"),
+                "--to",
+                str(tmp_path / "x.safetensors"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "b.ckpt" in err and "differs" in err
     assert not (tmp_path / "x.safetensors").exists()
@@ -286,8 +343,13 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     shipped = tmp_path / "shipped.safetensors"
     export_checkpoint(tmp_path / "src.ckpt", shipped, half=True)  # as the package ships its weights
     seen = _WeightsAtStart()
-    t = train(tiny_config(room_root, tmp_path / "new", max_steps=1, init_weights=str(shipped)), resume="auto",
-              extra_callbacks=[seen], logger=False, export=False)
+    t = train(
+        tiny_config(room_root, tmp_path / "new", max_steps=1, init_weights=str(shipped)),
+        resume="auto",
+        extra_callbacks=[seen],
+        logger=False,
+        export=False,
+    )
     assert t.global_step == 1
     from simplerecon.training.module import build_model_for
 
@@ -302,21 +364,46 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     assert n > 10
     # without init weights the same config starts elsewhere
     fresh = _WeightsAtStart()
-    train(tiny_config(room_root, tmp_path / "fresh", max_steps=1), resume=None, extra_callbacks=[fresh],
-          logger=False, export=False)
+    train(
+        tiny_config(room_root, tmp_path / "fresh", max_steps=1),
+        resume=None,
+        extra_callbacks=[fresh],
+        logger=False,
+        export=False,
+    )
     k = next(k for k, v in src_sd.items() if v.is_floating_point() and k.endswith("weight"))
     assert not torch.allclose(fresh.sd[k], seen.sd[k])
     # another input size is the same architecture: accepted, same weights
     resized = _WeightsAtStart()
-    train(tiny_config(room_root, tmp_path / "big", max_steps=1, init_weights=str(shipped),
-                      data={"image_width": 96, "image_height": 64}), resume=None, extra_callbacks=[resized],
-          logger=False, export=False)
+    train(
+        tiny_config(
+            room_root,
+            tmp_path / "big",
+            max_steps=1,
+            init_weights=str(shipped),
+            data={"image_width": 96, "image_height": 64},
+        ),
+        resume=None,
+        extra_callbacks=[resized],
+        logger=False,
+        export=False,
+    )
     assert torch.equal(resized.sd[k], seen.sd[k])
     # another plane count is accepted: the plane-indexed weights are resampled (exactly: 15 planes hold the 8)
     replaned = _WeightsAtStart()
-    train(tiny_config(room_root, tmp_path / "p", max_steps=1, init_weights=str(shipped),
-                      model_overrides={**TINY, "num_planes": 15}), resume=None, extra_callbacks=[replaned],
-          logger=False, export=False)
+    train(
+        tiny_config(
+            room_root,
+            tmp_path / "p",
+            max_steps=1,
+            init_weights=str(shipped),
+            model_overrides={**TINY, "num_planes": 15},
+        ),
+        resume=None,
+        extra_callbacks=[replaned],
+        logger=False,
+        export=False,
+    )
     w8 = seen.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
     w15 = replaned.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
     assert w15.shape[1] == 15 and torch.equal(w15[:, ::2], w8) and torch.all(w15[:, 1::2] == 0)
@@ -325,13 +412,30 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     assert torch.equal(s15[:, ::2], s8) and torch.all(s15[:, 1::2] == 0)
     assert torch.equal(replaned.sd[k], seen.sd[k])
     # another architecture: refused before training, naming the file and the differing field
-    other = tiny_config(room_root, tmp_path / "o", max_steps=1, init_weights=str(shipped),
-                        model_overrides={**TINY, "mlp_hidden": [16, 8]})
+    other = tiny_config(
+        room_root,
+        tmp_path / "o",
+        max_steps=1,
+        init_weights=str(shipped),
+        model_overrides={**TINY, "mlp_hidden": [16, 8]},
+    )
     with pytest.raises(ValueError, match=r"shipped\.safetensors.*mlp_hidden=\(16, 16\) \(run: \(16, 8\)\)"):
         train(other, resume=None, logger=False, export=False)
     # CLI: a missing file is one clear line
-    assert main(["train", "--data", str(room_root), "--out", str(tmp_path / "c"),
-                 "--init-weights", str(tmp_path / "nope.safetensors")]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(room_root),
+                "--out",
+                str(tmp_path / "c"),
+                "--init-weights",
+                str(tmp_path / "nope.safetensors"),
+            ]
+        )
+        == 2
+    )
     assert "nope.safetensors: init weights file not found" in capsys.readouterr().err
 
 
@@ -409,8 +513,13 @@ def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file,
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 2  # final step saved
     # the same folder with another plane count: named, with the setting that differs
-    other = tiny_config(room_root, tmp_path / "run", data={"train_tuples": str(tuple_file)}, max_steps=4,
-                        model_overrides={**TINY, "num_planes": 6})
+    other = tiny_config(
+        room_root,
+        tmp_path / "run",
+        data={"train_tuples": str(tuple_file)},
+        max_steps=4,
+        model_overrides={**TINY, "num_planes": 6},
+    )
     with pytest.raises(ConfigError, match=r"last\.ckpt: holds a model with other settings \(num_planes 8 -> 6\)"):
         train(other, resume="auto", logger=False, export=False)
     # cut off as by a kill during a (non-atomic) write
@@ -424,15 +533,21 @@ def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file,
 def test_resume_after_a_session_shorter_than_the_checkpoint_interval_is_exact(room_root, tuple_file, tmp_path):
     """The end-of-run last.ckpt of a session with no periodic checkpoint continues like any other."""
     torch.set_num_threads(1)
-    common = dict(data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
-                  image_prior_flip=True, checkpoint_every=4)
-    ref = train(tiny_config(room_root, tmp_path / "ref", max_steps=6, **common), resume=None, logger=False,
-                export=False)
-    first = train(tiny_config(room_root, tmp_path / "run", max_steps=2, **common), resume="auto", logger=False,
-                  export=False)
+    common = dict(
+        data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
+        image_prior_flip=True,
+        checkpoint_every=4,
+    )
+    ref = train(
+        tiny_config(room_root, tmp_path / "ref", max_steps=6, **common), resume=None, logger=False, export=False
+    )
+    first = train(
+        tiny_config(room_root, tmp_path / "run", max_steps=2, **common), resume="auto", logger=False, export=False
+    )
     assert first.global_step == 2
-    resumed = train(tiny_config(room_root, tmp_path / "run", max_steps=6, **common), resume="auto", logger=False,
-                    export=False)
+    resumed = train(
+        tiny_config(room_root, tmp_path / "run", max_steps=6, **common), resume="auto", logger=False, export=False
+    )
     assert resumed.global_step == 6
     w_ref, w_res = _weights(ref), _weights(resumed)
     assert max(float((w_ref[k].float() - w_res[k].float()).abs().max()) for k in w_ref) < 1e-5
@@ -444,7 +559,7 @@ def test_checkpoint_writes_are_atomic(tmp_path):
     io = AtomicCheckpointIO()
     path = tmp_path / "last.ckpt"
     io.save_checkpoint({"global_step": 1, "w": torch.ones(3)}, path)
-    with pytest.raises(Exception):
+    with pytest.raises((pickle.PicklingError, AttributeError)):  # which one depends on where the lambda lives
         io.save_checkpoint({"global_step": 2, "bad": lambda: 0}, path)  # fails while writing (cannot pickle)
     assert torch.load(path, weights_only=True)["global_step"] == 1  # the previous file is intact
     assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]  # and no temporary file is left
@@ -462,9 +577,15 @@ def test_mixed_precision_steps_run_on_the_cpu(room_root, tuple_file, tmp_path):
     """bf16 autocast on the CPU exercises the reduced-precision code paths that 16-mixed uses on a GPU
     (forward under autocast, losses, validation, export back to float32)."""
     torch.set_num_threads(1)
-    cfg = tiny_config(room_root, tmp_path / "bf16", data={"train_tuples": str(tuple_file), "val_root": str(room_root),
-                                                          "max_val_tuples": 2, "val_batch_size": 1},
-                      max_steps=3, precision="bf16-mixed", val_interval=2, val_batches=1)
+    cfg = tiny_config(
+        room_root,
+        tmp_path / "bf16",
+        data={"train_tuples": str(tuple_file), "val_root": str(room_root), "max_val_tuples": 2, "val_batch_size": 1},
+        max_steps=3,
+        precision="bf16-mixed",
+        val_interval=2,
+        val_batches=1,
+    )
     t = train(cfg, resume=None, logger=False, export=True)
     assert t.global_step == 3
     m = t.callback_metrics
@@ -480,8 +601,14 @@ def test_official_presets_train_and_export(preset, room_root, tuple_file, tmp_pa
     """The official architectures (EfficientNetV2-S prior; metadata MLP or dot-product volume) take
     training steps end to end and export a model of their preset."""
     torch.set_num_threads(1)
-    cfg = tiny_config(room_root, tmp_path / preset, data={"train_tuples": str(tuple_file)}, max_steps=2,
-                      preset=preset, model_overrides={"num_planes": 8})
+    cfg = tiny_config(
+        room_root,
+        tmp_path / preset,
+        data={"train_tuples": str(tuple_file)},
+        max_steps=2,
+        preset=preset,
+        model_overrides={"num_planes": 8},
+    )
     t = train(cfg, resume=None, logger=False, export=True)
     assert t.global_step == 2
     from simplerecon.model import load_model

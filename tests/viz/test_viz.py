@@ -149,8 +149,9 @@ def test_room_views_see_inside():
     assert len(views) == 3 and all(v.shape == (72, 96, 3) for v in views)
     cams = orbit_cameras(room.vertices, 3, (96, 72), elevation_deg=60)
     for (K, T), img in zip(cams, views):
-        _, d_cull = render_mesh(room.vertices, room.faces[:, ::-1], K, T, (96, 72), return_depth=True,
-                                cull_back_faces=True)
+        _, d_cull = render_mesh(
+            room.vertices, room.faces[:, ::-1], K, T, (96, 72), return_depth=True, cull_back_faces=True
+        )
         _, d_all = render_mesh(room.vertices, room.faces, K, T, (96, 72), return_depth=True)
         c = (36, 48)
         # Without culling the camera sees the ceiling; with culling it sees the floor further away.
@@ -184,7 +185,7 @@ def test_html_report_self_contained(tmp_path):
     path = rep.write(tmp_path / "r" / "report.html")
     text = path.read_text()
     assert "Demo &lt;1&gt;" in text and "pred &amp; gt" in text and "0.0512" in text
-    assert "src=\"http" not in text and "<link" not in text
+    assert 'src="http' not in text and "<link" not in text
     b64 = re.search(r'src="data:image/png;base64,([^"]+)"', text).group(1)
     from io import BytesIO
 

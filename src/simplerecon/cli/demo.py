@@ -10,14 +10,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "demo",
         help="built-in demo: synthetic room -> depth -> mesh -> report.html",
         description="Render (once, cached) a synthetic room, run the shipped model, fuse, score against the "
-                    "ground truth and write DIR/report.html.",
+        "ground truth and write DIR/report.html.",
     )
     p.add_argument("--out", default="outputs/demo", metavar="DIR", help="output folder (default outputs/demo)")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="frames of the synthetic scan (60)")
     p.add_argument("--size", default=None, metavar="WxH", help="rendered resolution (default 320x240)")
     p.add_argument("--weights", default=None, metavar="PATH", help="model weights (default: the shipped model)")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
+    )
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.set_defaults(func=run)
     return p
@@ -37,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
             size = (w, h)
         except (ValueError, AssertionError):
             raise UserError(f"--size {args.size}: expected WIDTHxHEIGHT, e.g. 320x240") from None
-    out = run_demo(args.out, n_frames=args.frames or DEMO_FRAMES, weights=args.weights, size=size,
-                   device=args.device)
+    out = run_demo(args.out, n_frames=args.frames or DEMO_FRAMES, weights=args.weights, size=size, device=args.device)
     res = out["result"]
     print(format_table([res.summary_row()]))
     print(f"demo finished in {out['time']:.0f} s")

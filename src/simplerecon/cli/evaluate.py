@@ -36,27 +36,57 @@ _GT_CANDIDATES = ("{s}.ply", "{s}/{s}_vh_clean_2.ply", "{s}/{s}_vh_clean.ply", "
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="depth and mesh metrics (SimpleRecon / TransformerFusion / ATLAS protocols)")
+    p = subparsers.add_parser(
+        "evaluate", help="depth and mesh metrics (SimpleRecon / TransformerFusion / ATLAS protocols)"
+    )
     sub = p.add_subparsers(dest="eval_kind", metavar="KIND")
     sub.required = True
 
     d = sub.add_parser("depth", help="depth metrics of predicted depth maps against a scan's GT depth")
-    d.add_argument("--pred", action="append", required=True, type=Path, help="folder of per-frame predictions (repeatable)")
-    d.add_argument("--scan", action="append", required=True, type=Path, help="scan folder or dataset root (repeatable, pairs with --pred)")
+    d.add_argument(
+        "--pred", action="append", required=True, type=Path, help="folder of per-frame predictions (repeatable)"
+    )
+    d.add_argument(
+        "--scan",
+        action="append",
+        required=True,
+        type=Path,
+        help="scan folder or dataset root (repeatable, pairs with --pred)",
+    )
     d.add_argument("--format", default="auto", help="scan format (default: auto)")
     d.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     d.set_defaults(func=run)
 
     m = sub.add_parser("mesh", help="mesh metrics of predicted meshes against GT meshes")
-    m.add_argument("--pred", action="append", required=True, type=Path, help="predicted mesh .ply or folder of <scene>.ply (repeatable)")
-    m.add_argument("--gt", action="append", required=True, type=Path, help="GT mesh .ply or folder (repeatable, pairs with --pred)")
-    m.add_argument("--scan", action="append", type=Path, help="scan folder (repeatable) or dataset root: cameras/GT depth for visibility or atlas")
+    m.add_argument(
+        "--pred",
+        action="append",
+        required=True,
+        type=Path,
+        help="predicted mesh .ply or folder of <scene>.ply (repeatable)",
+    )
+    m.add_argument(
+        "--gt", action="append", required=True, type=Path, help="GT mesh .ply or folder (repeatable, pairs with --pred)"
+    )
+    m.add_argument(
+        "--scan",
+        action="append",
+        type=Path,
+        help="scan folder (repeatable) or dataset root: cameras/GT depth for visibility or atlas",
+    )
     m.add_argument("--protocol", choices=("transformerfusion", "doubletake", "atlas"), default="transformerfusion")
-    m.add_argument("--visibility", action="append", type=Path, help="visibility volume .npz or TransformerFusion occlusion_mask.npy (repeatable)")
+    m.add_argument(
+        "--visibility",
+        action="append",
+        type=Path,
+        help="visibility volume .npz or TransformerFusion occlusion_mask.npy (repeatable)",
+    )
     m.add_argument("--n-points", type=int, default=200_000, help="points sampled on the prediction (default 200000)")
     m.add_argument("--threshold", type=float, default=0.05, help="precision/recall threshold in metres (default 0.05)")
     m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    m.add_argument("--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)")
+    m.add_argument(
+        "--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)"
+    )
     m.add_argument("--format", default="auto", help="scan format (default: auto)")
     m.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     m.set_defaults(func=run)
@@ -171,7 +201,11 @@ def _depth_table(res: dict) -> str:
     head += "|---|---:|" + "---:|" * len(DEPTH_METRIC_KEYS) + "\n"
 
     def row(name, m, n):
-        return f"| {name} | {n} | " + " | ".join(_fmt(m[k], 1, 2 if k.startswith("a") and k[1:].isdigit() else 4) for k in DEPTH_METRIC_KEYS) + " |\n"
+        return (
+            f"| {name} | {n} | "
+            + " | ".join(_fmt(m[k], 1, 2 if k.startswith("a") and k[1:].isdigit() else 4) for k in DEPTH_METRIC_KEYS)
+            + " |\n"
+        )
 
     body = "".join(row(s, m, m["n_frames"]) for s, m in res["scenes"].items())
     body += row("**frame average**", res["frame_average"], res["frame_average"]["n_frames"])
@@ -245,7 +279,9 @@ def _mesh_jobs(args) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
                 s = p.stem
                 g = _find_gt(gt, s)
                 if g is None:
-                    raise UserError(f"{gt}: no GT mesh for scene {s} (tried {', '.join(c.format(s=s) for c in _GT_CANDIDATES)})")
+                    raise UserError(
+                        f"{gt}: no GT mesh for scene {s} (tried {', '.join(c.format(s=s) for c in _GT_CANDIDATES)})"
+                    )
                 sp = (scan / s if (scan / s).is_dir() else scan) if scan is not None else None
                 vp = None
                 if v is not None:
@@ -270,9 +306,14 @@ def _mesh_table(res: dict, protocol: str) -> str:
     head = "| scene | acc (cm) | comp (cm) | chamfer (cm) | precision | recall | F-score |\n|---|---:|---:|---:|---:|---:|---:|\n"
 
     def row(name, m):
-        return f"| {name} | " + " | ".join(
-            _fmt(m[k], 100.0, 2) if k in ("acc", "comp", "chamfer") else _fmt(m[k], 1.0, 3) for k in MESH_METRIC_KEYS
-        ) + " |\n"
+        return (
+            f"| {name} | "
+            + " | ".join(
+                _fmt(m[k], 100.0, 2) if k in ("acc", "comp", "chamfer") else _fmt(m[k], 1.0, 3)
+                for k in MESH_METRIC_KEYS
+            )
+            + " |\n"
+        )
 
     body = "".join(row(s, m) for s, m in res["scenes"].items())
     body += row(f"**mean ({res['average']['n_scenes']} scenes)**", res["average"])
@@ -297,8 +338,15 @@ def _run_mesh(args) -> int:
             log.warning("%s: no visibility mask and no scan: no visibility culling", scene)
         log.info("evaluating %s (%s protocol)", scene, args.protocol)
         m = evaluate_mesh(
-            pred, gt, protocol=args.protocol, scan=scan, visibility=vis,
-            n_points=args.n_points, threshold=args.threshold, seed=args.seed, frame_stride=args.frame_stride,
+            pred,
+            gt,
+            protocol=args.protocol,
+            scan=scan,
+            visibility=vis,
+            n_points=args.n_points,
+            threshold=args.threshold,
+            seed=args.seed,
+            frame_stride=args.frame_stride,
         )
         name = scene if scene not in per_scene else f"{scene}#{len(per_scene)}"
         per_scene[name] = m

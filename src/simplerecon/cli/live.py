@@ -10,14 +10,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "live",
         help="replay a scan as a live stream: per-frame keyframes, depth, incremental fusion, latency",
         description="Feed the frames of SCAN one at a time, as a phone or robot would deliver them; updates the "
-                    "mesh every N keyframes and reports p50/p95 latency of depth and fusion.",
+        "mesh every N keyframes and reports p50/p95 latency of depth and fusion.",
     )
     p.add_argument("scan", metavar="SCAN", help="scan folder")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default outputs/live/<scan>)")
     p.add_argument("--every", type=int, default=10, metavar="N", help="update the mesh every N keyframes (10)")
     p.add_argument("--weights", default=None, metavar="PATH", help="model weights (default: the shipped model)")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="CPU threads for torch (default: torch's, 1 when the machine is busy)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
+    )
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.add_argument("--fuser", choices=("torch", "open3d"), default="torch")
     p.add_argument("--voxel-size", type=float, default=0.04, metavar="M")
@@ -32,9 +37,8 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from simplerecon.core.errors import UserError
+    from simplerecon.core.errors import ScanError, UserError
     from simplerecon.data.formats import load_scan
-    from simplerecon.core.errors import ScanError
     from simplerecon.pipeline.live import LiveReconstructor
     from simplerecon.pipeline.reconstruct import (
         check_output_dir,
@@ -52,9 +56,15 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out or Path("outputs") / "live" / depth_file_stem(scan.name))
     model = load_pipeline_model(args.weights, args.device)
     try:
-        live = LiveReconstructor(model, voxel_size=args.voxel_size, max_depth=args.max_depth, fuser=args.fuser,
-                                 device=args.device, mesh_every=args.every,
-                                 use_feature_cache=not args.no_feature_cache)
+        live = LiveReconstructor(
+            model,
+            voxel_size=args.voxel_size,
+            max_depth=args.max_depth,
+            fuser=args.fuser,
+            device=args.device,
+            mesh_every=args.every,
+            use_feature_cache=not args.no_feature_cache,
+        )
     except ValueError as e:
         raise UserError(str(e)) from None
     prev_index = None

@@ -18,7 +18,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
     p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
-    p.add_argument("--focal", type=float, default=None, help="focal length in pixels at 640x480 (default ScanNet 577.87)")
+    p.add_argument(
+        "--focal", type=float, default=None, help="focal length in pixels at 640x480 (default ScanNet 577.87)"
+    )
     p.add_argument("--workers", type=int, default=0, help="processes (default: number of CPU cores)")
     p.add_argument("--backend", choices=["auto", "gl", "raycast"], default="auto", help="renderer (default auto)")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality (default 90)")
@@ -42,7 +44,16 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{out}: exists and is not a folder")
     try:
         cfgs = [
-            SynthConfig(args.seed + k, args.frames, args.width, args.height, args.focal or SCANNET_FOCAL_640, args.backend, 256, args.jpeg_quality).validate()
+            SynthConfig(
+                args.seed + k,
+                args.frames,
+                args.width,
+                args.height,
+                args.focal or SCANNET_FOCAL_640,
+                args.backend,
+                256,
+                args.jpeg_quality,
+            ).validate()
             for k in range(args.scenes)
         ]
     except ValueError as e:

@@ -32,8 +32,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--val-data", help="folder of held-out validation scans")
     p.add_argument("--train-tuples", help="tuple file for training (default: DVMVS train crawl of every scan)")
     p.add_argument("--val-tuples", help="tuple file for validation (default: keyframe test tuples)")
-    p.add_argument("--preset", choices=["lite", "hero", "dot_product"],
-                   help="model preset (default: the --config file's, else lite)")
+    p.add_argument(
+        "--preset",
+        choices=["lite", "hero", "dot_product"],
+        help="model preset (default: the --config file's, else lite)",
+    )
     p.add_argument("--out", help="run folder (checkpoints, tensorboard, exported model)")
     p.add_argument("--steps", type=int, help="optimisation steps (default 110000)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
@@ -52,20 +55,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--precision", help="Lightning precision (default: 16-mixed on GPU, 32-true on CPU)")
     p.add_argument("--threads", type=int, help="torch CPU threads per process")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights")
-    p.add_argument("--init-weights", metavar="PATH",
-                   help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser")
+    p.add_argument(
+        "--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights"
+    )
+    p.add_argument(
+        "--init-weights",
+        metavar="PATH",
+        help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser",
+    )
     p.add_argument("--config", help="JSON config to start from (e.g. OUT/config.json)")
-    p.add_argument("--data-config", metavar="NAME|FILE",
-                   help="data settings: a shipped config (scannet, 7scenes, synthetic) or a JSON file of data.* "
-                        "fields; applied after --config, before the other flags")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config value, dotted key, JSON value")
+    p.add_argument(
+        "--data-config",
+        metavar="NAME|FILE",
+        help="data settings: a shipped config (scannet, 7scenes, synthetic) or a JSON file of data.* "
+        "fields; applied after --config, before the other flags",
+    )
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="any config value, dotted key, JSON value"
+    )
     p.add_argument("--fresh", action="store_true", help="do not resume from OUT/checkpoints/last.ckpt")
     p.add_argument("--resume", help="checkpoint to resume from (default: OUT/checkpoints/last.ckpt if present)")
-    p.add_argument("--export", metavar="CKPT", nargs="+",
-                   help="only export this checkpoint in the project format (several: their weights averaged)")
+    p.add_argument(
+        "--export",
+        metavar="CKPT",
+        nargs="+",
+        help="only export this checkpoint in the project format (several: their weights averaged)",
+    )
     p.add_argument("--to", help="with --export: output .safetensors file or folder")
-    p.add_argument("--validate", metavar="CKPT", help="only report validation losses and depth metrics of CKPT on --val-data")
+    p.add_argument(
+        "--validate", metavar="CKPT", help="only report validation losses and depth metrics of CKPT on --val-data"
+    )
     p.add_argument("--half", action="store_true", help="with --export: store float16 weights (half the size)")
     p.set_defaults(func=run)
     return p
@@ -129,7 +148,16 @@ def build_config(args: argparse.Namespace, need_train_data: bool = True):
                 raise UserError(f"--lr-steps must be comma-separated integers, got {args.lr_steps!r}") from None
         if args.planes is not None:
             cfg.model_overrides["num_planes"] = args.planes
-        for key in ("val_interval", "val_batches", "accelerator", "num_nodes", "strategy", "precision", "threads", "seed"):
+        for key in (
+            "val_interval",
+            "val_batches",
+            "accelerator",
+            "num_nodes",
+            "strategy",
+            "precision",
+            "threads",
+            "seed",
+        ):
             v = getattr(args, key)
             if v is not None:
                 setattr(cfg, key, v)

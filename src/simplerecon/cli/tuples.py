@@ -21,7 +21,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE", help="tuple file to write")
     p.add_argument("--format", default="auto", help="scan layout (default: detect)")
     p.add_argument("--num-sources", type=int, default=7, help="source frames per tuple (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=42, help="seed for filling short tuples / shuffling (default: %(default)s)")
+    p.add_argument(
+        "--seed", type=int, default=42, help="seed for filling short tuples / shuffling (default: %(default)s)"
+    )
     p.set_defaults(func=run)
     return p
 

@@ -18,7 +18,8 @@ functions also accept NumPy arrays.
 from __future__ import annotations
 
 import math
-from typing import Sequence, TypeVar
+from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -291,7 +292,10 @@ def sobel_gradients(x_bchw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     Returns (d/du, d/dv), each [B, C, H, W], per pixel step.
     """
     B, C, H, W = x_bchw.shape
-    kx = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], device=x_bchw.device, dtype=x_bchw.dtype) / 8.0
+    kx = (
+        torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], device=x_bchw.device, dtype=x_bchw.dtype)
+        / 8.0
+    )
     k = torch.stack([kx, kx.t()])[:, None]  # [2, 1, 3, 3]
     x = F.pad(x_bchw.reshape(B * C, 1, H, W), (1, 1, 1, 1), mode="replicate")
     g = F.conv2d(x, k).reshape(B, C, 2, H, W)

@@ -21,8 +21,9 @@ import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "file_mode"]
 
@@ -95,7 +96,8 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     return atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2, *, fsync: bool = False,
-                      **dumps_kwargs: Any) -> Path:
+def atomic_write_json(
+    path: str | os.PathLike, obj: Any, indent: int | None = 2, *, fsync: bool = False, **dumps_kwargs: Any
+) -> Path:
     """Write ``obj`` as JSON (``json.dumps(obj, indent=indent, **dumps_kwargs)`` plus a final newline) atomically."""
     return atomic_write_text(path, json.dumps(obj, indent=indent, **dumps_kwargs) + "\n", fsync=fsync)

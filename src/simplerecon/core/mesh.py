@@ -5,8 +5,8 @@ Meshes are ``trimesh.Trimesh``; vertices are kept exactly as stored (no merging 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence, Union
 
 import numpy as np
 import trimesh
@@ -16,7 +16,7 @@ from simplerecon.core.geometry import invert_pose
 
 __all__ = ["MeshLike", "load_mesh", "subdivide_mesh", "sample_surface", "observed_vertex_mask", "crop_to_observed"]
 
-MeshLike = Union[str, Path, trimesh.Trimesh]
+MeshLike = str | Path | trimesh.Trimesh
 
 
 def load_mesh(mesh: MeshLike, what: str = "mesh", missing_ok: bool = False):
@@ -182,6 +182,5 @@ def crop_to_observed(
     used = np.unique(f)
     remap = np.full(len(v), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    out = trimesh.Trimesh(v[used], remap[f], process=False,
-                          vertex_colors=None if colours is None else colours[used])
+    out = trimesh.Trimesh(v[used], remap[f], process=False, vertex_colors=None if colours is None else colours[used])
     return out

@@ -20,7 +20,7 @@ import shlex
 import shutil
 import subprocess
 import tempfile
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 __all__ = ["kernels_enabled", "load_kernel", "run_parallel"]
 
@@ -48,7 +48,7 @@ def _cache_dir() -> str:
         os.makedirs(d, mode=0o700, exist_ok=True)
         st = os.stat(d)
         if st.st_uid != os.getuid() or st.st_mode & 0o022:
-            raise OSError(f"{d} is not a private folder of this user")
+            raise OSError(f"{d} is not a private folder of this user") from None
     return d
 
 
@@ -66,8 +66,14 @@ def _cpu_signature() -> str:
     return sig
 
 
-def load_kernel(name: str, source: str, symbol: str, argtypes: Sequence, defines: dict | None = None,
-                extra_flags: Sequence[str] = ()) -> Callable | None:
+def load_kernel(
+    name: str,
+    source: str,
+    symbol: str,
+    argtypes: Sequence,
+    defines: dict | None = None,
+    extra_flags: Sequence[str] = (),
+) -> Callable | None:
     """The ctypes function ``symbol`` of C ``source`` (built on first use), or None when unavailable.
 
     Args:
@@ -104,8 +110,9 @@ def load_kernel(name: str, source: str, symbol: str, argtypes: Sequence, defines
                         fh.write(source)
                     out = os.path.join(tmp, f"{name}.so")
                     for fl in (flags, base):  # a compiler without -march=native / the extra options
-                        res = subprocess.run([*cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True,
-                                             timeout=120)
+                        res = subprocess.run(
+                            [*cc, *fl, src, "-o", out, "-lm"], capture_output=True, text=True, timeout=120
+                        )
                         if res.returncode == 0:
                             break
                     if res.returncode != 0:

@@ -24,8 +24,9 @@ to the reference itself (not to its first neighbour) and the reference is never 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from typing import Hashable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 

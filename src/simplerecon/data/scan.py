@@ -13,22 +13,20 @@ from __future__ import annotations
 
 import logging
 import warnings
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 from PIL import Image
 
 from simplerecon.core.errors import FrameDroppedWarning, ScanError
 from simplerecon.core.geometry import scale_intrinsics
-from simplerecon.core.image import RESAMPLE, Size, read_depth_raw, resize_color, resize_nearest
+from simplerecon.core.image import Size, read_depth_raw, resize_color, resize_nearest
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Frame", "Scan", "ScanError", "FrameDroppedWarning", "Size", "resize_nearest", "read_depth_raw"]
-
-
 
 
 @dataclass(frozen=True)
@@ -120,8 +118,6 @@ class Frame:
         return depth, scale_intrinsics(K0, size0, size)
 
 
-
-
 def register_depth(
     depth_hw: np.ndarray,
     K_depth: np.ndarray,
@@ -200,8 +196,6 @@ def read_color(path: Path) -> np.ndarray:
         raise ScanError(f"{path}: colour image not found") from None
     except Exception as e:  # PIL raises many types for corrupt files
         raise ScanError(f"{path}: cannot read colour image ({type(e).__name__}: {e})") from None
-
-
 
 
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:
@@ -365,7 +359,7 @@ class Scan:
         """All ``world_T_cam`` poses as [N, 4, 4] float64."""
         return np.stack([f.world_T_cam for f in self.frames]) if self.frames else np.zeros((0, 4, 4))
 
-    def subset(self, indices: Sequence[int]) -> "Scan":
+    def subset(self, indices: Sequence[int]) -> Scan:
         """A scan holding only the frames at ``indices`` (in that order)."""
         return replace(self, frames=[self.frames[i] for i in indices], dropped=list(self.dropped))
 
@@ -376,7 +370,7 @@ class Scan:
         self.dropped.append((frame_id, reason))
         warnings.warn(f"scan {self.name}: frame {frame_id} dropped: {reason}", FrameDroppedWarning, stacklevel=2)
 
-    def validate_files(self) -> "Scan":
+    def validate_files(self) -> Scan:
         """Drop frames whose colour or depth file is missing (with a warning); return self."""
         for f in list(self.frames):
             if not Path(f.color_path).is_file():

@@ -29,11 +29,14 @@ from __future__ import annotations
 
 import os
 import random
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
+from simplerecon.core.geometry import pairwise_pose_measures
+from simplerecon.core.io import atomic_write_text
 from simplerecon.data.keyframes import (
     BUFFER_SIZE,
     KEYFRAME_DISTANCE,
@@ -45,8 +48,6 @@ from simplerecon.data.keyframes import (
     select_sources,
 )
 from simplerecon.data.scan import Scan, ScanError, read_text_file
-from simplerecon.core.geometry import pairwise_pose_measures
-from simplerecon.core.io import atomic_write_text
 
 TUPLE_TYPES = ("default", "dense", "offline", "dense_offline", "train")
 FILL_WINDOW = 30
@@ -124,8 +125,9 @@ def _fill(sources: list[int], ref: int, num_sources: int, rng: random.Random) ->
     return out
 
 
-def _finish(scan: Scan, poses: np.ndarray, ref: int, chosen: list[int], num_sources: int,
-            rng: random.Random, fill: bool) -> FrameTuple | None:
+def _finish(
+    scan: Scan, poses: np.ndarray, ref: int, chosen: list[int], num_sources: int, rng: random.Random, fill: bool
+) -> FrameTuple | None:
     if fill:
         chosen = _fill(chosen, ref, num_sources, rng)
     if not chosen:
@@ -167,7 +169,9 @@ def _alternating(ref: int, n: int) -> list[int]:
 # --------------------------------------------------------------------------- tuple types
 
 
-def default_tuples(scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True) -> list[FrameTuple]:
+def default_tuples(
+    scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True
+) -> list[FrameTuple]:
     """Online keyframe tuples (the SimpleRecon/DVMVS default test tuples) of ``scan``."""
     rng = random.Random(seed)
     poses = scan.poses()
@@ -181,7 +185,9 @@ def default_tuples(scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAU
     return out
 
 
-def dense_tuples(scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True) -> list[FrameTuple]:
+def dense_tuples(
+    scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True
+) -> list[FrameTuple]:
     """A tuple for every frame with an offline buffer (30) walked backwards in time."""
     rng = random.Random(seed)
     poses = scan.poses()
@@ -206,12 +212,16 @@ def _offline(scan: Scan, refs: Iterable[int], num_sources: int, seed: int, fill:
     return out
 
 
-def offline_tuples(scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True) -> list[FrameTuple]:
+def offline_tuples(
+    scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True
+) -> list[FrameTuple]:
     """Online keyframes as references, sources from past *and* future frames (buffer 60)."""
     return _offline(scan, [r for r, _ in _online_keyframes(scan, num_sources)], num_sources, seed, fill)
 
 
-def dense_offline_tuples(scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True) -> list[FrameTuple]:
+def dense_offline_tuples(
+    scan: Scan, num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED, fill: bool = True
+) -> list[FrameTuple]:
     """Every frame as a reference, sources from past and future frames (buffer 60)."""
     return _offline(scan, range(len(scan)), num_sources, seed, fill)
 
@@ -277,7 +287,9 @@ _MAKERS = {
 }
 
 
-def make_tuples(scan: Scan, kind: str = "default", num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED) -> list[FrameTuple]:
+def make_tuples(
+    scan: Scan, kind: str = "default", num_sources: int = NUM_SOURCES, seed: int = DEFAULT_SEED
+) -> list[FrameTuple]:
     """Tuples of ``kind`` (one of :data:`TUPLE_TYPES`) for ``scan``."""
     if kind == "train":
         return train_tuples(scan, num_views=num_sources + 1, seed=seed)

@@ -22,7 +22,7 @@ averaging helpers.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -120,7 +120,7 @@ def depth_metrics(pred_hw, gt_hw) -> dict[str, float]:
     valid = valid_gt_mask(gt)
     n_valid = int(valid.sum())
     if n_valid == 0:
-        return {k: math.nan for k in DEPTH_METRIC_KEYS}
+        return dict.fromkeys(DEPTH_METRIC_KEYS, math.nan)
 
     d = gt[valid]
     p = pred[valid]

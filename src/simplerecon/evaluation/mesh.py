@@ -25,13 +25,11 @@ from __future__ import annotations
 
 import logging
 import math
-from pathlib import Path
-from typing import Union
 
 import numpy as np
 
 from simplerecon.core.errors import ScanError
-from simplerecon.core.mesh import MeshLike, load_mesh, sample_surface, subdivide_mesh  # re-exported here
+from simplerecon.core.mesh import MeshLike, load_mesh, sample_surface, subdivide_mesh  # noqa: F401  (re-exported here)
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +52,6 @@ PROTOCOLS: tuple[str, ...] = ("transformerfusion", "doubletake", "atlas")
 TF_VISIBILITY_THRESHOLD = 1.0 - 1e-5
 #: DoubleTake keeps a point if interpolated visibility > this.
 DT_VISIBILITY_THRESHOLD = 0.5
-
-
-
-
-
-
-
 
 
 def nn_distances(query_n3: np.ndarray, ref_m3: np.ndarray, clamp: float | None = 1.0) -> np.ndarray:

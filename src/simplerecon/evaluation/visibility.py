@@ -22,16 +22,16 @@ Poses are ``world_T_cam`` (camera -> world), OpenCV axes, metres.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from simplerecon.core.errors import ScanError
 from simplerecon.core.geometry import invert_pose
 from simplerecon.core.io import atomic_path
-from simplerecon.core.mesh import crop_to_observed, observed_vertex_mask  # re-exported here
+from simplerecon.core.mesh import crop_to_observed, observed_vertex_mask  # noqa: F401  (re-exported here)
 
 __all__ = ["VisibilityVolume", "observed_vertex_mask", "crop_to_observed"]
 
@@ -59,7 +59,7 @@ class VisibilityVolume:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_origin(cls, grid: np.ndarray, origin: Sequence[float], voxel_size: float) -> "VisibilityVolume":
+    def from_origin(cls, grid: np.ndarray, origin: Sequence[float], voxel_size: float) -> VisibilityVolume:
         """Axis-aligned volume: voxel (i, j, k) has its centre at ``origin + voxel_size * (i, j, k)`` (m)."""
         T = np.eye(4)
         T[:3, :3] /= float(voxel_size)
@@ -90,7 +90,7 @@ class VisibilityVolume:
         voxel_size: float = 0.02,
         margin: float = 0.3,
         chunk: int = 1 << 20,
-    ) -> "VisibilityVolume":
+    ) -> VisibilityVolume:
         """Mark voxels seen by any camera in front of its observed surface, up to ``margin`` behind it.
 
         Args:
@@ -163,7 +163,7 @@ class VisibilityVolume:
         margin: float = 0.3,
         padding: float = 0.5,
         frame_stride: int = 1,
-    ) -> "VisibilityVolume":
+    ) -> VisibilityVolume:
         """DoubleTake-style visibility volume of a :class:`~simplerecon.data.scan.Scan`.
 
         Args:
@@ -200,7 +200,7 @@ class VisibilityVolume:
             caster = MeshRaycaster(mesh)
             for f in frames:
                 sz = tuple(size) if size is not None else tuple(f.depth_K_size or f.K_size)
-                K = (f.depth_K if f.depth_K is not None else f.K)
+                K = f.depth_K if f.depth_K is not None else f.K
                 from simplerecon.core.geometry import scale_intrinsics
 
                 K = scale_intrinsics(K, f.depth_K_size or f.K_size, sz)
@@ -224,7 +224,7 @@ class VisibilityVolume:
         return cls.from_depth_maps(depths, Ks, poses, (lo, hi), voxel_size=voxel_size, margin=margin)
 
     @classmethod
-    def from_transformerfusion(cls, occlusion_mask_path, world2grid_path=None) -> "VisibilityVolume":
+    def from_transformerfusion(cls, occlusion_mask_path, world2grid_path=None) -> VisibilityVolume:
         """Read TransformerFusion's ``occlusion_mask.npy`` (grid [x, y, z], 1 = occluded) and
         ``world2grid.txt`` (4x4 world -> grid); visibility = 1 - occlusion.
 
@@ -284,7 +284,7 @@ class VisibilityVolume:
         return path
 
     @classmethod
-    def load(cls, path) -> "VisibilityVolume":
+    def load(cls, path) -> VisibilityVolume:
         """Read a volume written by :meth:`save`, or a TransformerFusion ``occlusion_mask.npy``."""
         path = Path(path)
         if path.suffix == ".npy":
@@ -318,6 +318,3 @@ def _depth_bounds(depths, Ks, poses) -> tuple[np.ndarray, np.ndarray]:
         lo = np.minimum(lo, pw.min(0))
         hi = np.maximum(hi, pw.max(0))
     return lo, hi
-
-
-

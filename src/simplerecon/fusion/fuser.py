@@ -11,11 +11,11 @@ import numpy as np
 import torch
 import trimesh
 
+from simplerecon.core.geometry import invert_pose
+from simplerecon.core.io import atomic_write_bytes
 from simplerecon.data.scan import resize_nearest
 from simplerecon.fusion.blocks import BlockDump
 from simplerecon.fusion.meshing import BlockMesher, save_mesh_ply
-from simplerecon.core.geometry import invert_pose
-from simplerecon.core.io import atomic_write_bytes
 
 __all__ = ["TSDFFuser", "BACKENDS"]
 
@@ -129,7 +129,9 @@ class TSDFFuser:
         if K.shape != (3, 3):
             raise ValueError(f"K must be 3x3 (or 4x4) intrinsics at the depth resolution, got shape {K.shape}")
         if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not _close(K[2], _K_ROW):
-            raise ValueError(f"K must be a finite pinhole matrix with fx, fy > 0 and last row (0, 0, 1), got {K.tolist()}")
+            raise ValueError(
+                f"K must be a finite pinhole matrix with fx, fy > 0 and last row (0, 0, 1), got {K.tolist()}"
+            )
         T = _to_numpy(world_T_cam_44, "world_T_cam").astype(np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"world_T_cam must be a 4x4 camera-to-world pose, got shape {T.shape}")
@@ -227,7 +229,7 @@ class TSDFFuser:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, backend: str | None = None, device: str = "cpu") -> "TSDFFuser":
+    def load(cls, path: str | os.PathLike, backend: str | None = None, device: str = "cpu") -> TSDFFuser:
         """Read a TSDF written by :meth:`save` (``backend`` None: the one it was saved from)."""
         path = Path(path)
         try:

@@ -22,8 +22,8 @@ import numpy as np
 import trimesh
 from skimage import measure
 
-from simplerecon.fusion.blocks import decode_keys, encode_keys
 from simplerecon.core.io import atomic_write_bytes
+from simplerecon.fusion.blocks import decode_keys, encode_keys
 
 __all__ = [
     "marching_cubes_volume",
@@ -49,8 +49,14 @@ def cube_mask_observed(observed_xyz: np.ndarray) -> np.ndarray:
     """
     o = observed_xyz
     ok = (
-        o[:-1, :-1, :-1] & o[1:, :-1, :-1] & o[:-1, 1:, :-1] & o[:-1, :-1, 1:]
-        & o[1:, 1:, :-1] & o[1:, :-1, 1:] & o[:-1, 1:, 1:] & o[1:, 1:, 1:]
+        o[:-1, :-1, :-1]
+        & o[1:, :-1, :-1]
+        & o[:-1, 1:, :-1]
+        & o[:-1, :-1, 1:]
+        & o[1:, 1:, :-1]
+        & o[1:, :-1, 1:]
+        & o[:-1, 1:, 1:]
+        & o[1:, 1:, 1:]
     )
     mask = np.zeros(o.shape, dtype=bool)
     mask[1:, 1:, 1:] = ok
@@ -190,6 +196,7 @@ class BlockMesher:
         if not (weight > 0).any():
             return None
         n = (C + 1) * r
+
         # [(C+1), (C+1), (C+1), r, r, r] -> [(C+1) r, ...]; crop to C*r + 1 samples per axis.
         def dense(a, extra=()):
             a = a.reshape((C + 1, C + 1, C + 1, r, r, r) + extra)

@@ -10,14 +10,14 @@ itself and the agreeing views' backprojected points; the cloud is then voxel-dow
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 
-from simplerecon.fusion.meshing import write_ply
 from simplerecon.core.geometry import invert_pose, pixel_grid, pose_distance, relative_pose
+from simplerecon.fusion.meshing import write_ply
 
 __all__ = ["fuse_point_cloud", "voxel_downsample", "save_point_cloud_ply"]
 

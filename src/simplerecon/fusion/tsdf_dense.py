@@ -60,7 +60,9 @@ class DenseTSDFVolume:
         H, W = depth.shape
         depth = torch.nan_to_num(depth, nan=0.0).clamp(min=0.0)
         depth = torch.where(depth < self.max_depth, depth, torch.zeros_like(depth)).reshape(-1)
-        P = torch.as_tensor(np.asarray(K_33, np.float64) @ np.asarray(cam_T_world_44, np.float64)[:3], device=self.device)
+        P = torch.as_tensor(
+            np.asarray(K_33, np.float64) @ np.asarray(cam_T_world_44, np.float64)[:3], device=self.device
+        )
         P = P.to(torch.float32)
         cam = self.points @ P[:, :3].T + P[:, 3]
         z = cam[:, 2]

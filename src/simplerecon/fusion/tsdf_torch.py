@@ -38,8 +38,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
 from simplerecon.core.native import load_kernel, run_parallel
+from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
 
 __all__ = ["TorchTSDFVolume"]
 
@@ -260,8 +260,13 @@ def _update_kernel():
     import ctypes
 
     vp, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-    return load_kernel("tsdf", _KERNEL_SRC, "sr_tsdf_update",
-                       [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp], extra_flags=_KERNEL_FLAGS)
+    return load_kernel(
+        "tsdf",
+        _KERNEL_SRC,
+        "sr_tsdf_update",
+        [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp],
+        extra_flags=_KERNEL_FLAGS,
+    )
 
 
 def _alloc_kernel():
@@ -269,8 +274,9 @@ def _alloc_kernel():
     import ctypes
 
     vp, i, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
-    fn = load_kernel("tsdf", _KERNEL_SRC, "sr_tsdf_touched_blocks",
-                     [vp, i, i, i, vp, vp, vp, vp, i64, vp], extra_flags=_KERNEL_FLAGS)
+    fn = load_kernel(
+        "tsdf", _KERNEL_SRC, "sr_tsdf_touched_blocks", [vp, i, i, i, vp, vp, vp, vp, i64, vp], extra_flags=_KERNEL_FLAGS
+    )
     if fn is not None:
         fn.restype = i64
     return fn
@@ -312,10 +318,15 @@ class TorchTSDFVolume:
         self.slot_coords = torch.zeros((cap, 3), dtype=torch.int64, device=dev)
         # tsdf and weight of a block side by side ([cap, 2, n]: one gather / scatter per update);
         # ``tsdf`` / ``weight`` are views [cap, n] of it.
-        self._set_tw(torch.cat([
-            torch.full((cap, 1, n), -1.0, dtype=torch.float32, device=dev),
-            torch.zeros((cap, 1, n), dtype=torch.float32, device=dev),
-        ], 1))
+        self._set_tw(
+            torch.cat(
+                [
+                    torch.full((cap, 1, n), -1.0, dtype=torch.float32, device=dev),
+                    torch.zeros((cap, 1, n), dtype=torch.float32, device=dev),
+                ],
+                1,
+            )
+        )
         self.color: torch.Tensor | None = None  # [cap, n, 3], 0..255
         self.dirty = torch.zeros(cap, dtype=torch.bool, device=dev)
         ar = torch.arange(r, device=dev)
@@ -777,8 +788,18 @@ class TorchTSDFVolume:
         while True:
             cap = max(4096, int(getattr(self, "_coords_cap", 0)))
             out = self._ws("coords_k", (cap, 3), torch.int64)
-            m = fn(dpad.data_ptr(), S, H, W, P.ctypes.data, grid.ctypes.data, mark.data_ptr(), out.data_ptr(), cap,
-                   bounds.ctypes.data)
+            m = fn(
+                dpad.data_ptr(),
+                S,
+                H,
+                W,
+                P.ctypes.data,
+                grid.ctypes.data,
+                mark.data_ptr(),
+                out.data_ptr(),
+                cap,
+                bounds.ctypes.data,
+            )
             if m <= cap:
                 break
             self._coords_cap = 2 * m
@@ -903,9 +924,21 @@ class TorchTSDFVolume:
         color = self.color if colpad is not None else None
         # the jobs hold raw pointers: keep every tensor alive with them
         keep = (self.tw, color, slots, base, off, dpad, colpad, touched)
-        args = [self.tw.data_ptr(), None if color is None else color.data_ptr(), slots.data_ptr(), base.data_ptr(),
-                off.data_ptr(), dpad.data_ptr(), None if colpad is None else colpad.data_ptr(), M, n, S,
-                self.trunc, self.max_depth, float(np.float32(self.max_depth - 0.5))]
+        args = [
+            self.tw.data_ptr(),
+            None if color is None else color.data_ptr(),
+            slots.data_ptr(),
+            base.data_ptr(),
+            off.data_ptr(),
+            dpad.data_ptr(),
+            None if colpad is None else colpad.data_ptr(),
+            M,
+            n,
+            S,
+            self.trunc,
+            self.max_depth,
+            float(np.float32(self.max_depth - 0.5)),
+        ]
         k = max(1, min(nt, M)) if M * n >= self.kernel_parallel_voxels else 1
         run_parallel([lambda i=i, keep=keep: fn(*args, i, k, keep[-1].data_ptr()) for i in range(k)])
         self.dirty.index_put_((slots,), touched.bool(), accumulate=True)
@@ -1050,7 +1083,5 @@ class TorchTSDFVolume:
         self.weight[slots] = torch.as_tensor(dump.weight.reshape(n, -1), dtype=torch.float32, device=self.device)
         if dump.color is not None:
             self._ensure_color()
-            self.color[slots] = torch.as_tensor(
-                dump.color.reshape(n, -1, 3), dtype=torch.float32, device=self.device
-            )
+            self.color[slots] = torch.as_tensor(dump.color.reshape(n, -1, 3), dtype=torch.float32, device=self.device)
         self.mark_all_dirty()

@@ -7,7 +7,13 @@
 """
 
 from simplerecon.model.checkpoints import CheckpointError, build_model, load_model, save_model
-from simplerecon.model.depth_model import DepthModel, DepthPrediction, MatchingFeatureCache, order_sources, prepare_image
+from simplerecon.model.depth_model import (
+    DepthModel,
+    DepthPrediction,
+    MatchingFeatureCache,
+    order_sources,
+    prepare_image,
+)
 from simplerecon.model.presets import PRESETS, ModelConfig, get_preset
 
 __all__ = [

@@ -18,13 +18,13 @@ unexpected keys.
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import pickle
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any
 
 import torch
 
@@ -32,16 +32,26 @@ from simplerecon.core.errors import CheckpointError
 from simplerecon.model.depth_model import DepthModel
 from simplerecon.model.presets import PRESET_ALIASES, PRESETS, ModelConfig, get_preset
 
-__all__ = ["CheckpointError", "OfficialOptions", "build_model", "load_model", "save_model", "infer_config",
-           "read_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "OfficialOptions",
+    "build_model",
+    "load_model",
+    "save_model",
+    "infer_config",
+    "read_checkpoint",
+]
 
 FORMAT_TAG = "simplerecon-model-v1"
 
 
-
-def build_model(config: Union[str, ModelConfig] = "hero", device: Union[str, torch.device] = "cpu", **overrides: Any) -> DepthModel:
+def build_model(config: str | ModelConfig = "hero", device: str | torch.device = "cpu", **overrides: Any) -> DepthModel:
     """A randomly initialised :class:`DepthModel` (eval mode) from a preset name or a :class:`ModelConfig`."""
-    cfg = get_preset(config, **overrides) if isinstance(config, str) else (config.replace(**overrides) if overrides else config)
+    cfg = (
+        get_preset(config, **overrides)
+        if isinstance(config, str)
+        else (config.replace(**overrides) if overrides else config)
+    )
     return DepthModel(cfg).to(device).eval()
 
 
@@ -120,7 +130,7 @@ class _SafePickleModule:
         return SafeUnpickler(f, **kw).load()
 
 
-def read_checkpoint(path: Union[str, os.PathLike]) -> Any:
+def read_checkpoint(path: str | os.PathLike) -> Any:
     """Read a torch checkpoint file safely (tensors on CPU). Raises CheckpointError naming the file."""
     path = Path(path)
     try:
@@ -161,7 +171,7 @@ def _encoder_signature(name: str) -> dict[str, tuple]:
     return _ENCODER_KEYS[name]
 
 
-def _size_from_pixels(n_s1: int, default: tuple[int, int]) -> Optional[tuple[int, int]]:
+def _size_from_pixels(n_s1: int, default: tuple[int, int]) -> tuple[int, int] | None:
     """Image (w, h) from the number of matching-grid pixels, assuming the default or a 4:3 aspect."""
     dw, dh = default
     if (dw // 4) * (dh // 4) == n_s1:
@@ -232,8 +242,12 @@ def _config_from_options(opts: Any, sd_config: ModelConfig) -> ModelConfig:
     """Refine an inferred config with the official pickled options (image size, depth range)."""
     d = getattr(opts, "__dict__", opts if isinstance(opts, dict) else {})
     kw: dict[str, Any] = {}
-    for ours, theirs in (("image_width", "image_width"), ("image_height", "image_height"),
-                         ("min_depth", "min_matching_depth"), ("max_depth", "max_matching_depth")):
+    for ours, theirs in (
+        ("image_width", "image_width"),
+        ("image_height", "image_height"),
+        ("min_depth", "min_matching_depth"),
+        ("max_depth", "max_matching_depth"),
+    ):
         if isinstance(d.get(theirs), (int, float)):
             kw[ours] = type(getattr(sd_config, ours))(d[theirs])
     return sd_config.replace(**kw) if kw else sd_config
@@ -250,11 +264,16 @@ def _reference_keys(preset: str) -> dict[str, tuple]:
     return _REF_KEYS[preset]
 
 
-def _raise_mismatch(source: str, what: str, expected: Mapping[str, tuple], got: Mapping[str, tuple], _: str = "") -> None:
+def _raise_mismatch(
+    source: str, what: str, expected: Mapping[str, tuple], got: Mapping[str, tuple], _: str = ""
+) -> None:
     missing = [k for k in expected if k not in got]
     unexpected = [k for k in got if k not in expected]
-    shapes = [f"{k} {got[k]} != {expected[k]}" for k in expected if k in got and tuple(got[k]) != tuple(expected[k])
-              and not k.endswith("pix_coords_13N")]
+    shapes = [
+        f"{k} {got[k]} != {expected[k]}"
+        for k in expected
+        if k in got and tuple(got[k]) != tuple(expected[k]) and not k.endswith("pix_coords_13N")
+    ]
     parts = [f"{source}: not a SimpleRecon {what} state dict:"]
 
     def fmt(lst, n=8):
@@ -274,12 +293,12 @@ def _strip_prefix(sd: Mapping[str, Any]) -> dict[str, Any]:
     if not any(k.startswith("encoder.") for k in sd):
         for prefix in ("model.", "depth_model.", "module.", "net."):
             if sd and all(k.startswith(prefix) for k in sd):
-                return {k[len(prefix):]: v for k, v in sd.items()}
+                return {k[len(prefix) :]: v for k, v in sd.items()}
     return sd
 
 
 # ----------------------------------------------------------------------------- public API
-def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], Optional[ModelConfig]]:
+def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], ModelConfig | None]:
     from safetensors import safe_open
 
     try:
@@ -303,10 +322,10 @@ def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], Optional[Mod
 
 def load_model(
     source: Any,
-    device: Union[str, torch.device] = "cpu",
+    device: str | torch.device = "cpu",
     *,
-    config: Optional[ModelConfig] = None,
-    image_size: Optional[tuple[int, int]] = None,
+    config: ModelConfig | None = None,
+    image_size: tuple[int, int] | None = None,
 ) -> DepthModel:
     """Build a :class:`DepthModel` (eval mode, on ``device``) from a checkpoint, state dict or preset.
 
@@ -369,16 +388,14 @@ def load_model(
         probe = DepthModel(cfg)
     expected = {k: tuple(v.shape) for k, v in probe.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in sd.items()}
-    if set(expected) != set(got) or any(
-        expected[k] != got[k] for k in expected if not k.endswith("pix_coords_13N")
-    ):
+    if set(expected) != set(got) or any(expected[k] != got[k] for k in expected if not k.endswith("pix_coords_13N")):
         _raise_mismatch(name, cfg.name, expected, got)
     model = DepthModel(cfg)
     model.load_state_dict(sd, strict=True)
     return model.to(device).eval()
 
 
-def save_model(model: DepthModel, path: Union[str, os.PathLike]) -> Path:
+def save_model(model: DepthModel, path: str | os.PathLike) -> Path:
     """Write ``model`` in the project format: safetensors weights with the JSON config in the metadata.
 
     ``path`` ending in ``.safetensors`` is written as is; otherwise it is a folder receiving

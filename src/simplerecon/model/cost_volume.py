@@ -27,7 +27,6 @@ State-dict keys match the official ones: ``linear_ramp_1d11``, ``backprojector.p
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import torch
 import torch.nn as nn
@@ -157,7 +156,11 @@ class _PlaneSweep(nn.Module):
         pix, z = self.projector(X_k4n, src_K_bm44.reshape(B * M, 4, 4), src_T_ref_bm44.reshape(B * M, 4, 4))
         grid = self._grid(pix).reshape(B * M, H, W, 2)
         warped = F.grid_sample(
-            src_feats_bmchw.reshape(B * M, C, H, W).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+            src_feats_bmchw.reshape(B * M, C, H, W).float(),
+            grid,
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
         )
         return X_b4n, pix.view(B, M, 2, H * W), z.view(B, M, 1, H * W), warped.view(B, M, C, H, W)
 
@@ -236,9 +239,13 @@ class DotProductVolume(_PlaneSweep):
                 out.append((dot * (z.view(B, M, H, W) > 0).float()).sum(1))
             cost = torch.stack(out, 1)
             return cost, self._finish(cost), None
-        if self.use_kernel and ref.device.type == "cpu" and not (
-            torch.is_grad_enabled()
-            and any(x.requires_grad for x in (ref, src_feats_bmchw, ref_invK_b44, src_K_bm44, src_T_ref_bm44))
+        if (
+            self.use_kernel
+            and ref.device.type == "cpu"
+            and not (
+                torch.is_grad_enabled()
+                and any(x.requires_grad for x in (ref, src_feats_bmchw, ref_invK_b44, src_K_bm44, src_T_ref_bm44))
+            )
         ):
             rays = ref_invK_b44.double()[:, :3, :3] @ self.backprojector.pix_coords_13N.double()  # [B,3,N]
             P = src_K_bm44.double() @ src_T_ref_bm44.double()  # [B,M,4,4]
@@ -307,8 +314,18 @@ class FeatureVolume(_PlaneSweep):
     # ---------------------------------------------------------------- channel layout
     def _layout(self) -> dict[str, slice]:
         M, C = self.num_sources, self.matching_dim
-        names = [("warp", M * C), ("ref", C), ("mask", M), ("z", M), ("depth", 1), ("dot", M), ("angle", M),
-                 ("ref_ray", 3), ("src_ray", 3 * M), ("pose", 3 * M)]
+        names = [
+            ("warp", M * C),
+            ("ref", C),
+            ("mask", M),
+            ("z", M),
+            ("depth", 1),
+            ("dot", M),
+            ("angle", M),
+            ("ref_ray", 3),
+            ("src_ray", 3 * M),
+            ("pose", 3 * M),
+        ]
         out, s = {}, 0
         for n, w in names:
             out[n] = slice(s, s + w)
@@ -343,16 +360,18 @@ class FeatureVolume(_PlaneSweep):
                 f"this feature volume expects {self.num_sources} sources with {self.matching_dim}-dim features, "
                 f"got {M} sources with {C}"
             )
-        if fast and torch.is_grad_enabled() and (
-            any(p.requires_grad for p in self.mlp.parameters()) or src_feats_bmchw.requires_grad
+        if (
+            fast
+            and torch.is_grad_enabled()
+            and (any(p.requires_grad for p in self.mlp.parameters()) or src_feats_bmchw.requires_grad)
         ):
             fast = False  # the fast path writes into buffers (no autograd): train with the straightforward path
         if fast:
-            return self._forward_fast(ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
-                                      ref_invK_b44, return_mask)
+            return self._forward_fast(
+                ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44, ref_invK_b44, return_mask
+            )
         planes = self.depth_planes().to(ref_feats_bchw.device)
         ref = ref_feats_bchw.float()
-        N = H * W
         pose = self._pose_meta(ref_T_src_bm44)[:, :, None, None].expand(B, 3 * M, H, W)
         centres = ref_T_src_bm44[:, :, :3, 3]  # [B,M,3] source centres in ref frame
         costs, mask = [], None
@@ -393,13 +412,24 @@ class FeatureVolume(_PlaneSweep):
         """
         L = self._layout()
         W1 = self.mlp.net[0].weight
-        var = torch.cat([W1[:, L["warp"]], W1[:, L["mask"]], W1[:, L["z"]], W1[:, L["dot"]], W1[:, L["angle"]],
-                         W1[:, L["src_ray"]], W1[:, L["depth"]]], 1)
+        var = torch.cat(
+            [
+                W1[:, L["warp"]],
+                W1[:, L["mask"]],
+                W1[:, L["z"]],
+                W1[:, L["dot"]],
+                W1[:, L["angle"]],
+                W1[:, L["src_ray"]],
+                W1[:, L["depth"]],
+            ],
+            1,
+        )
         const = torch.cat([W1[:, L["ref"]], W1[:, L["ref_ray"]], W1[:, L["pose"]]], 1)
         return var, const, self.mlp.net[0].bias
 
-    def _forward_fast(self, ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44,
-                      ref_invK_b44, return_mask):
+    def _forward_fast(
+        self, ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44, ref_invK_b44, return_mask
+    ):
         B, M, C, H, W = src_feats_bmchw.shape
         N = H * W
         dev = ref_feats_bchw.device
@@ -572,17 +602,30 @@ void sr_dot_volume(const float *feats, const float *ref, const double *A, const 
 }
 """
 
+
 def _load_dot_kernel(channels: int):
     """ctypes function of the fused kernel for ``channels`` feature channels, or None (no compiler, disabled)."""
     import ctypes
 
     vp, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-    return load_kernel("dot_volume", _DOT_KERNEL_SRC, "sr_dot_volume", [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp],
-                       defines={"NC": int(channels)}, extra_flags=["-mprefer-vector-width=512"])
+    return load_kernel(
+        "dot_volume",
+        _DOT_KERNEL_SRC,
+        "sr_dot_volume",
+        [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp],
+        defines={"NC": int(channels)},
+        extra_flags=["-mprefer-vector-width=512"],
+    )
 
 
-def fused_dot_volume(ref_cn: torch.Tensor, src_feats_mchw: torch.Tensor, A_m3n: torch.Tensor, t_m3: torch.Tensor,
-                     planes_d: torch.Tensor, eps: float) -> Optional[torch.Tensor]:
+def fused_dot_volume(
+    ref_cn: torch.Tensor,
+    src_feats_mchw: torch.Tensor,
+    A_m3n: torch.Tensor,
+    t_m3: torch.Tensor,
+    planes_d: torch.Tensor,
+    eps: float,
+) -> torch.Tensor | None:
     """Dot-product cost volume [D, N] of one batch element with the fused C kernel, or None if unavailable.
 
     ``ref_cn`` [C, N] and ``src_feats_mchw`` [M, C, H, W] float32 features; ``A_m3n`` [M, 3, N] and ``t_m3``

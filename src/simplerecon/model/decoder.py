@@ -6,7 +6,7 @@ Module names follow the official state dict (``convs.ds_conv_0``, ``convs.in_con
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -52,10 +52,33 @@ class BasicBlock(nn.Module):
         op = torch.ops.mkldnn._convolution_pointwise
         c1, c2 = self.conv1, self.conv2
         identity = x if self.downsample is None else _conv_fused(self.downsample[0], x)
-        out = op(x, c1.weight, c1.bias, list(c1.padding), list(c1.stride), list(c1.dilation), 1,
-                 "leaky_relu", [self.act.negative_slope], "")
-        out = op.binary(out, identity, c2.weight, c2.bias, list(c2.padding), list(c2.stride), list(c2.dilation), 1,
-                        "add", 1.0, None, [], None)
+        out = op(
+            x,
+            c1.weight,
+            c1.bias,
+            list(c1.padding),
+            list(c1.stride),
+            list(c1.dilation),
+            1,
+            "leaky_relu",
+            [self.act.negative_slope],
+            "",
+        )
+        out = op.binary(
+            out,
+            identity,
+            c2.weight,
+            c2.bias,
+            list(c2.padding),
+            list(c2.stride),
+            list(c2.dilation),
+            1,
+            "add",
+            1.0,
+            None,
+            [],
+            None,
+        )
         return F.leaky_relu_(out, self.act.negative_slope)
 
 
@@ -73,8 +96,18 @@ def _can_fuse(x: torch.Tensor) -> bool:
 
 
 def _conv_fused(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
-    return torch.ops.mkldnn._convolution_pointwise(x, conv.weight, conv.bias, list(conv.padding), list(conv.stride),
-                                                   list(conv.dilation), conv.groups, "none", [], "")
+    return torch.ops.mkldnn._convolution_pointwise(
+        x,
+        conv.weight,
+        conv.bias,
+        list(conv.padding),
+        list(conv.stride),
+        list(conv.dilation),
+        conv.groups,
+        "none",
+        [],
+        "",
+    )
 
 
 def _probe_fused_conv() -> bool:
@@ -82,8 +115,9 @@ def _probe_fused_conv() -> bool:
         x = torch.ones(1, 2, 3, 3).contiguous(memory_format=torch.channels_last)
         w = torch.ones(2, 2, 1, 1).contiguous(memory_format=torch.channels_last)
         with torch.no_grad():
-            y = torch.ops.mkldnn._convolution_pointwise.binary(x, x, w, None, [0, 0], [1, 1], [1, 1], 1, "add", 1.0,
-                                                               None, [], None)
+            y = torch.ops.mkldnn._convolution_pointwise.binary(
+                x, x, w, None, [0, 0], [1, 1], [1, 1], 1, "add", 1.0, None, [], None
+            )
         return bool(torch.allclose(y, torch.full_like(y, 3.0)))
     except Exception:  # no oneDNN build / op signature changed
         return False
@@ -114,7 +148,9 @@ class CVEncoder(nn.Module):
     (two basic blocks, keys ``0.*``/``1.*``). Returns the 4 maps e1..e4 with channels ``out_channels`` at strides 4..32.
     """
 
-    def __init__(self, num_planes: int, image_channels: Sequence[int], out_channels: Sequence[int] = (64, 128, 256, 384)):
+    def __init__(
+        self, num_planes: int, image_channels: Sequence[int], out_channels: Sequence[int] = (64, 128, 256, 384)
+    ):
         super().__init__()
         if len(image_channels) != 4 or len(out_channels) != 4:
             raise ValueError("CVEncoder needs 4 image feature widths and 4 output widths")
@@ -124,12 +160,14 @@ class CVEncoder(nn.Module):
         for i in range(4):
             self.convs[f"ds_conv_{i}"] = BasicBlock(prev, out_channels[i], stride=1 if i == 0 else 2)
             self.convs[f"conv_{i}"] = nn.Sequential(
-                BasicBlock(out_channels[i] + image_channels[i], out_channels[i]), BasicBlock(out_channels[i], out_channels[i])
+                BasicBlock(out_channels[i] + image_channels[i], out_channels[i]),
+                BasicBlock(out_channels[i], out_channels[i]),
             )
             prev = out_channels[i]
 
-    def forward(self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor],
-                fused: bool = False) -> list[torch.Tensor]:
+    def forward(
+        self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor], fused: bool = False
+    ) -> list[torch.Tensor]:
         x = cost_volume_bdhw
         outs = []
         for i in range(4):
@@ -175,8 +213,9 @@ class DepthDecoderPP(nn.Module):
                     head.add_module("1", nn.Conv2d(dec[i], 1, 1))
                     self.convs[f"output_{i}"] = head
 
-    def forward(self, feats: Sequence[torch.Tensor], all_heads: bool = False,
-                fused: bool = False) -> dict[str, torch.Tensor]:
+    def forward(
+        self, feats: Sequence[torch.Tensor], all_heads: bool = False, fused: bool = False
+    ) -> dict[str, torch.Tensor]:
         """``feats`` = [X00..X40]; returns {"log_depth_s{i}": [B, 1, H_i, W_i]} for i = 3, 2, 1, 0.
 
         ``fused``: oneDNN convolutions with fused LeakyReLU / residual add where possible (CPU

@@ -19,8 +19,9 @@ and ``mask`` [B, H/4, W/4] bool (``None`` for the dot-product volume or ``return
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -48,7 +49,7 @@ __all__ = [
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-ImageLike = Union[np.ndarray, torch.Tensor]
+ImageLike = np.ndarray | torch.Tensor
 
 
 class _LossBuffers(nn.Module):
@@ -94,8 +95,13 @@ def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch
         raise ValueError(f"images must be uint8 or float in [0, 1], got {t.dtype}")
     w, h = size
     if tuple(x.shape[-2:]) != (h, w):
-        x = F.interpolate(x[None], size=(h, w), mode="bilinear", align_corners=False,
-                          antialias=bool(x.shape[-2] > h or x.shape[-1] > w))[0]
+        x = F.interpolate(
+            x[None],
+            size=(h, w),
+            mode="bilinear",
+            align_corners=False,
+            antialias=bool(x.shape[-2] > h or x.shape[-1] > w),
+        )[0]
     return normalize_images(x)
 
 
@@ -161,15 +167,20 @@ class DepthPrediction:
     K: torch.Tensor
     argmax_depth: torch.Tensor
     K_argmax: torch.Tensor
-    mask: Optional[torch.Tensor]
+    mask: torch.Tensor | None
     source_order: list
     outputs: dict = field(repr=False, default_factory=dict)
 
-    def squeeze(self) -> "DepthPrediction":
+    def squeeze(self) -> DepthPrediction:
         """Drop the batch dimension of a batch of one."""
         return DepthPrediction(
-            self.depth[0], self.K[0], self.argmax_depth[0], self.K_argmax[0],
-            None if self.mask is None else self.mask[0], self.source_order[0], self.outputs,
+            self.depth[0],
+            self.K[0],
+            self.argmax_depth[0],
+            self.K_argmax[0],
+            None if self.mask is None else self.mask[0],
+            self.source_order[0],
+            self.outputs,
         )
 
 
@@ -189,7 +200,11 @@ def tune_cpu_allocator(threshold_bytes: int = 1 << 30) -> bool:
 
     if _ALLOCATOR_TUNED:
         return True
-    if not sys.platform.startswith("linux") or os.environ.get("SIMPLERECON_NO_MALLOC_TUNING", "") in ("1", "true", "yes"):
+    if not sys.platform.startswith("linux") or os.environ.get("SIMPLERECON_NO_MALLOC_TUNING", "") in (
+        "1",
+        "true",
+        "yes",
+    ):
         return False
     try:
         import ctypes
@@ -215,7 +230,7 @@ class MatchingFeatureCache:
         self.capacity = capacity
         self._d: dict[Any, torch.Tensor] = {}
 
-    def get(self, key: Any) -> Optional[torch.Tensor]:
+    def get(self, key: Any) -> torch.Tensor | None:
         v = self._d.pop(key, None)
         if v is not None:
             self._d[key] = v
@@ -256,8 +271,16 @@ class DepthModel(nn.Module):
         self.compute_normals = _LossBuffers(H // 2, W // 2, with_project=False)
         mh, mw = H // 4, W // 4
         if config.volume == "mlp":
-            self.cost_volume = FeatureVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth,
-                                             config.num_sources, config.matching_dim, config.mlp_hidden)
+            self.cost_volume = FeatureVolume(
+                mh,
+                mw,
+                config.num_planes,
+                config.min_depth,
+                config.max_depth,
+                config.num_sources,
+                config.matching_dim,
+                config.mlp_hidden,
+            )
         else:
             self.cost_volume = DotProductVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth)
         self.matching_model = MatchingEncoder(config.matching_dim)
@@ -287,7 +310,7 @@ class DepthModel(nn.Module):
     CONSTANT_BUFFERS = ("pix_coords_13N", "linear_ramp_1d11", "eps", "filt")
 
     @staticmethod
-    def _keep_constant_buffers(module: "DepthModel", state_dict, prefix: str, *_args) -> None:
+    def _keep_constant_buffers(module: DepthModel, state_dict, prefix: str, *_args) -> None:
         """Load-state-dict pre-hook: a checkpoint of another image size (``pix_coords_13N`` of another
         shape) loads into a model of any size, and a file whose constants went through float16 (the
         1e-8 epsilon becomes 0, the plane ramp moves by up to ~0.07 % of the depth) gets exact ones.
@@ -297,7 +320,7 @@ class DepthModel(nn.Module):
             if key in state_dict and name.rsplit(".", 1)[-1] in DepthModel.CONSTANT_BUFFERS:
                 state_dict[key] = buf.detach().clone()
 
-    def optimize_for_inference(self) -> "DepthModel":
+    def optimize_for_inference(self) -> DepthModel:
         """Store convolution weights channels-last (faster oneDNN convolutions on CPU; values unchanged)
         and, on CPU with glibc, keep large freed buffers in the process (see :func:`tune_cpu_allocator`)."""
         if not getattr(self, "_channels_last", False):
@@ -322,8 +345,9 @@ class DepthModel(nn.Module):
                 # memory of the stem activations (8 x 64 x H/2 x W/2 floats each), and below glibc's
                 # mmap threshold (32 MB) at 512x384, so freed buffers are reused (no fresh page faults)
                 if x.shape[0] > 2 and not torch.is_grad_enabled():
-                    return torch.cat([self.matching_model(x[i : i + 2], fast=True).contiguous()
-                                      for i in range(0, x.shape[0], 2)], 0)
+                    return torch.cat(
+                        [self.matching_model(x[i : i + 2], fast=True).contiguous() for i in range(0, x.shape[0], 2)], 0
+                    )
             return self.matching_model(x, fast=True).contiguous()
         return torch.cat([self.matching_model(images_b3hw[i : i + 1]) for i in range(images_b3hw.shape[0])], 0)
 
@@ -343,14 +367,16 @@ class DepthModel(nn.Module):
         if K_bv44.shape[:2] != (B, V) or K_bv44.shape[-2:] not in ((4, 4), (3, 3)):
             raise ValueError(f"K must be [B, V, 4, 4] matching images [B={B}, V={V}], got {tuple(K_bv44.shape)}")
         if tuple(world_T_cam_bv44.shape) != (B, V, 4, 4):
-            raise ValueError(f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}")
+            raise ValueError(
+                f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}"
+            )
 
     def prepare_geometry(
         self,
         K_bv44: torch.Tensor,
         world_T_cam_bv44: torch.Tensor,
-        cam_T_world_bv44: Optional[torch.Tensor] = None,
-        ref_invK_s1_b44: Optional[torch.Tensor] = None,
+        cam_T_world_bv44: torch.Tensor | None = None,
+        ref_invK_s1_b44: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Cost-volume geometry (float32, autocast off) from intrinsics at the image size and poses.
 
@@ -376,7 +402,12 @@ class DepthModel(nn.Module):
                 ref_invK = ref_invK_s1_b44.float()
             src_T_ref = cam_T_world[:, 1:] @ world_T_cam[:, :1]  # src_cam_T_ref_cam [B,M,4,4]
             ref_T_src = cam_T_world[:, :1] @ world_T_cam[:, 1:]  # ref_cam_T_src_cam [B,M,4,4]
-        return {"K_s1_bv44": K_s1, "ref_invK_s1_b44": ref_invK, "src_T_ref_bm44": src_T_ref, "ref_T_src_bm44": ref_T_src}
+        return {
+            "K_s1_bv44": K_s1,
+            "ref_invK_s1_b44": ref_invK,
+            "src_T_ref_bm44": src_T_ref,
+            "ref_T_src_bm44": ref_T_src,
+        }
 
     def forward(
         self,
@@ -384,14 +415,14 @@ class DepthModel(nn.Module):
         K_bv44: torch.Tensor,
         world_T_cam_bv44: torch.Tensor,
         *,
-        cam_T_world_bv44: Optional[torch.Tensor] = None,
-        ref_invK_s1_b44: Optional[torch.Tensor] = None,
-        matching_feats_bvchw: Optional[torch.Tensor] = None,
-        fast: Optional[bool] = None,
+        cam_T_world_bv44: torch.Tensor | None = None,
+        ref_invK_s1_b44: torch.Tensor | None = None,
+        matching_feats_bvchw: torch.Tensor | None = None,
+        fast: bool | None = None,
         return_mask: bool = True,
         flip_prior: bool = False,
         return_cost_volume: bool = False,
-    ) -> dict[str, Optional[torch.Tensor]]:
+    ) -> dict[str, torch.Tensor | None]:
         """Low-level forward (module docstring). Optional inputs:
 
         * ``cam_T_world_bv44``: world-to-camera [B, V, 4, 4] (default: rigid inverse of the poses).
@@ -406,7 +437,12 @@ class DepthModel(nn.Module):
         self._check_inputs(images_bv3hw, K_bv44, world_T_cam_bv44)
         B, V, _, H, W = images_bv3hw.shape
         geo = self.prepare_geometry(K_bv44, world_T_cam_bv44, cam_T_world_bv44, ref_invK_s1_b44)
-        K_s1, ref_invK, src_T_ref, ref_T_src = geo["K_s1_bv44"], geo["ref_invK_s1_b44"], geo["src_T_ref_bm44"], geo["ref_T_src_bm44"]
+        K_s1, ref_invK, src_T_ref, ref_T_src = (
+            geo["K_s1_bv44"],
+            geo["ref_invK_s1_b44"],
+            geo["src_T_ref_bm44"],
+            geo["ref_T_src_bm44"],
+        )
 
         images = images_bv3hw
         if flip_prior:
@@ -438,7 +474,7 @@ class DepthModel(nn.Module):
         cv_feats = self.cost_volume_net(cost_in, cur_feats[1:], fused=fast)
         log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast, fused=fast)
 
-        out: dict[str, Optional[torch.Tensor]] = {}
+        out: dict[str, torch.Tensor | None] = {}
         for i in (3, 2, 1, 0):
             ld = log_depths[f"log_depth_s{i}"].float()
             if flip_prior:
@@ -474,8 +510,8 @@ class DepthModel(nn.Module):
         *,
         precision: str = "fp32",
         fast: bool = True,
-        feature_cache: Optional[MatchingFeatureCache] = None,
-        frame_ids: Optional[Sequence[Any]] = None,
+        feature_cache: MatchingFeatureCache | None = None,
+        frame_ids: Sequence[Any] | None = None,
         flip_average: bool = False,
     ) -> DepthPrediction:
         """Depth for one reference frame from 1..V-1 source frames (unbatched result).
@@ -488,9 +524,19 @@ class DepthModel(nn.Module):
         ``flip_average``: test-time augmentation, see :meth:`predict_batch`.
         """
         ids = None if frame_ids is None else [list(frame_ids)]
-        res = self.predict_batch([ref_image], [ref_K], [ref_world_T_cam], [list(src_images)], [src_Ks],
-                                 [src_world_T_cams], precision=precision, fast=fast, feature_cache=feature_cache,
-                                 frame_ids=ids, flip_average=flip_average)
+        res = self.predict_batch(
+            [ref_image],
+            [ref_K],
+            [ref_world_T_cam],
+            [list(src_images)],
+            [src_Ks],
+            [src_world_T_cams],
+            precision=precision,
+            fast=fast,
+            feature_cache=feature_cache,
+            frame_ids=ids,
+            flip_average=flip_average,
+        )
         return res.squeeze()
 
     def predict_batch(
@@ -504,8 +550,8 @@ class DepthModel(nn.Module):
         *,
         precision: str = "fp32",
         fast: bool = True,
-        feature_cache: Optional[MatchingFeatureCache] = None,
-        frame_ids: Optional[Sequence[Sequence[Any]]] = None,
+        feature_cache: MatchingFeatureCache | None = None,
+        frame_ids: Sequence[Sequence[Any]] | None = None,
         flip_average: bool = False,
     ) -> DepthPrediction:
         """Batched :meth:`predict`: B references, each with its own list of sources (B results, leading B).
@@ -573,9 +619,15 @@ class DepthModel(nn.Module):
             if feature_cache is not None and frame_ids is not None:
                 feats = self._cached_features(images_bv3hw, ids, feature_cache, fast)
             with self._autocast(precision, dev):
-                out = self.forward(images_bv3hw, K_bv44.float().to(dev), T_bv44.float().to(dev),
-                                   cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
-                                   matching_feats_bvchw=feats, fast=fast, return_mask=True)
+                out = self.forward(
+                    images_bv3hw,
+                    K_bv44.float().to(dev),
+                    T_bv44.float().to(dev),
+                    cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
+                    matching_feats_bvchw=feats,
+                    fast=fast,
+                    return_mask=True,
+                )
         K_out = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 2, Hm // 2))
         K_arg = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 4, Hm // 4))
         mask = out["mask"]

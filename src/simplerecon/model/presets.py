@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["ModelConfig", "PRESETS", "get_preset"]
@@ -66,9 +66,7 @@ class ModelConfig:
         if self.volume not in VOLUME_TYPES:
             raise ValueError(f"ModelConfig.volume must be one of {VOLUME_TYPES}, got {self.volume!r}")
         if self.image_width % 32 or self.image_height % 32 or self.image_width <= 0 or self.image_height <= 0:
-            raise ValueError(
-                f"image size must be positive multiples of 32, got {self.image_width}x{self.image_height}"
-            )
+            raise ValueError(f"image size must be positive multiples of 32, got {self.image_width}x{self.image_height}")
         if self.num_views < 2:
             raise ValueError(f"num_views must be >= 2 (reference + sources), got {self.num_views}")
         if self.num_planes < 2:
@@ -78,7 +76,7 @@ class ModelConfig:
         if len(self.cv_channels) != 4 or len(self.dec_channels) != 4:
             raise ValueError("cv_channels and dec_channels need 4 entries each")
 
-    def replace(self, **changes: Any) -> "ModelConfig":
+    def replace(self, **changes: Any) -> ModelConfig:
         """Copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
 
@@ -92,7 +90,7 @@ class ModelConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

@@ -50,8 +50,9 @@ def cache_root(out_dir: Path | None = None) -> Path:
     raise UserError(f"no writable cache folder for the demo data (tried {', '.join(map(str, cands))})")
 
 
-def demo_scan(n_frames: int = DEMO_FRAMES, size: tuple[int, int] = DEMO_SIZE, seed: int = DEMO_SEED,
-              cache: Path | None = None) -> Path:
+def demo_scan(
+    n_frames: int = DEMO_FRAMES, size: tuple[int, int] = DEMO_SIZE, seed: int = DEMO_SEED, cache: Path | None = None
+) -> Path:
     """Folder of the cached synthetic demo scan, rendering it first if needed (atomically)."""
     from simplerecon.data.formats import detect_format
     from simplerecon.data.synthetic import generate_scan
@@ -84,13 +85,14 @@ def _pick(n: int, k: int) -> list[int]:
     return sorted(set(np.linspace(0, n - 1, min(k, n)).round().astype(int).tolist())) if n else []
 
 
-def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_show: int = 4,
-                 extra_text: str | None = None) -> Path:
+def write_report(
+    scan, res, out_path: Path, title: str = "SimpleRecon demo", n_show: int = 4, extra_text: str | None = None
+) -> Path:
     """Write the HTML report of a reconstruction (``res`` from ``reconstruct_scan(keep_predictions=True)``)."""
     import trimesh
 
-    from simplerecon.data.scan import resize_nearest
     from simplerecon.core.mesh import load_mesh
+    from simplerecon.data.scan import resize_nearest
     from simplerecon.pipeline.reconstruct import DEPTH_VMAX, latency_stats
     from simplerecon.viz import (
         HtmlReport,
@@ -102,9 +104,11 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
     )
 
     rep = HtmlReport(title)
-    rep.text(f"Scan {scan.name}: {len(scan)} frames, {res.n_keyframes} keyframes "
-             f"({res.n_predicted} predicted, {res.n_resumed} reused, {res.n_skipped} skipped). "
-             f"Total time {res.total_time:.1f} s.")
+    rep.text(
+        f"Scan {scan.name}: {len(scan)} frames, {res.n_keyframes} keyframes "
+        f"({res.n_predicted} predicted, {res.n_resumed} reused, {res.n_skipped} skipped). "
+        f"Total time {res.total_time:.1f} s."
+    )
     if extra_text:
         rep.text(extra_text)
     preds = res.predictions
@@ -135,8 +139,12 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
                 log.warning("frame %s: GT depth not shown: %s", fid, e)
         rep.images(row)
     rep.heading("Normals (from predicted depth, camera frame)")
-    rep.images([(f"{fid}: normals", resize_nearest(depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"]), disp))
-                for fid in show])
+    rep.images(
+        [
+            (f"{fid}: normals", resize_nearest(depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"]), disp))
+            for fid in show
+        ]
+    )
     # Meshes.
     rep.heading("Mesh renders (same cameras for prediction and ground truth)")
     centre = np.mean([f.world_T_cam[:3, 3] for f in scan.frames], axis=0)
@@ -153,8 +161,12 @@ def write_report(scan, res, out_path: Path, title: str = "SimpleRecon demo", n_s
         cams = orbit_cameras(ref.vertices, 3, (320, 240), elevation_deg=55)
         for label, m in (("prediction", mesh), ("ground truth", gt_mesh)):
             if m is not None and len(m.faces):
-                rep.images([(f"{label}, view {i + 1}", im) for i, im in
-                            enumerate(render_mesh_views(m, cameras=cams, inside_point=centre))])
+                rep.images(
+                    [
+                        (f"{label}, view {i + 1}", im)
+                        for i, im in enumerate(render_mesh_views(m, cameras=cams, inside_point=centre))
+                    ]
+                )
             elif m is not None:
                 rep.text(f"The {label} mesh is empty.")
     # Metrics.
@@ -204,11 +216,23 @@ def run_demo(
     scan = load_scan(scan_dir)
     # Fused up to the model's 5 m range, not ScanNet's 3 m: the synthetic rooms are 3-8 m wide, and
     # far walls cut at 3 m cost more mesh F-score than their less accurate depth (docs/training.md).
-    res = reconstruct_scan(scan, out / "recon", model, device=device, keep_predictions=True,
-                           mesh_eval_points=mesh_eval_points, progress=progress, video=False,
-                           max_depth=DEMO_MAX_DEPTH)
-    report = write_report(scan, res, out / "report.html",
-                          extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
-                                     f"{model.image_size[0]}x{model.image_size[1]}; weights: "
-                                     f"{weights or 'shipped default'}.")
+    res = reconstruct_scan(
+        scan,
+        out / "recon",
+        model,
+        device=device,
+        keep_predictions=True,
+        mesh_eval_points=mesh_eval_points,
+        progress=progress,
+        video=False,
+        max_depth=DEMO_MAX_DEPTH,
+    )
+    report = write_report(
+        scan,
+        res,
+        out / "report.html",
+        extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
+        f"{model.image_size[0]}x{model.image_size[1]}; weights: "
+        f"{weights or 'shipped default'}.",
+    )
     return {"report": report, "result": res, "scan": scan_dir, "time": time.perf_counter() - t0}

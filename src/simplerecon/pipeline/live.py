@@ -20,9 +20,10 @@ from __future__ import annotations
 import os
 import time
 from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Hashable
+from typing import Any
 
 import numpy as np
 
@@ -58,8 +59,17 @@ class LiveReconstructor:
         color: fuse colour.
     """
 
-    def __init__(self, model, voxel_size: float = 0.04, max_depth: float = 3.0, fuser: str = "torch",
-                 device: str = "cpu", mesh_every: int = 10, use_feature_cache: bool = True, color: bool = False):
+    def __init__(
+        self,
+        model,
+        voxel_size: float = 0.04,
+        max_depth: float = 3.0,
+        fuser: str = "torch",
+        device: str = "cpu",
+        mesh_every: int = 10,
+        use_feature_cache: bool = True,
+        color: bool = False,
+    ):
         from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
         from simplerecon.fusion import TSDFFuser
         from simplerecon.model import MatchingFeatureCache
@@ -94,8 +104,14 @@ class LiveReconstructor:
         img = np.array(Image.fromarray(np.ascontiguousarray(image)).resize(self.size, Image.Resampling.BILINEAR))
         return img, scale_intrinsics(np.asarray(K_33, np.float64), (w, h), self.size)
 
-    def add_frame(self, image: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray | None,
-                  frame_id: Hashable | None = None, gap: int = 1) -> LiveFrameResult:
+    def add_frame(
+        self,
+        image: np.ndarray,
+        K_33: np.ndarray,
+        world_T_cam: np.ndarray | None,
+        frame_id: Hashable | None = None,
+        gap: int = 1,
+    ) -> LiveFrameResult:
         """Offer the next frame: uint8 RGB [H, W, 3], K [3, 3] (pixels, at that size), 4×4 camera-to-world.
 
         ``gap`` = capture frames since the previous call (> 1 when frames were skipped).
@@ -122,8 +138,13 @@ class LiveReconstructor:
         t0 = time.perf_counter()
         with torch.inference_mode():
             pred = self.model.predict(
-                img, K, T, [self._images[s][0] for s in srcs], np.stack([self._images[s][1] for s in srcs]),
-                np.stack([self._images[s][2] for s in srcs]), feature_cache=self.cache,
+                img,
+                K,
+                T,
+                [self._images[s][0] for s in srcs],
+                np.stack([self._images[s][1] for s in srcs]),
+                np.stack([self._images[s][2] for s in srcs]),
+                feature_cache=self.cache,
                 frame_ids=[fid, *srcs] if self.cache is not None else None,
             )
         depth = pred.depth.float().cpu().numpy()
@@ -153,17 +174,26 @@ class LiveReconstructor:
 
     def latency(self) -> dict[str, Any]:
         """p50 / p95 / mean (ms) of depth, fusion and mesh updates, plus counts."""
+
         def stats(a: list[float]) -> dict[str, Any]:
             if not a:
                 return {"n": 0, "p50_ms": None, "p95_ms": None, "mean_ms": None}
             x = np.asarray(a)
-            return {"n": int(x.size), "p50_ms": float(np.percentile(x, 50)), "p95_ms": float(np.percentile(x, 95)),
-                    "mean_ms": float(x.mean())}
+            return {
+                "n": int(x.size),
+                "p50_ms": float(np.percentile(x, 50)),
+                "p95_ms": float(np.percentile(x, 95)),
+                "mean_ms": float(x.mean()),
+            }
 
         return {
-            "frames": self.n_frames, "keyframes": self.n_keyframes, "predicted": self.n_predicted,
+            "frames": self.n_frames,
+            "keyframes": self.n_keyframes,
+            "predicted": self.n_predicted,
             "feature_cache": self.cache is not None,
-            "depth": stats(self.depth_ms), "fusion": stats(self.fusion_ms), "mesh_update": stats(self.mesh_ms),
+            "depth": stats(self.depth_ms),
+            "fusion": stats(self.fusion_ms),
+            "mesh_update": stats(self.mesh_ms),
             "keyframe_decision": stats(self.keyframe_decision_ms),
         }
 

@@ -20,19 +20,35 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from simplerecon.core.errors import UserError
-from simplerecon.core.errors import ScanError
+from simplerecon.core.errors import ScanError, UserError
 from simplerecon.pipeline.reconstruct import atomic_write_json, depth_file_stem, format_table
 
 log = logging.getLogger(__name__)
 
 __all__ = ["expand_scan_args", "shard", "dist_env", "reconstruct_many", "combine_results", "SUMMARY_COLUMNS"]
 
-SUMMARY_COLUMNS = ("scan", "frames", "keyframes", "predicted", "resumed", "skipped", "depth_fps", "fuse_ms",
-                   "faces", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "fscore", "error")
+SUMMARY_COLUMNS = (
+    "scan",
+    "frames",
+    "keyframes",
+    "predicted",
+    "resumed",
+    "skipped",
+    "depth_fps",
+    "fuse_ms",
+    "faces",
+    "abs_diff",
+    "abs_rel",
+    "a5",
+    "a25",
+    "chamfer",
+    "fscore",
+    "error",
+)
 
 
 _MEAN_COLUMNS = ("depth_fps", "fuse_ms", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "fscore")
@@ -193,8 +209,9 @@ def reconstruct_many(
         devs = list(devices or [device])
         jobs = [(p, str(out_root), dict(kwargs, progress=False)) for p in paths]
         n = min(workers, len(paths))
-        with ctx.Pool(n, initializer=_worker_init,
-                      initargs=(None if weights is None else str(weights), devs, counter, n)) as pool:
+        with ctx.Pool(
+            n, initializer=_worker_init, initargs=(None if weights is None else str(weights), devs, counter, n)
+        ) as pool:
             rows = pool.map(_worker_task, jobs, chunksize=1)
     errors = {r["scan"]: r["error"] for r in rows if r.get("error")}
     if world > 1:
@@ -236,10 +253,17 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
         name = s.get("scan", summ.parent.name)
         d, m = (scores.get("depth") or {}), (scores.get("mesh") or {})
         dt, ft = s.get("depth_times") or [], s.get("fusion_times") or []
-        row = {"scan": name, "frames": s.get("n_frames"), "keyframes": s.get("n_keyframes"),
-               "predicted": s.get("n_predicted"), "resumed": s.get("n_resumed"), "skipped": s.get("n_skipped"),
-               "depth_fps": len(dt) / sum(dt) if dt and sum(dt) > 0 else None,
-               "fuse_ms": 1000 * sum(ft) / len(ft) if ft else None, "faces": s.get("mesh_faces")}
+        row = {
+            "scan": name,
+            "frames": s.get("n_frames"),
+            "keyframes": s.get("n_keyframes"),
+            "predicted": s.get("n_predicted"),
+            "resumed": s.get("n_resumed"),
+            "skipped": s.get("n_skipped"),
+            "depth_fps": len(dt) / sum(dt) if dt and sum(dt) > 0 else None,
+            "fuse_ms": 1000 * sum(ft) / len(ft) if ft else None,
+            "faces": s.get("mesh_faces"),
+        }
         row.update({k: d.get(k) for k in ("abs_diff", "abs_rel", "a5", "a25") if k in d})
         row.update({k: m.get(k) for k in ("chamfer", "fscore") if k in m})
         rows.append(row)

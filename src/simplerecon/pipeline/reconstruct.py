@@ -27,9 +27,10 @@ import tempfile
 import time
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -208,8 +209,15 @@ def depth_file_stem(frame_id: str) -> str:
     return str(frame_id).replace("/", "_").replace("\\", "_")
 
 
-def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
-               source_ids: Sequence[str] = (), flip_average: bool = False) -> Path:
+def save_depth(
+    depth_dir: Path,
+    frame_id: str,
+    depth_hw: np.ndarray,
+    K_33: np.ndarray,
+    world_T_cam: np.ndarray,
+    source_ids: Sequence[str] = (),
+    flip_average: bool = False,
+) -> Path:
     """Write ``<frame>.png`` (uint16 mm, 0 invalid) then ``<frame>.npz`` (float metres, K, pose, sources,
     whether the depth is a flip average), atomically.
 
@@ -224,9 +232,15 @@ def save_depth(depth_dir: Path, frame_id: str, depth_hw: np.ndarray, K_33: np.nd
     write_depth_png(depth_dir / f"{stem}.png", d, 1000.0)
 
     buf = io.BytesIO()
-    np.savez(buf, depth=d, K=np.asarray(K_33, np.float64), world_T_cam=np.asarray(world_T_cam, np.float64),
-             frame_id=np.array(str(frame_id)), source_ids=np.array([str(s) for s in source_ids]),
-             flip_average=np.array(bool(flip_average)))
+    np.savez(
+        buf,
+        depth=d,
+        K=np.asarray(K_33, np.float64),
+        world_T_cam=np.asarray(world_T_cam, np.float64),
+        frame_id=np.array(str(frame_id)),
+        source_ids=np.array([str(s) for s in source_ids]),
+        flip_average=np.array(bool(flip_average)),
+    )
     return _io.atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
 
 
@@ -234,9 +248,14 @@ def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:
     """Read a depth ``.npz`` written by :func:`save_depth`; None if missing or unreadable."""
     try:
         with np.load(path) as z:
-            out = {"depth": z["depth"].astype(np.float32), "K": z["K"], "world_T_cam": z["world_T_cam"],
-                   "frame_id": str(z["frame_id"]), "source_ids": [str(s) for s in z["source_ids"]],
-                   "flip_average": bool(z["flip_average"]) if "flip_average" in z.files else False}
+            out = {
+                "depth": z["depth"].astype(np.float32),
+                "K": z["K"],
+                "world_T_cam": z["world_T_cam"],
+                "frame_id": str(z["frame_id"]),
+                "source_ids": [str(s) for s in z["source_ids"]],
+                "flip_average": bool(z["flip_average"]) if "flip_average" in z.files else False,
+            }
     except Exception:
         return None
     if out["depth"].ndim != 2 or out["K"].shape != (3, 3) or out["world_T_cam"].shape != (4, 4):
@@ -388,9 +407,14 @@ def latency_stats(depth_times: Sequence[float], fusion_times: Sequence[float]) -
     for name, ts in (("depth", depth_times), ("fusion", fusion_times)):
         a = np.asarray(ts, np.float64) * 1000.0
         out[name] = (
-            {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)),
-             "mean_ms": float(a.mean())}
-            if a.size else {"n": 0, "p50_ms": None, "p95_ms": None, "mean_ms": None}
+            {
+                "n": int(a.size),
+                "p50_ms": float(np.percentile(a, 50)),
+                "p95_ms": float(np.percentile(a, 95)),
+                "mean_ms": float(a.mean()),
+            }
+            if a.size
+            else {"n": 0, "p50_ms": None, "p95_ms": None, "mean_ms": None}
         )
     return out
 
@@ -482,17 +506,27 @@ def reconstruct_scan(
     size = tuple(model.image_size) if hasattr(model, "image_size") else (cfg.image_width, cfg.image_height)
     plan = plan_tuples(scan, tuples, num_sources=cfg.num_sources)
     if not plan:
-        raise ScanError(f"{scan.root}: scan {scan.name} gives no keyframe with source frames "
-                        f"({len(scan)} frames; is the camera moving?)")
+        raise ScanError(
+            f"{scan.root}: scan {scan.name} gives no keyframe with source frames "
+            f"({len(scan)} frames; is the camera moving?)"
+        )
     try:
-        fus = TSDFFuser(voxel_size=voxel_size, max_depth=max_depth, backend=fuser, device=device,
-                        trunc_voxels=trunc_voxels)
+        fus = TSDFFuser(
+            voxel_size=voxel_size, max_depth=max_depth, backend=fuser, device=device, trunc_voxels=trunc_voxels
+        )
     except ValueError as e:
         raise UserError(str(e)) from None
 
     images = _ColorCache(scan, size)
-    res = ReconstructResult(scan.name, out, len(scan), len(plan), depth_source=depth_source,
-                            flip_average=flip_average, trunc_voxels=trunc_voxels)
+    res = ReconstructResult(
+        scan.name,
+        out,
+        len(scan),
+        len(plan),
+        depth_source=depth_source,
+        flip_average=flip_average,
+        trunc_voxels=trunc_voxels,
+    )
     res.skipped = [(fid, reason) for fid, reason in scan.dropped]
     predictions: dict[str, dict[str, Any]] = {}
     video_frames: list[np.ndarray] = []
@@ -531,9 +565,13 @@ def reconstruct_scan(
             t0 = time.perf_counter()
             with torch.inference_mode():
                 pred = model.predict(
-                    ref[0], ref[1], frame.world_T_cam,
-                    [v[0] for _, v in srcs], np.stack([v[1] for _, v in srcs]),
-                    np.stack([f.world_T_cam for f in src_frames]), flip_average=flip_average,
+                    ref[0],
+                    ref[1],
+                    frame.world_T_cam,
+                    [v[0] for _, v in srcs],
+                    np.stack([v[1] for _, v in srcs]),
+                    np.stack([f.world_T_cam for f in src_frames]),
+                    flip_average=flip_average,
                 )
             depth = pred.depth.float().cpu().numpy()
             K_d = pred.K.cpu().numpy().astype(np.float64)
@@ -601,13 +639,19 @@ def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth:
 
     recs = list(predictions.values())
     colors = [r["color"] for r in recs] if recs and all("color" in r for r in recs) else None
-    xyz, cols = fuse_point_cloud([r["depth"] for r in recs], [r["K"] for r in recs],
-                                 [r["world_T_cam"] for r in recs], colors=colors, max_depth=max_depth)
+    xyz, cols = fuse_point_cloud(
+        [r["depth"] for r in recs],
+        [r["K"] for r in recs],
+        [r["world_T_cam"] for r in recs],
+        colors=colors,
+        max_depth=max_depth,
+    )
     return save_point_cloud_ply(path, xyz, cols)
 
 
-def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int,
-            protocol: str = "transformerfusion") -> dict[str, Any]:
+def _scores(
+    scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int, protocol: str = "transformerfusion"
+) -> dict[str, Any]:
     from simplerecon.evaluation import average_frames
 
     scores: dict[str, Any] = {"scan": scan.name, "depth": None, "mesh": None}
@@ -619,8 +663,13 @@ def _scores(scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_point
 
         scores["mesh_protocol"] = protocol
         try:
-            scores["mesh"] = evaluate_mesh(mesh, scan.gt_mesh_path, protocol=protocol,
-                                           scan=None if protocol == "transformerfusion" else scan, n_points=n_points)
+            scores["mesh"] = evaluate_mesh(
+                mesh,
+                scan.gt_mesh_path,
+                protocol=protocol,
+                scan=None if protocol == "transformerfusion" else scan,
+                n_points=n_points,
+            )
         except ScanError as e:
             _warn(f"scan {scan.name}: mesh not scored: {e}")
     return scores

@@ -10,18 +10,19 @@ Overrides use dotted keys, e.g. ``data.batch_size=4`` or ``lr_steps=[700,800]``
 
 from __future__ import annotations
 
-from simplerecon.core.errors import ConfigError
 import dataclasses
 import json
 import math
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+
+from simplerecon.core.errors import ConfigError
 
 __all__ = ["DataConfig", "TrainConfig", "apply_overrides", "config_from_dict", "ConfigError"]
-
 
 
 @dataclass
@@ -134,7 +135,7 @@ class TrainConfig:
         """Plain JSON-serialisable dict (stored in checkpoints and ``config.json``)."""
         return dataclasses.asdict(self)
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         """Check value types and ranges; raises :class:`ConfigError` naming the key. Returns self.
 
         Values are converted where that is unambiguous (``1e5`` -> 100000 for an int, one name -> a
@@ -157,7 +158,9 @@ class TrainConfig:
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if self.snapshot_every < 0 or self.snapshot_from < 0:
-            raise ConfigError(f"snapshot_every / snapshot_from must be >= 0, got {self.snapshot_every} / {self.snapshot_from}")
+            raise ConfigError(
+                f"snapshot_every / snapshot_from must be >= 0, got {self.snapshot_every} / {self.snapshot_from}"
+            )
         if list(self.lr_steps) != sorted(self.lr_steps):
             raise ConfigError(f"lr_steps must be increasing, got {self.lr_steps}")
         d = self.data
@@ -316,8 +319,10 @@ def load_data_config(name_or_path: str | Path) -> dict[str, Any]:
     if not p.suffix and (_DATA_CONFIG_DIR / f"{p.name}.json").is_file():
         p = _DATA_CONFIG_DIR / f"{p.name}.json"
     if not p.is_file():
-        raise ConfigError(f"data config {str(name_or_path)!r} not found (shipped: {', '.join(data_config_names())}; "
-                          "or a path to a JSON file)")
+        raise ConfigError(
+            f"data config {str(name_or_path)!r} not found (shipped: {', '.join(data_config_names())}; "
+            "or a path to a JSON file)"
+        )
     try:
         d = json.loads(p.read_text())
     except json.JSONDecodeError as e:

@@ -34,17 +34,17 @@ import hashlib
 import math
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
-from simplerecon.data.scan import Frame, Scan, ScanError
 from simplerecon.core.geometry import flip_K, flip_pose
 from simplerecon.core.io import atomic_path
+from simplerecon.data.scan import Frame, Scan, ScanError
 from simplerecon.model.depth_model import normalize_images, order_sources
 
 __all__ = [
@@ -118,8 +118,9 @@ class FrameCache:
             raise ScanError(f"frame {frame.frame_id} ({frame.color_path}): no depth, cannot train on it")
         # depth with its own camera (raw 7-Scenes) is registered to colour: key "dr" keeps such entries apart
         kind = "d" if frame.depth_K is None else "dr"
-        return self._get(self._key(kind, frame.depth_path, size),
-                         lambda: frame.load_depth(size, in_color=True)[0].astype(np.float32))
+        return self._get(
+            self._key(kind, frame.depth_path, size), lambda: frame.load_depth(size, in_color=True)[0].astype(np.float32)
+        )
 
 
 class ResumableSampler(Sampler):

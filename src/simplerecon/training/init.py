@@ -9,12 +9,13 @@ they are matched *in order*, checking every shape; the classifier head (``_conv_
 
 from __future__ import annotations
 
-from simplerecon.core.errors import WeightsUnavailable
 import logging
 from pathlib import Path
 
 import torch
 import torch.nn as nn
+
+from simplerecon.core.errors import WeightsUnavailable
 
 __all__ = [
     "lite0_imagenet_state_dict",
@@ -28,7 +29,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _HEAD_PREFIXES = ("_conv_head.", "_bn1.", "_fc.")
-
 
 
 def lite0_imagenet_state_dict() -> dict[str, torch.Tensor]:
@@ -124,8 +124,10 @@ def resample_planes(state_dict: dict[str, torch.Tensor], src_planes: int, model:
         out[pre + "downsample.0.bias"] = bias
     else:
         if not torch.allclose(S_new, torch.eye(O, dst_planes, dtype=torch.float64), atol=1e-6):
-            raise ValueError(f"cannot resample {src_planes} -> {dst_planes} planes: the new cost-volume encoder "
-                             f"has an identity shortcut ({dst_planes} planes = its width) that cannot hold the old one")
+            raise ValueError(
+                f"cannot resample {src_planes} -> {dst_planes} planes: the new cost-volume encoder "
+                f"has an identity shortcut ({dst_planes} planes = its width) that cannot hold the old one"
+            )
         out.pop(pre + "downsample.0.weight", None)
         out.pop(pre + "downsample.0.bias", None)
     for k, v in dst.items():  # plane-indexed buffers (the depth ramp) come from the new model
@@ -161,12 +163,16 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     except CheckpointError as e:
         raise ValueError(f"init weights: {e}") from None
     got = src.config
-    diff = [f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
-            for f in dataclasses.fields(got)
-            if f.name != "num_planes" and getattr(got, f.name) != getattr(want, f.name)]  # (planes: resampled)
+    diff = [
+        f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
+        for f in dataclasses.fields(got)
+        if f.name != "num_planes" and getattr(got, f.name) != getattr(want, f.name)
+    ]  # (planes: resampled)
     if diff:
-        raise ValueError(f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
-                         "pick the matching --preset / --set model_overrides")
+        raise ValueError(
+            f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
+            "pick the matching --preset / --set model_overrides"
+        )
     try:
         sd = resample_planes(src.state_dict(), got.num_planes, model)
     except ValueError as e:
@@ -176,6 +182,7 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     if got.num_planes != want.num_planes:
         # fewer planes lose what the dropped ones carried: say so louder than the (near-exact) refinement
         (log.warning if want.num_planes < got.num_planes else log.info)(
-            "%s: resampled the cost-volume encoder from %d to %d depth planes", path, got.num_planes, want.num_planes)
+            "%s: resampled the cost-volume encoder from %d to %d depth planes", path, got.num_planes, want.num_planes
+        )
     log.info("initialised %d tensors from %s", len(dst), path)
     return len(dst)

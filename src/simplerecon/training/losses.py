@@ -17,13 +17,19 @@ intrinsics are 4x4 in pixels for the s0 grid, pixel centres at +0.5.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 
-from simplerecon.core.geometry import backproject_depth, invert_pose, normals_from_depth, project_points, sobel_gradients
+from simplerecon.core.geometry import (
+    backproject_depth,
+    invert_pose,
+    normals_from_depth,
+    project_points,
+    sobel_gradients,
+)
 
 __all__ = [
     "LossWeights",
@@ -74,9 +80,7 @@ def log_l1_loss(log_depth_pred_b1hw: torch.Tensor, depth_gt_b1hw: torch.Tensor) 
     return _masked_mean(err, valid)
 
 
-def multiscale_log_l1_loss(
-    log_depth_preds: Sequence[torch.Tensor], depth_gt_b1hw: torch.Tensor
-) -> torch.Tensor:
+def multiscale_log_l1_loss(log_depth_preds: Sequence[torch.Tensor], depth_gt_b1hw: torch.Tensor) -> torch.Tensor:
     """Paper Eq. 2: sum_i (1 / 2^i) · log_l1(nearest_upsample(log d̂_i → GT size), d).
 
     ``log_depth_preds`` = [s0, s1, s2, s3] log-depth maps [B, 1, H/2^i, W/2^i]; GT [B, 1, H, W] (m).
@@ -133,7 +137,9 @@ def normals_loss(normals_pred_b3hw: torch.Tensor, normals_gt_b3hw: torch.Tensor)
     """
     m = torch.isfinite(normals_gt_b3hw).all(1, keepdim=True) & torch.isfinite(normals_pred_b3hw).all(1, keepdim=True)
     zero = torch.zeros_like(normals_gt_b3hw)
-    dot = (torch.where(m, normals_pred_b3hw.float(), zero) * torch.where(m, normals_gt_b3hw.float(), zero)).sum(1, keepdim=True)
+    dot = (torch.where(m, normals_pred_b3hw.float(), zero) * torch.where(m, normals_gt_b3hw.float(), zero)).sum(
+        1, keepdim=True
+    )
     return _masked_mean(0.5 * (1.0 - dot), m)
 
 
@@ -214,12 +220,20 @@ def compute_losses(
     # All loss arithmetic in fp32, also under mixed precision (projections in fp16 would be too coarse).
     with torch.autocast(device_type=depth_gt_b1hw.device.type, enabled=False):
         return _compute_losses(
-            outputs, depth_gt_b1hw, invK_b44, world_T_cam_b44, src_depth_gt_bk1hw, src_K_bk44, src_world_T_cam_bk44, weights
+            outputs,
+            depth_gt_b1hw,
+            invK_b44,
+            world_T_cam_b44,
+            src_depth_gt_bk1hw,
+            src_K_bk44,
+            src_world_T_cam_bk44,
+            weights,
         )
 
 
-def _compute_losses(outputs, depth_gt_b1hw, invK_b44, world_T_cam_b44, src_depth_gt_bk1hw, src_K_bk44,
-                    src_world_T_cam_bk44, weights) -> dict[str, torch.Tensor]:
+def _compute_losses(
+    outputs, depth_gt_b1hw, invK_b44, world_T_cam_b44, src_depth_gt_bk1hw, src_K_bk44, src_world_T_cam_bk44, weights
+) -> dict[str, torch.Tensor]:
     log_preds = [outputs[f"log_depth_s{i}"].float() for i in range(4) if f"log_depth_s{i}" in outputs]
     if not log_preds:
         raise KeyError("model outputs hold no log_depth_s0..s3")

@@ -99,8 +99,12 @@ class DepthTrainingModule(pl.LightningModule):
         self.cfg: TrainConfig = config_from_dict(config)
         self.model = model if model is not None else build_model_for(self.cfg)
         self.model.train()  # build_model returns eval mode; Lightning keeps submodule modes as found
-        if (model is None and self.cfg.init_imagenet and not self.cfg.init_weights
-                and self._encoder_name() == "efficientnet_lite0"):
+        if (
+            model is None
+            and self.cfg.init_imagenet
+            and not self.cfg.init_weights
+            and self._encoder_name() == "efficientnet_lite0"
+        ):
             from simplerecon.training.init import init_from_lite0_imagenet
 
             enc = _image_encoder(self.model)
@@ -156,8 +160,11 @@ class DepthTrainingModule(pl.LightningModule):
         step = self.global_step
         if step % max(1, self.cfg.log_every) == 0:
             if self.global_rank == 0:
-                log.info("step %d  loss %.4f  (ms %.4f grad %.4f normals %.4f mv %.4f)", step,
-                         *(float(losses[k].detach()) for k in ("loss", "ms_loss", "grad_loss", "normals_loss", "mv_loss")))
+                log.info(
+                    "step %d  loss %.4f  (ms %.4f grad %.4f normals %.4f mv %.4f)",
+                    step,
+                    *(float(losses[k].detach()) for k in ("loss", "ms_loss", "grad_loss", "normals_loss", "mv_loss")),
+                )
             self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=B, sync_dist=False)
             self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=B)
         self.log("train_loss", losses["loss"].detach(), prog_bar=True, batch_size=B, logger=False)
@@ -186,9 +193,17 @@ class DepthTrainingModule(pl.LightningModule):
         # and values (a rank whose frames lack a metric must not skip a collective the others make).
         frames = self._val_metrics
         self._val_metrics = []
-        sums = torch.tensor([[sum(m[k] for m in frames if math.isfinite(m.get(k, math.nan))),
-                              sum(1 for m in frames if math.isfinite(m.get(k, math.nan)))] for k in DEPTH_METRIC_KEYS],
-                            dtype=torch.float64, device=self.device)
+        sums = torch.tensor(
+            [
+                [
+                    sum(m[k] for m in frames if math.isfinite(m.get(k, math.nan))),
+                    sum(1 for m in frames if math.isfinite(m.get(k, math.nan))),
+                ]
+                for k in DEPTH_METRIC_KEYS
+            ],
+            dtype=torch.float64,
+            device=self.device,
+        )
         if self.trainer.world_size > 1:
             sums = self.trainer.strategy.reduce(sums, reduce_op="sum")
         vals = {f"val_metrics/{k}": float(s / n) for k, (s, n) in zip(DEPTH_METRIC_KEYS, sums.tolist()) if n > 0}
@@ -209,7 +224,11 @@ class DepthTrainingModule(pl.LightningModule):
         finite = gt[np.isfinite(gt)]
         vmax = float(np.percentile(finite, 98)) * 1.1 if finite.size else 5.0
         img = hstack(
-            [depth_to_rgb(pred, 0.0, vmax, bar=False), depth_to_rgb(gt, 0.0, vmax, bar=False), error_to_rgb(pred, gt, bar=False)]
+            [
+                depth_to_rgb(pred, 0.0, vmax, bar=False),
+                depth_to_rgb(gt, 0.0, vmax, bar=False),
+                error_to_rgb(pred, gt, bar=False),
+            ]
         )
         exp.add_image(f"{phase}/depth_pred_gt_error", img, self.global_step, dataformats="HWC")
 
@@ -347,8 +366,11 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
     LR monitor."""
     from pytorch_lightning.callbacks import LearningRateMonitor
 
-    cbs: list[pl.Callback] = [RNGStateCallback(), CheckpointOnSigterm(ckpt_dir),
-                               FinalCheckpoint(ckpt_dir, cfg.checkpoint_every)]
+    cbs: list[pl.Callback] = [
+        RNGStateCallback(),
+        CheckpointOnSigterm(ckpt_dir),
+        FinalCheckpoint(ckpt_dir, cfg.checkpoint_every),
+    ]
     last = LastCheckpoint(
         dirpath=str(ckpt_dir),
         filename="step-{step}",
@@ -383,8 +405,8 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
 
 def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> dict[str, Any]:
     """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name."""
-    from simplerecon.data.formats import list_scans, load_scan
     from simplerecon.core.errors import ScanError
+    from simplerecon.data.formats import list_scans, load_scan
 
     root = Path(root)
     paths = [root / n for n in names] if names else list_scans(root)
@@ -401,8 +423,9 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
     return scans
 
 
-def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: int | None = None,
-                        numbered: list | None = None) -> list:
+def _usable_file_tuples(
+    path: str | Path, scans: dict[str, Any], num_sources: int | None = None, numbered: list | None = None
+) -> list:
     """The tuples of a tuple file whose scan is loaded and whose frames it has (of the sources, only the
     first ``num_sources`` are used, so only those are needed).
 
@@ -425,18 +448,29 @@ def _usable_file_tuples(path: str | Path, scans: dict[str, Any], num_sources: in
         absent = [f for f in (t.ref, *t.sources[:num_sources]) if f not in have]
         if absent:
             why = dict(scan.dropped).get(absent[0])
-            bad.append(f"{path}:{n}: scan {t.scan} has no valid frame {absent[0]}" + (f" (dropped: {why})" if why else ""))
+            bad.append(
+                f"{path}:{n}: scan {t.scan} has no valid frame {absent[0]}" + (f" (dropped: {why})" if why else "")
+            )
             continue
         kept.append(t)
     if not kept:
         first = bad[0] if bad else f"no line names a loaded scan ({', '.join(list(scans)[:3])}, ...)"
         raise ScanError(f"{path}: no usable tuple; {first}")
     if bad:
-        log.warning("%s: skipped %d of %d tuples naming frames their scan does not have; first: %s",
-                    path, len(bad), len(bad) + len(kept) + other_scans, bad[0])
+        log.warning(
+            "%s: skipped %d of %d tuples naming frames their scan does not have; first: %s",
+            path,
+            len(bad),
+            len(bad) + len(kept) + other_scans,
+            bad[0],
+        )
     if other_scans:
-        log.warning("%s: %d tuples name scans that are not loaded (not under the data folder, or not in "
-                    "train_scans / val_scans); they are not used", path, other_scans)
+        log.warning(
+            "%s: %d tuples name scans that are not loaded (not under the data folder, or not in "
+            "train_scans / val_scans); they are not used",
+            path,
+            other_scans,
+        )
     return kept
 
 
@@ -459,7 +493,8 @@ def check_depth_targets(scans: dict[str, Any], cache: Any, size: tuple[int, int]
         rng = f"{finite.min():g}..{finite.max():g}" if finite.size else "all zero / non-finite"
         raise ScanError(
             f"{f.depth_path}: no valid ground-truth depth in {len(idx)} frames of scan {scan.name}: raw values "
-            f"{rng}, divided by depth_scale {f.depth_scale:g} must fall in (0.001, 10) m; is the depth scale right?")
+            f"{rng}, divided by depth_scale {f.depth_scale:g} must fall in (0.001, 10) m; is the depth scale right?"
+        )
 
 
 class _ResumableLoader(DataLoader):
@@ -477,8 +512,11 @@ class _ResumableLoader(DataLoader):
         now = self.state_dict()
         diff = {k: (state[k], now[k]) for k in now if k in state and state[k] != now[k]}
         if diff:
-            log.warning("resuming with different data settings (%s): the rest of this epoch will not follow "
-                        "the interrupted run's order", ", ".join(f"{k} {a} -> {b}" for k, (a, b) in diff.items()))
+            log.warning(
+                "resuming with different data settings (%s): the rest of this epoch will not follow "
+                "the interrupted run's order",
+                ", ".join(f"{k} {a} -> {b}" for k, (a, b) in diff.items()),
+            )
 
 
 class DepthDataModule(pl.LightningDataModule):
@@ -539,10 +577,18 @@ class DepthDataModule(pl.LightningDataModule):
             check_depth_targets(scans, cache, depth_size)
             tuples = self._tuples(scans, d.train_tuples, "train")
             if not tuples:
-                raise ScanError(f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)")
+                raise ScanError(
+                    f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)"
+                )
             self.train_set = TupleDataset(
-                scans, tuples, self.image_size, d.num_views, train=True,
-                color_jitter=d.color_jitter, flip_prob=d.flip_prob, cache=cache,
+                scans,
+                tuples,
+                self.image_size,
+                d.num_views,
+                train=True,
+                color_jitter=d.color_jitter,
+                flip_prob=d.flip_prob,
+                cache=cache,
             )
         if self.val_set is None and d.val_root and stage in (None, "fit", "validate"):
             scans = self._scans(d.val_root, d.val_scans, d.val_tuples)
@@ -562,9 +608,12 @@ class DepthDataModule(pl.LightningDataModule):
             if not bool(torch.isfinite(batch["depth_v1hw"][:, 0]).any()):
                 self._no_gt_batches += 1  # such a batch gives loss 0: say so, but not every time
                 if self._no_gt_batches in (1, 10, 100, 1000, 10000):
-                    log.warning("step %d: %d training batch(es) so far had no valid ground-truth depth in "
-                                "their reference frames (loss 0, nothing learned)", trainer.global_step,
-                                self._no_gt_batches)
+                    log.warning(
+                        "step %d: %d training batch(es) so far had no valid ground-truth depth in "
+                        "their reference frames (loss 0, nothing learned)",
+                        trainer.global_step,
+                        self._no_gt_batches,
+                    )
         return batch
 
     def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
@@ -583,8 +632,14 @@ class DepthDataModule(pl.LightningDataModule):
         g = torch.Generator()
         g.manual_seed(self.cfg.seed)
         return _ResumableLoader(
-            ds, batch_size=batch_size, sampler=sampler, drop_last=drop_last, num_workers=nw,
-            pin_memory=torch.cuda.is_available(), persistent_workers=nw > 0, generator=g,
+            ds,
+            batch_size=batch_size,
+            sampler=sampler,
+            drop_last=drop_last,
+            num_workers=nw,
+            pin_memory=torch.cuda.is_available(),
+            persistent_workers=nw > 0,
+            generator=g,
         )
 
     def train_dataloader(self) -> DataLoader:

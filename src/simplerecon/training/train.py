@@ -10,16 +10,23 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
 from simplerecon.training.config import ConfigError, TrainConfig, config_from_dict, save_config
 
 __all__ = [
-    "make_trainer", "train", "TrainingStopped", "validate", "export_checkpoint", "average_checkpoints",
-    "resolve_precision", "find_resume_checkpoint",
+    "make_trainer",
+    "train",
+    "TrainingStopped",
+    "validate",
+    "export_checkpoint",
+    "average_checkpoints",
+    "resolve_precision",
+    "find_resume_checkpoint",
 ]
 
 log = logging.getLogger(__name__)
@@ -151,8 +158,11 @@ def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
 
         # the input size may change (its buffers follow the config); the weights' shapes may not
         free = {"image_width", "image_height"}
-        diff = [f"{f.name} {getattr(old, f.name)!r} -> {getattr(new, f.name)!r}" for f in dataclasses.fields(old)
-                if f.name not in free and getattr(old, f.name) != getattr(new, f.name)]
+        diff = [
+            f"{f.name} {getattr(old, f.name)!r} -> {getattr(new, f.name)!r}"
+            for f in dataclasses.fields(old)
+            if f.name not in free and getattr(old, f.name) != getattr(new, f.name)
+        ]
         if diff:
             raise ConfigError(f"{ckpt}: holds a model with other settings ({'; '.join(diff)}); {hint}")
 
@@ -212,17 +222,22 @@ def train(
 
         init_from_weights(module.model, cfg.init_weights)
     elif getattr(getattr(module.model, "config", None), "image_encoder", None) != "efficientnet_lite0":
-        log.warning("preset %s: its image prior starts from random weights: offline ImageNet weights exist only "
-                    "for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts from a "
-                    "trained model instead", cfg.preset)
+        log.warning(
+            "preset %s: its image prior starts from random weights: offline ImageNet weights exist only "
+            "for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts from a "
+            "trained model instead",
+            cfg.preset,
+        )
     dm = DepthDataModule(cfg, module.model.image_size)
     from lightning_fabric.utilities.exceptions import MisconfigurationException
 
     try:
         trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
     except MisconfigurationException as e:  # accelerator / devices / strategy Lightning cannot set up
-        raise ConfigError(f"trainer settings (accelerator {cfg.accelerator!r}, devices {cfg.devices!r}, "
-                          f"strategy {cfg.strategy!r}): {e}") from None
+        raise ConfigError(
+            f"trainer settings (accelerator {cfg.accelerator!r}, devices {cfg.devices!r}, "
+            f"strategy {cfg.strategy!r}): {e}"
+        ) from None
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
     except SIGTERMException:
@@ -254,8 +269,13 @@ def validate(cfg: TrainConfig, ckpt_path: str | Path) -> dict[str, float]:
     module = DepthTrainingModule(ck_cfg.to_dict(), model=model)
     dm = DepthDataModule(ck_cfg, model.image_size)
     trainer = pl.Trainer(
-        accelerator=cfg.accelerator, devices=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
-        limit_val_batches=cfg.val_batches, precision=resolve_precision(cfg),
+        accelerator=cfg.accelerator,
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=cfg.val_batches,
+        precision=resolve_precision(cfg),
     )
     trainer.validate(module, datamodule=dm, verbose=False)
     out = {k: float(v) for k, v in trainer.callback_metrics.items()}
@@ -275,7 +295,7 @@ def _model_from_checkpoint(ckpt_path: str | Path):
         raise ValueError(f"{ckpt_path}: not a simplerecon training checkpoint (no config in hyper_parameters)")
     cfg = config_from_dict(hp["config"])
     model = build_model_for(cfg)
-    sd = {k[len("model."):]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
+    sd = {k[len("model.") :]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
     model.load_state_dict(sd)
     return model.eval(), cfg, ck
 
@@ -300,7 +320,9 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
         other, _, ck = _model_from_checkpoint(p)
         sd = other.state_dict()
         if getattr(other, "config", None) != getattr(model, "config", None) or sd.keys() != acc.keys():
-            raise ValueError(f"{p}: model config differs from {paths[0]}'s; only checkpoints of one architecture can be averaged")
+            raise ValueError(
+                f"{p}: model config differs from {paths[0]}'s; only checkpoints of one architecture can be averaged"
+            )
         for k, v in sd.items():
             acc[k] = acc[k] + v.double() if v.is_floating_point() else v.clone()
     n = float(len(paths))

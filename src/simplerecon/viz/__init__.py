@@ -15,7 +15,22 @@ from simplerecon.viz.report import HtmlReport, atomic_write_bytes, png_bytes, sa
 from simplerecon.viz.video import has_mp4_writer, write_video
 
 __all__ = [
-    "apply_cmap", "colour_bar", "depth_normals_rgb", "depth_to_rgb", "error_to_rgb", "hstack", "label_image",
-    "normals_to_rgb", "look_at", "orbit_cameras", "render_mesh", "render_mesh_views", "HtmlReport",
-    "atomic_write_bytes", "png_bytes", "save_png", "has_mp4_writer", "write_video",
+    "apply_cmap",
+    "colour_bar",
+    "depth_normals_rgb",
+    "depth_to_rgb",
+    "error_to_rgb",
+    "hstack",
+    "label_image",
+    "normals_to_rgb",
+    "look_at",
+    "orbit_cameras",
+    "render_mesh",
+    "render_mesh_views",
+    "HtmlReport",
+    "atomic_write_bytes",
+    "png_bytes",
+    "save_png",
+    "has_mp4_writer",
+    "write_video",
 ]

@@ -8,7 +8,7 @@ bar drawn next to the image names that scale in metres.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -35,13 +35,26 @@ INVALID_RGB = (0, 0, 0)
 # depth and dark-to-bright ("magma"-style) for errors.
 _ANCHORS = {
     "turbo": [
-        (0.19, 0.07, 0.23), (0.27, 0.35, 0.82), (0.16, 0.63, 0.97), (0.10, 0.86, 0.75),
-        (0.40, 0.99, 0.39), (0.77, 0.94, 0.20), (0.99, 0.72, 0.21), (0.96, 0.40, 0.07),
-        (0.80, 0.16, 0.01), (0.48, 0.02, 0.01),
+        (0.19, 0.07, 0.23),
+        (0.27, 0.35, 0.82),
+        (0.16, 0.63, 0.97),
+        (0.10, 0.86, 0.75),
+        (0.40, 0.99, 0.39),
+        (0.77, 0.94, 0.20),
+        (0.99, 0.72, 0.21),
+        (0.96, 0.40, 0.07),
+        (0.80, 0.16, 0.01),
+        (0.48, 0.02, 0.01),
     ],
     "magma": [
-        (0.00, 0.00, 0.02), (0.11, 0.07, 0.28), (0.31, 0.07, 0.48), (0.51, 0.15, 0.51),
-        (0.71, 0.21, 0.48), (0.90, 0.32, 0.39), (0.98, 0.53, 0.38), (1.00, 0.76, 0.53),
+        (0.00, 0.00, 0.02),
+        (0.11, 0.07, 0.28),
+        (0.31, 0.07, 0.48),
+        (0.51, 0.15, 0.51),
+        (0.71, 0.21, 0.48),
+        (0.90, 0.32, 0.39),
+        (0.98, 0.53, 0.38),
+        (1.00, 0.76, 0.53),
         (0.99, 0.99, 0.75),
     ],
     "gray": [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)],
@@ -93,7 +106,12 @@ def _ticks(vmin: float, vmax: float, n: int = 5) -> np.ndarray:
 
 
 def colour_bar(
-    vmin: float, vmax: float, height: int, label: str = "depth [m]", cmap: str = "turbo", width: int = 90,
+    vmin: float,
+    vmax: float,
+    height: int,
+    label: str = "depth [m]",
+    cmap: str = "turbo",
+    width: int = 90,
     n_ticks: int = 5,
 ) -> np.ndarray:
     """Vertical colour bar uint8 [height, width, 3]: ``vmax`` at the top, ``vmin`` at the bottom.

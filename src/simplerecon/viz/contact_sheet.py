@@ -10,14 +10,16 @@ from __future__ import annotations
 import argparse
 import io
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image
 
 
-def contact_sheet(scan_dirs: Sequence[Path], frames_per_scan: int = 3, thumb: tuple[int, int] = (256, 192), max_depth: float = 6.0) -> np.ndarray:
+def contact_sheet(
+    scan_dirs: Sequence[Path], frames_per_scan: int = 3, thumb: tuple[int, int] = (256, 192), max_depth: float = 6.0
+) -> np.ndarray:
     """uint8 RGB image: one row per scan, ``frames_per_scan`` (colour | depth) pairs spread
     over the scan; depth colourised on a fixed 0..``max_depth`` m scale (turbo)."""
     from simplerecon.data.formats import load_scan
@@ -47,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--per-scan", type=int, default=3)
     args = ap.parse_args(argv)
-    from simplerecon.data.synthetic import SynthConfig, run_jobs
     from simplerecon.core.io import atomic_write_bytes
+    from simplerecon.data.synthetic import SynthConfig, run_jobs
 
     with tempfile.TemporaryDirectory() as tmp:
         cfgs = [SynthConfig(args.seed + k, args.frames, 320, 240) for k in range(args.scenes)]

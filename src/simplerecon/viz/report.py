@@ -10,8 +10,9 @@ import base64
 import html
 import io
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -69,30 +70,28 @@ class HtmlReport:
         self.title = title
         self._parts: list[str] = []
 
-    def heading(self, text: str, level: int = 2) -> "HtmlReport":
+    def heading(self, text: str, level: int = 2) -> HtmlReport:
         self._parts.append(f"<h{level}>{html.escape(text)}</h{level}>")
         return self
 
-    def text(self, text: str, pre: bool = False) -> "HtmlReport":
+    def text(self, text: str, pre: bool = False) -> HtmlReport:
         """A paragraph (escaped), or preformatted text with ``pre``."""
         tag = "pre" if pre else "p"
         self._parts.append(f"<{tag}>{html.escape(text)}</{tag}>")
         return self
 
-    def table(self, rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> "HtmlReport":
+    def table(self, rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> HtmlReport:
         """A table with one row per dict; columns default to the keys of all rows in order."""
         if not rows:
             return self.text("(no rows)")
         if columns is None:
             columns = list(dict.fromkeys(k for r in rows for k in r))
         head = "".join(f"<th>{html.escape(str(c))}</th>" for c in columns)
-        body = "".join(
-            "<tr>" + "".join(f"<td>{_fmt(r.get(c, ''))}</td>" for c in columns) + "</tr>" for r in rows
-        )
+        body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c, ''))}</td>" for c in columns) + "</tr>" for r in rows)
         self._parts.append(f"<table><tr>{head}</tr>{body}</table>")
         return self
 
-    def images(self, items: Sequence[tuple[str, np.ndarray]], width: int | None = None) -> "HtmlReport":
+    def images(self, items: Sequence[tuple[str, np.ndarray]], width: int | None = None) -> HtmlReport:
         """A row of captioned images (uint8 arrays), embedded as base64 PNG."""
         figs = []
         for caption, img in items:
@@ -105,7 +104,7 @@ class HtmlReport:
         self._parts.append('<div class="row">' + "".join(figs) + "</div>")
         return self
 
-    def link(self, href: str, text: str) -> "HtmlReport":
+    def link(self, href: str, text: str) -> HtmlReport:
         self._parts.append(f'<p><a href="{html.escape(href)}">{html.escape(text)}</a></p>')
         return self
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -54,8 +54,14 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
             writer = imageio.get_writer(str(tmp), mode="I", duration=1000.0 / fps, loop=0)
         else:
             writer = imageio.get_writer(
-                str(tmp), format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
-                macro_block_size=1, ffmpeg_log_level="error",
+                str(tmp),
+                format="FFMPEG",
+                mode="I",
+                fps=fps,
+                codec="libx264",
+                quality=7,
+                macro_block_size=1,
+                ffmpeg_log_level="error",
             )
         with writer:
             for fr in frames:

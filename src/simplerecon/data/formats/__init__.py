@@ -16,8 +16,8 @@ or the 7-Scenes root holding ``chess/seq-01``, ...).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from simplerecon.data.formats.generic import is_generic, read_generic
 from simplerecon.data.formats.scannet import is_scannet, is_sensreader, read_scannet, read_sensreader
@@ -93,9 +93,7 @@ def load_scan(path: str | os.PathLike, format: str = "auto") -> Scan:
             scans = list_scans(p)
             if scans:
                 eg = ", ".join(str(s) for s in scans[:3])
-                raise ScanError(
-                    f"{p}: is a dataset root holding {len(scans)} scans (e.g. {eg}); pass one scan folder"
-                )
+                raise ScanError(f"{p}: is a dataset root holding {len(scans)} scans (e.g. {eg}); pass one scan folder")
             raise ScanError(
                 f"{p}: unknown scan layout; expected ScanNet (sensor_data/), SensReader (color/, pose/), "
                 f"7-Scenes (frame-XXXXXX.color.png) or generic (images/ + K.txt + poses) - see docs/formats.md"

@@ -98,11 +98,18 @@ def read_scannet(path: Path) -> Scan:
     K_size = _meta_size(meta, meta_path, "depth")
     if K_size is None:
         probe = next(
-            (sd / f"frame-{i:06d}.{k}" for i, kinds in sorted(by_id.items()) for k in ("depth.png", "color.jpg", "color.png") if k in kinds),
+            (
+                sd / f"frame-{i:06d}.{k}"
+                for i, kinds in sorted(by_id.items())
+                for k in ("depth.png", "color.jpg", "color.png")
+                if k in kinds
+            ),
             None,
         )
         if probe is None:
-            raise ScanError(f"{sd}: no images to take the resolution from, and {meta_path} lacks depthWidth/depthHeight")
+            raise ScanError(
+                f"{sd}: no images to take the resolution from, and {meta_path} lacks depthWidth/depthHeight"
+            )
         K_size = image_size(probe)
 
     entries = []

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from simplerecon.core.geometry import make_K, rotation_matrix
 from simplerecon.data.formats._common import FrameEntry, build_frames, list_files
 from simplerecon.data.scan import Scan, ScanError, assemble_scan
-from simplerecon.core.geometry import make_K, rotation_matrix
 
 SEVENSCENES_K = make_K(525.0, 525.0, 320.0, 240.0, size4=False)
 SEVENSCENES_RAW_DEPTH_K = make_K(585.0, 585.0, 320.0, 240.0, size4=False)
@@ -35,12 +35,14 @@ SEVENSCENES_DEPTH_SCALE = 1000.0
 #: Depth-camera to colour-camera transform of the 7-Scenes Kinect (metres), the published calibration
 #: (projet.liris.cnrs.fr/voir/activities-dataset/kinect-calibration.html) with which the official
 #: preprocessing re-projects raw depth into the RGB camera: ~0.5 degrees and 2.6 cm.
-SEVENSCENES_COLOR_T_DEPTH = np.array([
-    [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
-    [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
-    [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
-    [0.0, 0.0, 0.0, 1.0],
-])
+SEVENSCENES_COLOR_T_DEPTH = np.array(
+    [
+        [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+        [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+        [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 #: World rotation applied to every pose (ScanNet-like z-up world), 4×4.
 WORLD_ROTATION = np.eye(4)

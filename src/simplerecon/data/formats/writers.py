@@ -10,14 +10,14 @@ official code assumes). Every file is written atomically (temp file, then ``os.r
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image
 
 from simplerecon.core.geometry import invert_pose
-from simplerecon.core.image import depth_to_uint16, write_depth_png  # re-exported here
+from simplerecon.core.image import depth_to_uint16, write_depth_png  # noqa: F401  (re-exported here)
 from simplerecon.core.io import atomic_path, atomic_write_text
 
 
@@ -29,7 +29,9 @@ def write_text(path: Path, text: str) -> None:
 def write_matrix(path: Path, M: np.ndarray) -> None:
     """Write a 2-D matrix as text rows (``-inf``/``nan`` kept, as ScanNet does)."""
     M = np.atleast_2d(np.asarray(M, dtype=np.float64))
-    write_text(path, "\n".join(" ".join(repr(float(x)) if not math.isfinite(x) else f"{x:.9g}" for x in r) for r in M) + "\n")
+    write_text(
+        path, "\n".join(" ".join(repr(float(x)) if not math.isfinite(x) else f"{x:.9g}" for x in r) for r in M) + "\n"
+    )
 
 
 def write_image(path: Path, img: np.ndarray) -> None:
@@ -40,10 +42,6 @@ def write_image(path: Path, img: np.ndarray) -> None:
     opts = {"quality": 95} if fmt == "JPEG" else {}
     with atomic_path(path) as tmp:
         im.save(tmp, format=fmt, **opts)
-
-
-
-
 
 
 def _K44(K: np.ndarray) -> np.ndarray:
@@ -66,7 +64,7 @@ def write_scannet(
     """
     d = Path(out_root) / scene
     sd = d / "sensor_data"
-    h, w = (depths[0].shape if depths is not None else colors[0].shape[:2])
+    h, w = depths[0].shape if depths is not None else colors[0].shape[:2]
     ch, cw = colors[0].shape[:2]
     for i, (c, T) in enumerate(zip(colors, poses)):
         write_image(sd / f"frame-{i:06d}.color.jpg", c)
@@ -74,8 +72,12 @@ def write_scannet(
         if depths is not None:
             write_depth_png(sd / f"frame-{i:06d}.depth.png", depths[i])
     meta = {
-        "colorWidth": cw, "colorHeight": ch, "depthWidth": w, "depthHeight": h,
-        "numColorFrames": len(colors), "numDepthFrames": len(colors) if depths is not None else 0,
+        "colorWidth": cw,
+        "colorHeight": ch,
+        "depthWidth": w,
+        "depthHeight": h,
+        "numColorFrames": len(colors),
+        "numDepthFrames": len(colors) if depths is not None else 0,
     }
     write_text(d / f"{scene}.txt", "".join(f"{k} = {v}\n" for k, v in meta.items()))
     write_matrix(d / "intrinsic" / "intrinsic_depth.txt", _K44(K))

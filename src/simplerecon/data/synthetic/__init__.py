@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -53,7 +53,7 @@ class SynthConfig:
     texture_size: int = 256
     jpeg_quality: int = 90
 
-    def validate(self) -> "SynthConfig":
+    def validate(self) -> SynthConfig:
         if self.n_frames < 1:
             raise ValueError(f"n_frames must be >= 1, got {self.n_frames}")
         if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
@@ -129,7 +129,9 @@ def _worker_init() -> None:
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker process
 
 
-def render_frames(cfg: SynthConfig, scene_dir: Path, indices: Iterable[int], on_frame: Callable[[int], None] | None = None) -> int:
+def render_frames(
+    cfg: SynthConfig, scene_dir: Path, indices: Iterable[int], on_frame: Callable[[int], None] | None = None
+) -> int:
     """Render and write the given frames of ``cfg`` into ``scene_dir`` (skipping finished ones).
 
     Reuses the scene built for the previous call in this process when the config is the same.
@@ -171,12 +173,11 @@ def _task(args) -> tuple[int, int]:
 def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     """Create the scene folder and write the parts that do not need rendering (intrinsics, GT
     mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing)."""
-    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path, write_intrinsics, write_mesh
-
     import json
     from dataclasses import asdict
 
     from simplerecon.core.io import atomic_write_bytes
+    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path, write_intrinsics, write_mesh
 
     scene_dir = Path(out_root) / scene_name(cfg.seed)
     settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}
@@ -227,10 +228,10 @@ def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None)
     ScanNet GT mesh, which is fused from the capture itself. ``size``: depth resolution used."""
     import trimesh
 
+    from simplerecon.core.io import atomic_write_bytes
+    from simplerecon.core.mesh import crop_to_observed
     from simplerecon.data.formats import load_scan
     from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
-    from simplerecon.core.mesh import crop_to_observed
-    from simplerecon.core.io import atomic_write_bytes
 
     scene_dir = Path(scene_dir)
     scan = load_scan(scene_dir, format="scannet")
@@ -325,7 +326,13 @@ def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None
         pending = [(c, d, idx[1:]) for c, d, idx in left if idx[1:]]
 
 
-def run_jobs(cfgs: list[SynthConfig], out_root: Path, workers: int = 1, progress: Callable[[int], None] | None = None, chunk: int = 40) -> list[Path]:
+def run_jobs(
+    cfgs: list[SynthConfig],
+    out_root: Path,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+    chunk: int = 40,
+) -> list[Path]:
     """Generate several scans, frames spread over ``workers`` processes; ``progress(n)`` is
     called with the number of frames just finished. Finished frames are skipped (resume)."""
     from simplerecon.data.synthetic.writer import frame_done
@@ -380,5 +387,7 @@ def generate_scan(
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
     """
-    cfg = SynthConfig(int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality)).validate()
+    cfg = SynthConfig(
+        int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality)
+    ).validate()
     return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

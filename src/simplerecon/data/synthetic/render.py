@@ -23,8 +23,8 @@ import os
 
 import numpy as np
 
-from simplerecon.data.synthetic.room import Room
 from simplerecon.core.geometry import invert_pose
+from simplerecon.data.synthetic.room import Room
 
 __all__ = ["Renderer", "make_renderer", "camera_effects", "available_backends"]
 
@@ -315,7 +315,9 @@ class GLRenderer(Renderer):
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self._draw(world_T_cam)
-        col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(self.height, self.width, 4)[..., :3]
+        col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(
+            self.height, self.width, 4
+        )[..., :3]
         return np.ascontiguousarray(col, dtype=np.float32), self._depth()
 
     def _draw(self, world_T_cam: np.ndarray) -> None:
@@ -337,7 +339,11 @@ class GLRenderer(Renderer):
         self.vao.render()
 
     def _depth(self) -> np.ndarray:
-        dep = np.frombuffer(self.fbo.read(components=1, dtype="f4", attachment=1), "f4").reshape(self.height, self.width).copy()
+        dep = (
+            np.frombuffer(self.fbo.read(components=1, dtype="f4", attachment=1), "f4")
+            .reshape(self.height, self.width)
+            .copy()
+        )
         dep[dep <= 0] = np.nan  # nothing drawn
         return dep
 
@@ -437,10 +443,12 @@ class RaycastRenderer(Renderer):
 
         m = room.mesh
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(m.pos, o3d.core.float32), o3d.core.Tensor(m.faces().astype(np.uint32), o3d.core.uint32))
+        self.scene.add_triangles(
+            o3d.core.Tensor(m.pos, o3d.core.float32), o3d.core.Tensor(m.faces().astype(np.uint32), o3d.core.uint32)
+        )
         self.o3d = o3d
         self.images = room.library.images.astype(np.float32) / 255.0
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         Kinv = np.linalg.inv(self.K)
         pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).reshape(-1, 3)
         self.rays_cam = pix @ Kinv.T  # z = 1: t_hit is z-depth
@@ -478,7 +486,12 @@ class RaycastRenderer(Renderer):
         fx_, fy_ = (x - x0)[:, None], (y - y0)[:, None]
         img = self.images
         g = lambda yy, xx: img[layer, yy % S, xx % S]  # noqa: E731
-        albedo = (g(y0, x0) * (1 - fx_) * (1 - fy_) + g(y0, x0 + 1) * fx_ * (1 - fy_) + g(y0 + 1, x0) * (1 - fx_) * fy_ + g(y0 + 1, x0 + 1) * fx_ * fy_)
+        albedo = (
+            g(y0, x0) * (1 - fx_) * (1 - fy_)
+            + g(y0, x0 + 1) * fx_ * (1 - fy_)
+            + g(y0 + 1, x0) * (1 - fx_) * fy_
+            + g(y0 + 1, x0 + 1) * fx_ * fy_
+        )
         albedo = albedo**2.2 * tint
         p = o + d * np.where(ok, t, 0)[:, None]
         light = np.repeat((self.room.ambient * (0.75 + 0.25 * n[:, 2]))[:, None], 3, 1)

@@ -15,9 +15,9 @@ coordinates, texture layer, tint and emission, ready for the renderer.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -75,7 +75,7 @@ class Box3:
         loc = np.array([[-self.hx, -self.hy], [self.hx, -self.hy], [self.hx, self.hy], [-self.hx, self.hy]])
         return loc @ R.T + np.array([self.cx, self.cy])
 
-    def overlaps(self, other: "Box3", margin: float = 0.0) -> bool:
+    def overlaps(self, other: Box3, margin: float = 0.0) -> bool:
         """True if the boxes intersect (z intervals and footprints, separating-axis test), with
         ``margin`` (m) added around this box. Touching faces do not count."""
         eps = 1e-6
@@ -131,7 +131,15 @@ class MeshBuilder:
         tint = np.broadcast_to(np.asarray(tint, np.float32), (n, 3))
         colour = np.clip(np.asarray(mat.mean_rgb, np.float32) * tint, 0, 1)
         self._chunks.append(
-            (pos.astype(np.float32), nrm.astype(np.float32), uv.astype(np.float32), np.full(n, mat.layer, np.float32), tint.astype(np.float32), np.full(n, emit, np.float32), colour)
+            (
+                pos.astype(np.float32),
+                nrm.astype(np.float32),
+                uv.astype(np.float32),
+                np.full(n, mat.layer, np.float32),
+                tint.astype(np.float32),
+                np.full(n, emit, np.float32),
+                colour,
+            )
         )
 
     def quad(self, p0, du, dv, mat: str | Material, tint=(1.0, 1.0, 1.0), emit: float = 0.0, uv0=(0.0, 0.0)) -> None:
@@ -152,7 +160,16 @@ class MeshBuilder:
         n = n / max(np.linalg.norm(n), 1e-12)
         self._add(P, np.broadcast_to(n, (6, 3)), uv, m, tint, emit)
 
-    def box(self, center, size, mat: str | Material | dict, tint=(1.0, 1.0, 1.0), emit: float = 0.0, skip=("bottom",), uv0=(0.0, 0.0)) -> None:
+    def box(
+        self,
+        center,
+        size,
+        mat: str | Material | dict,
+        tint=(1.0, 1.0, 1.0),
+        emit: float = 0.0,
+        skip=("bottom",),
+        uv0=(0.0, 0.0),
+    ) -> None:
         """Axis-aligned box (local frame) given centre and full size (sx, sy, sz), metres.
 
         ``mat`` may be a dict with per-face materials ("top", "bottom", "front" (-y), "back" (+y),
@@ -175,7 +192,18 @@ class MeshBuilder:
             m = mat.get(name, mat.get("default")) if isinstance(mat, dict) else mat
             self.quad(p0, du, dv, m, tint, emit, uv0)
 
-    def frustum(self, base, r0: float, r1: float, height: float, mat: str, tint=(1.0, 1.0, 1.0), emit: float = 0.0, segments: int = 16, caps=(True, True)) -> None:
+    def frustum(
+        self,
+        base,
+        r0: float,
+        r1: float,
+        height: float,
+        mat: str,
+        tint=(1.0, 1.0, 1.0),
+        emit: float = 0.0,
+        segments: int = 16,
+        caps=(True, True),
+    ) -> None:
         """Upright truncated cone (cylinder if r0 == r1) from ``base`` (local) up by ``height``."""
         m = self.lib[mat]
         b = np.asarray(base, np.float64)
@@ -186,7 +214,14 @@ class MeshBuilder:
         circ = 2 * np.pi * max(r0, r1)
         tile = m.tile_m or 1.0
         for i in range(segments):
-            q = [(r0, 0.0, i), (r0, 0.0, i + 1), (r1, height, i + 1), (r0, 0.0, i), (r1, height, i + 1), (r1, height, i)]
+            q = [
+                (r0, 0.0, i),
+                (r0, 0.0, i + 1),
+                (r1, height, i + 1),
+                (r0, 0.0, i),
+                (r1, height, i + 1),
+                (r1, height, i),
+            ]
             for r, z, j in q:
                 P.append(b + (r * ca[j], r * sa[j], z))
                 n = np.array([ca[j], sa[j], slope])
@@ -204,7 +239,9 @@ class MeshBuilder:
                     UV.append((pt[0] / tile, pt[1] / tile))
             self._add(np.array(P), np.tile([0.0, 0.0, up], (len(P), 1)), np.array(UV), m, tint, emit)
 
-    def sphere(self, center, radii, mat: str, tint=(1.0, 1.0, 1.0), emit: float = 0.0, n_lat: int = 8, n_lon: int = 12) -> None:
+    def sphere(
+        self, center, radii, mat: str, tint=(1.0, 1.0, 1.0), emit: float = 0.0, n_lat: int = 8, n_lon: int = 12
+    ) -> None:
         """Ellipsoid with semi-axes ``radii`` (local metres)."""
         m = self.lib[mat]
         c, r = np.asarray(center, np.float64), np.asarray(radii, np.float64)
@@ -288,7 +325,13 @@ def table(b: MeshBuilder, rng, lib, w, d, h) -> list[Support]:
     inset = leg / 2 + float(rng.uniform(0.02, 0.06))
     for sx in (-1, 1):
         for sy in (-1, 1):
-            b.box((sx * (w / 2 - inset), sy * (d / 2 - inset), (h - t) / 2), (leg, leg, h - t), mat, tint, skip=("top", "bottom"))
+            b.box(
+                (sx * (w / 2 - inset), sy * (d / 2 - inset), (h - t) / 2),
+                (leg, leg, h - t),
+                mat,
+                tint,
+                skip=("top", "bottom"),
+            )
     return [(0.0, 0.0, w / 2 - 0.03, d / 2 - 0.03, h)]
 
 
@@ -297,7 +340,12 @@ def desk(b, rng, lib, w, d, h) -> list[Support]:
     t = 0.03
     b.box((0, 0, h - t / 2), (w, d, t), mat, skip=())
     dw = min(0.45, w * 0.35)
-    b.box((w / 2 - dw / 2, 0, (h - t) / 2), (dw, d - 0.02, h - t), {"default": mat, "front": _pick(rng, lib.names("wood_"))}, skip=("top", "bottom"))
+    b.box(
+        (w / 2 - dw / 2, 0, (h - t) / 2),
+        (dw, d - 0.02, h - t),
+        {"default": mat, "front": _pick(rng, lib.names("wood_"))},
+        skip=("top", "bottom"),
+    )
     b.box((-w / 2 + 0.025, 0, (h - t) / 2), (0.05, d - 0.02, h - t), mat, skip=("top", "bottom"))
     for k in range(3):
         zc = (h - t) * (k + 0.5) / 3
@@ -346,7 +394,14 @@ def shelf(b, rng, lib, w, d, h) -> list[Support]:
             bd = float(min(d - 0.04, rng.uniform(0.14, 0.24)))
             if bh > 0.05:
                 tint_b = tuple(float(v) for v in rng.uniform(0.3, 1.3, 3))
-                b.box((x + bw / 2, -d / 2 + 0.015 + bd / 2, z + bh / 2), (bw, bd, bh), {"default": "books", "top": "white"}, tint_b, skip=("bottom",), uv0=(float(rng.random()), 0.0))
+                b.box(
+                    (x + bw / 2, -d / 2 + 0.015 + bd / 2, z + bh / 2),
+                    (bw, bd, bh),
+                    {"default": "books", "top": "white"},
+                    tint_b,
+                    skip=("bottom",),
+                    uv0=(float(rng.random()), 0.0),
+                )
             x += bw + 0.001
     return [(0.0, 0.0, w / 2 - 0.05, d / 2 - 0.05, h)]
 
@@ -363,7 +418,12 @@ def cabinet(b, rng, lib, w, d, h) -> list[Support]:
         x = -w / 2 + dw * (k + 0.5)
         b.box((x, -body_d / 2 + 0.01 - 0.009, h / 2), (dw - 0.006, 0.018, h - 0.02), door_mat, tint, skip=("back",))
         hx = x + (dw / 2 - 0.05) * (1 if k % 2 == 0 else -1)
-        b.box((hx, -body_d / 2 - 0.018 - 0.009, h * 0.55 if h > 1.2 else h - 0.1), (0.015, 0.018, 0.1), "metal", skip=("back",))
+        b.box(
+            (hx, -body_d / 2 - 0.018 - 0.009, h * 0.55 if h > 1.2 else h - 0.1),
+            (0.015, 0.018, 0.1),
+            "metal",
+            skip=("back",),
+        )
     return [(0.0, 0.01, w / 2 - 0.04, body_d / 2 - 0.04, h)]
 
 
@@ -380,7 +440,12 @@ def bed(b, rng, lib, w, d, h) -> list[Support]:
     npil = 2 if w > 1.2 else 1
     for k in range(npil):
         x = (k + 0.5) / npil * (w - 0.1) - (w - 0.1) / 2
-        b.box((x, d / 2 - 0.06 - 0.2, fh + mh + 0.06), ((w - 0.2) / npil - 0.05, 0.36, 0.12), _pick(rng, lib.names("fabric_") + ["white"]), skip=("bottom",))
+        b.box(
+            (x, d / 2 - 0.06 - 0.2, fh + mh + 0.06),
+            ((w - 0.2) / npil - 0.05, 0.36, 0.12),
+            _pick(rng, lib.names("fabric_") + ["white"]),
+            skip=("bottom",),
+        )
     return []
 
 
@@ -395,7 +460,13 @@ def sofa(b, rng, lib, w, d, h) -> list[Support]:
     n = max(2, int(round((w - 2 * arm) / 0.6)))
     cw = (w - 2 * arm) / n
     for k in range(n):
-        b.box((-w / 2 + arm + cw * (k + 0.5), -0.1, 0.2 + (sh - 0.2) / 2), (cw - 0.01, d - 0.2, sh - 0.2), mat, _tint(rng, 0.05), skip=("bottom",))
+        b.box(
+            (-w / 2 + arm + cw * (k + 0.5), -0.1, 0.2 + (sh - 0.2) / 2),
+            (cw - 0.01, d - 0.2, sh - 0.2),
+            mat,
+            _tint(rng, 0.05),
+            skip=("bottom",),
+        )
     return []
 
 
@@ -403,17 +474,27 @@ def floor_lamp(b, rng, lib, w, d, h) -> list[Support]:
     r = w / 2
     b.frustum((0, 0, 0), r * 0.8, r * 0.7, 0.03, "metal")
     b.frustum((0, 0, 0.03), 0.012, 0.012, h - 0.33, "metal", caps=(False, False), segments=8)
-    b.frustum((0, 0, h - 0.3), r, r * 0.65, 0.3, _pick(rng, ["white"] + lib.names("fabric_")), emit=0.6, caps=(False, False))
+    b.frustum(
+        (0, 0, h - 0.3), r, r * 0.65, 0.3, _pick(rng, ["white"] + lib.names("fabric_")), emit=0.6, caps=(False, False)
+    )
     return []
 
 
 def plant(b, rng, lib, w, d, h) -> list[Support]:
     pr = w / 2 * float(rng.uniform(0.5, 0.7))
     ph = h * float(rng.uniform(0.25, 0.4))
-    b.frustum((0, 0, 0), pr * 0.75, pr, ph, _pick(rng, ["white", "cardboard"] + lib.names("tiles_")), _tint(rng), caps=(False, True))
+    b.frustum(
+        (0, 0, 0),
+        pr * 0.75,
+        pr,
+        ph,
+        _pick(rng, ["white", "cardboard"] + lib.names("tiles_")),
+        _tint(rng),
+        caps=(False, True),
+    )
     n = int(rng.integers(3, 7))
     fr = w / 2
-    for k in range(n):
+    for _k in range(n):
         rz = float(rng.uniform(0.3, 0.55)) * (h - ph)
         rx = float(rng.uniform(0.45, 0.75)) * fr
         cx = float(rng.uniform(-1, 1)) * (fr - rx)
@@ -427,9 +508,16 @@ def cardboard_boxes(b, rng, lib, w, d, h) -> list[Support]:
     n = int(rng.integers(1, 3))
     z = 0.0
     sw, sd = w, d
-    for k in range(n):
+    for _k in range(n):
         bh = h / n
-        b.box((0, 0, z + bh / 2), (sw, sd, bh), "cardboard", _tint(rng, 0.1), skip=("bottom",), uv0=(float(rng.random()), 0))
+        b.box(
+            (0, 0, z + bh / 2),
+            (sw, sd, bh),
+            "cardboard",
+            _tint(rng, 0.1),
+            skip=("bottom",),
+            uv0=(float(rng.random()), 0),
+        )
         z += bh
         sw, sd = sw * float(rng.uniform(0.7, 0.95)), sd * float(rng.uniform(0.7, 0.95))
     return []
@@ -438,13 +526,27 @@ def cardboard_boxes(b, rng, lib, w, d, h) -> list[Support]:
 # small objects on a support surface: (name, builder(b, rng, lib) -> (w, d, h))
 def _mug(b, rng, lib):
     r, h = float(rng.uniform(0.035, 0.05)), float(rng.uniform(0.08, 0.11))
-    b.frustum((0, 0, 0), r, r, h, _pick(rng, ["white", "metal"] + lib.names("tiles_")), _tint(rng, 0.3), caps=(True, True), segments=12)
+    b.frustum(
+        (0, 0, 0),
+        r,
+        r,
+        h,
+        _pick(rng, ["white", "metal"] + lib.names("tiles_")),
+        _tint(rng, 0.3),
+        caps=(True, True),
+        segments=12,
+    )
     return 2 * r, 2 * r, h
 
 
 def _bottle(b, rng, lib):
     r, h = float(rng.uniform(0.03, 0.045)), float(rng.uniform(0.18, 0.3))
-    mat = _pick(rng, ["leaves", "metal", "white", "image_coffee"] if "image_coffee" in lib.materials else ["leaves", "metal", "white"])
+    mat = _pick(
+        rng,
+        ["leaves", "metal", "white", "image_coffee"]
+        if "image_coffee" in lib.materials
+        else ["leaves", "metal", "white"],
+    )
     b.frustum((0, 0, 0), r, r, h * 0.65, mat, _tint(rng, 0.3), segments=12)
     b.frustum((0, 0, h * 0.65), r, r * 0.35, h * 0.25, mat, _tint(rng, 0.3), caps=(False, False), segments=12)
     b.frustum((0, 0, h * 0.9), r * 0.35, r * 0.35, h * 0.1, "metal", segments=8)
@@ -454,24 +556,43 @@ def _bottle(b, rng, lib):
 def _book_stack(b, rng, lib):
     w, d = float(rng.uniform(0.15, 0.25)), float(rng.uniform(0.2, 0.3))
     z = 0.0
-    for k in range(int(rng.integers(1, 5))):
+    for _k in range(int(rng.integers(1, 5))):
         t = float(rng.uniform(0.02, 0.05))
         img = lib.names("image_")
-        b.box((float(rng.uniform(-0.01, 0.01)), float(rng.uniform(-0.01, 0.01)), z + t / 2), (w - 0.02, d - 0.02, t), {"default": "white", "top": _pick(rng, img) if img else "books"}, skip=("bottom",))
+        b.box(
+            (float(rng.uniform(-0.01, 0.01)), float(rng.uniform(-0.01, 0.01)), z + t / 2),
+            (w - 0.02, d - 0.02, t),
+            {"default": "white", "top": _pick(rng, img) if img else "books"},
+            skip=("bottom",),
+        )
         z += t
     return w, d, z
 
 
 def _small_box(b, rng, lib):
     w, d, h = (float(v) for v in rng.uniform([0.08, 0.08, 0.04], [0.3, 0.25, 0.2]))
-    b.box((0, 0, h / 2), (w, d, h), _pick(rng, ["cardboard", "speckle", "metal"] + lib.names("fabric_") + lib.names("image_")), _tint(rng), skip=("bottom",))
+    b.box(
+        (0, 0, h / 2),
+        (w, d, h),
+        _pick(rng, ["cardboard", "speckle", "metal"] + lib.names("fabric_") + lib.names("image_")),
+        _tint(rng),
+        skip=("bottom",),
+    )
     return w, d, h
 
 
 def _bowl(b, rng, lib):
     r = float(rng.uniform(0.07, 0.14))
     h = r * 0.6
-    b.frustum((0, 0, 0), r * 0.55, r, h, _pick(rng, ["white", "speckle"] + lib.names("tiles_")), _tint(rng, 0.2), caps=(True, True))
+    b.frustum(
+        (0, 0, 0),
+        r * 0.55,
+        r,
+        h,
+        _pick(rng, ["white", "speckle"] + lib.names("tiles_")),
+        _tint(rng, 0.2),
+        caps=(True, True),
+    )
     return 2 * r, 2 * r, h
 
 
@@ -480,9 +601,17 @@ def _laptop(b, rng, lib):
     b.box((0, 0, 0.01), (w, d, 0.02), "metal", skip=("bottom",))
     img = lib.names("image_")
     ang = math.radians(rng.uniform(95, 115))
-    T = _translate(0, d / 2, 0.02) @ np.array([[1, 0, 0, 0], [0, math.cos(ang), -math.sin(ang), 0], [0, math.sin(ang), math.cos(ang), 0], [0, 0, 0, 1]])
+    T = _translate(0, d / 2, 0.02) @ np.array(
+        [[1, 0, 0, 0], [0, math.cos(ang), -math.sin(ang), 0], [0, math.sin(ang), math.cos(ang), 0], [0, 0, 0, 1]]
+    )
     with b.frame(T):
-        b.box((0, -d / 2, 0.005), (w, d, 0.01), {"default": "metal", "top": _pick(rng, img) if img else "white"}, skip=(), emit=0.0)
+        b.box(
+            (0, -d / 2, 0.005),
+            (w, d, 0.01),
+            {"default": "metal", "top": _pick(rng, img) if img else "white"},
+            skip=(),
+            emit=0.0,
+        )
     return w, d + 0.01, 0.02 + d * math.sin(ang)
 
 
@@ -490,20 +619,37 @@ def _table_lamp(b, rng, lib):
     r, h = float(rng.uniform(0.1, 0.16)), float(rng.uniform(0.35, 0.55))
     b.frustum((0, 0, 0), r * 0.6, r * 0.5, 0.03, "metal")
     b.frustum((0, 0, 0.03), 0.01, 0.01, h - 0.23, "metal", caps=(False, False), segments=8)
-    b.frustum((0, 0, h - 0.2), r, r * 0.6, 0.2, _pick(rng, ["white"] + lib.names("fabric_")), emit=0.6, caps=(False, False))
+    b.frustum(
+        (0, 0, h - 0.2), r, r * 0.6, 0.2, _pick(rng, ["white"] + lib.names("fabric_")), emit=0.6, caps=(False, False)
+    )
     return 2 * r, 2 * r, h
 
 
 def _small_plant(b, rng, lib):
     r = float(rng.uniform(0.06, 0.1))
-    b.frustum((0, 0, 0), r * 0.8, r, r * 1.5, _pick(rng, ["white", "cardboard"] + lib.names("tiles_")), _tint(rng), caps=(False, True), segments=12)
+    b.frustum(
+        (0, 0, 0),
+        r * 0.8,
+        r,
+        r * 1.5,
+        _pick(rng, ["white", "cardboard"] + lib.names("tiles_")),
+        _tint(rng),
+        caps=(False, True),
+        segments=12,
+    )
     b.sphere((0, 0, r * 1.5 + r * 0.9), (r * 1.2, r * 1.2, r), "leaves", _tint(rng, 0.2))
     return 2.4 * r, 2.4 * r, r * 3.4
 
 
 CLUTTER: list[tuple[str, Callable]] = [
-    ("mug", _mug), ("bottle", _bottle), ("book_stack", _book_stack), ("small_box", _small_box),
-    ("bowl", _bowl), ("laptop", _laptop), ("table_lamp", _table_lamp), ("small_plant", _small_plant),
+    ("mug", _mug),
+    ("bottle", _bottle),
+    ("book_stack", _book_stack),
+    ("small_box", _small_box),
+    ("bowl", _bowl),
+    ("laptop", _laptop),
+    ("table_lamp", _table_lamp),
+    ("small_plant", _small_plant),
 ]
 
 # name -> (builder, size ranges (w, d, h) low/high, against a wall?, clutter on top?)
@@ -524,7 +670,19 @@ FURNITURE: dict[str, tuple[Callable, tuple, tuple, bool, bool]] = {
 
 ROOM_TYPES: dict[str, list[str]] = {
     "Bedroom / Hotel": ["bed", "wardrobe", "cabinet", "desk", "chair", "shelf", "plant", "floor_lamp", "boxes"],
-    "Living room / Lounge": ["sofa", "coffee_table", "shelf", "cabinet", "table", "chair", "chair", "plant", "floor_lamp", "boxes", "plant"],
+    "Living room / Lounge": [
+        "sofa",
+        "coffee_table",
+        "shelf",
+        "cabinet",
+        "table",
+        "chair",
+        "chair",
+        "plant",
+        "floor_lamp",
+        "boxes",
+        "plant",
+    ],
     "Office": ["desk", "chair", "desk", "chair", "shelf", "shelf", "cabinet", "plant", "boxes", "boxes"],
     "Kitchen": ["table", "chair", "chair", "chair", "cabinet", "cabinet", "shelf", "plant", "boxes"],
     "Apartment": ["sofa", "table", "chair", "chair", "bed", "shelf", "cabinet", "plant", "floor_lamp", "boxes"],
@@ -586,7 +744,13 @@ def _build_walls(b: MeshBuilder, rng, lib, W, D, H, openings: list[dict], wall_m
                     R[:3, 0], R[:3, 1], R[:3, 2] = a, n, up
                     R[:3, 3] = o + a * (s0 + s1) / 2 + up * (z1 * frac + 0.2) - n * (e - 0.005)
                     with b.frame(R):
-                        b.box((0, 0, 0), ((s1 - s0) * 0.7, 0.01, z1 * 0.3), op["back_mat"], (0.85, 0.85, 0.85), skip=("front",))
+                        b.box(
+                            (0, 0, 0),
+                            ((s1 - s0) * 0.7, 0.01, z1 * 0.3),
+                            op["back_mat"],
+                            (0.85, 0.85, 0.85),
+                            skip=("front",),
+                        )
             else:  # window mullions in front of the pane
                 R = np.eye(4)
                 R[:3, 0], R[:3, 1], R[:3, 2] = a, n, up
@@ -609,7 +773,9 @@ def _build_walls(b: MeshBuilder, rng, lib, W, D, H, openings: list[dict], wall_m
                 R[:3, 0], R[:3, 1], R[:3, 2] = a, n, up
                 R[:3, 3] = o + a * (s0 + s1) / 2 + n * base_t / 2 + up * base_h / 2
                 with b.frame(R):
-                    b.box((0, 0, 0), (s1 - s0, base_t, base_h), base_mat, skip=("bottom", "front"))  # local -y lies on the wall
+                    b.box(
+                        (0, 0, 0), (s1 - s0, base_t, base_h), base_mat, skip=("bottom", "front")
+                    )  # local -y lies on the wall
             cur = ds1
     return boxes
 
@@ -634,7 +800,9 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
 
     wall_mats = ["plaster_wall"] * 4
     if rng.random() < 0.6:
-        wall_mats[int(rng.integers(4))] = _pick(rng, ["plaster_accent"] + [n for n in ("brick",) if n in lib.materials] + lib.names("tiles_")[:1])
+        wall_mats[int(rng.integers(4))] = _pick(
+            rng, ["plaster_accent"] + [n for n in ("brick",) if n in lib.materials] + lib.names("tiles_")[:1]
+        )
 
     # openings: one door, 1-2 windows, on different spans
     openings: list[dict] = []
@@ -653,17 +821,37 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 return {"wall": k, "s0": s0, "s1": s1, "z0": z0, "z1": z1, "kind": kind}
         return None
 
-    door = place_opening(door_wall, float(rng.uniform(0.8, 0.95)), 0.0, float(rng.uniform(2.0, min(2.15, H - 0.2))), "door")
+    door = place_opening(
+        door_wall, float(rng.uniform(0.8, 0.95)), 0.0, float(rng.uniform(2.0, min(2.15, H - 0.2))), "door"
+    )
     if door:
-        door.update(depth=float(rng.uniform(0.08, 0.15)), back_mat=_pick(rng, lib.names("wood_") + ["white"]), jamb_mat="white", sill_mat=floor_mat)
+        door.update(
+            depth=float(rng.uniform(0.08, 0.15)),
+            back_mat=_pick(rng, lib.names("wood_") + ["white"]),
+            jamb_mat="white",
+            sill_mat=floor_mat,
+        )
         openings.append(door)
-    photos = [n for n in lib.names("image_") if n in ("image_rocket", "image_astronaut", "image_coffee", "image_chelsea", "image_camera", "image_motorcycle_left")] or ["white"]
+    photos = [
+        n
+        for n in lib.names("image_")
+        if n
+        in ("image_rocket", "image_astronaut", "image_coffee", "image_chelsea", "image_camera", "image_motorcycle_left")
+    ] or ["white"]
     for _ in range(int(rng.integers(1, 3))):
         k = int(rng.integers(4))
         z0 = float(rng.uniform(0.75, 1.0))
-        win = place_opening(k, float(rng.uniform(0.7, 1.6)), z0, float(min(H - 0.25, z0 + rng.uniform(0.9, 1.4))), "window")
+        win = place_opening(
+            k, float(rng.uniform(0.7, 1.6)), z0, float(min(H - 0.25, z0 + rng.uniform(0.9, 1.4))), "window"
+        )
         if win:
-            win.update(depth=float(rng.uniform(0.15, 0.25)), back_mat=_pick(rng, photos), emit=2.5, jamb_mat="white", sill_mat=_pick(rng, ["white", "speckle"]))
+            win.update(
+                depth=float(rng.uniform(0.15, 0.25)),
+                back_mat=_pick(rng, photos),
+                emit=2.5,
+                jamb_mat="white",
+                sill_mat=_pick(rng, ["white", "speckle"]),
+            )
             openings.append(win)
     for op in openings:
         o, a, n, _ = _wall_frame(op["wall"], W, D)
@@ -672,7 +860,18 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
         depth = 1.0 if op["kind"] == "door" else 0.35
         c = mid + n * depth / 2
         yaw = math.atan2(a[1], a[0])
-        keepout.append(Box3(float(c[0]), float(c[1]), w2 + 0.1, depth / 2, yaw, op["z0"] - (0.0 if op["kind"] == "door" else 0.05), op["z1"], "keepout"))
+        keepout.append(
+            Box3(
+                float(c[0]),
+                float(c[1]),
+                w2 + 0.1,
+                depth / 2,
+                yaw,
+                op["z0"] - (0.0 if op["kind"] == "door" else 0.05),
+                op["z1"],
+                "keepout",
+            )
+        )
 
     _build_walls(b, rng, lib, W, D, H, openings, wall_mats)
     n_structure = sum(len(c[0]) for c in b._chunks)  # vertices of floor, ceiling, walls, openings
@@ -683,7 +882,12 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
 
     def fits(box: Box3) -> bool:
         corners = box.corners2d()
-        if corners.min() < -1e-9 or corners[:, 0].max() > W + 1e-9 or corners[:, 1].max() > D + 1e-9 or box.z1 > H - 0.05:
+        if (
+            corners.min() < -1e-9
+            or corners[:, 0].max() > W + 1e-9
+            or corners[:, 1].max() > D + 1e-9
+            or box.z1 > H - 0.05
+        ):
             return False
         return not any(box.overlaps(o, margin=0.02) for o in blockers)
 
@@ -705,7 +909,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 side = int(rng.integers(4))
                 ang = near.yaw + side * math.pi / 2
                 reach = (near.hy if side % 2 == 0 else near.hx) + d / 2 - float(rng.uniform(0.0, 0.2))
-                along = float(rng.uniform(-0.4, 0.4)) * ((near.hx if side % 2 == 0 else near.hy))
+                along = float(rng.uniform(-0.4, 0.4)) * (near.hx if side % 2 == 0 else near.hy)
                 dirv = np.array([-math.sin(ang), -math.cos(ang)])
                 perp = np.array([dirv[1], -dirv[0]])
                 c2 = np.array([near.cx, near.cy]) + dirv * reach + perp * along
@@ -714,7 +918,9 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 yaw = math.atan2(-dirv[0], dirv[1]) + math.pi + float(rng.uniform(-0.3, 0.3))
             else:
                 c = np.array([rng.uniform(0, W), rng.uniform(0, D), 0.0])
-                yaw = float(rng.choice([0, math.pi / 2, math.pi, -math.pi / 2])) + (float(rng.normal(0, 0.25)) if rng.random() < 0.5 else 0.0)
+                yaw = float(rng.choice([0, math.pi / 2, math.pi, -math.pi / 2])) + (
+                    float(rng.normal(0, 0.25)) if rng.random() < 0.5 else 0.0
+                )
             box = Box3(float(c[0]), float(c[1]), w / 2, d / 2, float(yaw), 0.0, h, kind)
             if not fits(box):
                 continue
@@ -777,7 +983,9 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
             continue
         t = 0.025
         c = o + a * s + n * (t / 2)
-        box = Box3(float(c[0]), float(c[1]), pw / 2, t / 2, math.atan2(a[1], a[0]), zc - ph / 2, zc + ph / 2, "painting")
+        box = Box3(
+            float(c[0]), float(c[1]), pw / 2, t / 2, math.atan2(a[1], a[0]), zc - ph / 2, zc + ph / 2, "painting"
+        )
         if any(box.overlaps(o2, margin=0.02) for o2 in blockers + clutter_boxes):
             continue
         R = np.eye(4)
@@ -805,7 +1013,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
     lights: list[Light] = []
     n_ceiling = int(np.clip(round(area / rng.uniform(8, 16)), 1, 3))
     warm = rng.random() < 0.5
-    for i in range(n_ceiling):
+    for _i in range(n_ceiling):
         for _ in range(20):
             x = float(rng.uniform(0.2, 0.8) * W)
             y = float(rng.uniform(0.2, 0.8) * D)
@@ -826,4 +1034,15 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
             lights.append(Light(tuple(float(v) for v in p), (0.85, 0.92, 1.0), float(rng.uniform(0.8, 2.0))))
 
     obstacles = placed + clutter_boxes
-    return Room(seed, (W, D, H), scene_type, b.build(), lib, lights, obstacles, float(rng.uniform(0.12, 0.25)), openings, n_structure)
+    return Room(
+        seed,
+        (W, D, H),
+        scene_type,
+        b.build(),
+        lib,
+        lights,
+        obstacles,
+        float(rng.uniform(0.12, 0.25)),
+        openings,
+        n_structure,
+    )

@@ -19,7 +19,20 @@ from PIL import Image
 __all__ = ["Material", "MaterialLibrary", "periodic_noise", "make_library", "NATURAL_IMAGES"]
 
 # skimage.data images bundled with the package (no download needed).
-NATURAL_IMAGES = ("camera", "page", "astronaut", "chelsea", "coffee", "rocket", "hubble_deep_field", "motorcycle_left", "retina", "immunohistochemistry", "colorwheel", "logo")
+NATURAL_IMAGES = (
+    "camera",
+    "page",
+    "astronaut",
+    "chelsea",
+    "coffee",
+    "rocket",
+    "hubble_deep_field",
+    "motorcycle_left",
+    "retina",
+    "immunohistochemistry",
+    "colorwheel",
+    "logo",
+)
 _GRAY_NATURAL = ("brick", "grass", "gravel")
 
 
@@ -56,7 +69,9 @@ class MaterialLibrary:
         return sorted(n for n in self.materials if n.startswith(prefix))
 
 
-def periodic_noise(rng: np.random.Generator, size: int, beta: float = 2.0, aniso: tuple[float, float] = (1.0, 1.0), fmin: float = 1.0) -> np.ndarray:
+def periodic_noise(
+    rng: np.random.Generator, size: int, beta: float = 2.0, aniso: tuple[float, float] = (1.0, 1.0), fmin: float = 1.0
+) -> np.ndarray:
     """Tileable 1/f^beta noise [size, size] float32, normalised to zero mean and unit std.
 
     ``aniso`` stretches the spectrum (e.g. (1, 8) gives streaks along x, as wood grain).
@@ -100,7 +115,9 @@ def wood(rng: np.random.Generator, size: int) -> np.ndarray:
     plank_id = np.floor(y * planks).astype(int)[:, 0]
     shade = rng.uniform(-0.12, 0.12, planks)[plank_id][:, None]
     seam = (np.abs((y * planks) % 1.0 - 0.0) < 0.012) | (np.abs((y * planks) % 1.0 - 1.0) < 0.012)
-    base = np.array([0.62, 0.41, 0.23], np.float32) * rng.uniform(0.55, 1.3) + rng.uniform(-0.04, 0.04, 3).astype(np.float32)
+    base = np.array([0.62, 0.41, 0.23], np.float32) * rng.uniform(0.55, 1.3) + rng.uniform(-0.04, 0.04, 3).astype(
+        np.float32
+    )
     rgb = _colourise(v + shade, base * 0.55, np.minimum(base * 1.3, 1.0))
     rgb[np.broadcast_to(seam, (size, size))] *= 0.45
     return _to_uint8(rgb)
@@ -110,7 +127,7 @@ def tiles(rng: np.random.Generator, size: int) -> np.ndarray:
     """Square ceramic tiles with grout lines and per-tile colour variation."""
     n = int(rng.choice([2, 4, 8]))
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size * n
-    tid = (np.floor(yy).astype(int) * n + np.floor(xx).astype(int))
+    tid = np.floor(yy).astype(int) * n + np.floor(xx).astype(int)
     grout = (np.minimum(xx % 1.0, 1 - xx % 1.0) < 0.025) | (np.minimum(yy % 1.0, 1 - yy % 1.0) < 0.025)
     base = _muted(rng, 0.3, 0.95)
     alt = _muted(rng, 0.15, 0.9) if rng.random() < 0.4 else base
@@ -256,7 +273,9 @@ def make_library(rng: np.random.Generator, size: int = 256) -> MaterialLibrary:
         add(f"wood_{i}", wood(rng, size), float(rng.uniform(0.6, 1.2)))
     for i in range(2):
         add(f"tiles_{i}", tiles(rng, size), float(rng.uniform(0.6, 1.2)))
-    wall_col = _muted(rng, 0.62, 0.95, 0.25) if rng.random() < 0.6 else np.array([0.88, 0.87, 0.84]) * rng.uniform(0.9, 1.05)
+    wall_col = (
+        _muted(rng, 0.62, 0.95, 0.25) if rng.random() < 0.6 else np.array([0.88, 0.87, 0.84]) * rng.uniform(0.9, 1.05)
+    )
     add("plaster_wall", plaster(rng, size, wall_col), 1.5)
     add("plaster_accent", plaster(rng, size, _muted(rng, 0.25, 0.85, 0.6), strength=0.05), 1.5)
     add("plaster_ceiling", plaster(rng, size, np.full(3, rng.uniform(0.85, 0.97)), strength=0.015), 2.0)

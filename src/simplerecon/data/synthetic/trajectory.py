@@ -19,8 +19,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from simplerecon.data.synthetic.room import Box3, Room
 from simplerecon.core.geometry import rotation_matrix
+from simplerecon.data.synthetic.room import Box3, Room
 
 __all__ = ["FreeSpace", "free_space", "make_trajectory", "look_at"]
 
@@ -241,7 +241,11 @@ def make_trajectory(
     targets = np.array(targets)
     t_keys = np.array(t_keys, np.float64)
     frames = np.arange(n_frames, dtype=np.float64)
-    kk = np.clip(np.searchsorted(t_keys, frames, side="right") - 1, 0, len(t_keys) - 2) if len(t_keys) > 1 else np.zeros(n_frames, int)
+    kk = (
+        np.clip(np.searchsorted(t_keys, frames, side="right") - 1, 0, len(t_keys) - 2)
+        if len(t_keys) > 1
+        else np.zeros(n_frames, int)
+    )
     if len(t_keys) > 1:
         u = np.clip((frames - t_keys[kk]) / np.maximum(t_keys[kk + 1] - t_keys[kk], 1), 0, 1)
         u = u * u * (3 - 2 * u)

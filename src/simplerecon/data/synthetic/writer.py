@@ -27,7 +27,18 @@ from PIL import Image
 
 from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module)
 
-__all__ = ["atomic_write_bytes", "frame_paths", "frame_done", "write_frame", "write_intrinsics", "write_metadata", "write_mesh", "scene_name", "full_mesh_path", "gt_mesh_path"]
+__all__ = [
+    "atomic_write_bytes",
+    "frame_paths",
+    "frame_done",
+    "write_frame",
+    "write_intrinsics",
+    "write_metadata",
+    "write_mesh",
+    "scene_name",
+    "full_mesh_path",
+    "gt_mesh_path",
+]
 
 
 def scene_name(seed: int) -> str:
@@ -49,13 +60,17 @@ def _matrix_text(M: np.ndarray, fmt: str) -> str:
     return "".join(" ".join(fmt % v for v in row) + "\n" for row in np.asarray(M, np.float64))
 
 
-def write_frame(scene_dir: Path, i: int, color: np.ndarray, depth_m: np.ndarray, world_T_cam: np.ndarray, jpeg_quality: int = 90) -> None:
+def write_frame(
+    scene_dir: Path, i: int, color: np.ndarray, depth_m: np.ndarray, world_T_cam: np.ndarray, jpeg_quality: int = 90
+) -> None:
     """Write frame ``i``: colour uint8 [H, W, 3], depth float [H, W] metres (NaN/<=0 invalid ->
     0), pose 4×4 camera -> world. The pose is written last, so a frame with a pose file is
     complete."""
     p = frame_paths(scene_dir, i)
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(color)).save(buf, format="JPEG", quality=int(jpeg_quality), subsampling=2, optimize=False)
+    Image.fromarray(np.ascontiguousarray(color)).save(
+        buf, format="JPEG", quality=int(jpeg_quality), subsampling=2, optimize=False
+    )
     atomic_write_bytes(p["color"], buf.getvalue())
     d = np.where(np.isfinite(depth_m) & (depth_m > 0), np.round(np.asarray(depth_m, np.float64) * 1000.0), 0)
     buf = io.BytesIO()
@@ -78,7 +93,7 @@ def write_intrinsics(scene_dir: Path, K: np.ndarray) -> None:
 def write_metadata(scene_dir: Path, K: np.ndarray, width: int, height: int, n_frames: int, scene_type: str) -> None:
     """``<scene>.txt`` in ScanNet's ``key = value`` format."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    eye = " ".join("%g" % v for v in np.eye(4).ravel())
+    eye = " ".join(f"{v:g}" for v in np.eye(4).ravel())
     lines = [
         f"axisAlignment = {eye}",
         f"colorHeight = {height}",
@@ -86,8 +101,14 @@ def write_metadata(scene_dir: Path, K: np.ndarray, width: int, height: int, n_fr
         f"colorWidth = {width}",
         f"depthHeight = {height}",
         f"depthWidth = {width}",
-        f"fx_color = {fx:.6f}", f"fx_depth = {fx:.6f}", f"fy_color = {fy:.6f}", f"fy_depth = {fy:.6f}",
-        f"mx_color = {cx:.6f}", f"mx_depth = {cx:.6f}", f"my_color = {cy:.6f}", f"my_depth = {cy:.6f}",
+        f"fx_color = {fx:.6f}",
+        f"fx_depth = {fx:.6f}",
+        f"fy_color = {fy:.6f}",
+        f"fy_depth = {fy:.6f}",
+        f"mx_color = {cx:.6f}",
+        f"mx_depth = {cx:.6f}",
+        f"my_color = {cy:.6f}",
+        f"my_depth = {cy:.6f}",
         f"numColorFrames = {n_frames}",
         f"numDepthFrames = {n_frames}",
         "numIMUmeasurements = 0",
