@@ -123,6 +123,21 @@ def test_package_graph_has_no_cycle():
     assert not cycles, f"package cycles: {cycles}"
 
 
+def _commented(lines: list[str], i: int) -> bool:
+    """Line ``i`` (an import) has a comment, or the block of imports it belongs to follows a comment line."""
+    if "#" in lines[i]:
+        return True
+    j = i - 1
+    while j >= 0 and _part_of_import(lines[j]):
+        j -= 1
+    return j >= 0 and lines[j].strip().startswith("#")
+
+
+def _part_of_import(line: str) -> bool:
+    t = line.strip()
+    return t.startswith(("from ", "import ")) or t == ")" or (t.endswith(",") and not t.startswith("#"))
+
+
 @pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(SRC)))
 def test_lazy_imports_say_why(path: Path):
     lines = path.read_text().splitlines()
@@ -132,10 +147,8 @@ def test_lazy_imports_say_why(path: Path):
         if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             continue
         for n in ast.walk(node):
-            if isinstance(n, (ast.Import, ast.ImportFrom)):
-                here, above = lines[n.lineno - 1], lines[n.lineno - 2].strip() if n.lineno > 1 else ""
-                if "#" not in here and not above.startswith("#"):
-                    bad.append(f"{path.relative_to(SRC)}:{n.lineno}: {here.strip()}")
+            if isinstance(n, (ast.Import, ast.ImportFrom)) and not _commented(lines, n.lineno - 1):
+                bad.append(f"{path.relative_to(SRC)}:{n.lineno}: {lines[n.lineno - 1].strip()}")
     assert not bad, "imports inside functions without a comment saying why:\n" + "\n".join(sorted(set(bad)))
 
 

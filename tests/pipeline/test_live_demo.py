@@ -98,7 +98,7 @@ def test_demo_reduced_setting(tmp_path, tiny_weights, capsys, monkeypatch):
 
 
 def test_demo_without_shipped_weights_says_how(tmp_path, monkeypatch, capsys):
-    import simplerecon.pipeline.reconstruct as rec
+    import simplerecon.pipeline.weights as rec
 
     monkeypatch.setattr(rec, "DEFAULT_WEIGHTS", tmp_path / "none" / "default.safetensors")
     assert main(["demo", "--out", str(tmp_path / "d")]) == 2

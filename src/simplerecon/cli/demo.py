@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from simplerecon.cli.options import add_model_options, prepare_cpu
+from simplerecon.core.tables import format_table
+from simplerecon.pipeline.config import DemoConfig
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    d = DemoConfig()
     p = subparsers.add_parser(
         "demo",
         help="built-in demo: synthetic room -> depth -> mesh -> report.html",
@@ -13,36 +18,37 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "ground truth and write DIR/report.html.",
     )
     p.add_argument("--out", default="outputs/demo", metavar="DIR", help="output folder (default outputs/demo)")
-    p.add_argument("--frames", type=int, default=None, metavar="N", help="frames of the synthetic scan (60)")
-    p.add_argument("--size", default=None, metavar="WxH", help="rendered resolution (default 320x240)")
-    p.add_argument("--weights", default=None, metavar="PATH", help="model weights (default: the shipped model)")
     p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        metavar="N",
-        help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
+        "--frames", type=int, default=d.frames, metavar="N", help=f"frames of the synthetic scan ({d.frames})"
     )
-    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument(
+        "--size",
+        type=_size,
+        default=d.size,
+        metavar="WxH",
+        help=f"rendered resolution (default {d.size[0]}x{d.size[1]})",
+    )
+    add_model_options(p, devices="cpu | cuda")
     p.set_defaults(func=run)
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from simplerecon.core.errors import UserError
-    from simplerecon.pipeline.demo import DEMO_FRAMES, DEMO_SIZE, run_demo
-    from simplerecon.pipeline.reconstruct import configure_threads, format_table
+def _size(s: str) -> tuple[int, int]:
+    """argparse type: WIDTHxHEIGHT, each at least 32 pixels."""
+    try:
+        w, h = (int(v) for v in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {s!r}") from None
+    if w < 32 or h < 32:
+        raise argparse.ArgumentTypeError(f"{s}: width and height must be >= 32")
+    return w, h
 
-    configure_threads(args.threads)
-    size = DEMO_SIZE
-    if args.size:
-        try:
-            w, h = (int(v) for v in args.size.lower().split("x"))
-            assert w >= 32 and h >= 32
-            size = (w, h)
-        except (ValueError, AssertionError):
-            raise UserError(f"--size {args.size}: expected WIDTHxHEIGHT, e.g. 320x240") from None
-    out = run_demo(args.out, n_frames=args.frames or DEMO_FRAMES, weights=args.weights, size=size, device=args.device)
+
+def run(args: argparse.Namespace) -> int:
+    from simplerecon.pipeline.demo import run_demo  # lazy: imports torch (keeps `simplerecon --help` fast)
+
+    prepare_cpu(args.threads)
+    out = run_demo(args.out, n_frames=args.frames, weights=args.weights, size=args.size, device=args.device)
     res = out["result"]
     print(format_table([res.summary_row()]))
     print(f"demo finished in {out['time']:.0f} s")

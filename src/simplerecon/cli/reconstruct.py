@@ -4,20 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from simplerecon.cli.options import add_fusion_options, add_model_options, fusion_config, prepare_cpu
 from simplerecon.core.errors import UserError
-
-
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
-    return v
+from simplerecon.core.tables import format_table
+from simplerecon.evaluation.protocols import PROTOCOLS
+from simplerecon.pipeline.config import DEPTH_SOURCES, TUPLE_CHOICES, ReconstructConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    d = ReconstructConfig()
     p = subparsers.add_parser(
         "reconstruct",
         help="posed RGB scan(s) -> depth maps, TSDF mesh, scores",
@@ -30,30 +25,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folder, dataset root, or .txt list of scans")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument(
-        "--weights",
-        metavar="PATH",
-        default=None,
-        help="model: project checkpoint (.json/.safetensors) or official SimpleRecon .ckpt "
-        "(default: the shipped model)",
-    )
+    add_model_options(p)
     p.add_argument(
         "--tuples",
-        default="default",
+        default=d.tuples,
         metavar="TYPE|FILE",
-        help="default | dense | offline | dense_offline (chosen from the poses), or a tuple file",
+        help=f"{' | '.join(TUPLE_CHOICES)} (chosen from the poses), or a tuple file (default {d.tuples})",
     )
-    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
-    p.add_argument("--fuser", choices=("torch", "open3d"), default="torch", help="TSDF backend (default torch)")
-    p.add_argument("--voxel-size", type=_positive_float, default=0.04, metavar="M", help="voxel size, metres (0.04)")
-    p.add_argument("--max-depth", type=_positive_float, default=3.0, metavar="M", help="fusion max depth, metres (3.0)")
-    p.add_argument(
-        "--trunc-voxels",
-        type=_positive_float,
-        default=3.0,
-        metavar="N",
-        help="TSDF truncation in voxels (3.0, i.e. 12 cm at 4 cm voxels)",
-    )
+    add_fusion_options(p, d.fusion)
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
     p.add_argument("--points", action="store_true", help="also write points.ply (point-cloud fusion)")
     p.add_argument("--video", action="store_true", help="also write depth.mp4")
@@ -62,27 +41,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--mesh-eval-points",
         type=int,
-        default=200_000,
+        default=d.mesh_eval_points,
         metavar="N",
-        help="points sampled on the mesh for mesh metrics (200000)",
-    )
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        metavar="N",
-        help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
+        help=f"points sampled on the mesh for mesh metrics ({d.mesh_eval_points})",
     )
     p.add_argument(
         "--mesh-protocol",
-        choices=("transformerfusion", "doubletake", "atlas"),
-        default="transformerfusion",
-        help="mesh metric protocol (default transformerfusion)",
+        choices=PROTOCOLS,
+        default=d.mesh_protocol,
+        help=f"mesh metric protocol (default {d.mesh_protocol})",
     )
     p.add_argument(
         "--depth-source",
-        choices=("model", "gt"),
-        default="model",
+        choices=DEPTH_SOURCES,
+        default=d.depth_source,
         help="gt: fuse the scan's GT depth (same keyframes, model output size) instead of "
         "predictions, to score the upper bound of fusion + protocol",
     )
@@ -103,32 +75,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
-    from simplerecon.pipeline.reconstruct import (
-        configure_threads,
-        format_table,
-        load_pipeline_model,
-        reconstruct_scan,
-    )
-
-    if args.workers == 1:
-        configure_threads(args.threads)
-    if args.workers < 1:
-        raise UserError(f"--workers must be >= 1, got {args.workers}")
-    devices = None
-    if args.gpus:
-        devices = [f"cuda:{g.strip()}" for g in args.gpus.split(",") if g.strip()]
-        args.device = "cuda"
-    if args.device != "cpu" and not args.device.startswith("cuda"):
-        raise UserError(f"--device {args.device}: use cpu, cuda or cuda:N")
-    scans = expand_scan_args(args.scans)
-    kwargs = dict(
+def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
+    """The :class:`ReconstructConfig` the flags describe (validated)."""
+    return ReconstructConfig(
         tuples=args.tuples,
-        fuser=args.fuser,
-        voxel_size=args.voxel_size,
-        max_depth=args.max_depth,
-        trunc_voxels=args.trunc_voxels,
+        fusion=fusion_config(args),
+        device=args.device,
         color=args.color,
         points=args.points,
         video=args.video,
@@ -138,20 +90,36 @@ def run(args: argparse.Namespace) -> int:
         resume=not args.no_resume,
         depth_source=args.depth_source,
         flip_average=args.flip_average,
-    )
+    ).validate()
+
+
+def run(args: argparse.Namespace) -> int:
+    # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
+    from simplerecon.data.formats import load_scan
+    from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
+    from simplerecon.pipeline.reconstruct import Reconstructor
+    from simplerecon.pipeline.weights import load_pipeline_model
+
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    devices = None
+    if args.gpus:
+        devices = [f"cuda:{g.strip()}" for g in args.gpus.split(",") if g.strip()]
+        args.device = "cuda"
+    if args.device != "cpu" and not args.device.startswith("cuda"):
+        raise UserError(f"--device {args.device}: use cpu, cuda or cuda:N")
+    cfg = config_from_args(args)
+    if args.workers == 1:
+        prepare_cpu(args.threads)
+    scans = expand_scan_args(args.scans)
     _, world, _ = dist_env()
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
-        from simplerecon.data.formats import load_scan
-
         scan = load_scan(scans[0])
-        model = load_pipeline_model(args.weights, args.device)
-        res = reconstruct_scan(scan, args.out, model, device=args.device, **kwargs)
+        res = Reconstructor(load_pipeline_model(args.weights, args.device), cfg).run(scan, args.out)
         print(format_table([res.summary_row()]))
         _print_outputs(res)
         return 0
-    result = reconstruct_many(
-        scans, args.out, weights=args.weights, device=args.device, workers=args.workers, devices=devices, **kwargs
-    )
+    result = reconstruct_many(scans, args.out, weights=args.weights, workers=args.workers, devices=devices, config=cfg)
     if "table" in result:
         print(result["table"])
         print(f"combined scores: {args.out}/scores.json")

@@ -24,6 +24,7 @@ from typing import TypeVar
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.spatial.distance import cdist
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -261,8 +262,6 @@ def pairwise_pose_measures(
     a = np.asarray(a_world_T_cam_a44, dtype=np.float64).reshape(-1, 4, 4)
     b = np.asarray(b_world_T_cam_b44, dtype=np.float64).reshape(-1, 4, 4)
     ta, tb = a[:, :3, 3], b[:, :3, 3]
-    from scipy.spatial.distance import cdist
-
     t_m = cdist(ta, tb)  # exact differences (no |a|² + |b|² − 2ab cancellation)
     tr = a[:, :3, :3].reshape(-1, 9) @ b[:, :3, :3].reshape(-1, 9).T
     R_m = np.sqrt(np.maximum(2.0 * (1.0 - np.minimum(tr, 3.0) / 3.0), 0.0))

@@ -11,15 +11,18 @@ import numpy as np
 import torch
 import trimesh
 
+from simplerecon.core.errors import UserError
 from simplerecon.core.geometry import invert_pose
+from simplerecon.core.image import resize_nearest
 from simplerecon.core.io import atomic_write_bytes
-from simplerecon.data.scan import resize_nearest
 from simplerecon.fusion.blocks import BlockDump
+from simplerecon.fusion.config import BACKENDS, FusionConfig
 from simplerecon.fusion.meshing import BlockMesher, save_mesh_ply
+from simplerecon.fusion.tsdf_open3d import Open3DTSDFVolume  # (imports open3d only when used)
+from simplerecon.fusion.tsdf_torch import TorchTSDFVolume
 
 __all__ = ["TSDFFuser", "BACKENDS"]
 
-BACKENDS = ("torch", "open3d")
 _FORMAT = "simplerecon-tsdf-v1"
 
 
@@ -45,61 +48,59 @@ def _to_numpy(x, name: str) -> np.ndarray:
 class TSDFFuser:
     """Fuse posed depth maps into a sparse TSDF and extract meshes; no scene bounds needed.
 
-    Semantics (official SimpleRecon, ``official_architecture.md`` §15): ``voxel_size`` (default
+    Semantics (official SimpleRecon fusion): ``voxel_size`` (default
     4 cm), truncation ``trunc_voxels`` voxels (default 3 = 12 cm), depth beyond ``max_depth``
     (default 3 m) not fused, nearest depth sampling, InfiniTAM-style confidence weights (torch
     backend; Open3D uses its own unit weights).
 
     Args:
-        voxel_size: metres.
-        max_depth: metres.
-        backend: "torch" (sparse blocks in PyTorch, CPU or CUDA) or "open3d" (``VoxelBlockGrid``).
+        voxel_size, max_depth, backend, trunc_voxels, block_resolution: see
+            :class:`~simplerecon.fusion.config.FusionConfig` (the defaults come from there).
         device: "cpu", "cuda", "cuda:1", ...
-        trunc_voxels: truncation distance in voxels.
-        block_resolution: voxels per block edge (8).
+
+    Raises :class:`~simplerecon.core.errors.UserError` (a ``ValueError``) for a bad setting.
     """
+
+    @classmethod
+    def from_config(cls, config: FusionConfig, device: str = "cpu") -> TSDFFuser:
+        """A fuser with the settings of ``config``."""
+        return cls(
+            config.voxel_size, config.max_depth, config.backend, device, config.trunc_voxels, config.block_resolution
+        )
 
     def __init__(
         self,
-        voxel_size: float = 0.04,
-        max_depth: float = 3.0,
-        backend: str = "torch",
+        voxel_size: float = FusionConfig.voxel_size,
+        max_depth: float = FusionConfig.max_depth,
+        backend: str = FusionConfig.backend,
         device: str = "cpu",
-        trunc_voxels: float = 3.0,
-        block_resolution: int = 8,
+        trunc_voxels: float = FusionConfig.trunc_voxels,
+        block_resolution: int = FusionConfig.block_resolution,
     ) -> None:
-        if not (np.isfinite(voxel_size) and voxel_size > 0):
-            raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
-        if not (np.isfinite(max_depth) and max_depth > 0.5):
-            raise ValueError(f"max_depth must be > 0.5 m (confidence falls to 0 at max_depth), got {max_depth!r}")
-        if not (np.isfinite(trunc_voxels) and trunc_voxels > 0):
-            raise ValueError(f"trunc_voxels must be positive, got {trunc_voxels!r}")
-        if int(block_resolution) < 2:
-            raise ValueError(f"block_resolution must be >= 2, got {block_resolution!r}")
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown fusion backend {backend!r}; use one of {BACKENDS}")
-        self.voxel_size = float(voxel_size)
-        self.max_depth = float(max_depth)
-        self.trunc_voxels = float(trunc_voxels)
-        self.block_resolution = int(block_resolution)
-        self.backend = backend
+        cfg = FusionConfig(voxel_size, max_depth, trunc_voxels, backend, block_resolution).validate()
+        self.config = cfg
+        self.voxel_size = float(cfg.voxel_size)
+        self.max_depth = float(cfg.max_depth)
+        self.trunc_voxels = float(cfg.trunc_voxels)
+        self.block_resolution = int(cfg.block_resolution)
+        self.backend = cfg.backend
         self.device = str(device)
         self.n_frames = 0
         self._has_color = False
-        if backend == "torch":
-            from simplerecon.fusion.tsdf_torch import TorchTSDFVolume
-
+        if cfg.backend == "torch":
             try:
                 dev = torch.device(device)
                 if dev.type == "cuda" and not torch.cuda.is_available():
-                    raise ValueError("device 'cuda' requested but torch sees no CUDA GPU")
+                    raise UserError("device 'cuda' requested but torch sees no CUDA GPU")
             except RuntimeError as e:
-                raise ValueError(f"invalid device {device!r}: {e}") from None
-            self.volume = TorchTSDFVolume(voxel_size, trunc_voxels, max_depth, block_resolution, dev)
+                raise UserError(f"invalid device {device!r}: {e}") from None
+            self.volume = TorchTSDFVolume(
+                self.voxel_size, self.trunc_voxels, self.max_depth, self.block_resolution, dev
+            )
         else:
-            from simplerecon.fusion.tsdf_open3d import Open3DTSDFVolume
-
-            self.volume = Open3DTSDFVolume(voxel_size, trunc_voxels, max_depth, block_resolution, device)
+            self.volume = Open3DTSDFVolume(
+                self.voxel_size, self.trunc_voxels, self.max_depth, self.block_resolution, device
+            )
         self.mesher = BlockMesher(self.volume)
 
     # -------------------------------------------------------------- integration

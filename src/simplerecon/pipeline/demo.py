@@ -2,7 +2,7 @@
 
 The synthetic scan (:func:`simplerecon.data.synthetic.generate_scan`) is rendered once and
 cached (``$SIMPLERECON_CACHE``, else ``~/.cache/simplerecon``, else ``<out>/cache`` when the home
-cache cannot be written). The reconstruction is :func:`~simplerecon.pipeline.reconstruct.reconstruct_scan`
+cache cannot be written). The reconstruction is a :class:`~simplerecon.pipeline.reconstruct.Reconstructor` run
 into ``<out>/recon``; the report embeds its pictures (self-contained HTML).
 """
 
@@ -17,17 +17,38 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
 
-from simplerecon.core.errors import UserError
+from simplerecon.core.errors import ScanError, UserError
+from simplerecon.core.image import resize_nearest
+from simplerecon.core.mesh import load_mesh
+from simplerecon.data.formats import detect_format, load_scan
+from simplerecon.data.scan import Scan
+from simplerecon.data.synthetic import generate_scan
+from simplerecon.fusion.config import FusionConfig
+from simplerecon.pipeline.config import DemoConfig, ReconstructConfig
+from simplerecon.pipeline.outputs import output_folder
+from simplerecon.pipeline.reconstruct import DEPTH_VMAX, Reconstructor, ReconstructResult, latency_stats
+from simplerecon.pipeline.weights import load_pipeline_model
+from simplerecon.viz import (
+    HtmlReport,
+    depth_normals_rgb,
+    depth_to_rgb,
+    error_to_rgb,
+    orbit_cameras,
+    render_mesh_views,
+)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["DEMO_SEED", "cache_root", "demo_scan", "run_demo", "write_report"]
 
-DEMO_SEED = 0
-DEMO_FRAMES = 60
-DEMO_SIZE = (320, 240)  # rendered colour/depth resolution (width, height)
-DEMO_MAX_DEPTH = 5.0  # fusion depth cut, metres
+_DEFAULTS = DemoConfig()
+DEMO_SEED = _DEFAULTS.seed
+DEMO_FRAMES = _DEFAULTS.frames
+DEMO_SIZE = _DEFAULTS.size  # rendered colour/depth resolution (width, height)
+DEMO_MAX_DEPTH = _DEFAULTS.max_depth  # fusion depth cut, metres (see DemoConfig)
+DEMO_MESH_EVAL_POINTS = _DEFAULTS.mesh_eval_points
 
 
 def cache_root(out_dir: Path | None = None) -> Path:
@@ -54,9 +75,6 @@ def demo_scan(
     n_frames: int = DEMO_FRAMES, size: tuple[int, int] = DEMO_SIZE, seed: int = DEMO_SEED, cache: Path | None = None
 ) -> Path:
     """Folder of the cached synthetic demo scan, rendering it first if needed (atomically)."""
-    from simplerecon.data.formats import detect_format
-    from simplerecon.data.synthetic import generate_scan
-
     cache = cache or cache_root()
     # "-gt2": scans whose GT mesh is the observed part (older caches hold the whole room)
     key = f"demo_seed{seed}_n{n_frames}_{size[0]}x{size[1]}-gt2"
@@ -86,23 +104,14 @@ def _pick(n: int, k: int) -> list[int]:
 
 
 def write_report(
-    scan, res, out_path: Path, title: str = "SimpleRecon demo", n_show: int = 4, extra_text: str | None = None
+    scan: Scan,
+    res: ReconstructResult,
+    out_path: Path,
+    title: str = "SimpleRecon demo",
+    n_show: int = 4,
+    extra_text: str | None = None,
 ) -> Path:
-    """Write the HTML report of a reconstruction (``res`` from ``reconstruct_scan(keep_predictions=True)``)."""
-    import trimesh
-
-    from simplerecon.core.mesh import load_mesh
-    from simplerecon.data.scan import resize_nearest
-    from simplerecon.pipeline.reconstruct import DEPTH_VMAX, latency_stats
-    from simplerecon.viz import (
-        HtmlReport,
-        depth_normals_rgb,
-        depth_to_rgb,
-        error_to_rgb,
-        orbit_cameras,
-        render_mesh_views,
-    )
-
+    """Write the HTML report of a reconstruction (``res`` from a run with ``keep_predictions=True``)."""
     rep = HtmlReport(title)
     rep.text(
         f"Scan {scan.name}: {len(scan)} frames, {res.n_keyframes} keyframes "
@@ -111,23 +120,30 @@ def write_report(
     )
     if extra_text:
         rep.text(extra_text)
-    preds = res.predictions
-    ids = list(preds)
+    ids = list(res.predictions)
     show = [ids[i] for i in _pick(len(ids), n_show)]
-    # Inputs.
     rep.heading("Input frames (keyframes)")
-    items = []
-    for fid in show:
-        img, _ = scan[scan.index_of(fid)].load_color()
-        items.append((f"frame {fid}", img))
-    rep.images(items, width=320)
-    # Depth.
+    rep.images([(f"frame {fid}", scan[scan.index_of(fid)].load_color()[0]) for fid in show], width=320)
+    _depth_section(rep, scan, res.predictions, show)
+    _mesh_section(rep, scan, res)
+    _metrics_section(rep, res.scores or {})
+    _latency_section(rep, res)
+    return rep.write(out_path)
+
+
+def _display_size(scan: Scan, show: list[str]) -> tuple[int, int]:
+    if not show:
+        return (320, 240)
+    w, h = scan[scan.index_of(show[0])].K_size
+    return (320, max(32, round(320 * h / w)))
+
+
+def _depth_section(rep: HtmlReport, scan: Scan, preds: dict[str, dict[str, Any]], show: list[str]) -> None:
+    """Predicted, GT and error depth per shown keyframe, then normals."""
     rep.heading(f"Depth: predicted, ground truth, |error| (fixed scales 0-{DEPTH_VMAX:g} m, 0-0.2 m)")
-    fr0 = scan[scan.index_of(show[0])] if show else None
-    disp = (320, max(32, round(320 * fr0.K_size[1] / fr0.K_size[0]))) if fr0 is not None else (320, 240)
+    disp = _display_size(scan, show)
     for fid in show:
-        rec = preds[fid]
-        pred = resize_nearest(rec["depth"], disp)  # nearest upsampling for display only
+        pred = resize_nearest(preds[fid]["depth"], disp)  # nearest upsampling for display only
         row = [(f"{fid}: predicted", depth_to_rgb(pred, 0.0, DEPTH_VMAX))]
         frame = scan[scan.index_of(fid)]
         if frame.depth_path is not None:
@@ -135,7 +151,7 @@ def write_report(
                 gt, _ = frame.load_depth(size=disp, in_color=True)
                 row.append((f"{fid}: ground truth", depth_to_rgb(gt, 0.0, DEPTH_VMAX)))
                 row.append((f"{fid}: |error|", error_to_rgb(pred, gt, vmax=0.2)))
-            except Exception as e:  # GT unreadable: show the prediction only
+            except ScanError as e:  # GT unreadable: show the prediction only
                 log.warning("frame %s: GT depth not shown: %s", fid, e)
         rep.images(row)
     rep.heading("Normals (from predicted depth, camera frame)")
@@ -145,7 +161,10 @@ def write_report(
             for fid in show
         ]
     )
-    # Meshes.
+
+
+def _mesh_section(rep: HtmlReport, scan: Scan, res: ReconstructResult) -> None:
+    """Renders of the predicted and GT meshes from the same orbit cameras."""
     rep.heading("Mesh renders (same cameras for prediction and ground truth)")
     centre = np.mean([f.world_T_cam[:3, 3] for f in scan.frames], axis=0)
     mesh = load_mesh(res.mesh_path)
@@ -157,32 +176,29 @@ def write_report(
     ref = gt_mesh if gt_mesh is not None else (mesh if len(mesh.faces) else None)
     if ref is None:
         rep.text("The fused mesh is empty.")
-    else:
-        cams = orbit_cameras(ref.vertices, 3, (320, 240), elevation_deg=55)
-        for label, m in (("prediction", mesh), ("ground truth", gt_mesh)):
-            if m is not None and len(m.faces):
-                rep.images(
-                    [
-                        (f"{label}, view {i + 1}", im)
-                        for i, im in enumerate(render_mesh_views(m, cameras=cams, inside_point=centre))
-                    ]
-                )
-            elif m is not None:
-                rep.text(f"The {label} mesh is empty.")
-    # Metrics.
+        return
+    cams = orbit_cameras(ref.vertices, 3, (320, 240), elevation_deg=55)
+    for label, m in (("prediction", mesh), ("ground truth", gt_mesh)):
+        if m is not None and len(m.faces):
+            views = render_mesh_views(m, cameras=cams, inside_point=centre)
+            rep.images([(f"{label}, view {i + 1}", im) for i, im in enumerate(views)])
+        elif m is not None:
+            rep.text(f"The {label} mesh is empty.")
+
+
+def _metrics_section(rep: HtmlReport, scores: dict[str, Any]) -> None:
     rep.heading("Metrics")
-    s = res.scores or {}
-    if s.get("depth"):
-        d = s["depth"]
+    if scores.get("depth"):
         rep.text("Depth (SimpleRecon protocol, frame average; abs_diff and rmse in metres, a5..a3 in %):")
-        rep.table([{k: d[k] for k in d}])
-    if s.get("mesh"):
-        m = s["mesh"]
+        rep.table([dict(scores["depth"])])
+    if scores.get("mesh"):
         rep.text("Mesh (TransformerFusion protocol; acc, comp, chamfer in metres, 5 cm threshold):")
-        rep.table([{k: m[k] for k in m}])
-    if not s:
+        rep.table([dict(scores["mesh"])])
+    if not scores:
         rep.text("No ground truth: no scores.")
-    # Latency.
+
+
+def _latency_section(rep: HtmlReport, res: ReconstructResult) -> None:
     rep.heading("Per-frame latency")
     lat = latency_stats(res.depth_times, res.fusion_times)
     rep.table([{"stage": k, **v} for k, v in lat.items()], ["stage", "n", "p50_ms", "p95_ms", "mean_ms"])
@@ -191,7 +207,6 @@ def write_report(
         for r, ft in zip(rows, res.fusion_times):
             r["fusion_ms"] = 1000 * ft
         rep.table(rows)
-    return rep.write(out_path)
 
 
 def run_demo(
@@ -200,39 +215,31 @@ def run_demo(
     weights: str | os.PathLike | None = None,
     size: tuple[int, int] = DEMO_SIZE,
     device: str = "cpu",
-    mesh_eval_points: int = 100_000,
+    mesh_eval_points: int = DEMO_MESH_EVAL_POINTS,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the demo; returns ``{"report": Path, "result": ReconstructResult, "scan": Path}``."""
-    from simplerecon.data.formats import load_scan
-    from simplerecon.pipeline.reconstruct import check_output_dir, load_pipeline_model, reconstruct_scan
-
+    """Run the demo; returns ``{"report": Path, "result": ReconstructResult, "scan": Path, "time": s}``."""
     t0 = time.perf_counter()
-    out = check_output_dir(out_dir)
     if n_frames < 3:
         raise UserError(f"--frames must be >= 3, got {n_frames}")
-    model = load_pipeline_model(weights, device)
-    scan_dir = demo_scan(n_frames, size, cache=cache_root(out))
-    scan = load_scan(scan_dir)
-    # Fused up to the model's 5 m range, not ScanNet's 3 m: the synthetic rooms are 3-8 m wide, and
-    # far walls cut at 3 m cost more mesh F-score than their less accurate depth (docs/training.md).
-    res = reconstruct_scan(
-        scan,
-        out / "recon",
-        model,
-        device=device,
-        keep_predictions=True,
-        mesh_eval_points=mesh_eval_points,
-        progress=progress,
-        video=False,
-        max_depth=DEMO_MAX_DEPTH,
-    )
-    report = write_report(
-        scan,
-        res,
-        out / "report.html",
-        extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
-        f"{model.image_size[0]}x{model.image_size[1]}; weights: "
-        f"{weights or 'shipped default'}.",
-    )
+    with output_folder(out_dir) as out:
+        model = load_pipeline_model(weights, device)
+        scan_dir = demo_scan(n_frames, size, cache=cache_root(out))
+        scan = load_scan(scan_dir)
+        config = ReconstructConfig(
+            fusion=FusionConfig(max_depth=DEMO_MAX_DEPTH),
+            device=device,
+            keep_predictions=True,
+            mesh_eval_points=mesh_eval_points,
+            progress=progress,
+        )
+        res = Reconstructor(model, config).run(scan, out / "recon")
+        report = write_report(
+            scan,
+            res,
+            out / "report.html",
+            extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
+            f"{model.image_size[0]}x{model.image_size[1]}; weights: "
+            f"{weights or 'shipped default'}.",
+        )
     return {"report": report, "result": res, "scan": scan_dir, "time": time.perf_counter() - t0}

@@ -6,28 +6,39 @@
 >>> mesh = live.finish()                             # trimesh.Trimesh; live.latency() has p50 / p95
 
 Per frame: the streaming DVMVS keyframe decision (:class:`~simplerecon.data.keyframes.KeyframeSelector`);
-for a keyframe with sources, depth from ``model.predict`` with a
-:class:`~simplerecon.model.MatchingFeatureCache`, so each frame's matching features are computed
-once and reused whenever it serves as a source later; the depth map is fused into a
-:class:`~simplerecon.fusion.fuser.TSDFFuser` at once, and the mesh is re-extracted every
+for a keyframe with sources, the shared per-keyframe step of every mode
+(:class:`~simplerecon.pipeline.engine.ReconstructionEngine`: predict with a
+:class:`~simplerecon.model.MatchingFeatureCache`, so each frame's matching features are computed once
+and reused whenever it serves as a source later; clean; fuse), and the mesh is re-extracted every
 ``mesh_every`` keyframes (incrementally: only changed chunks are re-meshed). Poses are
-``world_T_cam`` (camera-to-world, metres); a pose that is None or not finite counts as lost
-tracking.
+``world_T_cam`` (camera-to-world, metres); a pose that is None or not finite counts as lost tracking.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
+
+from simplerecon.core.cache import LRUCache
+from simplerecon.core.image import DEFAULT_RESAMPLE
+from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
+from simplerecon.fusion import save_mesh_ply
+from simplerecon.model import DepthModel, MatchingFeatureCache
+from simplerecon.pipeline.config import LiveConfig
+from simplerecon.pipeline.engine import KeyframeInput, ReconstructionEngine, resize_input
+from simplerecon.pipeline.outputs import atomic_write_json
 
 __all__ = ["LiveFrameResult", "LiveReconstructor"]
+
+#: Frames kept for use as sources (the keyframe buffer plus a margin).
+_KEEP_FRAMES = BUFFER_SIZE + 4
 
 
 @dataclass
@@ -50,59 +61,40 @@ class LiveReconstructor:
 
     Args:
         model: :class:`~simplerecon.model.DepthModel`.
-        voxel_size: TSDF voxel size (metres).
-        max_depth: fusion max depth (metres).
-        fuser: "torch" or "open3d".
-        device: fuser device ("cpu", "cuda").
-        mesh_every: re-extract the mesh every N keyframes (0: only in :meth:`finish`).
-        use_feature_cache: reuse matching features of earlier frames (off only to measure it).
-        color: fuse colour.
+        config: :class:`~simplerecon.pipeline.config.LiveConfig` (fusion settings, device,
+            ``mesh_every``, ``use_feature_cache``, ``color``); keyword arguments change single fields,
+            with fusion settings flat (``voxel_size=``, ``max_depth=``, ``trunc_voxels=``, ``fuser=``).
     """
 
-    def __init__(
-        self,
-        model,
-        voxel_size: float = 0.04,
-        max_depth: float = 3.0,
-        fuser: str = "torch",
-        device: str = "cpu",
-        mesh_every: int = 10,
-        use_feature_cache: bool = True,
-        color: bool = False,
-    ):
-        from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
-        from simplerecon.fusion import TSDFFuser
-        from simplerecon.model import MatchingFeatureCache
-
+    def __init__(self, model: DepthModel, config: LiveConfig | None = None, **settings: Any) -> None:
+        self.config = LiveConfig.from_kwargs(config, **settings).validate()
+        cfg = self.config
         self.model = model
         self.size = tuple(model.image_size)
         self.selector = KeyframeSelector(num_sources=model.config.num_sources)
-        self.fuser = TSDFFuser(voxel_size=voxel_size, max_depth=max_depth, backend=fuser, device=device)
-        self.cache = MatchingFeatureCache(capacity=BUFFER_SIZE + 4) if use_feature_cache else None
-        self.mesh_every = int(mesh_every)
-        self.color = color
-        # Keyframe images at the model size, for frames that can still be sources.
-        self._images: OrderedDict[Hashable, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
-        self._capacity = BUFFER_SIZE + 4
-        self.mesh = None
-        self.n_frames = 0
-        self.n_keyframes = 0
-        self.n_predicted = 0
-        self.depth_ms: list[float] = []
-        self.fusion_ms: list[float] = []
-        self.mesh_ms: list[float] = []
-        self.keyframe_decision_ms: list[float] = []
+        self.cache = MatchingFeatureCache(capacity=_KEEP_FRAMES) if cfg.use_feature_cache else None
+        self.engine = ReconstructionEngine(model, cfg.fusion, cfg.device, cfg.color, feature_cache=self.cache)
+        self.fuser = self.engine.fuser
+        self.mesh_every = int(cfg.mesh_every)
+        self._inputs: LRUCache[KeyframeInput] = LRUCache(_KEEP_FRAMES)  # keyframes that can still be sources
+        self.mesh: trimesh.Trimesh | None = None
+        self.n_frames = self.n_keyframes = self.n_predicted = 0
 
-    def _resize(self, image: np.ndarray, K_33: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from PIL import Image
+    @property
+    def depth_ms(self) -> list[float]:
+        return self.engine.latency.get("depth")
 
-        from simplerecon.core.geometry import scale_intrinsics
+    @property
+    def fusion_ms(self) -> list[float]:
+        return self.engine.latency.get("fusion")
 
-        h, w = image.shape[:2]
-        if (w, h) == self.size:
-            return np.array(image, dtype=np.uint8), np.asarray(K_33, np.float64)
-        img = np.array(Image.fromarray(np.ascontiguousarray(image)).resize(self.size, Image.Resampling.BILINEAR))
-        return img, scale_intrinsics(np.asarray(K_33, np.float64), (w, h), self.size)
+    @property
+    def mesh_ms(self) -> list[float]:
+        return self.engine.latency.get("mesh_update")
+
+    @property
+    def keyframe_decision_ms(self) -> list[float]:
+        return self.engine.latency.get("keyframe_decision")
 
     def add_frame(
         self,
@@ -111,99 +103,51 @@ class LiveReconstructor:
         world_T_cam: np.ndarray | None,
         frame_id: Hashable | None = None,
         gap: int = 1,
+        resample: str = DEFAULT_RESAMPLE,
     ) -> LiveFrameResult:
         """Offer the next frame: uint8 RGB [H, W, 3], K [3, 3] (pixels, at that size), 4×4 camera-to-world.
 
-        ``gap`` = capture frames since the previous call (> 1 when frames were skipped).
+        ``gap`` = capture frames since the previous call (> 1 when frames were skipped). ``resample``:
+        the filter that brings the image to the network's input size (a scan frame's
+        ``color_resample``: bicubic for 7-Scenes), as offline reconstruction does.
         """
-        import torch
-
         fid = self.n_frames if frame_id is None else frame_id
         self.n_frames += 1
         t0 = time.perf_counter()
         is_kf, sources = self.selector.push(fid, world_T_cam, gap=gap)
-        self.keyframe_decision_ms.append(1000 * (time.perf_counter() - t0))
+        self.engine.latency.add("keyframe_decision", 1000 * (time.perf_counter() - t0))
         out = LiveFrameResult(fid, bool(is_kf))
         if not is_kf:
             return out
         self.n_keyframes += 1
-        img, K = self._resize(image, K_33)
-        T = np.asarray(world_T_cam, np.float64)
-        srcs = [s for s in sources if s in self._images]
-        self._images[fid] = (img, K, T)
-        while len(self._images) > self._capacity:
-            self._images.popitem(last=False)
+        ref = resize_input(fid, image, K_33, world_T_cam, self.size, resample)
+        srcs = [self._inputs[s] for s in sources if s in self._inputs]
+        self._inputs.put(fid, ref)
         if not srcs:
             return out
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            pred = self.model.predict(
-                img,
-                K,
-                T,
-                [self._images[s][0] for s in srcs],
-                np.stack([self._images[s][1] for s in srcs]),
-                np.stack([self._images[s][2] for s in srcs]),
-                feature_cache=self.cache,
-                frame_ids=[fid, *srcs] if self.cache is not None else None,
-            )
-        depth = pred.depth.float().cpu().numpy()
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-        Kd = pred.K.cpu().numpy().astype(np.float64)
-        out.depth_ms = 1000 * (time.perf_counter() - t0)
-        self.depth_ms.append(out.depth_ms)
+        kf = self.engine.step(ref, srcs)
         self.n_predicted += 1
-        col = None
-        if self.color:
-            from PIL import Image
-
-            h, w = depth.shape
-            col = np.asarray(Image.fromarray(img).resize((w, h), Image.Resampling.BILINEAR))
-        t0 = time.perf_counter()
-        self.fuser.integrate(depth, Kd, T, col)
-        out.fusion_ms = 1000 * (time.perf_counter() - t0)
-        self.fusion_ms.append(out.fusion_ms)
-        out.depth, out.K, out.source_ids = depth, Kd, tuple(srcs)
+        out.depth, out.K, out.source_ids = kf.depth, kf.K, kf.source_ids
+        out.depth_ms, out.fusion_ms = kf.depth_ms, kf.fusion_ms
         if self.mesh_every > 0 and self.n_predicted % self.mesh_every == 0:
-            t0 = time.perf_counter()
-            self.mesh = self.fuser.extract_mesh()
-            out.mesh_ms = 1000 * (time.perf_counter() - t0)
-            self.mesh_ms.append(out.mesh_ms)
-            out.mesh_updated = True
+            self.mesh = self.engine.extract_mesh()
+            out.mesh_ms, out.mesh_updated = self.mesh_ms[-1], True
         return out
 
     def latency(self) -> dict[str, Any]:
         """p50 / p95 / mean (ms) of depth, fusion and mesh updates, plus counts."""
-
-        def stats(a: list[float]) -> dict[str, Any]:
-            if not a:
-                return {"n": 0, "p50_ms": None, "p95_ms": None, "mean_ms": None}
-            x = np.asarray(a)
-            return {
-                "n": int(x.size),
-                "p50_ms": float(np.percentile(x, 50)),
-                "p95_ms": float(np.percentile(x, 95)),
-                "mean_ms": float(x.mean()),
-            }
-
         return {
             "frames": self.n_frames,
             "keyframes": self.n_keyframes,
             "predicted": self.n_predicted,
             "feature_cache": self.cache is not None,
-            "depth": stats(self.depth_ms),
-            "fusion": stats(self.fusion_ms),
-            "mesh_update": stats(self.mesh_ms),
-            "keyframe_decision": stats(self.keyframe_decision_ms),
+            **self.engine.latency.summary(["depth", "fusion", "mesh_update", "keyframe_decision"]),
         }
 
-    def finish(self, out_dir: str | os.PathLike | None = None):
-        """Final mesh (``trimesh.Trimesh``); with ``out_dir`` also writes ``mesh.ply`` and ``latency.json``."""
+    def finish(self, out_dir: str | os.PathLike | None = None) -> trimesh.Trimesh:
+        """Final mesh; with ``out_dir`` also writes ``mesh.ply`` and ``latency.json``."""
         self.mesh = self.fuser.extract_mesh()
         if out_dir is not None:
-            from simplerecon.fusion.meshing import save_mesh_ply
-            from simplerecon.pipeline.reconstruct import atomic_write_json
-
             out = Path(out_dir)
             out.mkdir(parents=True, exist_ok=True)
             save_mesh_ply(self.mesh, out / "mesh.ply")

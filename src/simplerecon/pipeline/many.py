@@ -19,13 +19,25 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing as mp
 import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from simplerecon.core.errors import ScanError, UserError
-from simplerecon.pipeline.reconstruct import atomic_write_json, depth_file_stem, format_table
+import torch
+import torch.distributed as dist
+
+from simplerecon.core.errors import SimpleReconError, UserError
+from simplerecon.core.io import atomic_write_bytes
+from simplerecon.core.tables import format_table
+from simplerecon.data.formats import detect_format, list_scans, load_scan
+from simplerecon.evaluation import average_meshes, average_scenes
+from simplerecon.model import DepthModel
+from simplerecon.pipeline.config import ReconstructConfig
+from simplerecon.pipeline.outputs import atomic_write_json, check_output_dir, depth_file_stem
+from simplerecon.pipeline.reconstruct import Reconstructor
+from simplerecon.pipeline.weights import load_pipeline_model
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +72,6 @@ def expand_scan_args(args: Sequence[str]) -> list[Path]:
     A ``.txt`` file lists one scan folder or dataset root per line (relative paths are relative
     to the file; ``#`` comments allowed). Duplicates are removed, order kept.
     """
-    from simplerecon.data.formats import detect_format, list_scans
-
     out: list[Path] = []
     for a in args:
         p = Path(a)
@@ -113,18 +123,15 @@ def scan_out_dir(out_root: Path, scan_name: str) -> Path:
     return out_root / depth_file_stem(scan_name)
 
 
-def _run_one(scan_path: str, out_root: str, model, kwargs: dict[str, Any]) -> dict[str, Any]:
+def _run_one(scan_path: str, out_root: str, model: DepthModel, config: ReconstructConfig) -> dict[str, Any]:
     """Reconstruct one scan; returns its summary row (an ``error`` entry instead of raising)."""
-    from simplerecon.data.formats import load_scan
-    from simplerecon.pipeline.reconstruct import reconstruct_scan
-
     name = Path(scan_path).name
     try:
         scan = load_scan(scan_path)
         name = scan.name
-        res = reconstruct_scan(scan, scan_out_dir(Path(out_root), scan.name), model, **kwargs)
+        res = Reconstructor(model, config).run(scan, scan_out_dir(Path(out_root), scan.name))
         return res.summary_row()
-    except (ScanError, UserError, OSError) as e:
+    except (SimpleReconError, OSError) as e:
         log.error("scan %s failed: %s", scan_path, e)
         return {"scan": name, "error": str(e)}
 
@@ -134,37 +141,61 @@ _WORKER_MODEL = None
 
 def _worker_init(weights: str | None, devices: list[str], counter, n_workers: int) -> None:
     global _WORKER_MODEL
-    import torch
-
     with counter.get_lock():
         i = counter.value
         counter.value += 1
     dev = devices[i % len(devices)]
-    # Share the CPU cores between the workers (oversubscribed OpenMP threads are very slow).
+    # A worker process of our own: its threads share the cores with the other workers (oversubscribed
+    # OpenMP threads are very slow). The caller's process is not changed.
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // n_workers))
-    from simplerecon.pipeline.reconstruct import load_pipeline_model
-
     _WORKER_MODEL = (load_pipeline_model(weights, dev), dev)
 
 
-def _worker_task(job: tuple[str, str, dict[str, Any]]) -> dict[str, Any]:
-    scan_path, out_root, kwargs = job
+def _worker_task(job: tuple[str, str, ReconstructConfig]) -> dict[str, Any]:
+    scan_path, out_root, config = job
     model, dev = _WORKER_MODEL
-    kwargs = dict(kwargs)
-    if str(kwargs.get("device", "cpu")).startswith("cuda"):
-        kwargs["device"] = dev
-    return _run_one(scan_path, out_root, model, kwargs)
+    if str(config.device).startswith("cuda"):
+        config = config.replace(device=dev)
+    return _run_one(scan_path, out_root, model, config)
+
+
+def _gather_errors(errors: dict[str, str], world: int) -> dict[str, str]:
+    """Every rank's errors (torchrun), through a gloo group of our own unless one is running."""
+    own_group = not dist.is_initialized()
+    if own_group:
+        dist.init_process_group("gloo")
+    gathered: list[Any] = [None] * world
+    dist.all_gather_object(gathered, errors)
+    if own_group:
+        # every rank past the gather, then an orderly teardown: a gloo group left to the
+        # interpreter's exit can abort a rank that exits while another still holds the connection
+        dist.barrier()
+        dist.destroy_process_group()
+    return {k: v for g in gathered for k, v in (g or {}).items()}
+
+
+def _run_workers(paths: list[str], out_root: Path, weights, config: ReconstructConfig, workers: int, devices):
+    load_pipeline_model(weights, "cpu")  # fail early and clearly in the parent
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("i", 0)
+    devs = list(devices or [config.device])
+    jobs = [(p, str(out_root), config.replace(progress=False)) for p in paths]
+    n = min(workers, len(paths))
+    initargs = (None if weights is None else str(weights), devs, counter, n)
+    with ctx.Pool(n, initializer=_worker_init, initargs=initargs) as pool:
+        return pool.map(_worker_task, jobs, chunksize=1)
 
 
 def reconstruct_many(
     scan_paths: Sequence[str | os.PathLike],
     out_root: str | os.PathLike,
     weights: str | os.PathLike | None = None,
-    device: str = "cpu",
+    device: str | None = None,
     workers: int = 1,
     devices: Sequence[str] | None = None,
-    model=None,
-    **kwargs: Any,
+    model: DepthModel | None = None,
+    config: ReconstructConfig | None = None,
+    **settings: Any,
 ) -> dict[str, Any]:
     """Reconstruct several scans into ``out_root/<scan>`` and write the combined table.
 
@@ -173,61 +204,35 @@ def reconstruct_many(
         out_root: output root.
         weights: model weights (None: shipped model); ignored when ``model`` is given (and then
             ``workers`` must be 1).
-        device: "cpu" or "cuda" (under torchrun, rank r uses ``cuda:LOCAL_RANK``).
+        device: "cpu" or "cuda" (under torchrun, rank r uses ``cuda:LOCAL_RANK``); None: ``config.device``.
         workers: local worker processes.
         devices: devices assigned round-robin to local workers (default: ``[device]``).
-        **kwargs: passed to :func:`~simplerecon.pipeline.reconstruct.reconstruct_scan`.
+        config: the reconstruction settings; ``settings`` change single fields
+            (as :func:`~simplerecon.pipeline.reconstruct.reconstruct_scan`).
 
     Returns:
         The combined results (also in ``out_root/scores.json``) with ``rows`` (one per scan).
     """
-    out_root = Path(out_root)
-    from simplerecon.pipeline.reconstruct import check_output_dir, load_pipeline_model
-
-    check_output_dir(out_root)
+    cfg = ReconstructConfig.from_kwargs(config, **settings)
+    if device is not None:
+        cfg = cfg.replace(device=device)
+    out_root = check_output_dir(out_root)
     paths = [str(p) for p in scan_paths]
     rank, world, local = dist_env()
     if world > 1:
         paths = shard(paths, rank, world)
-        if device.startswith("cuda"):
-            device = f"cuda:{local}"
-    kwargs = dict(kwargs, device=device)
-    rows: list[dict[str, Any]] = []
+        if cfg.device.startswith("cuda"):
+            cfg = cfg.replace(device=f"cuda:{local}")
     if workers <= 1 or len(paths) <= 1:
-        if model is None:
-            model = load_pipeline_model(weights, device)
-        for p in paths:
-            rows.append(_run_one(p, str(out_root), model, kwargs))
+        model = model if model is not None else load_pipeline_model(weights, cfg.device)
+        rows = [_run_one(p, str(out_root), model, cfg) for p in paths]
     else:
         if model is not None:
-            raise ValueError("reconstruct_many: pass weights, not a model, when workers > 1")
-        load_pipeline_model(weights, "cpu")  # fail early and clearly in the parent
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        counter = ctx.Value("i", 0)
-        devs = list(devices or [device])
-        jobs = [(p, str(out_root), dict(kwargs, progress=False)) for p in paths]
-        n = min(workers, len(paths))
-        with ctx.Pool(
-            n, initializer=_worker_init, initargs=(None if weights is None else str(weights), devs, counter, n)
-        ) as pool:
-            rows = pool.map(_worker_task, jobs, chunksize=1)
+            raise UserError("reconstruct_many: pass weights, not a model, when workers > 1")
+        rows = _run_workers(paths, out_root, weights, cfg, workers, devices)
     errors = {r["scan"]: r["error"] for r in rows if r.get("error")}
     if world > 1:
-        import torch.distributed as dist
-
-        own_group = not dist.is_initialized()
-        if own_group:
-            dist.init_process_group("gloo")
-        gathered: list[Any] = [None] * world
-        dist.all_gather_object(gathered, errors)
-        errors = {k: v for g in gathered for k, v in (g or {}).items()}
-        if own_group:
-            # every rank past the gather, then an orderly teardown: a gloo group left to the
-            # interpreter's exit can abort a rank that exits while another still holds the connection
-            dist.barrier()
-            dist.destroy_process_group()
+        errors = _gather_errors(errors, world)
         if rank != 0:
             return {"rows": rows}
     return combine_results(out_root, errors)
@@ -239,8 +244,6 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     Writes ``out_root/scores.json`` and ``out_root/summary.txt``; returns the scores dict with
     ``rows`` (summary rows) and ``table`` (the text table).
     """
-    from simplerecon.evaluation import average_scenes
-
     out_root = Path(out_root)
     rows, depth_frames, meshes = [], {}, {}
     for summ in sorted(out_root.glob("*/summary.json")):
@@ -281,8 +284,6 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     if depth_frames:
         result["depth"] = average_scenes(depth_frames)
     if meshes:
-        from simplerecon.evaluation import average_meshes
-
         result["mesh"] = {"scene_average": average_meshes(meshes), "scenes": meshes}
     result["errors"] = dict(errors or {})
     cols = [c for c in SUMMARY_COLUMNS if any(c in r for r in rows)]
@@ -294,8 +295,6 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
     table = format_table(rows + ([mean_row] if len(rows) > 1 else []), cols)
     result["rows"] = rows
     atomic_write_json(out_root / "scores.json", result)
-    from simplerecon.core.io import atomic_write_bytes
-
     atomic_write_bytes(out_root / "summary.txt", (table + "\n").encode())
     result["table"] = table
     return result

@@ -1,0 +1,90 @@
+"""Flags shared by the commands that run the network, with defaults from the config dataclasses."""
+
+from __future__ import annotations
+
+import argparse
+
+from simplerecon.fusion.config import BACKENDS, FusionConfig
+
+__all__ = [
+    "positive_float",
+    "add_model_options",
+    "add_fusion_options",
+    "fusion_config",
+    "prepare_cpu",
+]
+
+
+def positive_float(s: str) -> float:
+    """argparse type: a number > 0."""
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
+    return v
+
+
+def add_model_options(p: argparse.ArgumentParser, devices: str = "cpu | cuda | cuda:N") -> None:
+    """``--weights``, ``--device``, ``--threads``."""
+    p.add_argument(
+        "--weights",
+        metavar="PATH",
+        default=None,
+        help="model: project checkpoint (.json/.safetensors) or official SimpleRecon .ckpt (default: the shipped model)",
+    )
+    p.add_argument("--device", default="cpu", help=f"{devices} (default cpu)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
+    )
+
+
+def add_fusion_options(p: argparse.ArgumentParser, defaults: FusionConfig | None = None) -> None:
+    """``--fuser``, ``--voxel-size``, ``--max-depth``, ``--trunc-voxels`` with ``defaults``' values."""
+    d = defaults or FusionConfig()
+    p.add_argument("--fuser", choices=BACKENDS, default=d.backend, help=f"TSDF backend (default {d.backend})")
+    p.add_argument(
+        "--voxel-size",
+        type=positive_float,
+        default=d.voxel_size,
+        metavar="M",
+        help=f"voxel size, metres ({d.voxel_size})",
+    )
+    p.add_argument(
+        "--max-depth",
+        type=positive_float,
+        default=d.max_depth,
+        metavar="M",
+        help=f"fusion max depth, metres ({d.max_depth})",
+    )
+    p.add_argument(
+        "--trunc-voxels",
+        type=positive_float,
+        default=d.trunc_voxels,
+        metavar="N",
+        help=f"TSDF truncation in voxels ({d.trunc_voxels:g}, i.e. {100 * d.trunc_voxels * d.voxel_size:g} cm at "
+        f"{100 * d.voxel_size:g} cm voxels)",
+    )
+
+
+def fusion_config(args: argparse.Namespace, base: FusionConfig | None = None) -> FusionConfig:
+    """The :class:`FusionConfig` the fusion flags describe."""
+    return (base or FusionConfig()).replace(
+        backend=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth, trunc_voxels=args.trunc_voxels
+    )
+
+
+def prepare_cpu(threads: int | None) -> int:
+    """The command line's explicit CPU tuning before running the network: the thread count
+    (:func:`~simplerecon.core.runtime.configure_threads`) and glibc's allocator
+    (:func:`~simplerecon.core.runtime.tune_cpu_allocator`). Returns the thread count."""
+    from simplerecon.core.runtime import configure_threads, tune_cpu_allocator  # lazy: imports torch (--help)
+
+    n = configure_threads(threads)
+    tune_cpu_allocator()
+    return n

@@ -1,0 +1,148 @@
+"""Reconstruction settings: the single source of the defaults of ``reconstruct``, ``live`` and ``demo``.
+
+Torch-free on purpose: the command line builds its flags from these dataclasses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from simplerecon.core.errors import UserError
+from simplerecon.evaluation.protocols import PROTOCOLS
+from simplerecon.fusion.config import FusionConfig
+
+__all__ = ["TUPLE_CHOICES", "DEPTH_SOURCES", "ReconstructConfig", "LiveConfig", "split_fusion_kwargs"]
+
+#: Tuple types chosen on the fly from the poses (a tuple file path is the other choice).
+TUPLE_CHOICES = ("default", "dense", "offline", "dense_offline")
+#: "model": predict; "gt": fuse the scan's GT depth (the upper bound of fusion and protocol).
+DEPTH_SOURCES = ("model", "gt")
+
+
+def split_fusion_kwargs(kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split keyword arguments into fusion settings and the rest; ``fuser=`` is the fusion ``backend``."""
+    kwargs = dict(kwargs)
+    if "fuser" in kwargs:
+        kwargs["backend"] = kwargs.pop("fuser")
+    names = set(FusionConfig.field_names())
+    return {k: v for k, v in kwargs.items() if k in names}, {k: v for k, v in kwargs.items() if k not in names}
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """What :class:`~simplerecon.pipeline.reconstruct.Reconstructor` does with a scan.
+
+    Attributes:
+        tuples: one of :data:`TUPLE_CHOICES` (chosen from the poses) or the path of a tuple file.
+        fusion: TSDF settings (voxel size, max depth, truncation, backend).
+        device: torch device of the fuser ("cpu", "cuda"); the model stays on its own device.
+        color: fuse colour and write a coloured mesh.
+        points: also write ``points.ply`` (multi-view consistent point-cloud fusion).
+        video: also write ``depth.mp4``.
+        evaluate: write ``scores.json`` when GT depth or a GT mesh exists.
+        mesh_eval_points: points sampled on the predicted mesh for the mesh metrics.
+        mesh_protocol: one of :data:`~simplerecon.evaluation.protocols.PROTOCOLS`.
+        progress: show a progress bar.
+        resume: reuse depth ``.npz`` files already in ``<out>/depth``.
+        keep_predictions: keep the depth maps in memory (``result.predictions``) for reports.
+        depth_source: one of :data:`DEPTH_SOURCES`.
+        flip_average: also predict each keyframe mirrored and keep the geometric mean (twice the work).
+    """
+
+    tuples: str = "default"
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    device: str = "cpu"
+    color: bool = False
+    points: bool = False
+    video: bool = False
+    evaluate: bool = True
+    mesh_eval_points: int = 200_000
+    mesh_protocol: str = "transformerfusion"
+    progress: bool = True
+    resume: bool = True
+    keep_predictions: bool = False
+    depth_source: str = "model"
+    flip_average: bool = False
+
+    @classmethod
+    def from_kwargs(cls, base: ReconstructConfig | None = None, **kwargs: Any) -> ReconstructConfig:
+        """``base`` (default: the defaults) with keyword changes; fusion settings may be given flat
+        (``voxel_size=``, ``max_depth=``, ``trunc_voxels=``, ``fuser=``)."""
+        base = base or cls()
+        fusion_kw, rest = split_fusion_kwargs(kwargs)
+        unknown = sorted(set(rest) - {f.name for f in fields(cls)})
+        if unknown:
+            raise TypeError(f"unknown reconstruction setting(s): {', '.join(unknown)}")
+        if "tuples" in rest:
+            rest["tuples"] = str(rest["tuples"])
+        return replace(base, fusion=base.fusion.replace(**fusion_kw), **rest)
+
+    def replace(self, **changes: Any) -> ReconstructConfig:
+        """A copy with ``changes`` (flat fusion settings allowed, as in :meth:`from_kwargs`)."""
+        return ReconstructConfig.from_kwargs(self, **changes)
+
+    def validate(self) -> ReconstructConfig:
+        """Raise :class:`UserError` naming the first bad value; returns self."""
+        self.fusion.validate()
+        if self.mesh_protocol not in PROTOCOLS:
+            raise UserError(f"unknown mesh protocol {self.mesh_protocol!r}; use one of {', '.join(PROTOCOLS)}")
+        if self.depth_source not in DEPTH_SOURCES:
+            raise UserError(f"unknown depth source {self.depth_source!r}; use one of {', '.join(DEPTH_SOURCES)}")
+        if int(self.mesh_eval_points) <= 0:
+            raise UserError(f"mesh_eval_points must be positive, got {self.mesh_eval_points}")
+        return self
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """What :class:`~simplerecon.pipeline.live.LiveReconstructor` does with a stream of frames.
+
+    Attributes:
+        fusion: TSDF settings.
+        device: fuser device.
+        mesh_every: re-extract the mesh every N keyframes (0: only at the end).
+        use_feature_cache: reuse the matching features of earlier frames (off only to measure it).
+        color: fuse colour.
+    """
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    device: str = "cpu"
+    mesh_every: int = 10
+    use_feature_cache: bool = True
+    color: bool = False
+
+    @classmethod
+    def from_kwargs(cls, base: LiveConfig | None = None, **kwargs: Any) -> LiveConfig:
+        """``base`` with keyword changes; fusion settings may be given flat, as for :class:`ReconstructConfig`."""
+        base = base or cls()
+        fusion_kw, rest = split_fusion_kwargs(kwargs)
+        return replace(base, fusion=base.fusion.replace(**fusion_kw), **rest)
+
+    def validate(self) -> LiveConfig:
+        """Raise :class:`UserError` naming the first bad value; returns self."""
+        self.fusion.validate()
+        if int(self.mesh_every) < 0:
+            raise UserError(f"--every must be >= 0, got {self.mesh_every}")
+        return self
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The built-in demo: a synthetic room rendered once (cached), reconstructed and reported.
+
+    Attributes:
+        frames: frames of the synthetic scan.
+        size: rendered colour/depth resolution (width, height), pixels.
+        seed: the room's seed.
+        max_depth: fusion depth cut, metres. The model's 5 m range rather than ScanNet's 3 m: the
+            synthetic rooms are 3-8 m wide, and far walls cut at 3 m cost more mesh F-score than their
+            less accurate depth (docs/experiments.md).
+        mesh_eval_points: points sampled on the predicted mesh for the mesh metrics.
+    """
+
+    frames: int = 60
+    size: tuple[int, int] = (320, 240)
+    seed: int = 0
+    max_depth: float = 5.0
+    mesh_eval_points: int = 100_000
