@@ -671,3 +671,38 @@ def test_frames_of_another_size_do_not_read_the_previous_frame(room_scene):
     np.testing.assert_array_equal(ca, cb)
     np.testing.assert_array_equal(wa, wb)
     np.testing.assert_array_equal(ta, tb)
+
+
+@pytest.mark.parametrize("kernel", [False, True], ids=["tensor-ops", "c-kernel"])
+def test_integrate_leaves_torch_threads_alone(room_scene, monkeypatch, kernel):
+    """With several CPU threads, ``integrate`` never calls torch.set_num_threads (a process-wide
+    setting) unless the volume opts in with ``serial_bookkeeping=True``; that opt-in restores the
+    count and fuses the same values."""
+    from simplerecon.fusion.tsdf_torch import TorchTSDFVolume
+
+    _, frames = room_scene
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    calls: list[int] = []
+    set_threads = torch.set_num_threads
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: (calls.append(n), set_threads(n))[1])
+    try:
+        vols = []
+        for serial in (False, True):
+            v = TorchTSDFVolume(serial_bookkeeping=serial)
+            v.use_kernel = kernel
+            v.parallel_voxels = 0  # (tensor ops: the multi-threaded update branch)
+            for d, K, T in frames[:4]:
+                assert v.integrate(d, K, invert_pose(T)) > 0
+                assert torch.get_num_threads() == 2
+            if not serial:
+                assert calls == []
+            vols.append(v)
+        assert calls and torch.get_num_threads() == 2  # the opt-in changed the count, and restored it
+        a, b = vols
+        n = a.n_blocks
+        assert n == b.n_blocks and torch.equal(a.tw[:n], b.tw[:n])
+        b.load_dump(b.dump())
+        assert b.serial_bookkeeping
+    finally:
+        set_threads(threads)

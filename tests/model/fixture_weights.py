@@ -1,7 +1,9 @@
 """Rebuild the official random weights and inputs of tests/fixtures/official_hero_seed0.pt.
 
-Implements the generator described in /work/shared/fixtures/README.md (FNV-1a 64 key hash,
-splitmix64 stream, unit-variance uniform values times a per-tensor scale).
+The fixture stores only the keys, shapes and per-tensor scales of the generated weights. Each
+tensor's values are rebuilt here: a splitmix64 stream seeded with the FNV-1a 64 hash of the state
+dict key XOR the seed gives uniform values in [-sqrt(3), sqrt(3)) (unit variance), times the
+tensor's scale; pixel-grid buffers are the pixel centres (u + 0.5, v + 0.5, 1).
 """
 
 from __future__ import annotations

@@ -38,6 +38,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def config_from_args(args: argparse.Namespace) -> LiveConfig:
+    """The :class:`LiveConfig` the flags describe (validated)."""
+    return LiveConfig(
+        fusion=fusion_config(args),
+        device=args.device,
+        mesh_every=args.every,
+        use_feature_cache=not args.no_feature_cache,
+    ).validate()
+
+
 def run(args: argparse.Namespace) -> int:
     # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
     from simplerecon.data.formats import load_scan
@@ -46,12 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.reconstruct import drop_bad_poses
     from simplerecon.pipeline.weights import load_pipeline_model
 
-    cfg = LiveConfig(
-        fusion=fusion_config(args),
-        device=args.device,
-        mesh_every=args.every,
-        use_feature_cache=not args.no_feature_cache,
-    ).validate()
+    cfg = config_from_args(args)
     prepare_cpu(args.threads)
     scan = drop_bad_poses(load_scan(args.scan))
     model = load_pipeline_model(args.weights, args.device)

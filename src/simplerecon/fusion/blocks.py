@@ -24,13 +24,13 @@ MAX_BLOCK_COORD = _OFFSET - 1  # |block coord| must stay below this
 __all__ = ["encode_keys", "decode_keys", "BlockDump", "MAX_BLOCK_COORD"]
 
 
-def encode_keys(coords_n3):
+def encode_keys(coords_n3: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Pack integer block coordinates [N, 3] (int64 NumPy array or tensor) into int64 keys [N]."""
     c = coords_n3 + _OFFSET
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
 
 
-def decode_keys(keys_n):
+def decode_keys(keys_n: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Inverse of :func:`encode_keys`: int64 keys [N] -> block coordinates [N, 3] (same library)."""
     x = (keys_n >> (2 * _BITS)) & _MASK
     y = (keys_n >> _BITS) & _MASK

@@ -7,10 +7,12 @@ torch backend must give the same values inside its allocated blocks.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+from simplerecon.core.errors import UserError
 from simplerecon.fusion.meshing import marching_cubes_volume
 
 __all__ = ["DenseTSDFVolume"]
@@ -26,8 +28,8 @@ class DenseTSDFVolume:
 
     def __init__(
         self,
-        bounds_min,
-        bounds_max,
+        bounds_min: Sequence[float] | np.ndarray,
+        bounds_max: Sequence[float] | np.ndarray,
         voxel_size: float = 0.04,
         trunc_voxels: float = 3.0,
         max_depth: float = 3.0,
@@ -51,11 +53,22 @@ class DenseTSDFVolume:
         self.points = (idx * self.voxel_size + torch.as_tensor(self.origin, device=self.device)).to(torch.float32)
 
     def memory_bytes(self) -> int:
+        """Bytes held by the voxel values and voxel centres."""
         return (self.tsdf.numel() + self.weight.numel() + self.points.numel()) * 4
 
     @torch.no_grad()
-    def integrate(self, depth_hw, K_33: np.ndarray, cam_T_world_44: np.ndarray, color_hw3=None) -> None:
-        """Fuse one depth map (float32 [H, W] metres, <= 0 / NaN ignored) with the official rule."""
+    def integrate(
+        self,
+        depth_hw: np.ndarray | torch.Tensor,
+        K_33: np.ndarray,
+        cam_T_world_44: np.ndarray,
+        color_hw3: np.ndarray | torch.Tensor | None = None,
+    ) -> None:
+        """Fuse one depth map (float32 [H, W] metres, <= 0 / NaN ignored) with the official rule.
+
+        ``K_33``: intrinsics at the depth resolution (pixels, centres at +0.5); ``cam_T_world_44``:
+        world-to-camera pose (metres). ``color_hw3`` is accepted for interface parity and ignored.
+        """
         depth = torch.as_tensor(depth_hw, dtype=torch.float32, device=self.device)
         H, W = depth.shape
         depth = torch.nan_to_num(depth, nan=0.0).clamp(min=0.0)
@@ -87,11 +100,11 @@ class DenseTSDFVolume:
         rel = np.asarray(voxel_index_n3, np.int64) - self.origin_index
         X, Y, Z = self.dims
         if (rel < 0).any() or (rel >= np.array(self.dims)).any():
-            raise ValueError("voxel index outside the dense grid")
+            raise UserError("voxel index outside the dense grid")
         flat = torch.as_tensor((rel[:, 0] * Y + rel[:, 1]) * Z + rel[:, 2], device=self.device)
         return self.tsdf[flat].cpu().numpy(), self.weight[flat].cpu().numpy()
 
-    def extract(self, single_walled: bool = True):
+    def extract(self, single_walled: bool = True) -> tuple:
         """Marching-cubes mesh parts (vertices, faces, normals, colours=None); see ``marching_cubes_volume``."""
         t = self.tsdf.reshape(self.dims).cpu().numpy()
         w = self.weight.reshape(self.dims).cpu().numpy()

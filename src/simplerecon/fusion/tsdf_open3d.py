@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from simplerecon.core.errors import UserError
 from simplerecon.fusion.blocks import BlockDump, encode_keys
 
 __all__ = ["Open3DTSDFVolume", "open3d_cuda_available"]
@@ -19,10 +20,10 @@ __all__ = ["Open3DTSDFVolume", "open3d_cuda_available"]
 
 def _o3d():
     try:
-        import open3d as o3d
-        import open3d.core as o3c
-    except ImportError as e:  # pragma: no cover - open3d is a dependency
-        raise ImportError("the open3d backend needs the 'open3d' package") from e
+        import open3d as o3d  # lazy: optional extra [open3d]
+        import open3d.core as o3c  # lazy: optional extra [open3d]
+    except ImportError as e:  # pragma: no cover - installed with the [open3d] extra
+        raise ImportError("the open3d backend needs the 'open3d' package (pip install 'simplerecon[open3d]')") from e
     return o3d, o3c
 
 
@@ -62,13 +63,13 @@ class Open3DTSDFVolume:
         dev = str(device).lower()
         if dev.startswith("cuda"):
             if not o3d.core.cuda.is_available():
-                raise ValueError("device 'cuda' requested for the open3d backend, but this Open3D build has no CUDA")
+                raise UserError("device 'cuda' requested for the open3d backend, but this Open3D build has no CUDA")
             idx = dev.split(":")[1] if ":" in dev else "0"
             self.o3d_device = o3c.Device(f"CUDA:{idx}")
         elif dev == "cpu":
             self.o3d_device = o3c.Device("CPU:0")
         else:
-            raise ValueError(f"unknown device {device!r} for the open3d backend (use 'cpu' or 'cuda')")
+            raise UserError(f"unknown device {device!r} for the open3d backend (use 'cpu' or 'cuda')")
         self.device = dev
         self._initial_blocks = int(initial_blocks)
         self._has_color = False
@@ -89,6 +90,7 @@ class Open3DTSDFVolume:
 
     @property
     def n_blocks(self) -> int:
+        """Allocated voxel blocks."""
         return int(self.vbg.hashmap().size())
 
     def memory_bytes(self) -> int:
@@ -136,10 +138,12 @@ class Open3DTSDFVolume:
         return coords, buf.cpu().numpy()
 
     def all_keys(self) -> np.ndarray:
+        """Sorted int64 keys of all allocated blocks."""
         coords, _ = self._keys_and_buf()
         return np.sort(encode_keys(coords)) if len(coords) else np.empty(0, np.int64)
 
     def pop_dirty(self) -> np.ndarray:
+        """Keys (int64) of blocks changed since the last call; clears the flags."""
         if not self._dirty:
             return np.empty(0, np.int64)
         out = np.unique(np.concatenate(self._dirty))
@@ -147,6 +151,7 @@ class Open3DTSDFVolume:
         return out
 
     def mark_all_dirty(self) -> None:
+        """Flag every allocated block as changed."""
         self._dirty = [self.all_keys()]
 
     def _attr(self, name: str) -> np.ndarray:
@@ -177,15 +182,17 @@ class Open3DTSDFVolume:
         return tsdf, weight, color
 
     def dump(self) -> BlockDump:
+        """Backend-neutral copy of all allocated blocks."""
         coords, _ = self._keys_and_buf()
         t, w, c = self.gather(coords)
         return BlockDump(block_coords=coords, tsdf=t, weight=w, color=c)
 
     def load_dump(self, dump: BlockDump) -> None:
+        """Replace the contents with ``dump`` (blocks must use this volume's resolution)."""
         o3c = self._o3c
         r = self.res
         if dump.tsdf.shape[1:] != (r, r, r):
-            raise ValueError(f"block resolution {dump.tsdf.shape[1:]} does not match volume ({r},)*3")
+            raise UserError(f"block resolution {dump.tsdf.shape[1:]} does not match volume ({r},)*3")
         self._initial_blocks = max(self._initial_blocks, 2 * len(dump.block_coords))
         self._make_grid()
         self._has_color = dump.color is not None

@@ -11,7 +11,7 @@ outside; O(1) vectorised lookups). Should that box become huge (very far-apart b
 switches to a sorted int64 key table searched with ``torch.searchsorted``.
 
 Per frame, every voxel of every touched block is projected into the camera, the depth map is
-sampled at the nearest pixel and the official update (``official_architecture.md`` §15) is applied:
+sampled at the nearest pixel and the official SimpleRecon update rule is applied:
 
 * ``sdf = d - z``, ``tsdf = clamp(sdf / trunc, -1, 1)``, truncation = 3 voxels by default;
 * updated where ``z > 0``, ``d > 0``, ``sdf > -trunc``, ``z < max_depth`` and confidence > 0, with
@@ -34,11 +34,15 @@ the voxel update run as C loops instead (``use_kernel``; bit-identical volumes, 
 
 from __future__ import annotations
 
+import ctypes
+from collections.abc import Callable
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from simplerecon.core.native import load_kernel, run_parallel
+from simplerecon.core.errors import UserError
+from simplerecon.core.native import load_kernel_file, run_parallel
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
 
 __all__ = ["TorchTSDFVolume"]
@@ -49,237 +53,35 @@ _MAX_BINS = 1 << 22  # largest bincount used for block deduplication (else: torc
 _NO_DEPTH = -1e9  # depth-map value for "no measurement" (fails sdf > -trunc for every voxel)
 GRID_MAX_CELLS = 1 << 25  # dense index grid limit (128 MiB of int32); beyond it: sorted keys
 
-# CPU kernels (simplerecon.core.native), used when a C compiler is available: the per-voxel update as
-# one vectorised loop with the same float32 arithmetic as ``_update_blocks`` (official rule, nearest
-# pixel; without its ~40 tensor passes), and block allocation with the boxes of ``_touched_blocks``.
-# Both give bit-identical volumes to the tensor ops (tests/fusion/test_tsdf.py).
-_KERNEL_SRC = r"""
-#include <math.h>
-#include <stdint.h>
-#include <string.h>
-
-#define CH 256 /* voxels per pass (stack buffers) */
-/* clamp as selects (fminf / fmaxf keep IEEE NaN rules, which stops vectorisation) */
-#define CLAMP(x, lo, hi) ((x) < (lo) ? (lo) : ((x) > (hi) ? (hi) : (x)))
-
-/* tw [cap, 2, n] (tsdf, weight), color [cap, n, 3] or 0, slots [m], base [m, 3] (K [R|t] of the block
-   origins), off [3, n] (K R of the voxel offsets), dpad [S*S] depth map whose border (index 0
-   included) holds "no depth", colpad [S*S*3] or 0. Blocks b0, b0 + bstep, ... are updated;
-   touched[b] = any voxel of block b updated. Written branch-free so that the compiler vectorises
-   both passes (projection; gather of the depth and update). */
-void sr_tsdf_update(float *restrict tw, float *restrict color, const int64_t *restrict slots,
-                    const float *restrict base, const float *restrict off, const float *restrict dpad,
-                    const float *restrict colpad, int m, int n, int S, float trunc, float maxd,
-                    float conf_range, int b0, int bstep, uint8_t *restrict touched)
-{
-    const float hi = (float)(S - 2);
-    const float *ox = off, *oy = off + n, *oz = off + 2 * n;
-    int32_t pix[CH];
-    float zz[CH];
-    uint8_t upd_m[CH];
-    float wo[CH], wn[CH]; /* this pass's old and new weights (colour) */
-    for (int b = b0; b < m; b += bstep) {
-        const int64_t s = slots[b];
-        float *restrict ts = tw + s * 2 * (int64_t)n, *restrict ws = ts + n;
-        float *restrict cs = color ? color + s * 3 * (int64_t)n : 0;
-        const float bx = base[3 * b], by = base[3 * b + 1], bz = base[3 * b + 2];
-        int any = 0;
-        for (int v0 = 0; v0 < n; v0 += CH) {
-            const int len = n - v0 < CH ? n - v0 : CH;
-            for (int j = 0; j < len; ++j) {
-                const float z = bz + oz[v0 + j];
-                const float r = 1.0f / z;
-                const float u = CLAMP(floorf((bx + ox[v0 + j]) * r), -1.0f, hi);
-                const float y = CLAMP(floorf((by + oy[v0 + j]) * r), -1.0f, hi);
-                const int ok = (z > 0.0f) & (z < maxd);
-                const int32_t p = ((int32_t)y + 1) * S + ((int32_t)u + 1);
-                pix[j] = ok ? p : 0; /* outside (0, max_depth): the no-depth corner */
-                zz[j] = z;
-            }
-            int a = 0;
-            for (int j = 0; j < len; ++j) {
-                const float d = dpad[pix[j]];
-                const float sdf = d - zz[j];
-                float cf = CLAMP(1.0f - (d - 0.5f) / conf_range, 0.0f, 1.0f);
-                cf = cf * cf;
-                const float w_old = ws[v0 + j], t_old = ts[v0 + j];
-                float w_new = (cf < w_old ? 0.02f : 0.05f) * cf;
-                w_new = sdf > -trunc ? w_new : 0.0f;
-                const float t_new = CLAMP(sdf / trunc, -1.0f, 1.0f);
-                const float w_sum = w_old + w_new;
-                const int upd = w_new > 0.0f;
-                const float safe = upd ? w_sum : 1.0f;
-                const float val = (t_old * w_old + t_new * w_new) / safe;
-                ts[v0 + j] = upd ? val : t_old;
-                ws[v0 + j] = w_sum > 1.0f ? 1.0f : w_sum;
-                upd_m[j] = (uint8_t)upd;
-                wo[j] = w_old;
-                wn[j] = w_new;
-                a |= upd;
-            }
-            if (a && cs) {
-                for (int j = 0; j < len; ++j) {
-                    if (!upd_m[j]) continue;
-                    const float w_sum = wo[j] + wn[j];
-                    const float ka = wo[j] / w_sum, kc = wn[j] / w_sum;
-                    float *c = cs + 3 * (int64_t)(v0 + j);
-                    const float *cn = colpad + 3 * (int64_t)pix[j];
-                    for (int k = 0; k < 3; ++k) c[k] = c[k] * ka + cn[k] * kc;
-                }
-            }
-            any |= a;
-        }
-        touched[b] = (uint8_t)any;
-    }
-}
-
-/* ---- block allocation: boxes of block coordinates around each pixel's (or pixel tile's) truncation
-   band, the same construction as TorchTSDFVolume._touched_blocks, in double precision.
-   P (double[28]): A = R / block_size (row-major 3x3), c = t / block_size (3), Kinv (row-major 3x3),
-   kunit (3), slack, trunc, max_depth, st. dpad [S*S]: depth with the image at [1:H+1, 1:W+1]. */
-
-typedef struct { double A[9], c[3], Ki[9], ku[3], slack, trunc, maxd; int st; } sr_alloc_par;
-
-static void sr_par(const double *P, sr_alloc_par *q)
-{
-    for (int i = 0; i < 9; ++i) { q->A[i] = P[i]; q->Ki[i] = P[12 + i]; }
-    for (int i = 0; i < 3; ++i) { q->c[i] = P[9 + i]; q->ku[i] = P[21 + i]; }
-    q->slack = P[24]; q->trunc = P[25]; q->maxd = P[26]; q->st = (int)P[27];
-}
-
-/* box of the segment ray * z, z in [dc - half, dc + half], widened by kap * dfar + kconst per axis */
-static void sr_box(const sr_alloc_par *q, double px, double py, double dc, double half, double dfar, double fp,
-                   int64_t lo[3], int64_t hi[3])
-{
-    const double r0 = q->Ki[0] * px + q->Ki[1] * py + q->Ki[2];
-    const double r1 = q->Ki[3] * px + q->Ki[4] * py + q->Ki[5];
-    const double r2 = q->Ki[6] * px + q->Ki[7] * py + q->Ki[8];
-    for (int i = 0; i < 3; ++i) {
-        const double g = q->A[3 * i] * r0 + q->A[3 * i + 1] * r1 + q->A[3 * i + 2] * r2;
-        const double ctr = g * dc + q->c[i];
-        const double e = fabs(g) * half + q->ku[i] * fp * (dfar + q->trunc) + q->slack;
-        lo[i] = (int64_t)floor(ctr - e);
-        hi[i] = (int64_t)floor(ctr + e);
-    }
-}
-
-typedef void (*sr_box_cb)(void *ctx, const int64_t lo[3], const int64_t hi[3]);
-
-/* every box of a frame: one per st x st tile holding valid depth, tiles spanning more than two blocks
-   on an axis redone pixel by pixel (st = 1: one box per valid pixel) */
-static void sr_boxes(const float *dpad, int S, int H, int W, const sr_alloc_par *q, sr_box_cb cb, void *ctx)
-{
-    const int st = q->st;
-    int64_t lo[3], hi[3];
-    for (int y0 = 0; y0 < H; y0 += st) {
-        for (int x0 = 0; x0 < W; x0 += st) {
-            int redo = st == 1;
-            if (st > 1) {
-                double dmax = -1e30, dmin = 1e30;
-                for (int y = y0; y < y0 + st && y < H; ++y)
-                    for (int x = x0; x < x0 + st && x < W; ++x) {
-                        const double d = dpad[(int64_t)(y + 1) * S + x + 1];
-                        if (d > dmax) dmax = d;
-                        if (fabs(d) < dmin) dmin = fabs(d);
-                    }
-                if (!(dmin < q->maxd)) continue; /* no valid depth in the tile */
-                dmax = dmax < 0.0 ? 0.0 : (dmax > q->maxd ? q->maxd : dmax);
-                const double half = 0.5 * (dmax - dmin);
-                sr_box(q, x0 + 0.5 * st, y0 + 0.5 * st, dmin + half, half + q->trunc, dmax, (double)st, lo, hi);
-                for (int i = 0; i < 3; ++i) redo |= hi[i] - lo[i] > 1;
-                if (!redo) { cb(ctx, lo, hi); continue; }
-            }
-            for (int y = y0; y < y0 + st && y < H; ++y)
-                for (int x = x0; x < x0 + st && x < W; ++x) {
-                    const double d = dpad[(int64_t)(y + 1) * S + x + 1];
-                    if (!(fabs(d) < q->maxd)) continue;
-                    sr_box(q, x + 0.5, y + 0.5, d, q->trunc, d, 1.0, lo, hi);
-                    cb(ctx, lo, hi);
-                }
-        }
-    }
-}
-
-typedef struct { uint8_t *mark; int64_t g0[3], g1[3], ny, nz, lo[3], hi[3], n; } sr_mark_ctx;
-
-static void sr_mark_cb(void *p, const int64_t lo_in[3], const int64_t hi_in[3])
-{
-    sr_mark_ctx *m = (sr_mark_ctx *)p;
-    int64_t lo[3], hi[3];
-    for (int i = 0; i < 3; ++i) { /* (inside the frustum bound by construction; clamped for memory safety) */
-        lo[i] = lo_in[i] < m->g0[i] ? m->g0[i] : lo_in[i];
-        hi[i] = hi_in[i] > m->g1[i] ? m->g1[i] : hi_in[i];
-        if (lo[i] > hi[i]) return;
-        if (lo[i] < m->lo[i]) m->lo[i] = lo[i];
-        if (hi[i] > m->hi[i]) m->hi[i] = hi[i];
-    }
-    m->n++;
-    for (int64_t x = lo[0]; x <= hi[0]; ++x)
-        for (int64_t y = lo[1]; y <= hi[1]; ++y) {
-            uint8_t *row = m->mark + ((x - m->g0[0]) * m->ny + (y - m->g0[1])) * m->nz - m->g0[2];
-            for (int64_t z = lo[2]; z <= hi[2]; ++z) row[z] = 1;
-        }
-}
-
-/* Marks the blocks of every box in mark (nx*ny*nz bytes over the block bounds grid[0..5] = lo x, y, z,
-   hi x, y, z, which must contain the frustum; zeroed here) and writes the marked block coordinates in
-   ascending (x, y, z) order to coords [cap, 3] and their bounds to out_bounds[6]; returns their
-   number (more than cap: only cap written). */
-int64_t sr_tsdf_touched_blocks(const float *dpad, int S, int H, int W, const double *P, const int64_t *grid,
-                               uint8_t *mark, int64_t *coords, int64_t cap, int64_t *out_bounds)
-{
-    sr_alloc_par q;
-    sr_par(P, &q);
-    const int64_t nx = grid[3] - grid[0] + 1, ny = grid[4] - grid[1] + 1, nz = grid[5] - grid[2] + 1;
-    memset(mark, 0, (size_t)(nx * ny * nz));
-    sr_mark_ctx m = {mark, {grid[0], grid[1], grid[2]}, {grid[3], grid[4], grid[5]}, ny, nz,
-                     {INT64_MAX, INT64_MAX, INT64_MAX}, {INT64_MIN, INT64_MIN, INT64_MIN}, 0};
-    sr_boxes(dpad, S, H, W, &q, sr_mark_cb, &m);
-    if (m.n == 0) return 0;
-    int64_t n = 0;
-    for (int64_t x = m.lo[0]; x <= m.hi[0]; ++x)
-        for (int64_t y = m.lo[1]; y <= m.hi[1]; ++y) {
-            const uint8_t *row = mark + ((x - grid[0]) * ny + (y - grid[1])) * nz - grid[2];
-            for (int64_t z = m.lo[2]; z <= m.hi[2]; ++z) {
-                if (!row[z]) continue;
-                if (n < cap) { coords[3 * n] = x; coords[3 * n + 1] = y; coords[3 * n + 2] = z; }
-                ++n;
-            }
-        }
-    for (int i = 0; i < 3; ++i) { out_bounds[i] = m.lo[i]; out_bounds[3 + i] = m.hi[i]; }
-    return n;
-}
-"""
-
-
+# CPU kernels (simplerecon.core.native, source simplerecon/core/kernels/tsdf.c), used when a C
+# compiler is available: the per-voxel update as one vectorised loop with the same float32 arithmetic
+# as ``_update_blocks`` (official rule, nearest pixel; without its ~40 tensor passes), and block
+# allocation with the boxes of ``_touched_blocks``. Both give bit-identical volumes to the tensor ops
+# (tests/fusion/test_tsdf.py).
 _KERNEL_FLAGS = ["-ffp-contract=off", "-fno-trapping-math", "-mprefer-vector-width=512"]
 
 
-def _update_kernel():
+def _update_kernel() -> Callable | None:
     """ctypes function of the C voxel update, or None (no compiler, disabled)."""
-    import ctypes
-
     vp, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-    return load_kernel(
-        "tsdf",
-        _KERNEL_SRC,
+    return load_kernel_file(
+        "tsdf.c",
         "sr_tsdf_update",
         [vp, vp, vp, vp, vp, vp, vp, i, i, i, f, f, f, i, i, vp],
         extra_flags=_KERNEL_FLAGS,
     )
 
 
-def _alloc_kernel():
+def _alloc_kernel() -> Callable | None:
     """ctypes function of the C block allocation (touched blocks of a frame), or None."""
-    import ctypes
-
     vp, i, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
-    fn = load_kernel(
-        "tsdf", _KERNEL_SRC, "sr_tsdf_touched_blocks", [vp, i, i, i, vp, vp, vp, vp, i64, vp], extra_flags=_KERNEL_FLAGS
+    return load_kernel_file(
+        "tsdf.c",
+        "sr_tsdf_touched_blocks",
+        [vp, i, i, i, vp, vp, vp, vp, i64, vp],
+        extra_flags=_KERNEL_FLAGS,
+        restype=i64,
     )
-    if fn is not None:
-        fn.restype = i64
-    return fn
 
 
 class TorchTSDFVolume:
@@ -292,6 +94,11 @@ class TorchTSDFVolume:
         block_resolution: voxels per block edge.
         device: torch device ("cpu", "cuda", ...).
         initial_blocks: initial slot capacity (grows by doubling).
+        serial_bookkeeping: opt-in (CPU): ``integrate`` runs the per-frame bookkeeping (many small
+            tensor ops) with torch set to one thread and the voxel update with the caller's thread
+            count, restoring it on return. That changes a process-wide setting during the call;
+            it pays off with busy-waiting OpenMP threads on a loaded CPU or for the tensor-op
+            update (no C compiler). Default False: torch's thread settings are never touched.
     """
 
     def __init__(
@@ -302,6 +109,7 @@ class TorchTSDFVolume:
         block_resolution: int = 8,
         device: str | torch.device = "cpu",
         initial_blocks: int = 1024,
+        serial_bookkeeping: bool = False,
     ) -> None:
         self.voxel_size = float(voxel_size)
         self.trunc = float(trunc_voxels) * self.voxel_size
@@ -355,10 +163,12 @@ class TorchTSDFVolume:
         # kernel_parallel_voxels voxels per frame.
         self.use_kernel = True
         self.kernel_parallel_voxels = 1 << 16
+        self.serial_bookkeeping = bool(serial_bookkeeping)
 
     # ------------------------------------------------------------------ storage
     @property
     def capacity(self) -> int:
+        """Allocated block slots (used and free)."""
         return self.tw.shape[0]
 
     def _set_tw(self, tw: torch.Tensor) -> None:
@@ -480,7 +290,7 @@ class TorchTSDFVolume:
         if lo is None:
             lo, hi = coords.amin(0).tolist(), coords.amax(0).tolist()
         if max(max(abs(v) for v in lo), max(abs(v) for v in hi)) >= MAX_BLOCK_COORD:
-            raise ValueError("TSDF block coordinates out of range: points are too far from the world origin")
+            raise UserError("TSDF block coordinates out of range: points are too far from the world origin")
         self._fit_grid(lo, hi)
         slots = self._lookup_coords(coords, in_grid=True)
         missing = torch.nonzero(slots < 0).squeeze(1)
@@ -673,42 +483,60 @@ class TorchTSDFVolume:
         cst[:, 4], cst[:, 5] = kunit, kunit * self.trunc + slack
         cst[:, 6], cst[:, 7] = kunit * st, kunit * st * self.trunc + slack
         cst = torch.as_tensor(cst, dtype=torch.float32, device=dev)
+        boxes = self._tile_boxes(dpad, H, W, st, cst) if st > 1 else self._pixel_boxes(dpad, H, W, rays, cst)
+        if boxes is None:
+            return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
+        return self._blocks_in_boxes(*boxes)
+
+    def _pixel_boxes(self, dpad: torch.Tensor, H: int, W: int, rays: torch.Tensor, cst: torch.Tensor):
+        """Block boxes ``lo``, ``hi`` [3, H*W] of every pixel's band and its validity (0/1 float [H*W]),
+        or None when no depth is valid. ``cst``: the per-frame constants of ``_touched_blocks``."""
+        depth = dpad[1 : H + 1, 1 : W + 1].reshape(-1)  # (a copy)
+        valid = torch.lt(depth.abs(), self.max_depth, out=self._ws("vp", depth.shape))
+        if not bool(valid.amax() > 0):
+            return None
+        depth.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped later)
+        lo, hi = self._boxes(cst[:, :3], cst[:, 3:4], rays, depth, None, depth, cst[:, 4:5], cst[:, 5:6], "p")
+        return lo, hi, valid
+
+    def _tile_boxes(self, dpad: torch.Tensor, H: int, W: int, st: int, cst: torch.Tensor):
+        """Block boxes ``lo``, ``hi`` [3, N] of the st x st pixel tiles (tiles whose box spans more
+        than 2 blocks on an axis replaced by boxes of their pixels) and their validity (0/1 float
+        [N]), or None when no depth is valid. ``cst``: the per-frame constants of ``_touched_blocks``."""
         A, c = cst[:, :3], cst[:, 3:4]
-        if st > 1:
-            th, tw = -(-H // st), -(-W // st)
-            reg = dpad[1 : 1 + th * st, 1 : 1 + tw * st]  # outside the image: no depth
-            # (rows first: contiguous reductions, much faster than one over both tile axes)
-            dmax = reg.view(th, st, tw * st).amax(1).view(th * tw, st).amax(1)
-            dabs = torch.abs(reg, out=self._ws("dabs", (th * st, tw * st)))  # no depth -> huge
-            dmin = dabs.view(th, st, tw * st).amin(1).view(th * tw, st).amin(1)  # min valid depth
-            # valid tile: holds a depth in (0, max_depth) (no depth: 1e9, far: >= max_depth)
-            valid = torch.lt(dmin, self.max_depth, out=self._ws("valid_t", (th * tw,)))
-            if not bool(valid.amax() > 0):
-                return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
-            dmax.clamp_(0.0, self.max_depth).mul_(valid)  # >= the largest valid depth
-            dmin.clamp_(max=self.max_depth).mul_(valid)  # (no inf * 0)
-            half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
-            dc = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
-            half.add_(self.trunc)
-            lo, hi = self._boxes(A, c, self._tile_rays(st, H, W), dc, half, dmax, cst[:, 6:7], cst[:, 7:8], "t")
-            coarse = torch.nonzero(torch.sub(hi, lo).amax(0).mul_(valid) > 1).squeeze(1)
-            if coarse.numel():
-                # Redo those tiles pixel by pixel (pixels past the image edge have no depth).
-                dp = dpad.view(-1).index_select(0, self._tile_pmap.index_select(0, coarse).view(-1))
-                vp = torch.lt(dp.abs(), self.max_depth, out=self._ws("vp", dp.shape))
-                dp.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped below)
-                rp = self._tile_prays.index_select(1, coarse).view(3, -1)
-                lo_p, hi_p = self._boxes(A, c, rp, dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
-                valid.index_fill_(0, coarse, 0.0)
-                lo, hi = torch.cat([lo, lo_p], 1), torch.cat([hi, hi_p], 1)
-                valid = torch.cat([valid, vp])
-        else:
-            depth = dpad[1 : H + 1, 1 : W + 1].reshape(-1)  # (a copy)
-            valid = torch.lt(depth.abs(), self.max_depth, out=self._ws("vp", depth.shape))
-            if not bool(valid.amax() > 0):
-                return torch.empty((0, 3), dtype=torch.int64, device=dev), None, None
-            depth.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped below)
-            lo, hi = self._boxes(A, c, rays, depth, None, depth, cst[:, 4:5], cst[:, 5:6], "p")
+        th, tw = -(-H // st), -(-W // st)
+        reg = dpad[1 : 1 + th * st, 1 : 1 + tw * st]  # outside the image: no depth
+        # (rows first: contiguous reductions, much faster than one over both tile axes)
+        dmax = reg.view(th, st, tw * st).amax(1).view(th * tw, st).amax(1)
+        dabs = torch.abs(reg, out=self._ws("dabs", (th * st, tw * st)))  # no depth -> huge
+        dmin = dabs.view(th, st, tw * st).amin(1).view(th * tw, st).amin(1)  # min valid depth
+        # valid tile: holds a depth in (0, max_depth) (no depth: 1e9, far: >= max_depth)
+        valid = torch.lt(dmin, self.max_depth, out=self._ws("valid_t", (th * tw,)))
+        if not bool(valid.amax() > 0):
+            return None
+        dmax.clamp_(0.0, self.max_depth).mul_(valid)  # >= the largest valid depth
+        dmin.clamp_(max=self.max_depth).mul_(valid)  # (no inf * 0)
+        half = torch.sub(dmax, dmin).mul_(0.5)  # half depth range (0 for invalid tiles)
+        dc = dmin.add_(half)  # tile centre depth (0 for invalid tiles)
+        half.add_(self.trunc)
+        lo, hi = self._boxes(A, c, self._tile_rays(st, H, W), dc, half, dmax, cst[:, 6:7], cst[:, 7:8], "t")
+        coarse = torch.nonzero(torch.sub(hi, lo).amax(0).mul_(valid) > 1).squeeze(1)
+        if coarse.numel():
+            # Redo those tiles pixel by pixel (pixels past the image edge have no depth).
+            dp = dpad.view(-1).index_select(0, self._tile_pmap.index_select(0, coarse).view(-1))
+            vp = torch.lt(dp.abs(), self.max_depth, out=self._ws("vp", dp.shape))
+            dp.clamp_(0.0, self.max_depth)  # (invalid pixels: dumped later)
+            rp = self._tile_prays.index_select(1, coarse).view(3, -1)
+            lo_p, hi_p = self._boxes(A, c, rp, dp, None, dp, cst[:, 4:5], cst[:, 5:6], "p")
+            valid.index_fill_(0, coarse, 0.0)
+            lo, hi = torch.cat([lo, lo_p], 1), torch.cat([hi, hi_p], 1)
+            valid = torch.cat([valid, vp])
+        return lo, hi, valid
+
+    def _blocks_in_boxes(self, lo: torch.Tensor, hi: torch.Tensor, valid: torch.Tensor):
+        """Unique block coords [M, 3] (int64) of the boxes ``[lo, hi]`` [3, N] (floored block coords,
+        float) whose ``valid`` (0/1 float [N]; modified) is 1, with the boxes' per-axis bounds (lists)."""
+        dev = self.device
         N = lo.shape[1]
         # Invalid pixels sit at the camera centre (depth 0): they enlarge the box a little and are
         # sent to a dump bin below.
@@ -732,25 +560,10 @@ class TorchTSDFVolume:
         wide = torch.nonzero(span.amax(0).mul_(valid) > 1).squeeze(1)
         extra = None
         if wide.numel():
-            lo_w = lo_rel.index_select(1, wide).T.to(torch.int64)  # [Nw, 3]
-            sp_w = span.index_select(1, wide).T.to(torch.int64)
-            kw = int(sp_w.max()) + 1
-            ar = torch.arange(kw, device=dev)
-            offs = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
-            bw = (lo_w[:, None, :] + torch.minimum(offs[None], sp_w[:, None, :])).reshape(-1, 3)
-            extra = (bw[:, 0] * ny + bw[:, 1]) * nz + bw[:, 2]
+            extra = self._wide_box_cells(lo_rel, span, wide, ny, nz)
             valid.index_fill_(0, wide, 0.0)
         span.clamp_(max=1.0)  # spill bits (wide boxes are masked)
-        D = 8 * ncell  # dump bin for invalid / wide boxes
-        if D + 1 < min(_F32_EXACT, _MAX_BINS):
-            code = torch.mm(aux[0:1], ls, out=self._ws("code", (1, N)))[0]
-            code.sub_(float(D)).mul_(valid).add_(float(D))  # (code - D) valid + D
-            code_i = self._ws("code_i", (N,), torch.int64)
-            code_i.copy_(code)
-            u = torch.nonzero(torch.bincount(code_i, minlength=D + 1)[:D]).squeeze(1)
-        else:  # huge bounding box (tiny voxels): the same with int64 and sorting
-            code = (ls.to(torch.int64) * aux[0].to(torch.int64)[:, None]).sum(0)
-            u = torch.unique(code[valid > 0])
+        u = self._box_codes(aux[0], ls, valid, 8 * ncell)
         lin = ((u >> 3)[:, None] + self._corner_table(ny, nz).index_select(0, u & 7)).view(-1)
         if extra is not None:
             lin = torch.cat([lin, extra])
@@ -762,6 +575,34 @@ class TorchTSDFVolume:
         y = (idx // nz) % ny
         z = idx % nz
         return torch.stack([x, y, z], 1) + g0, gmin, gmax
+
+    def _wide_box_cells(self, lo_rel: torch.Tensor, span: torch.Tensor, wide: torch.Tensor, ny: int, nz: int):
+        """Linear cells (int64, grid of the frame's block bounds) of every block of the boxes ``wide``
+        (indices into ``lo_rel`` / ``span`` [3, N]: low block relative to the bounds, blocks spanned - 1)."""
+        lo_w = lo_rel.index_select(1, wide).T.to(torch.int64)  # [Nw, 3]
+        sp_w = span.index_select(1, wide).T.to(torch.int64)
+        kw = int(sp_w.max()) + 1
+        ar = torch.arange(kw, device=self.device)
+        offs = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
+        bw = (lo_w[:, None, :] + torch.minimum(offs[None], sp_w[:, None, :])).reshape(-1, 3)
+        return (bw[:, 0] * ny + bw[:, 1]) * nz + bw[:, 2]
+
+    def _box_codes(self, coef: torch.Tensor, ls: torch.Tensor, valid: torch.Tensor, D: int) -> torch.Tensor:
+        """Sorted unique codes (low block cell times 8 plus spill bits, int64) of the valid boxes.
+
+        ``coef`` [6]: code coefficients; ``ls`` [6, N]: low block and spill bits per box; ``D``: the
+        number of codes (invalid boxes go to a dump bin D).
+        """
+        N = ls.shape[1]
+        if D + 1 < min(_F32_EXACT, _MAX_BINS):
+            code = torch.mm(coef[None], ls, out=self._ws("code", (1, N)))[0]
+            code.sub_(float(D)).mul_(valid).add_(float(D))  # (code - D) valid + D
+            code_i = self._ws("code_i", (N,), torch.int64)
+            code_i.copy_(code)
+            return torch.nonzero(torch.bincount(code_i, minlength=D + 1)[:D]).squeeze(1)
+        # huge bounding box (tiny voxels): the same with int64 and sorting
+        code = (ls.to(torch.int64) * coef.to(torch.int64)[:, None]).sum(0)
+        return torch.unique(code[valid > 0])
 
     def _touched_blocks_native(self, fn, dpad, H: int, W: int, st: int, A, c, kunit, slack):
         """``_touched_blocks`` with the C kernel (the same boxes, in float64, marked in a byte grid
@@ -842,13 +683,14 @@ class TorchTSDFVolume:
 
         Returns:
             number of blocks touched by this frame.
+
+        Leaves torch's thread settings alone unless the volume was made with ``serial_bookkeeping=True``.
         """
-        # CPU threads: the per-frame bookkeeping is many small ops that only lose from being split
-        # across threads (each split waits for a sleeping worker), so it runs on one thread; the
-        # per-voxel update uses torch's threads when there are enough voxels to share.
         nt = torch.get_num_threads() if self.device.type == "cpu" else 1
-        if nt == 1:
-            return self._integrate(depth_hw, K_33, cam_T_world_44, color_hw3, 1)
+        if not (self.serial_bookkeeping and nt > 1):
+            return self._integrate(depth_hw, K_33, cam_T_world_44, color_hw3, nt)
+        # opt-in: the per-frame bookkeeping (many small ops) on one torch thread, the voxel update
+        # on nt (torch's thread count is process-wide: changed for the call, then restored)
         torch.set_num_threads(1)
         try:
             return self._integrate(depth_hw, K_33, cam_T_world_44, color_hw3, nt)
@@ -906,7 +748,8 @@ class TorchTSDFVolume:
         M = coords.shape[0]
         step = self.chunk_blocks
         if nt > 1 and M * off.shape[1] >= self.parallel_voxels:
-            torch.set_num_threads(nt)  # (restored by integrate)
+            if self.serial_bookkeeping:
+                torch.set_num_threads(nt)  # (restored by integrate)
             step = max(step, self.parallel_chunk_blocks)
         dflat = dpad.view(-1)
         for i in range(0, M, step):
@@ -1036,6 +879,7 @@ class TorchTSDFVolume:
         return encode_keys(self.slot_coords[idx]).cpu().numpy()
 
     def mark_all_dirty(self) -> None:
+        """Flag every allocated block as changed (the next :meth:`pop_dirty` returns them all)."""
         self.dirty[: self.n_blocks] = True
 
     def gather(self, coords_q3: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -1073,9 +917,11 @@ class TorchTSDFVolume:
         """Replace the contents with ``dump`` (blocks must use this volume's resolution)."""
         n, r = len(dump.block_coords), self.res
         if dump.tsdf.shape[1:] != (r, r, r):
-            raise ValueError(f"block resolution {dump.tsdf.shape[1:]} does not match volume ({r},)*3")
+            raise UserError(f"block resolution {dump.tsdf.shape[1:]} does not match volume ({r},)*3")
         use_kernel = self.use_kernel
-        self.__init__(self.voxel_size, self.trunc_voxels, self.max_depth, r, self.device, max(n, 1))
+        self.__init__(
+            self.voxel_size, self.trunc_voxels, self.max_depth, r, self.device, max(n, 1), self.serial_bookkeeping
+        )
         self.use_kernel = use_kernel
         coords = torch.as_tensor(np.asarray(dump.block_coords, dtype=np.int64), device=self.device)
         slots = self._allocate(coords)

@@ -18,6 +18,7 @@ unexpected keys.
 
 from __future__ import annotations
 
+import copyreg
 import json
 import os
 import pickle
@@ -27,9 +28,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
 from simplerecon.core.errors import CheckpointError
+from simplerecon.core.io import atomic_path, atomic_write_text
 from simplerecon.model.depth_model import DepthModel
+from simplerecon.model.encoders import build_image_encoder
 from simplerecon.model.presets import PRESET_ALIASES, PRESETS, ModelConfig, get_preset
 
 __all__ = [
@@ -96,7 +101,8 @@ _STAND_INS = {
 class SafeUnpickler(pickle.Unpickler):
     """Unpickler that resolves only tensor rebuilds, OrderedDict, dtypes and the stand-ins above."""
 
-    def find_class(self, module: str, name: str):
+    def find_class(self, module: str, name: str) -> Any:
+        """The allowed global ``module.name``; UnpicklingError for anything else."""
         if module == "torch._utils" and name in _TORCH_REBUILD:
             return getattr(torch._utils, name)
         if module == "collections" and name == "OrderedDict":
@@ -110,8 +116,6 @@ class SafeUnpickler(pickle.Unpickler):
         if module == "builtins" and name in ("set", "frozenset", "object"):
             return {"set": set, "frozenset": frozenset, "object": object}[name]
         if module == "copyreg" and name == "_reconstructor":
-            import copyreg
-
             return copyreg._reconstructor
         raise pickle.UnpicklingError(
             f"refusing to load global '{module}.{name}' (only tensors, OrderedDict and the official "
@@ -163,8 +167,6 @@ _ENCODER_KEYS: dict[str, dict[str, tuple]] = {}
 
 def _encoder_signature(name: str) -> dict[str, tuple]:
     if name not in _ENCODER_KEYS:
-        from simplerecon.model.encoders import build_image_encoder
-
         with torch.device("meta"):
             enc = build_image_encoder(name)
         _ENCODER_KEYS[name] = {f"encoder.{k}": tuple(v.shape) for k, v in enc.state_dict().items()}
@@ -299,8 +301,6 @@ def _strip_prefix(sd: Mapping[str, Any]) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- public API
 def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], ModelConfig | None]:
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             meta = f.metadata() or {}
@@ -401,10 +401,6 @@ def save_model(model: DepthModel, path: str | os.PathLike) -> Path:
     ``path`` ending in ``.safetensors`` is written as is; otherwise it is a folder receiving
     ``model.safetensors`` and ``config.json``. Written atomically (temp file + os.replace).
     """
-    from safetensors.torch import save_file
-
-    from simplerecon.core.io import atomic_path, atomic_write_text
-
     path = Path(path)
     folder_mode = path.suffix != ".safetensors"
     target = path / "model.safetensors" if folder_mode else path

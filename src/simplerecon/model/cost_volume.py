@@ -26,14 +26,17 @@ State-dict keys match the official ones: ``linear_ramp_1d11``, ``backprojector.p
 
 from __future__ import annotations
 
+import ctypes
 import math
+from typing import Any
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from simplerecon.core import geometry
-from simplerecon.core.native import load_kernel, run_parallel
+from simplerecon.core.errors import ConfigError, UserError
+from simplerecon.core.native import load_kernel_file, run_parallel
 
 __all__ = ["BackprojectBuffer", "ProjectBuffer", "DotProductVolume", "FeatureVolume", "mlp_input_width"]
 
@@ -66,7 +69,9 @@ class ProjectBuffer(nn.Module):
         super().__init__()
         self.register_buffer("eps", torch.full((1, 1, 1), eps))
 
-    def forward(self, points_b4n: torch.Tensor, K_b44: torch.Tensor, cam_T_world_b44: torch.Tensor):
+    def forward(
+        self, points_b4n: torch.Tensor, K_b44: torch.Tensor, cam_T_world_b44: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns pixel coords [B, 2, N] and depth z + eps [B, 1, N] (metres)."""
         return geometry.project_points(points_b4n, K_b44, cam_T_world_b44, eps=float(self.eps.flatten()[0]))
 
@@ -83,7 +88,7 @@ class _PlaneSweep(nn.Module):
     def __init__(self, height: int, width: int, num_planes: int = 64, min_depth: float = 0.25, max_depth: float = 5.0):
         super().__init__()
         if not (0 < min_depth < max_depth):
-            raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+            raise ConfigError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
         self.num_planes = num_planes
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.register_buffer("linear_ramp_1d11", torch.linspace(0, 1, num_planes).view(1, num_planes, 1, 1))
@@ -128,12 +133,12 @@ class _PlaneSweep(nn.Module):
     def _check(self, ref_feats_bchw: torch.Tensor, src_feats_bmchw: torch.Tensor) -> None:
         H, W = ref_feats_bchw.shape[-2:]
         if (H, W) != (self.height, self.width):
-            raise ValueError(
+            raise UserError(
                 f"matching features are {W}x{H} but the cost volume was built for {self.width}x{self.height}; "
                 "call model.set_image_size(...) or pass images at the model's image size"
             )
         if src_feats_bmchw.dim() != 5:
-            raise ValueError(f"source features must be [B, M, C, H, W], got {tuple(src_feats_bmchw.shape)}")
+            raise UserError(f"source features must be [B, M, C, H, W], got {tuple(src_feats_bmchw.shape)}")
 
     def _plane_points(self, ref_invK_b44, src_K_bm44, src_T_ref_bm44):
         """Per-pixel rays and projection terms for the fast path.
@@ -220,7 +225,7 @@ class DotProductVolume(_PlaneSweep):
         ref_invK_b44: torch.Tensor,
         return_mask: bool = False,
         fast: bool = True,
-    ):
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Cost volume [B, D, H, W], argmax depth [B, H, W] (metres) and ``None`` (no mask).
 
         Poses: ``src_T_ref`` = src_cam_T_ref_cam, ``ref_T_src`` = ref_cam_T_src_cam (unused here);
@@ -347,7 +352,7 @@ class FeatureVolume(_PlaneSweep):
         ref_invK_b44: torch.Tensor,
         return_mask: bool = False,
         fast: bool = True,
-    ):
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Cost volume [B, D, H, W] (higher = more likely), argmax depth [B, H, W] (m), mask [B, H, W] | None.
 
         ``src_T_ref_bm44`` = src_cam_T_ref_cam, ``ref_T_src_bm44`` = ref_cam_T_src_cam (source pose in the
@@ -356,7 +361,7 @@ class FeatureVolume(_PlaneSweep):
         self._check(ref_feats_bchw, src_feats_bmchw)
         B, M, C, H, W = src_feats_bmchw.shape
         if M != self.num_sources or C != self.matching_dim:
-            raise ValueError(
+            raise UserError(
                 f"this feature volume expects {self.num_sources} sources with {self.matching_dim}-dim features, "
                 f"got {M} sources with {C}"
             )
@@ -430,6 +435,8 @@ class FeatureVolume(_PlaneSweep):
     def _forward_fast(
         self, ref_feats_bchw, src_feats_bmchw, src_T_ref_bm44, ref_T_src_bm44, src_K_bm44, ref_invK_b44, return_mask
     ):
+        """Fast path of :meth:`forward` (no autograd): chunks of planes, first MLP layer split into the
+        plane-constant part (once per pixel) and the per-plane part, GEMMs into reused buffers."""
         B, M, C, H, W = src_feats_bmchw.shape
         N = H * W
         dev = ref_feats_bchw.device
@@ -446,29 +453,8 @@ class FeatureVolume(_PlaneSweep):
         # compute dtype: float32, or the autocast dtype (the GEMMs below use out= buffers, which
         # autocast does not cast, so cast explicitly)
         cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else torch.float32
-        H1, Fv = W_var.shape
-        W_var_c = W_var.to(cdt)
-        # deeper layers: bias folded into the GEMM through a constant row of ones in the input buffer
-        later = []
-        for layer in list(self.mlp.net)[1:]:
-            if isinstance(layer, nn.Linear):
-                later.append(("lin", torch.cat([layer.weight, layer.bias[:, None]], 1).to(cdt)))
-            else:
-                later.append(("act", layer.negative_slope))
-        o_mask, o_z, o_dot, o_ang, o_ray = M * C, M * C + M, M * C + 2 * M, M * C + 3 * M, M * C + 4 * M
-        bufs: dict[int, list[torch.Tensor]] = {}
-
-        def buffers(Dc: int) -> list[torch.Tensor]:
-            if Dc not in bufs:
-                widths = [H1] + [w.shape[0] for kind, w in later if kind == "lin"][:-1]
-                bl = []
-                for wdt in widths:
-                    buf = torch.empty(wdt + 1, Dc * N, device=dev, dtype=cdt)
-                    buf[-1] = 1
-                    bl.append(buf)
-                bufs[Dc] = bl
-            return bufs[Dc]
-
+        mlp = _ChunkedMLP(self.mlp, W_var, dev, cdt)
+        H1 = mlp.H1
         costs, masks = [], []
         for b in range(B):
             Dmax = min(self.chunk_planes, self.num_planes)
@@ -477,49 +463,11 @@ class FeatureVolume(_PlaneSweep):
             for s in range(0, self.num_planes, self.chunk_planes):
                 d_c = planes[s : s + self.chunk_planes]
                 Dc = d_c.numel()
-                dd = d_c.view(1, Dc, 1)
-                var = torch.empty(Fv, Dc, N, device=dev, dtype=cdt)
-                warped, ze, u, v = self._sample_chunk(src_feats_bmchw[b], A[b], t[b], d_c)
-                var[: M * C].view(M, C, Dc, N).copy_(warped)
-                m = ze > 0
-                var[o_mask:o_z].copy_(m)
-                var[o_z:o_dot].copy_(ze)
-                # dot product over channels as C fused multiply-adds on [M, Dc, N] slices (a strided
-                # reduction over dim 1 of a broadcast product is ~5x slower on CPU)
-                dot = var[o_dot:o_ang] if cdt == torch.float32 else torch.empty(M, Dc, N, device=dev)
-                torch.mul(warped[:, 0], ref[b, 0], out=dot)
-                for c in range(1, C):
-                    dot.addcmul_(warped[:, c], ref[b, c])
-                dot.mul_(m)
-                if dot.dtype != cdt:
-                    var[o_dot:o_ang].copy_(dot)
-                dx = rays[b, 0].view(1, 1, N) * dd - centres[b, :, 0].view(M, 1, 1)
-                dy = rays[b, 1].view(1, 1, N) * dd - centres[b, :, 1].view(M, 1, 1)
-                dz = rays[b, 2].view(1, 1, N) * dd - centres[b, :, 2].view(M, 1, 1)
-                invn = (dx * dx + dy * dy + dz * dz).sqrt_().clamp_(min=1e-12).reciprocal_()
-                srays = var[o_ray : o_ray + 3 * M].view(M, 3, Dc, N)
-                srays[:, 0].copy_(dx.mul_(invn))
-                srays[:, 1].copy_(dy.mul_(invn))
-                srays[:, 2].copy_(dz.mul_(invn))
-                var[o_ang:o_ray].copy_((dd * rnorm[b].view(1, 1, N) - rdotc[b].view(M, 1, N)).mul_(invn))
-                var[-1].copy_(d_c.view(Dc, 1).expand(Dc, N))
+                var, ze, u, v = self._chunk_inputs(
+                    src_feats_bmchw[b], ref[b], A[b], t[b], rays[b], rnorm[b], centres[b], rdotc[b], d_c, mlp
+                )
                 hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
-                bl = buffers(Dc)
-                h = bl[0][:H1]
-                torch.addmm(hc, W_var_c, var.view(Fv, Dc * N), out=h)
-                li = 0
-                for kind, w in later:
-                    if kind == "act":
-                        F.leaky_relu_(h, w)
-                        continue
-                    li += 1
-                    src_buf = bl[li - 1]
-                    if li < len(bl):
-                        h = bl[li][: w.shape[0]]
-                        torch.mm(w, src_buf, out=h)
-                    else:
-                        h = torch.mm(w, src_buf)
-                chunks.append(h.view(Dc, N).float())
+                chunks.append(mlp(hc, var).view(Dc, N).float())
             costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
             if return_mask:
                 masks.append(self._overall_mask_b(u[:, -1], v[:, -1], ze[:, -1]))
@@ -527,90 +475,113 @@ class FeatureVolume(_PlaneSweep):
         mask = torch.stack(masks, 0) if return_mask else None
         return cost, self._finish(cost), mask
 
+    def _chunk_inputs(self, feats_mchw, ref_cn, A_m3n, t_m31, rays_3n, rnorm_n, centres_m3, rdotc_mn, d_c, mlp):
+        """Per-plane MLP inputs of one batch element for a chunk of planes ``d_c`` [Dc] (metres).
+
+        Returns ``var`` [Fv, Dc, N] in the fast layout (warped features, mask, z, dot, angle, source
+        rays, plane depth; dtype ``mlp.dtype``) and the chunk's source z + eps and pixel coords u, v
+        [M, Dc, N] (for the mask).
+        """
+        M, C = feats_mchw.shape[:2]
+        N = ref_cn.shape[1]
+        Dc = d_c.numel()
+        dev, cdt = ref_cn.device, mlp.dtype
+        dd = d_c.view(1, Dc, 1)
+        o_mask, o_z, o_dot, o_ang, o_ray = M * C, M * C + M, M * C + 2 * M, M * C + 3 * M, M * C + 4 * M
+        var = torch.empty(mlp.Fv, Dc, N, device=dev, dtype=cdt)
+        warped, ze, u, v = self._sample_chunk(feats_mchw, A_m3n, t_m31, d_c)
+        var[: M * C].view(M, C, Dc, N).copy_(warped)
+        m = ze > 0
+        var[o_mask:o_z].copy_(m)
+        var[o_z:o_dot].copy_(ze)
+        # dot product over channels as C fused multiply-adds on [M, Dc, N] slices (a strided
+        # reduction over dim 1 of a broadcast product is ~5x slower on CPU)
+        dot = var[o_dot:o_ang] if cdt == torch.float32 else torch.empty(M, Dc, N, device=dev)
+        torch.mul(warped[:, 0], ref_cn[0], out=dot)
+        for c in range(1, C):
+            dot.addcmul_(warped[:, c], ref_cn[c])
+        dot.mul_(m)
+        if dot.dtype != cdt:
+            var[o_dot:o_ang].copy_(dot)
+        dx = rays_3n[0].view(1, 1, N) * dd - centres_m3[:, 0].view(M, 1, 1)
+        dy = rays_3n[1].view(1, 1, N) * dd - centres_m3[:, 1].view(M, 1, 1)
+        dz = rays_3n[2].view(1, 1, N) * dd - centres_m3[:, 2].view(M, 1, 1)
+        invn = (dx * dx + dy * dy + dz * dz).sqrt_().clamp_(min=1e-12).reciprocal_()
+        srays = var[o_ray : o_ray + 3 * M].view(M, 3, Dc, N)
+        srays[:, 0].copy_(dx.mul_(invn))
+        srays[:, 1].copy_(dy.mul_(invn))
+        srays[:, 2].copy_(dz.mul_(invn))
+        var[o_ang:o_ray].copy_((dd * rnorm_n.view(1, 1, N) - rdotc_mn.view(M, 1, N)).mul_(invn))
+        var[-1].copy_(d_c.view(Dc, 1).expand(Dc, N))
+        return var, ze, u, v
+
+
+class _ChunkedMLP:
+    """The volume MLP on chunks of planes with GEMMs into reused buffers (fast path, no autograd).
+
+    First layer: ``W_var`` (per-plane input channels) times the chunk's inputs, added to the
+    precomputed plane-constant part; deeper layers: bias folded into the GEMM through a constant row
+    of ones in each input buffer. ``dtype``: the compute dtype (float32 or the autocast dtype).
+    """
+
+    def __init__(self, mlp: _MLP, W_var: torch.Tensor, device: torch.device, dtype: torch.dtype):
+        self.dtype, self.device = dtype, device
+        self.H1, self.Fv = W_var.shape
+        self.W_var = W_var.to(dtype)
+        self.later: list[tuple[str, Any]] = []
+        for layer in list(mlp.net)[1:]:
+            if isinstance(layer, nn.Linear):
+                self.later.append(("lin", torch.cat([layer.weight, layer.bias[:, None]], 1).to(dtype)))
+            else:
+                self.later.append(("act", layer.negative_slope))
+        self._bufs: dict[int, list[torch.Tensor]] = {}
+
+    def _buffers(self, cols: int) -> list[torch.Tensor]:
+        """Input buffers [width + 1, cols] of the layers after the first (last row: ones), per chunk width."""
+        if cols not in self._bufs:
+            widths = [self.H1] + [w.shape[0] for kind, w in self.later if kind == "lin"][:-1]
+            bl = []
+            for wdt in widths:
+                buf = torch.empty(wdt + 1, cols, device=self.device, dtype=self.dtype)
+                buf[-1] = 1
+                bl.append(buf)
+            self._bufs[cols] = bl
+        return self._bufs[cols]
+
+    def __call__(self, hc: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+        """MLP output [1, cols] of the first-layer constant part ``hc`` [H1, cols] and inputs ``var`` [Fv, ...]."""
+        cols = hc.shape[1]
+        bl = self._buffers(cols)
+        h = bl[0][: self.H1]
+        torch.addmm(hc, self.W_var, var.view(self.Fv, cols), out=h)
+        li = 0
+        for kind, w in self.later:
+            if kind == "act":
+                F.leaky_relu_(h, w)
+                continue
+            li += 1
+            src_buf = bl[li - 1]
+            if li < len(bl):
+                h = bl[li][: w.shape[0]]
+                torch.mm(w, src_buf, out=h)
+            else:
+                h = torch.mm(w, src_buf)
+        return h
+
 
 # ---------------------------------------------------------------------------------------------
 # Fused dot-product warp kernel (CPU): bilinear warp of channels-last source features, dot product
 # with the reference features, source mask and sum over sources in one pass, so the sampled features
-# are never materialised. Plain C compiled once with the system C compiler and loaded with ctypes
-# (:mod:`simplerecon.core.native`); without a compiler (or with SIMPLERECON_NO_CKERNEL=1) the torch
-# implementation is used.
-
-_DOT_KERNEL_SRC = r"""
-#include <math.h>
-#include <string.h>
-
-/* NC channels as NV vectors of 16 floats (GCC/clang vector extension: AVX-512 registers where
-   available, split into narrower ones otherwise); NC must be a multiple of 16. */
-#define NV (NC / 16)
-typedef float v16 __attribute__((vector_size(64)));
-typedef float v16u __attribute__((vector_size(64), aligned(4)));
-
-/* feats [M, H, W, NC] float (channels-last per source), ref [N, NC] float (N = H*W),
-   A [N, M, 3] double (P[:3,:3] . ray of pixel n for source k), t [M, 3] double (P[:3,3]),
-   planes [D] double. For the planes d = d0, d0 + dstep, ... < D writes cost[d, n] (float [D, N]) =
-   sum_k [z_k + eps > 0] <ref[n], bilinear_k(u - 0.5, v - 0.5)> with zero padding (grid_sample,
-   align_corners=False); (u, v, z) = d A + t projected as in geometry.project_points, in double. */
-void sr_dot_volume(const float *feats, const float *ref, const double *A, const double *t,
-                   const double *planes, int M, int H, int W, int D, int d0, int dstep, double eps,
-                   float *cost)
-{
-    const long N = (long)H * W;
-    for (int d = d0; d < D; d += dstep) {
-        const double dd = planes[d];
-        float *out = cost + (long)d * N;
-        for (long n = 0; n < N; ++n) {
-            const double *a = A + n * 3 * M;
-            v16 acc[NV];
-            for (int j = 0; j < NV; ++j) acc[j] = (v16){0};
-            int any = 0;
-            for (int k = 0; k < M; ++k, a += 3) {
-                const double cz = dd * a[2] + t[3 * k + 2];
-                const double ze = cz + eps;
-                if (!(ze > 0.0)) continue; /* source mask: point behind the source camera */
-                const double cx = dd * a[0] + t[3 * k], cy = dd * a[1] + t[3 * k + 1];
-                double u = cx, v = cy;
-                if (fabs(cz) > eps) { const double r = 1.0 / ze; u = cx * r; v = cy * r; }
-                const double ix = u - 0.5, iy = v - 0.5;
-                if (!(ix > -1.0 && ix < (double)W && iy > -1.0 && iy < (double)H)) continue;
-                const double fx = floor(ix), fy = floor(iy);
-                const int x0 = (int)fx, y0 = (int)fy;
-                const float wx1 = (float)(ix - fx), wy1 = (float)(iy - fy);
-                const float wx0 = 1.0f - wx1, wy0 = 1.0f - wy1;
-                const float *f = feats + (long)k * N * NC;
-                const int xa = x0 >= 0, xb = x0 + 1 < W;
-                if (y0 >= 0) {
-                    const float *p = f + ((long)y0 * W + x0) * NC;
-                    if (xa) for (int j = 0; j < NV; ++j) acc[j] += (wy0 * wx0) * *(const v16u *)(p + 16 * j);
-                    if (xb) for (int j = 0; j < NV; ++j) acc[j] += (wy0 * wx1) * *(const v16u *)(p + NC + 16 * j);
-                }
-                if (y0 + 1 < H) {
-                    const float *p = f + ((long)(y0 + 1) * W + x0) * NC;
-                    if (xa) for (int j = 0; j < NV; ++j) acc[j] += (wy1 * wx0) * *(const v16u *)(p + 16 * j);
-                    if (xb) for (int j = 0; j < NV; ++j) acc[j] += (wy1 * wx1) * *(const v16u *)(p + NC + 16 * j);
-                }
-                any = 1;
-            }
-            float s = 0.0f;
-            if (any) {
-                v16 prod = acc[0] * *(const v16u *)(ref + n * NC);
-                for (int j = 1; j < NV; ++j) prod += acc[j] * *(const v16u *)(ref + n * NC + 16 * j);
-                for (int c = 0; c < 16; ++c) s += prod[c];
-            }
-            out[n] = s;
-        }
-    }
-}
-"""
+# are never materialised. Plain C (``simplerecon/core/kernels/dot_volume.c``) compiled once with the
+# system C compiler and loaded with ctypes (:mod:`simplerecon.core.native`); without a compiler (or
+# with SIMPLERECON_NO_CKERNEL=1) the torch implementation is used.
 
 
 def _load_dot_kernel(channels: int):
     """ctypes function of the fused kernel for ``channels`` feature channels, or None (no compiler, disabled)."""
-    import ctypes
-
     vp, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-    return load_kernel(
-        "dot_volume",
-        _DOT_KERNEL_SRC,
+    return load_kernel_file(
+        "dot_volume.c",
         "sr_dot_volume",
         [vp, vp, vp, vp, vp, i, i, i, i, i, i, dbl, vp],
         defines={"NC": int(channels)},
@@ -636,9 +607,9 @@ def fused_dot_volume(
     D = planes_d.numel()
     tensors = (ref_cn, src_feats_mchw, A_m3n, t_m3, planes_d)
     if any(x.device.type != "cpu" for x in tensors):
-        raise ValueError("fused_dot_volume: all tensors must be on the CPU")
+        raise UserError("fused_dot_volume: all tensors must be on the CPU")
     if tuple(ref_cn.shape) != (C, N) or tuple(A_m3n.shape) != (M, 3, N) or tuple(t_m3.shape) != (M, 3):
-        raise ValueError(
+        raise UserError(
             f"fused_dot_volume: shapes ref {tuple(ref_cn.shape)}, A {tuple(A_m3n.shape)}, t {tuple(t_m3.shape)} "
             f"do not match features {tuple(src_feats_mchw.shape)} (need [C, H*W], [M, 3, H*W], [M, 3])"
         )

@@ -12,6 +12,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from simplerecon.core.errors import ConfigError
+
 __all__ = ["BasicBlock", "double_basic_block", "CVEncoder", "DepthDecoderPP", "upsample2x"]
 
 
@@ -153,7 +155,7 @@ class CVEncoder(nn.Module):
     ):
         super().__init__()
         if len(image_channels) != 4 or len(out_channels) != 4:
-            raise ValueError("CVEncoder needs 4 image feature widths and 4 output widths")
+            raise ConfigError("CVEncoder needs 4 image feature widths and 4 output widths")
         self.out_channels = list(out_channels)
         self.convs = nn.ModuleDict()
         prev = num_planes
@@ -168,6 +170,8 @@ class CVEncoder(nn.Module):
     def forward(
         self, cost_volume_bdhw: torch.Tensor, image_feats: Sequence[torch.Tensor], fused: bool = False
     ) -> list[torch.Tensor]:
+        """Cost-volume features at 1/4, 1/8, 1/16, 1/32 of the image from the cost volume [B, D, H/4, W/4]
+        and the image features at those strides (concatenated after each downsampling stage)."""
         x = cost_volume_bdhw
         outs = []
         for i in range(4):
@@ -193,7 +197,7 @@ class DepthDecoderPP(nn.Module):
         super().__init__()
         enc, dec = list(enc_channels), list(dec_channels)
         if len(enc) != 5 or len(dec) != 4:
-            raise ValueError("DepthDecoderPP needs 5 encoder widths and 4 decoder widths")
+            raise ConfigError("DepthDecoderPP needs 5 encoder widths and 4 decoder widths")
         self.enc, self.dec = enc, dec
         self.convs = nn.ModuleDict()
         for j in range(1, 5):

@@ -29,6 +29,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from simplerecon.core import geometry
+from simplerecon.core.cache import LRUCache
+from simplerecon.core.errors import UserError
+from simplerecon.core.runtime import tune_cpu_allocator  # (re-exported: it lived here before)
 from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
 from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
 from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
@@ -69,7 +72,7 @@ def normalize_images(images_bchw_01: torch.Tensor) -> torch.Tensor:
     return (images_bchw_01.float() - mean) / std
 
 
-def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch.Tensor:
+def prepare_image(image: ImageLike, size: tuple[int, int], device: str | torch.device | None = None) -> torch.Tensor:
     """Any RGB image -> ImageNet-normalised float32 [3, h, w] at ``size`` = (w, h).
 
     Accepts uint8 [H, W, 3] (NumPy or torch), uint8 [3, H, W] tensors, or float tensors
@@ -80,11 +83,11 @@ def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch
         image = np.ascontiguousarray(image) if image.flags.writeable else np.array(image)
     t = torch.as_tensor(image)
     if t.dim() != 3:
-        raise ValueError(f"an image must be [H, W, 3] or [3, H, W], got shape {tuple(t.shape)}")
+        raise UserError(f"an image must be [H, W, 3] or [3, H, W], got shape {tuple(t.shape)}")
     if t.shape[-1] == 3 and t.shape[0] != 3:
         t = t.permute(2, 0, 1)
     elif t.shape[0] != 3:
-        raise ValueError(f"an image must have 3 colour channels, got shape {tuple(t.shape)}")
+        raise UserError(f"an image must have 3 colour channels, got shape {tuple(t.shape)}")
     if device is not None:
         t = t.to(device)
     if t.dtype == torch.uint8:
@@ -92,7 +95,7 @@ def prepare_image(image: ImageLike, size: tuple[int, int], device=None) -> torch
     elif t.is_floating_point():
         x = t.float()
     else:
-        raise ValueError(f"images must be uint8 or float in [0, 1], got {t.dtype}")
+        raise UserError(f"images must be uint8 or float in [0, 1], got {t.dtype}")
     w, h = size
     if tuple(x.shape[-2:]) != (h, w):
         x = F.interpolate(
@@ -111,7 +114,7 @@ def _K44(K: Any) -> torch.Tensor:
     if K.shape[-2:] == (4, 4):
         return K.clone()
     if K.shape[-2:] != (3, 3):
-        raise ValueError(f"intrinsics must be 3x3 or 4x4, got shape {tuple(K.shape)}")
+        raise UserError(f"intrinsics must be 3x3 or 4x4, got shape {tuple(K.shape)}")
     out = torch.zeros(*K.shape[:-2], 4, 4, dtype=torch.float64, device=K.device)
     out[..., :3, :3] = K
     out[..., 3, 3] = 1
@@ -121,9 +124,9 @@ def _K44(K: Any) -> torch.Tensor:
 def _pose44(T: Any, what: str) -> torch.Tensor:
     T = torch.as_tensor(np.asarray(T) if not isinstance(T, torch.Tensor) else T).double()
     if T.shape[-2:] != (4, 4):
-        raise ValueError(f"{what} must be 4x4 world_T_cam matrices, got shape {tuple(T.shape)}")
+        raise UserError(f"{what} must be 4x4 world_T_cam matrices, got shape {tuple(T.shape)}")
     if not torch.isfinite(T).all():
-        raise ValueError(f"{what} contains non-finite values")
+        raise UserError(f"{what} contains non-finite values")
     return T
 
 
@@ -133,15 +136,15 @@ def order_sources(ref_world_T_cam_44: Any, src_world_T_cam_m44: Any, num_sources
     Sources are sorted by ascending DVMVS pose distance (``geometry.pose_distance`` of
     ``relative_pose(ref, src)``). With fewer than ``num_sources`` the best ones are repeated
     (cyclically, then re-sorted so repeats sit next to each other), as the official loader fills
-    short tuples with repeats of chosen sources. Raises ValueError with no or too many sources.
+    short tuples with repeats of chosen sources. Raises UserError (a ValueError) with no or too many sources.
     """
     ref = _pose44(ref_world_T_cam_44, "reference pose")
     src = _pose44(src_world_T_cam_m44, "source poses")
     m = src.shape[0]
     if m < 1:
-        raise ValueError("predict needs at least one source frame")
+        raise UserError("predict needs at least one source frame")
     if m > num_sources:
-        raise ValueError(
+        raise UserError(
             f"got {m} source frames but the model takes {num_sources}; choose them first "
             "(e.g. with simplerecon.data.tuples / keyframes)"
         )
@@ -184,69 +187,15 @@ class DepthPrediction:
         )
 
 
-_ALLOCATOR_TUNED = False
-
-
-def tune_cpu_allocator(threshold_bytes: int = 1 << 30) -> bool:
-    """Let glibc's malloc serve buffers up to ``threshold_bytes`` (default 1 GiB) from its heap and keep
-    freed ones (mallopt M_MMAP_THRESHOLD / M_TRIM_THRESHOLD), instead of mapping every buffer over 32 MB
-    afresh and returning it on free. The depth network allocates many such activations per frame; each
-    fresh mapping costs page faults (~7 % of the CPU time of a 512x384 forward here) and peak memory is
-    unchanged. Process-wide and idempotent; no-op off glibc or with SIMPLERECON_NO_MALLOC_TUNING=1.
-    Returns whether the setting was applied."""
-    global _ALLOCATOR_TUNED
-    import os
-    import sys
-
-    if _ALLOCATOR_TUNED:
-        return True
-    if not sys.platform.startswith("linux") or os.environ.get("SIMPLERECON_NO_MALLOC_TUNING", "") in (
-        "1",
-        "true",
-        "yes",
-    ):
-        return False
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-        value = max(0, min(int(threshold_bytes), (1 << 31) - 1))  # mallopt takes a C int
-        ok = libc.mallopt(M_MMAP_THRESHOLD, value) == 1
-        ok = ok and libc.mallopt(M_TRIM_THRESHOLD, value) == 1
-    except (OSError, AttributeError, ctypes.ArgumentError):
-        return False
-    _ALLOCATOR_TUNED = ok
-    return ok
-
-
-class MatchingFeatureCache:
+class MatchingFeatureCache(LRUCache[torch.Tensor]):
     """Per-frame matching features for streaming reuse (a frame is encoded once, reused as a source).
 
-    ``cache.get(key)`` / ``cache.put(key, feats_chw)``; keeps the ``capacity`` most recent keys.
+    ``cache.get(key)`` (None when absent) / ``cache.put(key, feats_chw)``; keeps the ``capacity`` most
+    recently used keys (a :class:`~simplerecon.core.cache.LRUCache`).
     """
 
     def __init__(self, capacity: int = 64):
-        self.capacity = capacity
-        self._d: dict[Any, torch.Tensor] = {}
-
-    def get(self, key: Any) -> torch.Tensor | None:
-        v = self._d.pop(key, None)
-        if v is not None:
-            self._d[key] = v
-        return v
-
-    def put(self, key: Any, feats_chw: torch.Tensor) -> None:
-        self._d.pop(key, None)
-        self._d[key] = feats_chw
-        while len(self._d) > self.capacity:
-            self._d.pop(next(iter(self._d)))
-
-    def __len__(self) -> int:
-        return len(self._d)
-
-    def __contains__(self, key: Any) -> bool:
-        return key in self._d
+        super().__init__(capacity)
 
 
 class DepthModel(nn.Module):
@@ -296,6 +245,7 @@ class DepthModel(nn.Module):
 
     @property
     def device(self) -> torch.device:
+        """Device of the parameters."""
         return next(self.parameters()).device
 
     def set_image_size(self, width: int, height: int) -> None:
@@ -322,13 +272,16 @@ class DepthModel(nn.Module):
 
     def optimize_for_inference(self) -> DepthModel:
         """Store convolution weights channels-last (faster oneDNN convolutions on CPU; values unchanged)
-        and, on CPU with glibc, keep large freed buffers in the process (see :func:`tune_cpu_allocator`)."""
+        and switch to eval mode; returns the model.
+
+        Touches this model only: process-wide CPU tuning (glibc allocator, thread count) is opt-in,
+        see :func:`simplerecon.core.runtime.tune_cpu_allocator` and
+        :func:`~simplerecon.core.runtime.configure_threads`.
+        """
         if not getattr(self, "_channels_last", False):
             for mod in (self.encoder, self.matching_model, self.cost_volume_net, self.depth_decoder):
                 mod.to(memory_format=torch.channels_last)
             self._channels_last = True
-        if self.device.type == "cpu":
-            tune_cpu_allocator()
         return self.eval()
 
     # ------------------------------------------------------------------ building blocks
@@ -353,23 +306,21 @@ class DepthModel(nn.Module):
 
     def _check_inputs(self, images_bv3hw, K_bv44, world_T_cam_bv44):
         if images_bv3hw.dim() != 5 or images_bv3hw.shape[2] != 3:
-            raise ValueError(f"images must be [B, V, 3, H, W], got {tuple(images_bv3hw.shape)}")
+            raise UserError(f"images must be [B, V, 3, H, W], got {tuple(images_bv3hw.shape)}")
         B, V, _, H, W = images_bv3hw.shape
         if (W, H) != self.image_size:
-            raise ValueError(
+            raise UserError(
                 f"images are {W}x{H} but the model runs at {self.image_size[0]}x{self.image_size[1]}; resize them "
                 "(model.predict does) or call model.set_image_size(W, H)"
             )
         if V != self.config.num_views and isinstance(self.cost_volume, FeatureVolume):
-            raise ValueError(f"the {self.config.name} model takes {self.config.num_views} views, got {V}")
+            raise UserError(f"the {self.config.name} model takes {self.config.num_views} views, got {V}")
         if V < 2:
-            raise ValueError("need a reference and at least one source view")
+            raise UserError("need a reference and at least one source view")
         if K_bv44.shape[:2] != (B, V) or K_bv44.shape[-2:] not in ((4, 4), (3, 3)):
-            raise ValueError(f"K must be [B, V, 4, 4] matching images [B={B}, V={V}], got {tuple(K_bv44.shape)}")
+            raise UserError(f"K must be [B, V, 4, 4] matching images [B={B}, V={V}], got {tuple(K_bv44.shape)}")
         if tuple(world_T_cam_bv44.shape) != (B, V, 4, 4):
-            raise ValueError(
-                f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}"
-            )
+            raise UserError(f"world_T_cam must be [B, V, 4, 4] = [{B}, {V}, 4, 4], got {tuple(world_T_cam_bv44.shape)}")
 
     def prepare_geometry(
         self,
@@ -461,7 +412,7 @@ class DepthModel(nn.Module):
         else:
             feats = matching_feats_bvchw
             if feats.dim() != 5 or feats.shape[:2] != (B, V):
-                raise ValueError(f"matching_feats_bvchw must be [B={B}, V={V}, C, h, w], got {tuple(feats.shape)}")
+                raise UserError(f"matching_feats_bvchw must be [B={B}, V={V}, C, h, w], got {tuple(feats.shape)}")
 
         cost, argmax_depth, mask = self.cost_volume(
             feats[:, 0], feats[:, 1:], src_T_ref, ref_T_src, K_s1[:, 1:], ref_invK, return_mask=return_mask, fast=fast
@@ -494,9 +445,9 @@ class DepthModel(nn.Module):
             return contextlib.nullcontext()
         dtypes = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16}
         if precision not in dtypes:
-            raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
+            raise UserError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
         if device.type == "cpu" and dtypes[precision] == torch.float16:
-            raise ValueError("fp16 is only supported on CUDA; use precision='bf16' on CPU")
+            raise UserError("fp16 is only supported on CUDA; use precision='bf16' on CPU")
         return torch.autocast(device_type=device.type, dtype=dtypes[precision])
 
     def predict(
@@ -564,70 +515,36 @@ class DepthModel(nn.Module):
         """
         B = len(ref_images)
         if B == 0:
-            raise ValueError("predict_batch needs at least one reference frame")
+            raise UserError("predict_batch needs at least one reference frame")
         if not (len(ref_Ks) == len(ref_world_T_cams) == len(src_images) == len(src_Ks) == len(src_world_T_cams) == B):
-            raise ValueError("predict_batch: all per-reference arguments must have the same length")
-        dev = self.device
+            raise UserError("predict_batch: all per-reference arguments must have the same length")
         Wm, Hm = self.image_size
-        M = self.config.num_sources
-        images, Ks, poses, orders, ids = [], [], [], [], []
-        for b in range(B):
-            srcs = list(src_images[b])
-            sK = _K44(src_Ks[b])
-            sT = _pose44(src_world_T_cams[b], "source poses")
-            if sK.dim() == 2:
-                sK = sK[None]
-            if sT.dim() == 2:
-                sT = sT[None]
-            if not (len(srcs) == sK.shape[0] == sT.shape[0]):
-                raise ValueError(
-                    f"reference {b}: {len(srcs)} source images but {sK.shape[0]} intrinsics and {sT.shape[0]} poses"
-                )
-            rK = _K44(ref_Ks[b])
-            rT = _pose44(ref_world_T_cams[b], "reference pose")
-            order = order_sources(rT, sT, M)
-            orders.append(order)
-            view_imgs = [ref_images[b]] + [srcs[i] for i in order]
-            view_K = [rK] + [sK[i] for i in order]
-            view_T = [rT] + [sT[i] for i in order]
-            if frame_ids is not None:
-                fid = list(frame_ids[b])
-                ids.append([fid[0]] + [fid[1 + i] for i in order])
-            imgs, Kb = [], []
-            for img, K in zip(view_imgs, view_K):
-                shape = img.shape
-                h, w = (shape[0], shape[1]) if shape[-1] == 3 and shape[0] != 3 else (shape[1], shape[2])
-                imgs.append(prepare_image(img, (Wm, Hm), device=dev))
-                Kb.append(geometry.scale_intrinsics(K, (w, h), (Wm, Hm)))
-            images.append(torch.stack(imgs))
-            Ks.append(torch.stack(Kb))
-            poses.append(torch.stack(view_T))
-        images_bv3hw = torch.stack(images)
-        K_bv44 = torch.stack(Ks)
-        T_bv44 = torch.stack(poses)
+        views = [
+            self._tuple_views(
+                b,
+                ref_images[b],
+                ref_Ks[b],
+                ref_world_T_cams[b],
+                src_images[b],
+                src_Ks[b],
+                src_world_T_cams[b],
+                None if frame_ids is None else frame_ids[b],
+            )
+            for b in range(B)
+        ]
+        images_bv3hw = torch.stack([v[0] for v in views])
+        K_bv44 = torch.stack([v[1] for v in views])
+        T_bv44 = torch.stack([v[2] for v in views])
+        orders = [v[3] for v in views]
+        ids = [v[4] for v in views] if frame_ids is not None else []
         if flip_average:
             images_bv3hw = torch.cat([images_bv3hw, images_bv3hw.flip(-1)])
             K_bv44 = torch.cat([K_bv44, geometry.flip_K(K_bv44, Wm)])
             T_bv44 = torch.cat([T_bv44, geometry.flip_pose(T_bv44)])
             if ids:
                 ids = ids + [[("flipped", f) for f in row] for row in ids]
-
-        if fast:
-            self.optimize_for_inference()
-        with torch.inference_mode():
-            feats = None
-            if feature_cache is not None and frame_ids is not None:
-                feats = self._cached_features(images_bv3hw, ids, feature_cache, fast)
-            with self._autocast(precision, dev):
-                out = self.forward(
-                    images_bv3hw,
-                    K_bv44.float().to(dev),
-                    T_bv44.float().to(dev),
-                    cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
-                    matching_feats_bvchw=feats,
-                    fast=fast,
-                    return_mask=True,
-                )
+        cache = feature_cache if frame_ids is not None else None
+        out = self._predict_forward(images_bv3hw, K_bv44, T_bv44, ids, cache, precision, fast)
         K_out = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 2, Hm // 2))
         K_arg = geometry.scale_intrinsics(K_bv44[:B, 0, :3, :3], (Wm, Hm), (Wm // 4, Hm // 4))
         mask = out["mask"]
@@ -643,6 +560,83 @@ class DepthModel(nn.Module):
             source_order=orders,
             outputs=out,
         )
+
+    def _tuple_views(
+        self,
+        b: int,
+        ref_image: ImageLike,
+        ref_K: Any,
+        ref_world_T_cam: Any,
+        src_images: Sequence[ImageLike],
+        src_Ks: Any,
+        src_world_T_cams: Any,
+        frame_ids: Sequence[Any] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int], list[Any] | None]:
+        """Network inputs of reference ``b`` and its sources: views in the model's order (reference first).
+
+        Returns images [V, 3, h, w] (ImageNet-normalised, at the model's size, on the model's device),
+        intrinsics [V, 4, 4] (float64, pixels at the model's size), world_T_cam poses [V, 4, 4]
+        (float64, metres), the source order used and the frame ids in that order (None without ids).
+        """
+        Wm, Hm = self.image_size
+        srcs = list(src_images)
+        sK = _K44(src_Ks)
+        sT = _pose44(src_world_T_cams, "source poses")
+        if sK.dim() == 2:
+            sK = sK[None]
+        if sT.dim() == 2:
+            sT = sT[None]
+        if not (len(srcs) == sK.shape[0] == sT.shape[0]):
+            raise UserError(
+                f"reference {b}: {len(srcs)} source images but {sK.shape[0]} intrinsics and {sT.shape[0]} poses"
+            )
+        rK = _K44(ref_K)
+        rT = _pose44(ref_world_T_cam, "reference pose")
+        order = order_sources(rT, sT, self.config.num_sources)
+        view_imgs = [ref_image] + [srcs[i] for i in order]
+        view_K = [rK] + [sK[i] for i in order]
+        view_T = [rT] + [sT[i] for i in order]
+        ids = None
+        if frame_ids is not None:
+            fid = list(frame_ids)
+            ids = [fid[0]] + [fid[1 + i] for i in order]
+        imgs, Kb = [], []
+        for img, K in zip(view_imgs, view_K):
+            shape = img.shape
+            h, w = (shape[0], shape[1]) if shape[-1] == 3 and shape[0] != 3 else (shape[1], shape[2])
+            imgs.append(prepare_image(img, (Wm, Hm), device=self.device))
+            Kb.append(geometry.scale_intrinsics(K, (w, h), (Wm, Hm)))
+        return torch.stack(imgs), torch.stack(Kb), torch.stack(view_T), order, ids
+
+    def _predict_forward(
+        self,
+        images_bv3hw: torch.Tensor,
+        K_bv44: torch.Tensor,
+        T_bv44: torch.Tensor,
+        ids: list,
+        feature_cache: MatchingFeatureCache | None,
+        precision: str,
+        fast: bool,
+    ) -> dict[str, torch.Tensor | None]:
+        """The forward of :meth:`predict_batch` under inference mode (and autocast for ``precision``),
+        with matching features from ``feature_cache`` (keyed by ``ids``) when one is given."""
+        dev = self.device
+        if fast:
+            self.optimize_for_inference()
+        with torch.inference_mode():
+            feats = None
+            if feature_cache is not None:
+                feats = self._cached_features(images_bv3hw, ids, feature_cache, fast)
+            with self._autocast(precision, dev):
+                return self.forward(
+                    images_bv3hw,
+                    K_bv44.float().to(dev),
+                    T_bv44.float().to(dev),
+                    cam_T_world_bv44=geometry.invert_pose(T_bv44).float().to(dev),
+                    matching_feats_bvchw=feats,
+                    fast=fast,
+                    return_mask=True,
+                )
 
     def _cached_features(self, images_bv3hw, ids, cache: MatchingFeatureCache, fast: bool) -> torch.Tensor:
         B, V = images_bv3hw.shape[:2]

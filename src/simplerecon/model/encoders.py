@@ -10,9 +10,13 @@
 
 from __future__ import annotations
 
+import timm
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from simplerecon.core.errors import ConfigError
+from simplerecon.model.decoder import _can_fuse
 
 __all__ = ["BlurPool", "ResNetBasicBlock", "MatchingEncoder", "build_image_encoder"]
 
@@ -30,7 +34,7 @@ class BlurPool(nn.Module):
     def __init__(self, channels: int, filt_size: int = 4, stride: int = 2):
         super().__init__()
         if filt_size not in self._BINOMIAL:
-            raise ValueError(f"BlurPool filt_size must be one of {sorted(self._BINOMIAL)}, got {filt_size}")
+            raise ConfigError(f"BlurPool filt_size must be one of {sorted(self._BINOMIAL)}, got {filt_size}")
         self.channels = channels
         self.stride = stride
         a = torch.tensor(self._BINOMIAL[filt_size])
@@ -42,6 +46,7 @@ class BlurPool(nn.Module):
         self.pad = (lo, hi, lo, hi)
 
     def forward(self, x_bchw: torch.Tensor) -> torch.Tensor:
+        """Blurred, ``stride``-subsampled [B, C, H / stride, W / stride] (reflect padding)."""
         x = F.pad(x_bchw, self.pad, mode="reflect")
         return F.conv2d(x, self.filt.to(x.dtype), stride=self.stride, groups=x.shape[1])
 
@@ -58,6 +63,7 @@ class ResNetBasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """relu(x + bn2(conv2(relu(bn1(conv1(x)))))), same shape as ``x`` [B, C, H, W]."""
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
         return self.relu(out + x)
@@ -144,8 +150,6 @@ class MatchingEncoder(nn.Module):
         fw = self._folded()
         if x.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
-        from simplerecon.model.decoder import _can_fuse
-
         fused = _can_fuse(x)  # oneDNN convolutions with the ReLU / residual add fused in
         op = torch.ops.mkldnn._convolution_pointwise
         cl = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
@@ -227,14 +231,12 @@ def build_image_encoder(name: str = "tf_efficientnetv2_s") -> nn.Module:
     The returned module has ``num_ch_enc`` (list of 5 channel counts at strides 2..32) and
     returns a list of 5 feature maps for an image batch [B, 3, H, W].
     """
-    import timm
-
     try:
         enc = timm.create_model(name, pretrained=False, features_only=True)
     except Exception as exc:  # unknown name, old timm
-        raise ValueError(f"cannot build timm image encoder {name!r}: {exc}") from exc
+        raise ConfigError(f"cannot build timm image encoder {name!r}: {exc}") from exc
     reductions = list(enc.feature_info.reduction())
     if reductions != [2, 4, 8, 16, 32]:
-        raise ValueError(f"image encoder {name!r} must give features at strides 2..32, got {reductions}")
+        raise ConfigError(f"image encoder {name!r} must give features at strides 2..32, got {reductions}")
     enc.num_ch_enc = list(enc.feature_info.channels())
     return enc

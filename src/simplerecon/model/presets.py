@@ -15,6 +15,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from simplerecon.core.errors import ConfigError
+
 __all__ = ["ModelConfig", "PRESETS", "get_preset"]
 
 VOLUME_TYPES = ("mlp", "dot_product")
@@ -50,6 +52,7 @@ class ModelConfig:
 
     @property
     def num_sources(self) -> int:
+        """Source views per reference (``num_views - 1``)."""
         return self.num_views - 1
 
     @property
@@ -63,38 +66,44 @@ class ModelConfig:
         return self.image_width // 2, self.image_height // 2
 
     def validate(self) -> None:
+        """Raise ConfigError for a value out of range (image size, views, planes, depth range in metres, widths)."""
         if self.volume not in VOLUME_TYPES:
-            raise ValueError(f"ModelConfig.volume must be one of {VOLUME_TYPES}, got {self.volume!r}")
+            raise ConfigError(f"ModelConfig.volume must be one of {VOLUME_TYPES}, got {self.volume!r}")
         if self.image_width % 32 or self.image_height % 32 or self.image_width <= 0 or self.image_height <= 0:
-            raise ValueError(f"image size must be positive multiples of 32, got {self.image_width}x{self.image_height}")
+            raise ConfigError(
+                f"image size must be positive multiples of 32, got {self.image_width}x{self.image_height}"
+            )
         if self.num_views < 2:
-            raise ValueError(f"num_views must be >= 2 (reference + sources), got {self.num_views}")
+            raise ConfigError(f"num_views must be >= 2 (reference + sources), got {self.num_views}")
         if self.num_planes < 2:
-            raise ValueError(f"num_planes must be >= 2, got {self.num_planes}")
+            raise ConfigError(f"num_planes must be >= 2, got {self.num_planes}")
         if not (0 < self.min_depth < self.max_depth):
-            raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+            raise ConfigError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if len(self.cv_channels) != 4 or len(self.dec_channels) != 4:
-            raise ValueError("cv_channels and dec_channels need 4 entries each")
+            raise ConfigError("cv_channels and dec_channels need 4 entries each")
 
     def replace(self, **changes: Any) -> ModelConfig:
         """Copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict of the fields (tuples as lists)."""
         d = dataclasses.asdict(self)
         for k in ("mlp_hidden", "cv_channels", "dec_channels"):
             d[k] = list(d[k])
         return d
 
     def to_json(self) -> str:
+        """The fields as a JSON object (sorted keys)."""
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Config from :meth:`to_dict` output; ConfigError for unknown fields or bad values."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"unknown ModelConfig fields {unknown}")
+            raise ConfigError(f"unknown ModelConfig fields {unknown}")
         return cls(**d)
 
 
@@ -120,5 +129,5 @@ def get_preset(name: str, **overrides: Any) -> ModelConfig:
     """Preset by name (``hero``, ``dot_product``, ``lite``; official names ``hero_model`` etc. accepted)."""
     key = PRESET_ALIASES.get(name, name)
     if key not in PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
+        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[key].replace(**overrides) if overrides else PRESETS[key].replace()
