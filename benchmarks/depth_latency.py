@@ -259,7 +259,7 @@ def main() -> int:
         )
     if args.device == "cpu":
         print(
-            f"\nOfficial implementation on the project's 2-core machine (issue 4): hero {REFERENCE_CPU['hero']} s, "
+            f"\nOfficial implementation, measured earlier on a 2-core Intel Xeon (no AMX): hero {REFERENCE_CPU['hero']} s, "
             f"its fast path {REFERENCE_CPU['hero_fast_official']} s, dot-product {REFERENCE_CPU['dot_product']} s."
         )
     return 0

@@ -11,8 +11,8 @@ torch backend's voxel update is a C loop when a compiler is available (``simpler
 "torch ops" times the same backend with its tensor-op update (the path a GPU runs).
 
 ``--threads``: ``torch.set_num_threads`` (torch's intra-op threads). Open3D's kernels have their
-own OpenMP threads (compare its CPU and wall time). Linux autogroup scheduling gives each session
-an equal CPU share whatever its nice value, so while another session's job keeps the cores busy a
+own OpenMP threads (compare its CPU and wall time). Linux autogroup scheduling gives each login
+session an equal CPU share whatever its nice value, so while another job keeps the cores busy a
 second thread gets little CPU (and can make torch slower); the load average is printed.
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/fusion_speed.py [--frames 20] [--threads 1]
@@ -34,6 +34,7 @@ import trimesh
 
 from simplerecon import load_scan
 from simplerecon.core.geometry import invert_pose
+from simplerecon.core.tables import format_table
 from simplerecon.data.synthetic import generate_scan
 from simplerecon.fusion import TSDFFuser
 from simplerecon.fusion.tsdf_dense import DenseTSDFVolume
@@ -222,11 +223,7 @@ def main(argv=None) -> int:
                 ]
             )
             print("  done", rows[-1][:2], file=sys.stderr, flush=True)
-    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(cols)]
-    print("| " + " | ".join(c.ljust(w) for c, w in zip(cols, widths)) + " |")
-    print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    for row in rows:
-        print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths)) + " |")
+    print(format_table([dict(zip(cols, row)) for row in rows], cols, markdown=True))
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
     print("ms: wall time per frame; cpu ms: process CPU time per frame (all threads). 'torch ops': the torch backend")
     print("without its C voxel-update kernel (CPU only; the code path a GPU runs). torch MB / o3d MB: allocated")

@@ -8,6 +8,7 @@ import pytest
 from PIL import Image
 
 from simplerecon import load_scan as top_level_load_scan
+from simplerecon.core.errors import SimpleReconWarning
 from simplerecon.core.geometry import make_K, rotation_matrix
 from simplerecon.data.formats import detect_format, list_scans, load_scan
 from simplerecon.data.formats.sevenscenes import WORLD_ROTATION
@@ -232,6 +233,49 @@ def test_generic_pose_rows_4n_by_4_natural_order_npy_depth_per_frame_K(tmp_path)
     assert s[0].depth_scale == 1.0
     np.testing.assert_allclose(s[0].load_depth()[0], 1.5, atol=1e-6)  # f1 = third written
     assert s[2].K[0, 0] == 20.0 and s[0].K[0, 0] == 10.0
+
+
+def test_generic_images_of_other_sizes_need_their_own_intrinsics(tmp_path):
+    colors, _, poses = data(4)
+    d = write_generic(tmp_path / "g", colors, poses, K, None)
+    big = np.zeros((24, 32, 3), np.uint8)  # 32x24: same aspect ratio, twice the size
+    wide = np.zeros((12, 20, 3), np.uint8)  # 20x12: another aspect ratio
+    Image.fromarray(big).save(d / "images" / "00001.png")
+    Image.fromarray(wide).save(d / "images" / "00003.png")
+    with pytest.warns(SimpleReconWarning) as rec:
+        s = load_scan(d)
+    msg = " ".join(str(w.message) for w in rec if issubclass(w.category, SimpleReconWarning))
+    assert "2 images differ in size from the first image (16x12)" in msg
+    assert "00001 (32x24), 00003 (20x12)" in msg and "resized to 16x12" in msg
+    assert "1 of them have another aspect ratio" in msg and "intrinsics/<stem>.txt" in msg
+    assert s[1].K_size == (W, H) and s[1].load_color()[0].shape == (H, W, 3)  # behaviour unchanged
+    # per-frame intrinsics at their own size: no warning, each frame keeps its resolution
+    (d / "intrinsics").mkdir()
+    (d / "intrinsics" / "00001.txt").write_text("20 22 16 12\n")
+    (d / "intrinsics" / "00003.txt").write_text("10 11 10 6\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = load_scan(d)
+    assert s[1].K_size == (32, 24) and s[1].K[0, 0] == 20.0 and s[3].K_size == (20, 12)
+    assert s[1].load_color()[0].shape == (24, 32, 3)
+    # same-size scans read no warning at all (and a corrupt image is left to fail when it is loaded)
+    d2 = write_generic(tmp_path / "h", colors, poses, K, None)
+    (d2 / "images" / "00002.png").write_bytes(b"junk")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s2 = load_scan(d2)
+    with pytest.raises(ScanError, match="00002.png: cannot read colour image"):
+        s2[2].load_color()
+
+
+def test_generic_8bit_depth_png_is_an_error_naming_the_file(tmp_path):
+    colors, depths, poses = data(2)
+    d = write_generic(tmp_path / "g", colors, poses, K, depths)
+    Image.fromarray(np.full((H, W), 120, np.uint8)).save(d / "depth" / "00001.png")
+    s = load_scan(d)
+    np.testing.assert_allclose(s[0].load_depth()[0], 1.0, atol=1e-6)
+    with pytest.raises(ScanError, match=r"depth/00001.png: depth image is 8-bit .*depth PNGs must be 16-bit"):
+        s[1].load_depth()
 
 
 def test_generic_bad_inputs(tmp_path):

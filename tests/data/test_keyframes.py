@@ -1,7 +1,8 @@
 """DVMVS keyframe rules checked against small cases worked out by hand from the docs.
 
 Rules (protocols.md §4, official_architecture.md §13): keyframe when the combined pose distance
-to the last keyframe is >= 0.1; buffer of 30; sources = lowest penalty
+to the last keyframe is >= 0.1; buffer of 30 holding the new keyframe too (sources from the 29
+before it); sources = lowest penalty
 R² + w (t - 0.15)², w = 5 if t < 0.15 else 1; lost tracking clears the buffer.
 """
 
@@ -90,7 +91,33 @@ def test_buffer_keeps_only_the_last_n_keyframes():
     outs = [sel.push(i, at_x(0.2 * i)) for i in range(6)]
     assert all(o.is_keyframe for o in outs)
     assert sel.keyframe_ids == [3, 4, 5]
-    assert sorted(outs[5].source_ids) == [2, 3, 4]  # frames 0 and 1 were evicted
+    # the official deque(maxlen=3) holds the new keyframe too: sources from the 2 before it
+    assert sorted(outs[5].source_ids) == [3, 4]  # frames 0, 1 and 2 were evicted
+    assert sorted(outs[2].source_ids) == [0, 1]
+
+
+def circle_pose(i):
+    """Keyframe i of 31 on a circle of radius 1 m (orientation fixed): consecutive keyframes are
+    0.204 m apart and keyframe 30 comes back to 0.15 m (the optimal baseline) of keyframe 0."""
+    step = (2 * math.pi - 2 * math.asin(0.075)) / 30
+    T = np.eye(4)
+    T[0, 3], T[2, 3] = math.cos(i * step), math.sin(i * step)
+    return T
+
+
+def test_sources_come_from_the_29_keyframes_before_the_new_one():
+    # Official KeyframeBuffer: deque(maxlen=30), the new keyframe appended before its sources are
+    # chosen from buffer[:-1]. For keyframe 30, keyframe 0 (penalty 0, t = 0.15) has been evicted:
+    # the best left is keyframe 29 (t = 0.204); choosing from 30 keyframes would pick 0.
+    sel = KeyframeSelector(num_sources=1)
+    outs = [sel.push(i, circle_pose(i)) for i in range(31)]
+    assert all(o.is_keyframe for o in outs)
+    assert outs[30].source_ids == [29]
+    assert outs[29].source_ids == [28]  # buffer not full yet: keyframe 0 is still a candidate
+    assert sel.keyframe_ids == list(range(1, 31))
+    sel = KeyframeSelector(num_sources=7)
+    outs = [sel.push(i, circle_pose(i)) for i in range(31)]
+    assert outs[30].source_ids == [29, 1, 28, 2, 27, 3, 26]  # ascending distance, no 0
 
 
 @pytest.mark.parametrize("n_lost,reset", [(29, False), (30, True)])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from simplerecon.core.errors import SimpleReconWarning
 from simplerecon.core.geometry import make_K
 from simplerecon.data.scan import (
     Frame,
@@ -87,6 +88,69 @@ def test_load_depth_without_file_and_unreadable_files(tmp_path):
     f = Frame("0", bad, np.eye(3), (4, 4), np.eye(4), depth_path=rgb_depth)
     with pytest.raises(ScanError, match="one channel"):
         f.load_depth()
+
+
+def test_8bit_depth_png_is_refused_naming_the_file(tmp_path):
+    d8 = tmp_path / "depth8.png"
+    Image.fromarray(np.full((12, 16), 150, np.uint8)).save(d8)  # a visualisation, not millimetres
+    f = Frame("0", tmp_path / "c.png", make_K(10, 10, 8, 6, size4=False), (16, 12), np.eye(4), d8, 1000.0)
+    with pytest.raises(
+        ScanError, match=r"depth8.png: depth image is 8-bit .* beyond 0.255 m; depth PNGs must be 16-bit"
+    ):
+        f.load_depth()
+    with pytest.raises(ScanError, match="depth8.png: depth image is 8-bit"):
+        f.load_depth(in_color=True)
+    # at a scale where 8 bits reach far enough (4 cm units: 10.2 m) it is depth
+    coarse = Frame("0", f.color_path, f.K, f.K_size, np.eye(4), d8, 25.0)
+    assert coarse.load_depth()[0][0, 0] == pytest.approx(6.0)
+    # a 16-bit file with a scale it cannot hold, a 1-bit image, an 8-bit colour image
+    d16 = tmp_path / "d16.png"
+    Image.fromarray(np.full((12, 16), 1500, np.uint16)).save(d16)
+    with pytest.raises(ScanError, match="d16.png: a 16-bit depth image at 100000 units per metre"):
+        Frame("0", f.color_path, f.K, f.K_size, np.eye(4), d16, 1e5).load_depth()
+    d1 = tmp_path / "d1.png"
+    Image.fromarray(np.ones((12, 16), bool)).save(d1)
+    with pytest.raises(ScanError, match="d1.png: depth image has values of type bool"):
+        Frame("0", f.color_path, f.K, f.K_size, np.eye(4), d1).load_depth()
+    rgb = tmp_path / "rgb.png"
+    Image.fromarray(np.zeros((12, 16, 3), np.uint8)).save(rgb)
+    with pytest.raises(ScanError, match="rgb.png: .*one channel.*an 8-bit colour image; depth images must be 16-bit"):
+        Frame("0", f.color_path, f.K, f.K_size, np.eye(4), rgb).load_depth()
+
+
+def test_depth_values_that_cannot_be_depth_at_the_scale_warn_once_per_folder(tmp_path):
+    K = make_K(10, 10, 8, 6, size4=False)
+    (tmp_path / "mm").mkdir()
+    for i in range(2):
+        np.save(tmp_path / "mm" / f"{i}.npy", np.full((12, 16), 1500.0 + i, np.float32))  # millimetres
+    frames = [
+        Frame(str(i), tmp_path / "c.png", K, (16, 12), np.eye(4), tmp_path / "mm" / f"{i}.npy", 1.0) for i in range(2)
+    ]
+    with pytest.warns(SimpleReconWarning) as rec:
+        d, _ = frames[0].load_depth()
+        frames[1].load_depth()  # same folder: not reported again
+    assert np.isnan(d).all()
+    msgs = [str(w.message) for w in rec if issubclass(w.category, SimpleReconWarning)]
+    assert len(msgs) == 1
+    assert "mm/0.npy: depth values 1500..1500 m" in msgs[0] and "all over 65.535 m" in msgs[0]
+    assert "the depth scale is likely 1000 (millimetres; generic scans: write 1000 to depth_scale.txt)" in msgs[0]
+    # metres read as millimetres: 1.5 m / 1000 = 1.5 mm
+    np.save(tmp_path / "m.npy", np.full((12, 16), 1.5, np.float32))
+    with pytest.warns(
+        SimpleReconWarning,
+        match=r"m.npy: .*all under 0.02 m: not depth in millimetres; the depth scale is likely 1 \(metres",
+    ):
+        Frame("0", tmp_path / "c.png", K, (16, 12), np.eye(4), tmp_path / "m.npy", 1000.0).load_depth()
+    # ordinary depth (and far or empty frames) say nothing
+    raw = np.zeros((12, 16), np.uint16)
+    raw[0, :4] = [500, 1500, 12000, 65535]
+    (tmp_path / "ok").mkdir()
+    Image.fromarray(raw).save(tmp_path / "ok" / "d.png")
+    Image.fromarray(np.zeros((12, 16), np.uint16)).save(tmp_path / "ok" / "empty.png")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("d.png", "empty.png"):
+            Frame("0", tmp_path / "c.png", K, (16, 12), np.eye(4), tmp_path / "ok" / name).load_depth()
 
 
 def test_resize_nearest_pixel_centres():

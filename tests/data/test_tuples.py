@@ -46,6 +46,23 @@ def test_default_tuples_hand_case():
     assert all(isinstance(x, FrameTuple) and x.scan == "s" for x in default_tuples(s))
 
 
+def test_default_tuples_choose_among_the_29_previous_keyframes():
+    # 31 keyframes on a circle; keyframe 30 returns to 0.15 m (the optimal baseline) of keyframe 0,
+    # which the official buffer (deque(maxlen=30), new keyframe appended first) has evicted.
+    step = (2 * np.pi - 2 * np.arcsin(0.075)) / 30
+    frames = []
+    for i in range(31):
+        T = np.eye(4)
+        T[0, 3], T[2, 3] = np.cos(i * step), np.sin(i * step)
+        frames.append(Frame(str(i), Path(f"/x/{i}.jpg"), np.eye(3), (16, 12), T, index=i))
+    t = as_dict(default_tuples(Scan("c", Path("/x"), frames), num_sources=7, fill=False))
+    assert len(t) == 30 and "0" not in t
+    assert t["30"] == ("29", "1", "28", "2", "27", "3", "26")  # would start with "0" from 30 keyframes
+    assert t["29"] == ("28", "0", "27", "1", "26", "2", "25")  # keyframe 0 still buffered for 29
+    one = as_dict(default_tuples(Scan("c", Path("/x"), frames), num_sources=1, fill=False))
+    assert one["30"] == ("29",) and one["29"] == ("28",)
+
+
 def test_short_tuples_filled_from_previous_frames_with_fixed_seed():
     s = line_scan(13, 0.04)
     a = as_dict(default_tuples(s, num_sources=3, seed=42))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 from eval_scene import grid_plane
+from PIL import Image
 
 from simplerecon.cli import main
 from simplerecon.data.formats.writers import write_depth_png, write_scannet
@@ -129,3 +130,75 @@ def test_cli_mesh_protocols(tmp_path, capsys):
         == 2
     )
     assert "no.ply" in capsys.readouterr().err
+
+
+def test_cli_mesh_says_what_it_scored_for_point_clouds_and_empty_predictions(tmp_path, capsys, caplog):
+    gt = tmp_path / "gt"
+    pred = tmp_path / "pred"
+    gt.mkdir()
+    pred.mkdir()
+    for s in ("cloud", "empty", "mesh"):
+        wall_gt().export(gt / f"{s}.ply")
+    trimesh.PointCloud(np.asarray(wall_gt().vertices)[::7]).export(pred / "cloud.ply")
+    trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int)).export(pred / "empty.ply")
+    wall_gt().export(pred / "mesh.ply")
+    out = tmp_path / "out"
+    with caplog.at_level("INFO"):
+        argv = ["evaluate", "mesh", "--pred", str(pred), "--gt", str(gt), "--out", str(out), "--n-points", "20000"]
+        assert main(argv) == 0
+    res = json.loads((out / "mesh_metrics_transformerfusion.json").read_text())
+    n_cloud = len(np.asarray(wall_gt().vertices)[::7])
+    cloud, empty, mesh = (res["scenes"][s] for s in ("cloud", "empty", "mesh"))
+    assert cloud["pred_points"] == (
+        f"{n_cloud:,} points of a point cloud (no faces): points used directly instead of surface samples"
+    )
+    assert cloud["precision"] == 1.0 and cloud["gt_points"] == "vertices"
+    assert empty["pred_points"].endswith(": scored as the protocol's empty result")
+    assert (empty["acc"], empty["precision"], empty["fscore"]) == (1.0, 1.0, 0.0)
+    assert mesh["pred_points"] == "20,000 surface samples of a mesh (64,000 faces)" and mesh["fscore"] == 1.0
+    assert res["gt_points"] == "auto"
+    md = (out / "mesh_metrics_transformerfusion.md").read_text()
+    assert "Scored differently from the protocol:" in md
+    assert f"- cloud: prediction: {n_cloud:,} points of a point cloud (no faces)" in md
+    assert "- empty: prediction: empty prediction" in md and "- mesh:" not in md
+    assert "points of a point cloud (no faces)" in caplog.text and "empty result" in caplog.text
+    # the atlas protocol cannot render a point cloud: it says it scored it as empty
+    scan = Scan("wall", None, [Frame(str(i), None, K, (64, 48), T) for i, T in enumerate(poses())])
+    at = atlas_metrics(pred / "cloud.ply", gt / "cloud.ply", scan)
+    assert at["fscore"] == 0.0 and "point cloud (no faces): the atlas protocol renders a mesh" in at["pred_points"]
+
+
+def test_cli_mesh_gt_points_on_a_coarse_gt(tmp_path, capsys):
+    room = trimesh.creation.box((2.0, 1.5, 1.2))  # 8 vertices over 14 m²
+    room.export(tmp_path / "gt.ply")
+    room.subdivide_to_size(0.05).export(tmp_path / "pred.ply")
+    out = tmp_path / "out"
+    base = ["evaluate", "mesh", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "gt.ply")]
+    base += ["--out", str(out), "--n-points", "50000"]
+
+    def read():
+        return json.loads((out / "mesh_metrics_transformerfusion.json").read_text())
+
+    assert main(base) == 0
+    auto = read()
+    assert auto["average"]["fscore"] > 0.99
+    assert auto["scenes"]["pred"]["gt_points"].startswith("surface samples (")
+    assert "- pred: GT: surface samples (" in (out / "mesh_metrics_transformerfusion.md").read_text()
+    assert main(base + ["--gt-points", "vertices"]) == 0
+    exact = read()
+    assert exact["average"]["fscore"] < 0.05 and exact["scenes"]["pred"]["gt_points"] == "vertices"
+    assert exact["gt_points"] == "vertices"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(base + ["--gt-points", "faces"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_cli_depth_refuses_an_8bit_prediction_png(tmp_path, capsys):
+    root, _ = _write_scan(tmp_path)
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    Image.fromarray(np.full((48, 64), 200, np.uint8)).save(pred / "0.png")
+    assert main(["evaluate", "depth", "--pred", str(pred), "--scan", str(root), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "0.png: depth image is 8-bit" in err and "16-bit" in err

@@ -14,7 +14,8 @@ N = 50_000
 
 def test_mesh_against_itself(plane):
     m = mesh_metrics(plane, plane, n_points=N)
-    assert list(m) == list(MESH_METRIC_KEYS)
+    assert list(m) == [*MESH_METRIC_KEYS, "pred_points", "gt_points"]
+    assert m["pred_points"] == "50,000 surface samples of a mesh (80,000 faces)" and m["gt_points"] == "vertices"
     # GT points are the vertices (2.5 mm grid): sampled points are at most 1.8 mm from one
     assert m["acc"] < 0.0015 and m["comp"] < 0.0015
     assert m["precision"] == 1.0 and m["recall"] == 1.0 and m["fscore"] == 1.0
@@ -55,14 +56,28 @@ def test_distances_clamped_at_1m(plane):
     assert unclamped["acc"] == pytest.approx(2.5, abs=1e-3)
 
 
-def test_empty_and_missing_prediction_quirk(plane, tmp_path):
+def metrics_only(m):
+    return {k: m[k] for k in MESH_METRIC_KEYS}
+
+
+def test_empty_and_missing_prediction_quirk(plane, tmp_path, caplog):
     quirk = {"acc": 1.0, "comp": 1.0, "chamfer": 1.0, "precision": 1.0, "recall": 0.0, "fscore": 0.0}
-    assert mesh_metrics(None, plane) == quirk
-    assert mesh_metrics(tmp_path / "nope.ply", plane) == quirk
     empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int))
-    assert mesh_metrics(empty, plane) == quirk
     degenerate = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
-    assert mesh_metrics(degenerate, plane) == quirk
+    said = {
+        None: "no prediction: scored as the protocol's empty result",
+        tmp_path / "nope.ply": f"missing prediction ({tmp_path / 'nope.ply'}): scored as the protocol's empty result",
+        "empty": "empty prediction (no vertices): scored as the protocol's empty result",
+        "degenerate": "empty prediction (1 faces without area): scored as the protocol's empty result",
+    }
+    for key, text in said.items():
+        pred = {"empty": empty, "degenerate": degenerate}.get(key, key)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="simplerecon.evaluation.mesh"):
+            m = mesh_metrics(pred, plane)
+        assert metrics_only(m) == quirk
+        assert m["pred_points"] == text and m["gt_points"] == "not used (empty prediction)"
+        assert text.split(":")[0] in caplog.text  # also logged
     with pytest.raises(ScanError, match="gt.ply: GT mesh not found"):
         mesh_metrics(plane, tmp_path / "gt.ply")
     bad = tmp_path / "bad.ply"
@@ -79,10 +94,13 @@ def test_paths_and_point_cloud_prediction(plane, tmp_path):
     b = mesh_metrics(shifted, plane, n_points=N)
     for k in MESH_METRIC_KEYS:
         assert a[k] == pytest.approx(b[k], abs=1e-6)
-    # a point-cloud prediction is evaluated on its points
+    # a point-cloud prediction is evaluated on its points, and the result says so
     trimesh.PointCloud(np.asarray(shifted.vertices)).export(tmp_path / "pc.ply")
     c = mesh_metrics(tmp_path / "pc.ply", plane)
     assert c["acc"] == pytest.approx(0.03, abs=1e-6) and c["fscore"] == 1.0
+    assert c["pred_points"] == (
+        "40,401 points of a point cloud (no faces): points used directly instead of surface samples"
+    )
 
 
 def test_sampling_is_area_weighted_and_repeatable():
@@ -133,3 +151,60 @@ def test_average_meshes():
     b = {"acc": 1.0, "comp": 1.0, "chamfer": 1.0, "precision": 1.0, "recall": 0.0, "fscore": 0.0}
     avg = average_meshes({"a": a, "b": b})
     assert avg["acc"] == pytest.approx(0.51) and avg["fscore"] == pytest.approx(1 / 3) and avg["n_scenes"] == 2
+
+
+# ----------------------------------------------------------------- GT point set (coarse GT meshes)
+
+
+def box(extents=(4.0, 3.0, 2.5)):
+    """A room as a box of 12 triangles: 8 vertices over 59 m² (the coarsest GT mesh)."""
+    return trimesh.creation.box(extents)
+
+
+def test_coarse_gt_mesh_is_sampled_on_its_surface(caplog):
+    gt = box()
+    pred = box().subdivide_to_size(0.05)  # a dense prediction of exactly the GT surface
+    with caplog.at_level("WARNING", logger="simplerecon.evaluation.points"):
+        auto = mesh_metrics(pred, gt, n_points=N)
+    exact = mesh_metrics(pred, gt, n_points=N, gt_points="vertices")
+    # vertices: the 8 corners are the GT: almost no predicted point is within 5 cm of one
+    assert exact["gt_points"] == "vertices"
+    assert exact["precision"] < 0.01 and exact["recall"] == 1.0 and exact["fscore"] < 0.02
+    # auto: the GT surface sampled at ~1.7 cm: the perfect prediction scores ~1
+    assert auto["fscore"] > 0.99 and auto["precision"] > 0.99 and auto["recall"] > 0.99
+    assert auto["acc"] < 0.01 and auto["comp"] < 0.02  # (50,000 predicted points over 59 m²)
+    assert auto["gt_points"].startswith("surface samples (")
+    assert "GT mesh too coarse for the 0.05 m threshold" in auto["gt_points"]
+    assert "median vertex spacing 2.5 m" in auto["gt_points"]
+    assert "too coarse" in caplog.text and "--gt-points vertices" in caplog.text
+    # repeatable; "surface" always samples, the same points as auto's
+    again = mesh_metrics(pred, gt, n_points=N)
+    assert metrics_only(again) == metrics_only(auto)
+    surf = mesh_metrics(pred, gt, n_points=N, gt_points="surface")
+    assert metrics_only(surf) == metrics_only(auto) and surf["gt_points"].endswith("; requested)")
+
+
+def test_dense_gt_mesh_keeps_its_vertices_bit_identical(plane):
+    # ScanNet-like: vertices a few cm apart. A 4 x 3 x 2.5 m room subdivided to <= 12 cm edges (vertices
+    # ~5 cm apart; edges > 5 cm, so coverage is measured) and a plane at 2.5 mm (no edge > 5 cm).
+    room = box().subdivide_to_size(0.12)
+    jitter = np.random.default_rng(0).normal(0, 0.003, room.vertices.shape)
+    room = trimesh.Trimesh(room.vertices + jitter, room.faces, process=False)
+    pred = box().subdivide_to_size(0.05)
+    pred.vertices += 0.01
+    for gt, p in ((room, pred), (plane, grid_plane(z=0.03))):
+        auto = mesh_metrics(p, gt, n_points=N)
+        exact = mesh_metrics(p, gt, n_points=N, gt_points="vertices")
+        assert auto == exact and auto["gt_points"] == "vertices"
+    assert 0.5 < auto["fscore"] <= 1.0
+
+
+def test_gt_points_option_is_checked_and_reaches_every_protocol(plane):
+    with pytest.raises(ValueError, match="unknown gt_points 'faces'"):
+        mesh_metrics(plane, plane, gt_points="faces")
+    with pytest.raises(ValueError, match="unknown gt_points"):
+        evaluate_mesh(plane, plane, gt_points="faces")
+    gt, pred = box(), box().subdivide_to_size(0.05)
+    a = evaluate_mesh(pred, gt, n_points=N)
+    v = evaluate_mesh(pred, gt, n_points=N, gt_points="vertices")
+    assert a["fscore"] > 0.99 and v["fscore"] < 0.02

@@ -12,11 +12,19 @@ root holding several scans, predictions are read from ``PRED_DIR/<scan name>/``.
 Mesh::
 
     simplerecon evaluate mesh --pred mesh.ply --gt GT.ply [--scan SCAN]
-        [--protocol transformerfusion|doubletake|atlas] [--visibility FILE] [--out DIR]
+        [--protocol transformerfusion|doubletake|atlas] [--visibility FILE]
+        [--gt-points auto|vertices|surface] [--out DIR]
 
 Repeat ``--pred/--gt`` (and ``--scan``/``--visibility``) for several scenes, or give folders:
 ``--pred DIR`` with ``<scene>.ply`` files, ``--gt DIR`` with ``<scene>.ply``,
 ``<scene>/<scene>_vh_clean_2.ply`` or ``<scene>/mesh_gt.ply``, ``--scan ROOT`` with ``<scene>/``.
+
+``--gt-points``: the GT point set. ``vertices`` is the protocols' own (the GT mesh's vertices, as
+published numbers use); ``auto`` (default) keeps them unless the GT mesh is too coarse for the
+threshold (more than a quarter of its surface farther than the threshold from every vertex), then
+samples its surface at about threshold / 3 spacing; ``surface`` always samples. Each scene's result
+says what was scored (``pred_points``: surface samples, a point cloud's points, or an empty
+prediction; ``gt_points``), and the table lists departures from the protocol below it.
 
 Outputs ``depth_metrics.json|.md`` / ``mesh_metrics_<protocol>.json|.md`` in ``--out``
 (default ``./evaluation``): per scene and averaged; distances in the tables are in cm.
@@ -30,7 +38,22 @@ import logging
 import math
 from pathlib import Path
 
+from simplerecon.core.errors import UserError
+from simplerecon.core.io import atomic_write_text
+from simplerecon.core.tables import format_table
+from simplerecon.evaluation.protocols import GT_POINT_MODES, PROTOCOLS
+
 log = logging.getLogger(__name__)
+
+#: Mesh table columns: metric key -> (title, scale, decimals).
+_MESH_COLUMNS = {
+    "acc": ("acc (cm)", 100.0, 2),
+    "comp": ("comp (cm)", 100.0, 2),
+    "chamfer": ("chamfer (cm)", 100.0, 2),
+    "precision": ("precision", 1.0, 3),
+    "recall": ("recall", 1.0, 3),
+    "fscore": ("F-score", 1.0, 3),
+}
 
 _GT_CANDIDATES = ("{s}.ply", "{s}/{s}_vh_clean_2.ply", "{s}/{s}_vh_clean.ply", "{s}/mesh_gt.ply", "{s}_vh_clean_2.ply")
 
@@ -74,7 +97,7 @@ def add_parser(subparsers) -> None:
         type=Path,
         help="scan folder (repeatable) or dataset root: cameras/GT depth for visibility or atlas",
     )
-    m.add_argument("--protocol", choices=("transformerfusion", "doubletake", "atlas"), default="transformerfusion")
+    m.add_argument("--protocol", choices=PROTOCOLS, default="transformerfusion")
     m.add_argument(
         "--visibility",
         action="append",
@@ -84,6 +107,13 @@ def add_parser(subparsers) -> None:
     m.add_argument("--n-points", type=int, default=200_000, help="points sampled on the prediction (default 200000)")
     m.add_argument("--threshold", type=float, default=0.05, help="precision/recall threshold in metres (default 0.05)")
     m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    m.add_argument(
+        "--gt-points",
+        choices=GT_POINT_MODES,
+        default="auto",
+        help="GT point set: the GT mesh's vertices (the protocol, as published numbers), surface samples, or "
+        "auto: vertices unless the GT mesh is too coarse for the threshold (default auto)",
+    )
     m.add_argument(
         "--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)"
     )
@@ -100,18 +130,14 @@ def _fmt(x, scale: float = 1.0, digits: int = 4) -> str:
 
 
 def _write_outputs(out_dir: Path, stem: str, result: dict, table: str) -> tuple[Path, Path]:
-    from simplerecon.data.formats.writers import write_text
-
     out_dir.mkdir(parents=True, exist_ok=True)
     jp, mp = out_dir / f"{stem}.json", out_dir / f"{stem}.md"
-    write_text(jp, json.dumps(result, indent=2, allow_nan=True) + "\n")
-    write_text(mp, table)
+    atomic_write_text(jp, json.dumps(result, indent=2, allow_nan=True) + "\n")
+    atomic_write_text(mp, table)
     return jp, mp
 
 
 def _pair(preds: list[Path], others: list[Path] | None, name: str, allow_broadcast_one: bool = True) -> list:
-    from simplerecon.core.errors import UserError
-
     if others is None:
         return [None] * len(preds)
     if len(others) == len(preds):
@@ -122,37 +148,6 @@ def _pair(preds: list[Path], others: list[Path] | None, name: str, allow_broadca
 
 
 # ---------------------------------------------------------------------- depth
-def _read_pred_depth(path: Path):
-    import numpy as np
-    from PIL import Image
-
-    from simplerecon.core.errors import UserError
-
-    try:
-        if path.suffix == ".npz":
-            with np.load(path) as z:
-                if "depth" not in z:
-                    raise UserError(f"{path}: prediction .npz has no key 'depth' (keys: {', '.join(z.files)})")
-                d = np.asarray(z["depth"], dtype=np.float32)
-        elif path.suffix == ".npy":
-            d = np.asarray(np.load(path), dtype=np.float32)
-        else:
-            with Image.open(path) as im:
-                raw = np.asarray(im)
-            if raw.dtype.kind not in "ui":
-                raise UserError(f"{path}: prediction PNG must be 16-bit millimetres, got {raw.dtype}")
-            d = raw.astype(np.float32) / 1000.0
-            d[raw == 0] = np.nan
-    except UserError:
-        raise
-    except Exception as e:
-        raise UserError(f"{path}: cannot read predicted depth ({type(e).__name__}: {e})") from None
-    d = np.squeeze(d)
-    if d.ndim != 2:
-        raise UserError(f"{path}: predicted depth must be [H, W], got shape {d.shape}")
-    return d
-
-
 def _norm_id(s: str) -> str:
     return str(int(s)) if s.isdigit() else s
 
@@ -166,8 +161,8 @@ def _pred_files(pred_dir: Path) -> dict[str, Path]:
 
 
 def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
-    from simplerecon.core.errors import UserError
-    from simplerecon.evaluation.depth import depth_metrics
+    # lazy: the evaluation layer imports numpy; importing it in the command keeps `simplerecon --help` fast
+    from simplerecon.evaluation.depth import depth_metrics, read_predicted_depth
 
     if not pred_dir.is_dir():
         raise UserError(f"{pred_dir}: prediction folder not found")
@@ -183,7 +178,7 @@ def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
             continue
         matched.add(p)
         gt, _ = f.load_depth(in_color=True)  # predictions are in the colour camera
-        metrics.append(depth_metrics(_read_pred_depth(p), gt))
+        metrics.append(depth_metrics(read_predicted_depth(p), gt))
         ids.append(f.frame_id)
     n_unmatched = len(set(files.values()) - matched)
     if not metrics:
@@ -194,30 +189,25 @@ def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
     return metrics, ids, n_unmatched
 
 
-def _depth_table(res: dict) -> str:
-    from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS
-
-    head = "| scene | frames | " + " | ".join(DEPTH_METRIC_KEYS) + " |\n"
-    head += "|---|---:|" + "---:|" * len(DEPTH_METRIC_KEYS) + "\n"
+def _depth_table(res: dict, keys: tuple[str, ...]) -> str:
+    """Markdown table of :func:`simplerecon.evaluation.depth.average_scenes` output; ``keys``: the metrics."""
 
     def row(name, m, n):
-        return (
-            f"| {name} | {n} | "
-            + " | ".join(_fmt(m[k], 1, 2 if k.startswith("a") and k[1:].isdigit() else 4) for k in DEPTH_METRIC_KEYS)
-            + " |\n"
-        )
+        cells = {k: _fmt(m[k], 1, 2 if k.startswith("a") and k[1:].isdigit() else 4) for k in keys}
+        return {"scene": name, "frames": str(n), **cells}
 
-    body = "".join(row(s, m, m["n_frames"]) for s, m in res["scenes"].items())
-    body += row("**frame average**", res["frame_average"], res["frame_average"]["n_frames"])
-    body += row("**scene average**", res["scene_average"], res["scene_average"]["n_scenes"])
+    rows = [row(s, m, m["n_frames"]) for s, m in res["scenes"].items()]
+    rows.append(row("**frame average**", res["frame_average"], res["frame_average"]["n_frames"]))
+    rows.append(row("**scene average**", res["scene_average"], res["scene_average"]["n_scenes"]))
+    table = format_table(rows, ["scene", "frames", *keys], markdown=True)
     note = "\nabs_diff, rmse in metres; a5..a3 in percent; valid GT > 0.5 m, no upper cap; scene average column 2 = scenes.\n"
-    return "# Depth metrics (SimpleRecon protocol)\n\n" + head + body + note
+    return "# Depth metrics (SimpleRecon protocol)\n\n" + table + "\n" + note
 
 
 def _run_depth(args) -> int:
-    from simplerecon.core.errors import UserError
+    # lazy: the data and evaluation layers import numpy; importing them here keeps `simplerecon --help` fast
     from simplerecon.data.formats import list_scans, load_scan
-    from simplerecon.evaluation.depth import average_scenes
+    from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS, average_scenes  # lazy: as above
 
     scans_arg = _pair(args.pred, args.scan, "scan")
     per_scene: dict[str, list[dict]] = {}
@@ -244,7 +234,7 @@ def _run_depth(args) -> int:
     res = average_scenes(per_scene)
     res["protocol"] = "simplerecon: nearest upsampling to GT, valid GT > 0.5 m, no upper cap; a* in percent"
     res["frames"] = {s: [dict(frame_id=i, **m) for i, m in zip(frames[s], per_scene[s])] for s in per_scene}
-    table = _depth_table(res)
+    table = _depth_table(res, DEPTH_METRIC_KEYS)
     jp, mp = _write_outputs(args.out, "depth_metrics", res, table)
     print(table)
     print(f"wrote {jp} and {mp}")
@@ -262,8 +252,6 @@ def _find_gt(gt_dir: Path, scene: str) -> Path | None:
 
 def _mesh_jobs(args) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
     """(scene, pred, gt, scan_path, visibility) for every scene to evaluate."""
-    from simplerecon.core.errors import UserError
-
     scans = _pair(args.pred, args.scan, "scan")
     vis = _pair(args.pred, args.visibility, "visibility")
     gts = _pair(args.pred, args.gt, "gt")
@@ -300,30 +288,34 @@ def _mesh_jobs(args) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
     return jobs
 
 
+def _departures(m: dict) -> list[str]:
+    """What of a scene's mesh result departs from the protocol's usual points, in words."""
+    out = []
+    pred, gt = m.get("pred_points", ""), m.get("gt_points", "")
+    if "point cloud" in pred or "empty result" in pred:
+        out.append(f"prediction: {pred}")
+    if gt.startswith("surface samples") or "no surface" in gt:
+        out.append(f"GT: {gt}")
+    return out
+
+
 def _mesh_table(res: dict, protocol: str) -> str:
-    from simplerecon.evaluation.mesh import MESH_METRIC_KEYS
-
-    head = "| scene | acc (cm) | comp (cm) | chamfer (cm) | precision | recall | F-score |\n|---|---:|---:|---:|---:|---:|---:|\n"
-
     def row(name, m):
-        return (
-            f"| {name} | "
-            + " | ".join(
-                _fmt(m[k], 100.0, 2) if k in ("acc", "comp", "chamfer") else _fmt(m[k], 1.0, 3)
-                for k in MESH_METRIC_KEYS
-            )
-            + " |\n"
-        )
+        return {"scene": name, **{k: _fmt(m[k], scale, digits) for k, (_, scale, digits) in _MESH_COLUMNS.items()}}
 
-    body = "".join(row(s, m) for s, m in res["scenes"].items())
-    body += row(f"**mean ({res['average']['n_scenes']} scenes)**", res["average"])
-    return f"# Mesh metrics ({protocol} protocol)\n\n" + head + body
+    rows = [row(s, m) for s, m in res["scenes"].items()]
+    rows.append(row(f"**mean ({res['average']['n_scenes']} scenes)**", res["average"]))
+    titles = {k: title for k, (title, _, _) in _MESH_COLUMNS.items()}
+    table = format_table(rows, ["scene", *_MESH_COLUMNS], markdown=True, titles=titles)
+    notes = [f"- {s}: {d}" for s, m in res["scenes"].items() for d in _departures(m)]
+    notes_md = "\nScored differently from the protocol:\n\n" + "\n".join(notes) + "\n" if notes else ""
+    return f"# Mesh metrics ({protocol} protocol)\n\n" + table + "\n" + notes_md
 
 
 def _run_mesh(args) -> int:
-    from simplerecon.core.errors import UserError
+    # lazy: the data and evaluation layers import numpy and torch; here they keep `simplerecon --help` fast
     from simplerecon.data.formats import load_scan
-    from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh
+    from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh  # lazy: as above
 
     if args.n_points <= 0:
         raise UserError("--n-points must be positive")
@@ -347,14 +339,17 @@ def _run_mesh(args) -> int:
             threshold=args.threshold,
             seed=args.seed,
             frame_stride=args.frame_stride,
+            gt_points=args.gt_points,
         )
         name = scene if scene not in per_scene else f"{scene}#{len(per_scene)}"
         per_scene[name] = m
+        log.info("%s: scored %s against GT %s", name, m["pred_points"], m["gt_points"])
     res = {
         "protocol": args.protocol,
         "threshold_m": args.threshold,
         "n_points": args.n_points,
         "seed": args.seed,
+        "gt_points": args.gt_points,
         "units": "acc, comp, chamfer in metres",
         "scenes": per_scene,
         "average": average_meshes(per_scene),

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from simplerecon.core.errors import FrameDroppedWarning, UserError
 
 TYPES = ("default", "dense", "offline", "dense_offline", "train")
 
@@ -29,14 +34,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-    import warnings
-    from pathlib import Path
-
-    from simplerecon.core.errors import UserError
+    # lazy: the data layer imports numpy; importing it here keeps `simplerecon --help` fast
     from simplerecon.data.formats import detect_format, list_scans, load_scan
-    from simplerecon.data.scan import FrameDroppedWarning
-    from simplerecon.data.tuples import make_tuples, write_tuples
+    from simplerecon.data.tuples import make_tuples, write_tuples  # lazy: as above
 
     if args.num_sources < 1:
         raise UserError(f"--num-sources must be >= 1, got {args.num_sources}")

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from simplerecon.core.errors import ScanError
+from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.geometry import invert_pose
 
 __all__ = ["MeshLike", "load_mesh", "subdivide_mesh", "sample_surface", "observed_vertex_mask", "crop_to_observed"]
@@ -69,12 +69,13 @@ def subdivide_mesh(mesh, max_edge: float, max_iter: int = 16):
     return trimesh.Trimesh(v2, f2, vertex_colors=colours, process=False)
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int | Sequence[int] = 0) -> np.ndarray:
     """``n_points`` points [N, 3] uniformly distributed over a triangle surface (area-weighted).
 
     Triangles are drawn with probability proportional to area, barycentric coordinates with the
-    square-root rule, all from ``numpy.random.default_rng(seed)``: identical output for identical
-    input. Degenerate triangles are never drawn. Returns [0, 3] if the total area is zero.
+    square-root rule, all from ``numpy.random.default_rng(seed)`` (``seed``: an int, or a sequence
+    of ints for independent streams): identical output for identical input. Degenerate triangles
+    are never drawn. Returns [0, 3] if the total area is zero.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -120,7 +121,7 @@ def observed_vertex_mask(
         abs_tol, rel_tol: depth agreement tolerance, metres and fraction of the depth.
     """
     if not (len(depths) == len(Ks) == len(world_T_cams)):
-        raise ValueError("depths, Ks and world_T_cams must have the same length")
+        raise UserError("depths, Ks and world_T_cams must have the same length")
     X = np.asarray(vertices_n3, dtype=np.float64).reshape(-1, 3)
     seen = np.zeros(len(X), dtype=bool)
     Xh = np.concatenate([X, np.ones((len(X), 1))], 1).astype(np.float32)

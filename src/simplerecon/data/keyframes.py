@@ -7,8 +7,10 @@ Rules (DeepVideoMVS, as used by SimpleRecon; poses are ``world_T_cam``, camera-t
   (:func:`simplerecon.core.geometry.pose_distance`).
 * **Keyframe**: the first frame (after a start or reset), then every frame whose combined
   distance to the *last keyframe* is ≥ ``keyframe_distance`` (0.1). The buffer keeps the last
-  ``buffer_size`` (30) keyframes.
-* **Sources** of a new keyframe: the ``num_sources`` (SimpleRecon: 7) buffered keyframes with the
+  ``buffer_size`` (30) keyframes, the new one included: as in the official
+  ``KeyframeBuffer`` (a ``deque(maxlen=30)``), a new keyframe is appended *before* its sources
+  are chosen, so they come from the ``buffer_size − 1`` (29) previous keyframes.
+* **Sources** of a new keyframe: the ``num_sources`` (SimpleRecon: 7) of those keyframes with the
   lowest penalty ``(R − 0)² + w·(t − 0.15)²``, w = 5 if t < 0.15 else 1, returned in ascending
   combined pose distance to the reference (the order the network expects). Ties keep the older
   frame first. The first keyframe has no sources.
@@ -30,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from simplerecon.core.errors import UserError
 from simplerecon.core.geometry import pairwise_pose_measures
 
 KEYFRAME_DISTANCE = 0.1
@@ -136,12 +139,13 @@ class KeyframeSelector:
     >>> is_kf, sources = sel.push("0", world_T_cam)
 
     Args:
-        buffer_size: keyframes kept (30).
+        buffer_size: keyframes kept (30), the newest included: a keyframe's sources are chosen
+            among the ``buffer_size - 1`` keyframes before it (the official buffer).
         keyframe_distance: combined pose distance to the last keyframe that makes a keyframe (0.1).
         num_sources: sources returned per keyframe (SimpleRecon 7, DVMVS 2).
         max_lost: this many consecutive frames without a valid pose clear the buffer (30).
-        sources_for_all: also choose sources (from the buffer) for frames that are not keyframes;
-            otherwise they get ``[]``.
+        sources_for_all: also choose sources (from the whole buffer) for frames that are not
+            keyframes; otherwise they get ``[]``.
     """
 
     def __init__(
@@ -153,7 +157,7 @@ class KeyframeSelector:
         sources_for_all: bool = False,
     ) -> None:
         if buffer_size < 1 or num_sources < 0 or max_lost < 1:
-            raise ValueError("buffer_size and max_lost must be >= 1 and num_sources >= 0")
+            raise UserError("buffer_size and max_lost must be >= 1 and num_sources >= 0")
         self.buffer_size = buffer_size
         self.keyframe_distance = keyframe_distance
         self.num_sources = num_sources
@@ -173,11 +177,12 @@ class KeyframeSelector:
         self._buffer.clear()
         self._missing = 0
 
-    def _sources(self, T: np.ndarray) -> list:
-        if not self._buffer or self.num_sources == 0:
+    def _sources(self, T: np.ndarray, exclude_last: bool = False) -> list:
+        entries = list(self._buffer)[:-1] if exclude_last else list(self._buffer)
+        if not entries or self.num_sources == 0:
             return []
-        cand = np.stack([e.world_T_cam for e in self._buffer])
-        return [self._buffer[i].frame_id for i in select_sources(T, cand, self.num_sources)]
+        cand = np.stack([e.world_T_cam for e in entries])
+        return [entries[i].frame_id for i in select_sources(T, cand, self.num_sources)]
 
     def push(self, frame_id: Hashable, world_T_cam_44: np.ndarray | None, gap: int = 1) -> KeyframeDecision:
         """Offer the next frame; returns ``(is_keyframe, source_ids)``.
@@ -188,7 +193,7 @@ class KeyframeSelector:
         count as lost).
         """
         if gap < 1:
-            raise ValueError(f"gap must be >= 1, got {gap}")
+            raise UserError(f"gap must be >= 1, got {gap}")
         T = None if world_T_cam_44 is None else np.asarray(world_T_cam_44, dtype=np.float64)
         valid = T is not None and T.shape == (4, 4) and bool(np.all(np.isfinite(T)))
         self._missing += gap - 1
@@ -208,9 +213,10 @@ class KeyframeSelector:
         last = self._buffer[-1].world_T_cam
         dist = pairwise_pose_measures(last[None], T[None])[0][0, 0]
         if dist >= self.keyframe_distance:
-            sources = self._sources(T)
+            # Official order: append first (evicting the oldest of a full buffer), then choose the
+            # sources among the keyframes before the new one.
             self._buffer.append(_Entry(frame_id, T))
-            return KeyframeDecision(True, sources)
+            return KeyframeDecision(True, self._sources(T, exclude_last=True))
         return KeyframeDecision(False, self._sources(T) if self.sources_for_all else [])
 
 

@@ -6,7 +6,10 @@ requested resolution, with the intrinsics rescaled to match.
 Conventions: ``world_T_cam`` is camera-to-world (X_w = world_T_cam @ X_c), OpenCV camera axes
 (x right, y down, z forward), metres. ``K`` is a 3×3 pinhole matrix in pixels for an image of
 ``K_size`` = (width, height), pixel centres at +0.5. Depth files store ``depth_scale`` units per
-metre (uint16 millimetres: 1000); zero, non-finite and out-of-range depth load as NaN.
+metre (uint16 millimetres: 1000); zero, non-finite and out-of-range depth load as NaN. A depth file
+that cannot hold depth at its scale (an 8-bit PNG) is a :class:`ScanError` naming it; one whose
+values cannot be depth at its scale (all over 65.5 m or all under 2 cm) gives a
+:class:`~simplerecon.core.errors.SimpleReconWarning` naming it and the likely scale (once per folder).
 """
 
 from __future__ import annotations
@@ -20,13 +23,22 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from simplerecon.core.errors import FrameDroppedWarning, ScanError
+from simplerecon.core.errors import FrameDroppedWarning, ScanError, SimpleReconWarning
 from simplerecon.core.geometry import scale_intrinsics
-from simplerecon.core.image import Size, read_depth_raw, resize_color, resize_nearest
+from simplerecon.core.image import Size, implausible_depth_values, read_depth_raw, resize_color, resize_nearest
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Frame", "Scan", "ScanError", "FrameDroppedWarning", "Size", "resize_nearest", "read_depth_raw"]
+__all__ = [
+    "Frame",
+    "Scan",
+    "ScanError",
+    "FrameDroppedWarning",
+    "Size",
+    "resize_nearest",
+    "read_depth_raw",
+    "warn_implausible_depth",
+]
 
 
 @dataclass(frozen=True)
@@ -107,7 +119,8 @@ class Frame:
         if self.depth_path is None:
             raise ScanError(f"frame {self.frame_id}: no depth file in this scan ({self.color_path.parent})")
         K0, size0 = (self.depth_K, self.depth_K_size) if self.depth_K is not None else (self.K, self.K_size)
-        raw = read_depth_raw(self.depth_path)
+        raw = read_depth_raw(self.depth_path, depth_scale=self.depth_scale)  # refuses an 8-bit PNG
+        warn_implausible_depth(self.depth_path, raw, self.depth_scale)
         depth = raw.astype(np.float32) / np.float32(self.depth_scale)
         depth[~np.isfinite(depth) | (depth <= min_depth) | (depth >= max_depth)] = np.nan
         native = (depth.shape[1], depth.shape[0])
@@ -116,6 +129,27 @@ class Frame:
         if native != size:
             depth = resize_nearest(depth, size)
         return depth, scale_intrinsics(K0, size0, size)
+
+
+#: Folders already warned about by :func:`warn_implausible_depth`.
+_DEPTH_WARNED: set[str] = set()
+
+
+def warn_implausible_depth(path: Path, raw: np.ndarray, depth_scale: float) -> None:
+    """A :class:`SimpleReconWarning` naming ``path`` when its raw values cannot be depth at
+    ``depth_scale`` (:func:`~simplerecon.core.image.implausible_depth_values`), with the likely
+    scale; once per folder, since the files of a folder share their units."""
+    problem = implausible_depth_values(raw, depth_scale)
+    folder = str(Path(path).parent)
+    if problem is None or folder in _DEPTH_WARNED:
+        return
+    _DEPTH_WARNED.add(folder)
+    warnings.warn(
+        f"{path}: {problem}. Depth read from it is meaningless: its frames drop out of depth scoring and "
+        f"mislead training (further depth files in {folder} are not reported)",
+        SimpleReconWarning,
+        stacklevel=3,
+    )
 
 
 def register_depth(

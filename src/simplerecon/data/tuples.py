@@ -3,7 +3,8 @@
 Tuple types (DeepVideoMVS rules as SimpleRecon uses them; see :mod:`simplerecon.data.keyframes`):
 
 * ``default``: online keyframes. One :class:`KeyframeSelector` (buffer 30) swept forward; a tuple
-  for every keyframe except a first one, sources = 7 lowest-penalty buffered keyframes.
+  for every keyframe except a first one, sources = 7 lowest-penalty keyframes among the 29 before
+  it (the official buffer holds the new keyframe too).
 * ``dense``: every frame. For frame i an offline buffer primed with i walks *backwards* from i−1,
   accepting frames ≥ 0.1 from all already accepted ones (and from i), until 30 are accepted.
 * ``offline``: online keyframes only, each with an offline buffer of 60 filled by alternating
@@ -35,6 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.geometry import pairwise_pose_measures
 from simplerecon.core.io import atomic_write_text
 from simplerecon.data.keyframes import (
@@ -47,7 +49,7 @@ from simplerecon.data.keyframes import (
     gather_distinct_frames,
     select_sources,
 )
-from simplerecon.data.scan import Scan, ScanError, read_text_file
+from simplerecon.data.scan import Scan, read_text_file
 
 TUPLE_TYPES = ("default", "dense", "offline", "dense_offline", "train")
 FILL_WINDOW = 30
@@ -294,7 +296,7 @@ def make_tuples(
     if kind == "train":
         return train_tuples(scan, num_views=num_sources + 1, seed=seed)
     if kind not in _MAKERS:
-        raise ValueError(f"unknown tuple type {kind!r}; use one of {', '.join(TUPLE_TYPES)}")
+        raise UserError(f"unknown tuple type {kind!r}; use one of {', '.join(TUPLE_TYPES)}")
     return _MAKERS[kind](scan, num_sources=num_sources, seed=seed)
 
 
@@ -308,7 +310,7 @@ def write_tuples(path: str | os.PathLike, tuples: Iterable[FrameTuple]) -> Path:
     for t in tuples:
         for field in (t.scan, t.ref, *t.sources):
             if not field or any(c.isspace() for c in field):
-                raise ValueError(f"tuple field {field!r} is empty or holds whitespace; cannot write {path}")
+                raise UserError(f"tuple field {field!r} is empty or holds whitespace; cannot write {path}")
         lines.append(t.line())
     atomic_write_text(path, "".join(line + "\n" for line in lines))
     return path

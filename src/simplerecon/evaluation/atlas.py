@@ -5,7 +5,9 @@
 2. Those depth maps are fused again into a TSDF (NeuralRecon's settings: 4 cm voxels,
    12 cm truncation, depth cut at 5 m) and a mesh is extracted: surface the GT cameras could not
    have seen (hole filling, far-away geometry) disappears.
-3. The re-fused mesh vertices and the GT mesh vertices are voxel-downsampled at 2 cm
+3. The re-fused mesh vertices and the GT mesh vertices (or, for a GT mesh too coarse for the
+   threshold, samples of its surface: ``gt_points`` as in
+   :func:`~simplerecon.evaluation.points.gt_point_set`) are voxel-downsampled at 2 cm
    (Open3D ``voxel_down_sample`` rule: points averaged per voxel, grid anchored at
    ``min - voxel / 2``).
 4. Nearest neighbours both ways, **no clamp**, no visibility mask; threshold 5 cm.
@@ -18,18 +20,24 @@ NeuralRecon fuse with Open3D), meshed single-walled: marching cubes only on cube
 were observed. Thin structures can still come out double-walled, the known bias of this protocol
 (Atlas#24).
 
+A prediction without faces (a point cloud) cannot be rendered: it scores as an empty prediction.
+Besides the metrics, a result holds ``pred_points`` and ``gt_points``: what was scored, in words.
+
 Poses are ``world_T_cam`` (camera -> world), metres.
 """
 
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 
 from simplerecon.core.errors import ScanError
-from simplerecon.evaluation.mesh import empty_prediction_metrics, load_mesh, point_metrics
+from simplerecon.core.mesh import load_mesh
+from simplerecon.evaluation.points import empty_prediction_metrics, gt_point_set, point_metrics
 from simplerecon.evaluation.raycast import MeshRaycaster
+from simplerecon.fusion.fuser import TSDFFuser
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +76,6 @@ def refuse_mesh(
         cameras: iterable of (K_33, world_T_cam_44, (width, height)).
         voxel_size, trunc, max_depth: TSDF settings (m); NeuralRecon uses 0.04, 0.12, 5.0.
     """
-    from simplerecon.fusion import TSDFFuser
-
     cameras = list(cameras)
     if len(mesh.faces) == 0 or not cameras:
         return np.zeros((0, 3))
@@ -92,6 +98,22 @@ def scan_cameras(scan, frame_stride: int = 1):
     return out
 
 
+def _empty(pred, pred_mesh) -> dict[str, Any]:
+    """The empty result, with why the prediction scored as empty."""
+    if pred_mesh is None:
+        what = "no prediction" if pred is None else f"missing prediction ({pred})"
+    elif len(pred_mesh.vertices):
+        what = (
+            f"{len(pred_mesh.vertices):,} points of a point cloud (no faces): the atlas protocol renders a mesh "
+            "into the GT cameras"
+        )
+    else:
+        what = "empty prediction (no vertices)"
+    log.warning("%s: %s: scored as the protocol's empty result", pred, what)
+    out: dict[str, Any] = empty_prediction_metrics(1.0)
+    return {**out, "pred_points": f"{what}: scored as the protocol's empty result", "gt_points": "not used"}
+
+
 def atlas_metrics(
     pred,
     gt,
@@ -102,35 +124,46 @@ def atlas_metrics(
     trunc: float = 0.12,
     max_depth: float = 5.0,
     frame_stride: int = 1,
-) -> dict[str, float]:
+    gt_points: str = "auto",
+    seed: int = 0,
+) -> dict[str, Any]:
     """ATLAS-protocol metrics (module docstring) of a predicted mesh against a GT mesh.
 
     Args:
-        pred: predicted mesh (path or Trimesh); missing / empty scores as
-            :func:`~simplerecon.evaluation.mesh.empty_prediction_metrics`.
-        gt: GT mesh (path or Trimesh); its vertices are used.
+        pred: predicted mesh (path or Trimesh); missing / empty / without faces scores as
+            :func:`~simplerecon.evaluation.points.empty_prediction_metrics`.
+        gt: GT mesh (path or Trimesh); its vertices are used (see ``gt_points``).
         scan: :class:`~simplerecon.data.scan.Scan` giving the GT cameras (``world_T_cam``).
         threshold: precision / recall threshold (m).
         downsample: voxel size (m) of the downsampling of both point sets.
         voxel_size, trunc, max_depth: re-fusion TSDF settings (m).
         frame_stride: use every n-th camera (1 = all, the protocol).
+        gt_points: ``"auto"`` | ``"vertices"`` | ``"surface"``: the GT point set before downsampling
+            (:func:`~simplerecon.evaluation.points.gt_point_set`; ``seed`` seeds its samples).
 
     Returns:
-        dict ``acc``, ``comp``, ``chamfer`` (m, unclamped), ``precision``, ``recall``, ``fscore``.
+        dict ``acc``, ``comp``, ``chamfer`` (m, unclamped), ``precision``, ``recall``, ``fscore``,
+        ``pred_points``, ``gt_points``.
     """
     gt_mesh = load_mesh(gt, what="GT mesh")
     if len(gt_mesh.vertices) == 0:
         raise ScanError(f"{gt}: GT mesh has no vertices")
     pred_mesh = None if pred is None else load_mesh(pred, what="predicted mesh", missing_ok=True)
     if pred_mesh is None or len(pred_mesh.faces) == 0:
-        log.warning("predicted mesh %s missing or without faces: scored as empty", pred)
-        return empty_prediction_metrics(1.0)
+        return _empty(pred, pred_mesh)
     cams = scan_cameras(scan, frame_stride)
     if not cams:
         raise ScanError(f"{scan.root}: scan {scan.name} has no cameras for re-fusion")
     verts = refuse_mesh(pred_mesh, cams, voxel_size=voxel_size, trunc=trunc, max_depth=max_depth)
     pred_pts = voxel_downsample(verts, downsample)
-    gt_pts = voxel_downsample(np.asarray(gt_mesh.vertices), downsample)
     if len(pred_pts) == 0:
-        return empty_prediction_metrics(1.0)
-    return point_metrics(pred_pts, gt_pts, None, threshold=threshold, clamp=None)
+        log.warning("%s: re-fusion into the GT cameras left no surface: scored as the protocol's empty result", pred)
+        out: dict[str, Any] = empty_prediction_metrics(1.0)
+        what = "nothing left after re-fusion into the GT cameras: scored as the protocol's empty result"
+        return {**out, "pred_points": what, "gt_points": "not used"}
+    gt_name = gt if not hasattr(gt, "vertices") else "GT mesh"
+    gt_raw, gt_desc = gt_point_set(gt_mesh, gt_points, threshold, seed, name=str(gt_name))
+    gt_pts = voxel_downsample(gt_raw, downsample)
+    out = point_metrics(pred_pts, gt_pts, None, threshold=threshold, clamp=None)
+    pred_desc = f"{len(pred_pts):,} points: the re-fused mesh's vertices, {downsample:g} m voxel-downsampled"
+    return {**out, "pred_points": pred_desc, "gt_points": f"{gt_desc}, {downsample:g} m voxel-downsampled"}

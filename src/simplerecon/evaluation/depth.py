@@ -22,9 +22,15 @@ averaging helpers.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
+from PIL import Image
+
+from simplerecon.core.errors import ScanError, UserError
+from simplerecon.core.image import check_depth_raw
 
 __all__ = [
     "DEPTH_METRIC_KEYS",
@@ -34,6 +40,7 @@ __all__ = [
     "depth_metrics",
     "average_frames",
     "average_scenes",
+    "read_predicted_depth",
 ]
 
 #: Keys of :func:`depth_metrics`, in table order.
@@ -57,18 +64,13 @@ _DELTAS = {"a5": 1.05, "a10": 1.10, "a25": 1.25, "a2": 1.25**2, "a3": 1.25**3}
 
 
 def _as_hw(x, name: str) -> np.ndarray:
-    try:
-        import torch
-
-        if isinstance(x, torch.Tensor):
-            x = x.detach().cpu().numpy()
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
+    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor (torch itself is not imported here)
+        x = x.detach().cpu().numpy()
     a = np.asarray(x, dtype=np.float64)
     while a.ndim > 2 and a.shape[0] == 1:
         a = a[0]
     if a.ndim != 2:
-        raise ValueError(f"{name} must be a depth map [H, W] (leading 1s allowed), got shape {a.shape}")
+        raise UserError(f"{name} must be a depth map [H, W] (leading 1s allowed), got shape {a.shape}")
     return a
 
 
@@ -187,3 +189,44 @@ def average_scenes(scene_frame_metrics: Mapping[str, Sequence[Mapping[str, float
         scene_avg[k] = float(vals.mean()) if vals.size else math.nan
     scene_avg["n_scenes"] = len(usable)
     return {"frame_average": pooled, "scene_average": scene_avg, "scenes": scenes}
+
+
+def _read_prediction_file(path: Path) -> np.ndarray:
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            if "depth" not in z:
+                raise UserError(f"{path}: prediction .npz has no key 'depth' (keys: {', '.join(z.files)})")
+            return np.asarray(z["depth"], dtype=np.float32)
+    if path.suffix == ".npy":
+        return np.asarray(np.load(path), dtype=np.float32)
+    with Image.open(path) as im:
+        raw = np.asarray(im)
+    if raw.dtype.kind not in "ui":
+        raise UserError(f"{path}: prediction PNG must be 16-bit millimetres, got {raw.dtype}")
+    try:
+        check_depth_raw(raw, path, 1000.0)  # an 8-bit PNG cannot hold millimetres
+    except ScanError as e:
+        raise UserError(str(e)) from None
+    d = raw.astype(np.float32) / 1000.0
+    d[raw == 0] = np.nan
+    return d
+
+
+def read_predicted_depth(path: str | os.PathLike) -> np.ndarray:
+    """A predicted depth map [H, W] float32 metres (NaN invalid) from one prediction file.
+
+    ``.npz`` (key ``depth``, float metres, NaN invalid), ``.npy`` (float metres) or ``.png``
+    (16-bit millimetres, 0 invalid; an 8-bit PNG is refused). :class:`UserError` naming the file
+    when it cannot be read or is not [H, W] (leading 1-dims allowed).
+    """
+    path = Path(path)
+    try:
+        d = _read_prediction_file(path)
+    except UserError:
+        raise
+    except Exception as e:
+        raise UserError(f"{path}: cannot read predicted depth ({type(e).__name__}: {e})") from None
+    d = np.squeeze(d)
+    if d.ndim != 2:
+        raise UserError(f"{path}: predicted depth must be [H, W], got shape {d.shape}")
+    return d

@@ -4,7 +4,10 @@ TransformerFusion protocol (``protocol="transformerfusion"``):
 
 * ``n_points`` = 200,000 points sampled uniformly (area-weighted) on the predicted surface
   with a fixed seed (``numpy.random.Generator(PCG64(seed))``: repeatable across runs);
-* GT points are the GT mesh **vertices** as stored (no merging, no resampling);
+* GT points are the GT mesh **vertices** as stored (no merging, no resampling); a GT mesh too
+  coarse for that (more than a quarter of its surface farther than the threshold from every
+  vertex: the vertices of big flat triangles) is sampled on its surface instead, unless
+  ``gt_points="vertices"`` asks for the protocol exactly (:func:`~simplerecon.evaluation.points.gt_point_set`);
 * optional visibility culling of the predicted points: the visibility volume is trilinearly
   interpolated and a point is kept if the value is >= 1 - 1e-5 (all 8 neighbours visible);
   if no point is visible all are kept;
@@ -14,7 +17,12 @@ TransformerFusion protocol (``protocol="transformerfusion"``):
 * ``precision`` = fraction of kept predicted points within ``threshold`` (5 cm) of the GT,
   ``recall`` = fraction of GT vertices within it of the prediction, ``fscore`` = 2PR / (P + R);
 * an empty or missing prediction scores acc = comp = chamfer = 1 m, precision = 1 (the
-  reference code's quirk), recall = 0, fscore = 0.
+  reference code's quirk), recall = 0, fscore = 0; a prediction without faces (a point cloud) is
+  scored on its points as they are.
+
+Besides the metrics, a result holds ``pred_points`` and ``gt_points``: what was scored, in words
+(e.g. ``"12,345 points of a point cloud (no faces): points used directly instead of surface
+samples"``, ``"vertices"``); they are also logged when they depart from the protocol.
 
 DoubleTake variant (``protocol="doubletake"``): the same with a visibility volume built from the
 scan (see :mod:`simplerecon.evaluation.visibility`) and points kept where visibility > 0.5.
@@ -25,120 +33,80 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 import numpy as np
 
-from simplerecon.core.errors import ScanError
+from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.mesh import MeshLike, load_mesh, sample_surface, subdivide_mesh  # noqa: F401  (re-exported here)
+from simplerecon.evaluation.atlas import atlas_metrics
+from simplerecon.evaluation.points import (  # noqa: F401  (nn_distances, point_metrics re-exported here)
+    GT_POINT_MODES,
+    empty_prediction_metrics,
+    gt_point_set,
+    nn_distances,
+    point_metrics,
+)
+from simplerecon.evaluation.protocols import PROTOCOLS
+from simplerecon.evaluation.visibility import VisibilityVolume
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "MESH_METRIC_KEYS",
     "PROTOCOLS",
+    "GT_POINT_MODES",
     "load_mesh",
     "sample_surface",
     "nn_distances",
     "point_metrics",
     "empty_prediction_metrics",
+    "prediction_points",
     "mesh_metrics",
     "evaluate_mesh",
     "average_meshes",
 ]
 
 MESH_METRIC_KEYS: tuple[str, ...] = ("acc", "comp", "chamfer", "precision", "recall", "fscore")
-PROTOCOLS: tuple[str, ...] = ("transformerfusion", "doubletake", "atlas")
 #: TransformerFusion keeps a point if interpolated visibility >= this.
 TF_VISIBILITY_THRESHOLD = 1.0 - 1e-5
 #: DoubleTake keeps a point if interpolated visibility > this.
 DT_VISIBILITY_THRESHOLD = 0.5
+#: What an empty prediction is scored as (the protocols' convention).
+EMPTY_RESULT = "scored as the protocol's empty result"
 
 
-def nn_distances(query_n3: np.ndarray, ref_m3: np.ndarray, clamp: float | None = 1.0) -> np.ndarray:
-    """Euclidean distance (m) from each query point to its nearest reference point.
+def prediction_points(pred: MeshLike | None, n_points: int = 200_000, seed: int = 0) -> tuple[np.ndarray, str]:
+    """The points a prediction is scored on [N, 3] (N = 0: empty), and what they are, in words.
 
-    scipy ``cKDTree`` with all cores. With ``clamp`` the search is bounded and distances are
-    ``min(d, clamp)``; ``clamp=None`` gives exact unbounded distances. Empty reference: every
-    distance is ``clamp`` (or inf).
+    A mesh gives ``n_points`` area-weighted surface samples (seed ``seed``); a file with vertices
+    but no faces (a point cloud) gives its points as they are; None, a missing file, no vertices or
+    faces without area give no point. Departures from "surface samples of a mesh" are logged.
     """
-    from scipy.spatial import cKDTree
-
-    q = np.asarray(query_n3, dtype=np.float64).reshape(-1, 3)
-    r = np.asarray(ref_m3, dtype=np.float64).reshape(-1, 3)
-    fill = math.inf if clamp is None else float(clamp)
-    if len(q) == 0:
-        return np.zeros(0)
-    if len(r) == 0:
-        return np.full(len(q), fill)
-    tree = cKDTree(r, balanced_tree=False, compact_nodes=False)
-    # Query in a spatially coherent order (cells of 1/200 of the extent): ~2x faster on
-    # randomly ordered samples thanks to cache locality; results are put back in input order.
-    lo = q.min(0)
-    cell = max(float((q.max(0) - lo).max()) / 200.0, 1e-9)
-    c = np.floor((q - lo) / cell).astype(np.int64)
-    order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
-    d = np.empty(len(q))
-    if clamp is None:
-        d[order], _ = tree.query(q[order], k=1, workers=-1)
-        return d
-    d[order], _ = tree.query(q[order], k=1, workers=-1, distance_upper_bound=float(clamp) * (1 + 1e-9))
-    return np.minimum(d, float(clamp))
-
-
-def empty_prediction_metrics(clamp: float = 1.0) -> dict[str, float]:
-    """Scores of an empty / missing prediction under the TransformerFusion code's conventions."""
-    return {"acc": clamp, "comp": clamp, "chamfer": clamp, "precision": 1.0, "recall": 0.0, "fscore": 0.0}
-
-
-def _fscore(p: float, r: float) -> float:
-    return 2.0 * p * r / (p + r) if (p + r) > 0 else 0.0
-
-
-def point_metrics(
-    pred_n3: np.ndarray,
-    gt_m3: np.ndarray,
-    pred_keep: np.ndarray | None = None,
-    threshold: float = 0.05,
-    clamp: float | None = 1.0,
-) -> dict[str, float]:
-    """Accuracy / completion / chamfer (m) and precision / recall / F between two point sets.
-
-    Args:
-        pred_n3: predicted points (m).
-        gt_m3: GT points (m); must not be empty.
-        pred_keep: optional bool [N]: the predicted points that count for ``acc`` / ``precision``
-            (e.g. the visible ones). ``comp`` / ``recall`` always use all predicted points.
-        threshold: distance (m) under which a point is matched (strictly less).
-        clamp: distances are clamped at this (m); None = no clamp.
-    """
-    pred = np.asarray(pred_n3, dtype=np.float64).reshape(-1, 3)
-    gt = np.asarray(gt_m3, dtype=np.float64).reshape(-1, 3)
-    if len(gt) == 0:
-        raise ValueError("GT point set is empty")
-    if len(pred) == 0:
-        return empty_prediction_metrics(1.0 if clamp is None else clamp)
-    acc_pts = pred if pred_keep is None else pred[np.asarray(pred_keep, dtype=bool)]
-    if len(acc_pts) == 0:
-        acc_pts = pred
-    d_pred = nn_distances(acc_pts, gt, clamp)
-    d_gt = nn_distances(gt, pred, clamp)
-    acc = float(d_pred.mean())
-    comp = float(d_gt.mean())
-    prec = float(np.mean(d_pred < threshold))
-    rec = float(np.mean(d_gt < threshold))
-    return {
-        "acc": acc,
-        "comp": comp,
-        "chamfer": 0.5 * (acc + comp),
-        "precision": prec,
-        "recall": rec,
-        "fscore": _fscore(prec, rec),
-    }
+    mesh = None if pred is None else load_mesh(pred, what="predicted mesh", missing_ok=True)
+    none = np.zeros((0, 3))
+    if mesh is None:
+        what = "no prediction" if pred is None else f"missing prediction ({pred})"
+        log.warning("%s: %s", what, EMPTY_RESULT)
+        return none, f"{what}: {EMPTY_RESULT}"
+    name = pred if not hasattr(pred, "vertices") else "predicted mesh"
+    if len(mesh.faces):
+        pts = sample_surface(mesh.vertices, mesh.faces, n_points, seed)
+        if len(pts):
+            return pts, f"{len(pts):,} surface samples of a mesh ({len(mesh.faces):,} faces)"
+        what = f"empty prediction ({len(mesh.faces):,} faces without area)"
+    else:
+        pts = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
+        if len(pts):
+            what = f"{len(pts):,} points of a point cloud (no faces): points used directly instead of surface samples"
+            log.warning("%s: scored %s", name, what)
+            return pts, what
+        what = "empty prediction (no vertices)"
+    log.warning("%s: %s: %s", name, what, EMPTY_RESULT)
+    return none, f"{what}: {EMPTY_RESULT}"
 
 
 def _visibility_of(visibility):
-    from simplerecon.evaluation.visibility import VisibilityVolume
-
     if visibility is None or isinstance(visibility, VisibilityVolume):
         return visibility
     return VisibilityVolume.load(visibility)
@@ -153,14 +121,15 @@ def mesh_metrics(
     seed: int = 0,
     visibility_threshold: float = TF_VISIBILITY_THRESHOLD,
     clamp: float | None = 1.0,
-) -> dict[str, float]:
+    gt_points: str = "auto",
+) -> dict[str, Any]:
     """TransformerFusion mesh metrics of a predicted mesh against a GT mesh (module docstring).
 
     Args:
         pred: predicted mesh: path or ``trimesh.Trimesh``; a missing file, None, or a mesh with
             no area scores :func:`empty_prediction_metrics`. A file with vertices but no faces
             (a point cloud) is evaluated on its points as they are.
-        gt: GT mesh (path or Trimesh); its vertices are the GT points. Missing -> ScanError.
+        gt: GT mesh (path or Trimesh). Missing or without vertices -> ScanError.
         visibility: None (no culling), a
             :class:`~simplerecon.evaluation.visibility.VisibilityVolume`, or a path to one
             (``.npz`` from ``VisibilityVolume.save`` or TransformerFusion ``occlusion_mask.npy``).
@@ -170,25 +139,26 @@ def mesh_metrics(
         visibility_threshold: keep predicted points whose interpolated visibility is ``>=`` this
             (TransformerFusion: 1 - 1e-5).
         clamp: distance clamp (m); None disables it.
+        gt_points: the GT point set: ``"vertices"`` (the protocol exactly), ``"surface"`` (uniform
+            samples at about threshold / 3 spacing) or ``"auto"`` (vertices unless the GT mesh is too
+            coarse for ``threshold``; see :func:`~simplerecon.evaluation.points.gt_point_set`).
 
     Returns:
-        dict ``acc``, ``comp``, ``chamfer`` (metres), ``precision``, ``recall``, ``fscore`` (0-1).
+        dict ``acc``, ``comp``, ``chamfer`` (metres), ``precision``, ``recall``, ``fscore`` (0-1),
+        then ``pred_points`` and ``gt_points``: what was scored, in words.
     """
+    if gt_points not in GT_POINT_MODES:
+        raise UserError(f"unknown gt_points {gt_points!r}; use one of {', '.join(GT_POINT_MODES)}")
     gt_mesh = load_mesh(gt, what="GT mesh")
-    gt_pts = np.asarray(gt_mesh.vertices, dtype=np.float64)
-    if len(gt_pts) == 0:
+    if len(gt_mesh.vertices) == 0:
         where = gt if not hasattr(gt, "vertices") else "GT mesh"
         raise ScanError(f"{where}: GT mesh has no vertices")
-    pred_mesh = None if pred is None else load_mesh(pred, what="predicted mesh", missing_ok=True)
-    if pred_mesh is None:
-        log.warning("predicted mesh %s missing: scored as empty", pred)
-        return empty_prediction_metrics(1.0 if clamp is None else clamp)
-    if len(pred_mesh.faces):
-        pts = sample_surface(pred_mesh.vertices, pred_mesh.faces, n_points, seed)
-    else:
-        pts = np.asarray(pred_mesh.vertices, dtype=np.float64)
+    pts, pred_desc = prediction_points(pred, n_points, seed)
     if len(pts) == 0:
-        return empty_prediction_metrics(1.0 if clamp is None else clamp)
+        out: dict[str, Any] = empty_prediction_metrics(1.0 if clamp is None else clamp)
+        return {**out, "pred_points": pred_desc, "gt_points": "not used (empty prediction)"}
+    gt_name = gt if not hasattr(gt, "vertices") else "GT mesh"
+    gt_pts, gt_desc = gt_point_set(gt_mesh, gt_points, threshold, seed, name=str(gt_name))
     keep = None
     vol = _visibility_of(visibility)
     if vol is not None:
@@ -196,7 +166,8 @@ def mesh_metrics(
         if not keep.any():
             log.warning("no predicted point is inside the visible volume: keeping all points")
             keep = None
-    return point_metrics(pts, gt_pts, keep, threshold=threshold, clamp=clamp)
+    out = point_metrics(pts, gt_pts, keep, threshold=threshold, clamp=clamp)
+    return {**out, "pred_points": pred_desc, "gt_points": gt_desc}
 
 
 def evaluate_mesh(
@@ -209,7 +180,8 @@ def evaluate_mesh(
     threshold: float = 0.05,
     seed: int = 0,
     frame_stride: int = 1,
-) -> dict[str, float]:
+    gt_points: str = "auto",
+) -> dict[str, Any]:
     """Mesh metrics under a named protocol.
 
     * ``"transformerfusion"``: :func:`mesh_metrics` with ``visibility`` (TransformerFusion masks or
@@ -221,17 +193,19 @@ def evaluate_mesh(
       (the GT cameras).
 
     ``frame_stride`` thins the cameras used to build visibility / re-fuse (1 = all, the protocol).
+    ``gt_points``: ``"auto"`` | ``"vertices"`` | ``"surface"``, as in :func:`mesh_metrics` (for every
+    protocol). The result holds the metrics, ``pred_points`` and ``gt_points``.
     """
-    from simplerecon.evaluation.visibility import VisibilityVolume
-
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
+        raise UserError(f"unknown protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
+    if gt_points not in GT_POINT_MODES:
+        raise UserError(f"unknown gt_points {gt_points!r}; use one of {', '.join(GT_POINT_MODES)}")
     if protocol == "atlas":
         if scan is None:
             raise ScanError("the atlas protocol needs the scan (GT cameras): pass scan")
-        from simplerecon.evaluation.atlas import atlas_metrics
-
-        return atlas_metrics(pred, gt, scan, threshold=threshold, frame_stride=frame_stride)
+        return atlas_metrics(
+            pred, gt, scan, threshold=threshold, frame_stride=frame_stride, gt_points=gt_points, seed=seed
+        )
     vol = _visibility_of(visibility)
     if vol is None and scan is not None:
         vol = VisibilityVolume.from_scan(scan, gt_mesh=gt, frame_stride=frame_stride)
@@ -239,10 +213,9 @@ def evaluate_mesh(
         if vol is None:
             raise ScanError("the doubletake protocol needs a visibility volume or the scan to build one")
         # DoubleTake: visible if sampled visibility > 0.5.
-        return mesh_metrics(
-            pred, gt, vol, n_points, threshold, seed, visibility_threshold=np.nextafter(DT_VISIBILITY_THRESHOLD, 1)
-        )
-    return mesh_metrics(pred, gt, vol, n_points, threshold, seed)
+        dt = np.nextafter(DT_VISIBILITY_THRESHOLD, 1)
+        return mesh_metrics(pred, gt, vol, n_points, threshold, seed, visibility_threshold=dt, gt_points=gt_points)
+    return mesh_metrics(pred, gt, vol, n_points, threshold, seed, gt_points=gt_points)
 
 
 def average_meshes(per_scene: dict[str, dict[str, float]]) -> dict[str, float]:

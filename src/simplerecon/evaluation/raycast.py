@@ -19,7 +19,7 @@ class MeshRaycaster:
     """
 
     def __init__(self, mesh) -> None:
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d is an optional extra (simplerecon[open3d])
 
         verts = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float32))
         faces = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.uint32))

@@ -27,11 +27,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from simplerecon.core.errors import ScanError
-from simplerecon.core.geometry import invert_pose
+from simplerecon.core.errors import ScanError, UserError
+from simplerecon.core.geometry import invert_pose, scale_intrinsics
 from simplerecon.core.io import atomic_path
-from simplerecon.core.mesh import crop_to_observed, observed_vertex_mask  # noqa: F401  (re-exported here)
+from simplerecon.core.mesh import crop_to_observed, load_mesh, observed_vertex_mask  # noqa: F401  (re-exported here)
+from simplerecon.evaluation.raycast import MeshRaycaster
 
 __all__ = ["VisibilityVolume", "observed_vertex_mask", "crop_to_observed"]
 
@@ -52,10 +54,10 @@ class VisibilityVolume:
     def __post_init__(self) -> None:
         self.grid = np.asarray(self.grid)
         if self.grid.ndim != 3:
-            raise ValueError(f"visibility grid must be 3-D, got shape {self.grid.shape}")
+            raise UserError(f"visibility grid must be 3-D, got shape {self.grid.shape}")
         self.world_to_grid = np.asarray(self.world_to_grid, dtype=np.float64)
         if self.world_to_grid.shape != (4, 4):
-            raise ValueError(f"world_to_grid must be 4x4, got {self.world_to_grid.shape}")
+            raise UserError(f"world_to_grid must be 4x4, got {self.world_to_grid.shape}")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -105,10 +107,8 @@ class VisibilityVolume:
         A voxel centre X is visible from a camera if z > 0, its pixel floor(K X / z) lies in the
         image, the depth d there is valid and z <= d + margin.
         """
-        import torch
-
         if not (len(depths) == len(Ks) == len(world_T_cams)):
-            raise ValueError("depths, Ks and world_T_cams must have the same length")
+            raise UserError("depths, Ks and world_T_cams must have the same length")
         lo = np.asarray(bounds[0], dtype=np.float64)
         hi = np.asarray(bounds[1], dtype=np.float64)
         dims = np.maximum(np.ceil((hi - lo) / voxel_size).astype(np.int64) + 1, 1)
@@ -178,10 +178,8 @@ class VisibilityVolume:
             voxel_size, margin: see :meth:`from_depth_maps`.
             frame_stride: use every n-th frame (1 = all, the protocol).
         """
-        from simplerecon.core.mesh import load_mesh
-
         if source not in ("depth", "mesh"):
-            raise ValueError(f"source must be 'depth' or 'mesh', got {source!r}")
+            raise UserError(f"source must be 'depth' or 'mesh', got {source!r}")
         frames = list(scan.frames)[:: max(1, int(frame_stride))]
         if not frames:
             raise ScanError(f"{scan.root}: scan {scan.name} has no frames to build a visibility volume from")
@@ -195,14 +193,10 @@ class VisibilityVolume:
 
         depths, Ks, poses = [], [], []
         if source == "mesh":
-            from simplerecon.evaluation.raycast import MeshRaycaster
-
             caster = MeshRaycaster(mesh)
             for f in frames:
                 sz = tuple(size) if size is not None else tuple(f.depth_K_size or f.K_size)
                 K = f.depth_K if f.depth_K is not None else f.K
-                from simplerecon.core.geometry import scale_intrinsics
-
                 K = scale_intrinsics(K, f.depth_K_size or f.K_size, sz)
                 depths.append(caster.render_depth(K, f.world_T_depth_cam, sz))
                 Ks.append(K)

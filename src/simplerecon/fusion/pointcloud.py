@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from simplerecon.core.errors import UserError
 from simplerecon.core.geometry import invert_pose, pixel_grid, pose_distance, relative_pose
+from simplerecon.fusion.config import FusionConfig
 from simplerecon.fusion.meshing import write_ply
 
 __all__ = ["fuse_point_cloud", "voxel_downsample", "save_point_cloud_ply"]
@@ -26,9 +28,9 @@ def _as_stack(xs, name: str, shape_tail: tuple[int, ...] | None = None) -> np.nd
     try:
         arr = np.stack([x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x) for x in xs])
     except ValueError as e:
-        raise ValueError(f"{name}: all entries must have the same shape ({e})") from None
+        raise UserError(f"{name}: all entries must have the same shape ({e})") from None
     if shape_tail is not None and arr.shape[1:] != shape_tail:
-        raise ValueError(f"{name}: expected entries of shape {shape_tail}, got {arr.shape[1:]}")
+        raise UserError(f"{name}: expected entries of shape {shape_tail}, got {arr.shape[1:]}")
     return arr
 
 
@@ -57,7 +59,7 @@ def fuse_point_cloud(
     Ks: Sequence,
     world_T_cams: Sequence,
     colors: Sequence | None = None,
-    max_depth: float = 3.0,
+    max_depth: float = FusionConfig.max_depth,
     z_thresh: float = 0.04,
     n_consistent: int = 3,
     voxel_size: float = 0.02,
@@ -80,28 +82,8 @@ def fuse_point_cloud(
     Returns:
         points float32 [M, 3] (world, metres) and colours uint8 [M, 3] or None.
     """
-    if len(depths) == 0:
-        raise ValueError("fuse_point_cloud needs at least one depth map")
-    D = _as_stack(depths, "depths").astype(np.float32)
-    if D.ndim != 3:
-        raise ValueError(f"depths must be [H, W] maps, got stacked shape {D.shape}")
+    D, K, T, C = _check_point_cloud_inputs(depths, Ks, world_T_cams, colors)
     N, H, W = D.shape
-    K = _as_stack(Ks, "Ks").astype(np.float64)
-    if K.shape[1:] == (4, 4):
-        K = K[:, :3, :3]
-    if K.shape != (N, 3, 3):
-        raise ValueError(f"Ks must be {N} 3x3 matrices, got shape {K.shape}")
-    T = _as_stack(world_T_cams, "world_T_cams", (4, 4)).astype(np.float64)
-    if len(T) != N:
-        raise ValueError(f"{N} depth maps but {len(T)} poses")
-    if not np.isfinite(T).all() or not np.isfinite(K).all():
-        raise ValueError("poses and intrinsics must be finite")
-    C = None
-    if colors is not None:
-        C = _as_stack(colors, "colors")
-        if C.shape != (N, H, W, 3):
-            raise ValueError(f"colors must be {N} images [H, W, 3] = [{H}, {W}, 3], got {C.shape}")
-
     dev = torch.device(device)
     depth = torch.as_tensor(np.nan_to_num(D, nan=0.0), device=dev)
     depth = torch.where((depth > 0) & (depth < max_depth), depth, torch.zeros_like(depth)).reshape(N, -1)
@@ -112,35 +94,14 @@ def fuse_point_cloud(
     cTw = torch.as_tensor(invert_pose(T), device=dev, dtype=torch.float32)
     # world points of every pixel of every frame [N, HW, 3]
     world = (rays * depth[:, None]).transpose(1, 2) @ Tt[:, :3, :3].transpose(1, 2) + Tt[:, None, :3, 3]
-
-    if n_neighbours is None or n_neighbours >= N - 1:
-        neigh = [[j for j in range(N) if j != i] for i in range(N)]
-    else:
-        dist = np.array([[float(pose_distance(relative_pose(T[i], T[j]))[0]) for j in range(N)] for i in range(N)])
-        np.fill_diagonal(dist, np.inf)
-        neigh = [list(np.argsort(dist[i])[:n_neighbours]) for i in range(N)]
-
+    neigh = _neighbours(T, n_neighbours)
     out_pts, out_col = [], []
     colt = torch.as_tensor(C, device=dev).reshape(N, -1, 3) if C is not None else None
     for i in range(N):
         valid = torch.nonzero(depth[i] > 0).squeeze(1)
         if valid.numel() == 0:
             continue
-        P = world[i, valid]  # [n, 3]
-        acc = P.clone()
-        count = torch.zeros(P.shape[0], dtype=torch.int32, device=dev)
-        for j in neigh[i]:
-            cam = P @ cTw[j, :3, :3].T + cTw[j, :3, 3]
-            z = cam[:, 2]
-            uv = cam @ Kt[j].T
-            u = torch.floor(uv[:, 0] / z)
-            v = torch.floor(uv[:, 1] / z)
-            ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            idx = torch.where(ok, v * W + u, torch.zeros_like(u)).to(torch.int64)
-            dj = depth[j, idx]
-            ok &= (dj > 0) & ((z - dj).abs() < z_thresh)
-            count += ok.to(torch.int32)
-            acc += torch.where(ok[:, None], world[j, idx], torch.zeros_like(P))
+        acc, count = _agreeing_views(world[i, valid], neigh[i], world, depth, Kt, cTw, (H, W), z_thresh)
         keep = count >= n_consistent
         if not bool(keep.any()):
             continue
@@ -156,6 +117,63 @@ def fuse_point_cloud(
     pts_np = pts.cpu().numpy().astype(np.float32)
     col_np = None if col is None else np.clip(np.round(col.cpu().numpy()), 0, 255).astype(np.uint8)
     return pts_np, col_np
+
+
+def _check_point_cloud_inputs(depths, Ks, world_T_cams, colors):
+    """Stacked depth [N, H, W] float32, K [N, 3, 3], poses [N, 4, 4] and colours (or None); ValueError if not."""
+    if len(depths) == 0:
+        raise UserError("fuse_point_cloud needs at least one depth map")
+    D = _as_stack(depths, "depths").astype(np.float32)
+    if D.ndim != 3:
+        raise UserError(f"depths must be [H, W] maps, got stacked shape {D.shape}")
+    N, H, W = D.shape
+    K = _as_stack(Ks, "Ks").astype(np.float64)
+    if K.shape[1:] == (4, 4):
+        K = K[:, :3, :3]
+    if K.shape != (N, 3, 3):
+        raise UserError(f"Ks must be {N} 3x3 matrices, got shape {K.shape}")
+    T = _as_stack(world_T_cams, "world_T_cams", (4, 4)).astype(np.float64)
+    if len(T) != N:
+        raise UserError(f"{N} depth maps but {len(T)} poses")
+    if not np.isfinite(T).all() or not np.isfinite(K).all():
+        raise UserError("poses and intrinsics must be finite")
+    C = None
+    if colors is not None:
+        C = _as_stack(colors, "colors")
+        if C.shape != (N, H, W, 3):
+            raise UserError(f"colors must be {N} images [H, W, 3] = [{H}, {W}, 3], got {C.shape}")
+    return D, K, T, C
+
+
+def _neighbours(T: np.ndarray, n_neighbours: int | None) -> list[list[int]]:
+    """Per frame, the frames it is compared with: its ``n_neighbours`` nearest by DVMVS pose distance."""
+    N = len(T)
+    if n_neighbours is None or n_neighbours >= N - 1:
+        return [[j for j in range(N) if j != i] for i in range(N)]
+    dist = np.array([[float(pose_distance(relative_pose(T[i], T[j]))[0]) for j in range(N)] for i in range(N)])
+    np.fill_diagonal(dist, np.inf)
+    return [list(np.argsort(dist[i])[:n_neighbours]) for i in range(N)]
+
+
+def _agreeing_views(P, neigh, world, depth, Kt, cTw, hw, z_thresh):
+    """For points ``P`` [n, 3] of one frame: the sum of themselves and the agreeing points of the
+    other views [n, 3], and how many views agree [n] (depth within ``z_thresh`` metres)."""
+    H, W = hw
+    acc = P.clone()
+    count = torch.zeros(P.shape[0], dtype=torch.int32, device=P.device)
+    for j in neigh:
+        cam = P @ cTw[j, :3, :3].T + cTw[j, :3, 3]
+        z = cam[:, 2]
+        uv = cam @ Kt[j].T
+        u = torch.floor(uv[:, 0] / z)
+        v = torch.floor(uv[:, 1] / z)
+        ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        idx = torch.where(ok, v * W + u, torch.zeros_like(u)).to(torch.int64)
+        dj = depth[j, idx]
+        ok &= (dj > 0) & ((z - dj).abs() < z_thresh)
+        count += ok.to(torch.int32)
+        acc += torch.where(ok[:, None], world[j, idx], torch.zeros_like(P))
+    return acc, count
 
 
 def save_point_cloud_ply(path: str | os.PathLike, points_n3: np.ndarray, colors_n3: np.ndarray | None = None) -> Path:

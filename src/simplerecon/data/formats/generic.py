@@ -5,7 +5,8 @@ Layout::
     <scan>/images/<stem>.jpg|.jpeg|.png     colour images, ordered by natural sort of <stem>
     <scan>/K.txt                            intrinsics at the image resolution: 3×3, 4×4 or one
                                             line "fx fy cx cy" (pixels, pixel centres at +0.5)
-    <scan>/intrinsics/<stem>.txt            optional per-frame intrinsics (override K.txt)
+    <scan>/intrinsics/<stem>.txt            optional per-frame intrinsics at that image's size
+                                            (override K.txt; for images of another size)
     poses, either
     <scan>/poses/<stem>.txt                 one 4×4 world_T_cam per image, or
     <scan>/poses.txt                        all poses in image order: N rows of 16 numbers
@@ -20,14 +21,21 @@ Poses are camera-to-world (``X_w = world_T_cam @ X_c``) with OpenCV camera axes 
 y down, z forward), in metres. Frame ids are the image stems. A frame whose pose file is
 missing, not 4×4 or holds NaN/inf is dropped with a warning; a ``poses.txt`` whose row count
 does not match the images is an error.
+
+``K.txt`` describes the resolution of the *first* image (in natural order). Images of another
+size need their own ``intrinsics/<stem>.txt`` (at that image's size); without one they are
+resized to the first image's size when loaded and K.txt is applied to them as it is, which a
+:class:`~simplerecon.core.errors.SimpleReconWarning` naming them says when the scan is read.
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from simplerecon.core.errors import SimpleReconWarning
 from simplerecon.data.formats._common import FrameEntry, build_frames, list_files, natural_key
 from simplerecon.data.scan import (
     Scan,
@@ -69,6 +77,40 @@ def _read_pose_rows(path: Path, n_images: int) -> list[np.ndarray]:
     if len(poses) != n_images:
         raise ScanError(f"{path}: holds {len(poses)} poses but images/ holds {n_images} images")
     return list(poses)
+
+
+#: At most this many resized frames are named in the warning of :func:`_warn_other_sizes`.
+MAX_NAMED_FRAMES = 5
+
+
+def _warn_other_sizes(path: Path, images: list[tuple[str, Path]], K_size: tuple[int, int]) -> None:
+    """Warn, naming them, about images (stem, file) that K.txt (made for ``K_size``) does not fit.
+
+    Only image headers are read; an unreadable image is left to fail when it is loaded.
+    """
+    other = []
+    for stem, file in images:
+        try:
+            size = image_size(file)
+        except ScanError:
+            continue
+        if tuple(size) != tuple(K_size):
+            other.append((stem, size))
+    if not other:
+        return
+    W, H = K_size
+    named = ", ".join(f"{s} ({w}x{h})" for s, (w, h) in other[:MAX_NAMED_FRAMES])
+    more = f" and {len(other) - MAX_NAMED_FRAMES} more" if len(other) > MAX_NAMED_FRAMES else ""
+    stretched = sum(1 for _, (w, h) in other if w * H != h * W)
+    shape = f"; {stretched} of them have another aspect ratio and are stretched" if stretched else ""
+    warnings.warn(
+        f"scan {path.name}: {len(other)} images differ in size from the first image ({W}x{H}), the size "
+        f"{path / 'K.txt'} is taken to describe: {named}{more}. They are resized to {W}x{H} when loaded and "
+        f"K.txt is applied to them{shape}. If they have their own calibration, give it as "
+        f"intrinsics/<stem>.txt (3x3, 4x4 or 'fx fy cx cy' at that image's size)",
+        SimpleReconWarning,
+        stacklevel=4,
+    )
 
 
 def read_generic(path: Path) -> Scan:
@@ -125,6 +167,9 @@ def read_generic(path: Path) -> Scan:
                 K_size=fsize,
             )
         )
+    if K is not None:
+        rest = [(s, path / "images" / images[s]) for s in stems[1:] if s not in per_frame_K]
+        _warn_other_sizes(path, rest, K_size)
     frames, dropped = build_frames(entries, K, K_size, depth_scale=depth_scale)
     mesh = path / "mesh.ply"
     return assemble_scan(path.name, path, frames, dropped, "generic", mesh if mesh.is_file() else None)

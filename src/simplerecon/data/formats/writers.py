@@ -19,6 +19,7 @@ from PIL import Image
 from simplerecon.core.geometry import invert_pose
 from simplerecon.core.image import depth_to_uint16, write_depth_png  # noqa: F401  (re-exported here)
 from simplerecon.core.io import atomic_path, atomic_write_text
+from simplerecon.data.formats.sevenscenes import WORLD_ROTATION
 
 
 def write_text(path: Path, text: str) -> None:
@@ -118,8 +119,6 @@ def write_sevenscenes(
     With ``undo_world_rotation`` the poses are given in the reader's z-up world and the inverse of
     the reader's Rx(π/2) rotation is applied before writing, so reading them back round-trips.
     """
-    from simplerecon.data.formats.sevenscenes import WORLD_ROTATION
-
     d = Path(out_root) / scene / seq
     for i, (c, T) in enumerate(zip(colors, poses)):
         stem = d / f"frame-{i:06d}"
