@@ -25,6 +25,7 @@ from simplerecon.core.mesh import load_mesh
 from simplerecon.data.formats import detect_format, load_scan
 from simplerecon.data.scan import Scan
 from simplerecon.data.synthetic import generate_scan
+from simplerecon.evaluation.mesh import MESH_METRIC_KEYS
 from simplerecon.fusion.config import FusionConfig
 from simplerecon.pipeline.config import DemoConfig, ReconstructConfig
 from simplerecon.pipeline.outputs import output_folder
@@ -193,7 +194,10 @@ def _metrics_section(rep: HtmlReport, scores: dict[str, Any]) -> None:
         rep.table([dict(scores["depth"])])
     if scores.get("mesh"):
         rep.text("Mesh (TransformerFusion protocol; acc, comp, chamfer in metres, 5 cm threshold):")
-        rep.table([dict(scores["mesh"])])
+        rep.table([{k: scores["mesh"][k] for k in MESH_METRIC_KEYS if k in scores["mesh"]}])
+        for key in ("pred_points", "gt_points"):
+            if scores["mesh"].get(key):
+                rep.text(f"{key.replace('_', ' ')}: {scores['mesh'][key]}")
     if not scores:
         rep.text("No ground truth: no scores.")
 
