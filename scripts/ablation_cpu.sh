@@ -20,7 +20,7 @@ run() {  # $1 = name, $2 = volume
     --preset lite --out "${OUT}_$1" --steps "$STEPS" --lr 2e-4 --lr-steps "${LR_STEPS:-100000}" --batch-size 2 \
     --threads 1 --num-workers 1 --cache-dir data_cache/frame_cache --val-interval 100 --val-batches 15 \
     --seed 0 --set data.val_batch_size=2 --set data.max_val_tuples=30 --set checkpoint_every=25 \
-    --set log_every=10 --set image_log_every=1000 --set "model_overrides.volume=\"$2\"" \
+    --set log_every=10 --set image_log_every=1000 --set "model.model_overrides.volume=\"$2\"" \
     --set "data.train_scans=$scans" >> "${OUT}_$1.log" 2>&1
 }
 mkdir -p "$(dirname "$OUT")"

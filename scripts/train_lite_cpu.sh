@@ -4,7 +4,8 @@
 #       simplerecon synth data_cache/synth_val   --scenes 3   --frames 80 --seed 2000 --width 256 --height 192
 #       simplerecon synth data_cache/synth_test  --scenes 10  --frames 80 --seed 1000 --width 256 --height 192
 # Validation (checkpoint selection) uses VAL=data_cache/synth_val; the held-out report uses synth_test.
-# (Runs up to session 3 validated on synth_test's first 3 scans; VAL=data_cache/synth_test reproduces that.)
+# (Stage 1 of the shipped model validated on synth_test's first 3 scans, before synth_val existed;
+# VAL=data_cache/synth_test reproduces that.)
 # Stop it with `kill <pid of simplerecon train>` (SIGTERM: last.ckpt is written at the step reached; a
 # background job ignores SIGINT); the same command resumes exactly.
 # Usage: bash scripts/train_lite_cpu.sh [STEPS] [EXTRA ARGS]

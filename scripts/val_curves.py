@@ -14,6 +14,7 @@ import sys
 
 def read_scalars(run_dir: str, tag: str) -> dict[int, float]:
     """step -> value of ``tag`` over every event file under ``run_dir``."""
+    # lazy: tensorboard is part of the optional `train` extra; --help works without it
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     out: dict[int, float] = {}

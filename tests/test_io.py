@@ -1,15 +1,35 @@
-"""simplerecon.core.io: atomic writes (temp file in the same folder, then os.replace)."""
+"""simplerecon.core.io: atomic writes (temp file in the same folder, then os.replace), and the removal of
+the temp files of writers killed mid-write."""
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
-from simplerecon.core.io import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text, file_mode
+import simplerecon.core.io as sio
+from simplerecon.core.io import (
+    atomic_path,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    file_mode,
+    is_stale_temp_file,
+    remove_stale_temp_files,
+    temp_path_for,
+)
+from simplerecon.data.synthetic.writer import atomic_write_bytes as w
+from simplerecon.viz import atomic_write_bytes as v2
+from simplerecon.viz.report import atomic_write_bytes as v
 
 
 def _mode(p) -> int:
@@ -73,7 +93,8 @@ def test_error_on_new_file_leaves_nothing(tmp_path):
 
 def test_temp_name_keeps_extension(tmp_path):
     with atomic_path(tmp_path / "image.png") as tmp:
-        assert tmp.suffix == ".png" and tmp.name.startswith(".image.png.") and tmp.parent == tmp_path
+        assert tmp.suffix == ".png" and tmp.name.startswith(".image.png.tmp-") and tmp.parent == tmp_path
+        assert f"-{os.getpid()}-" in tmp.name and is_stale_temp_file(tmp) is False  # its writer: this process
     with atomic_path(tmp_path / "vol.bin", suffix=".npz") as tmp:
         assert tmp.suffix == ".npz"
         np.savez(tmp, a=np.arange(3))  # numpy would append .npz to any other name
@@ -82,8 +103,6 @@ def test_temp_name_keeps_extension(tmp_path):
 
 
 def test_library_picks_format_from_temp_name(tmp_path):
-    from PIL import Image
-
     with atomic_path(tmp_path / "x.jpg") as tmp:
         Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(tmp)  # format from the extension
     assert Image.open(tmp_path / "x.jpg").format == "JPEG"
@@ -110,9 +129,88 @@ def test_permissions_other_umask(tmp_path):
 
 
 def test_public_names_reexported():
-    import simplerecon.core.io as sio
-    from simplerecon.data.synthetic.writer import atomic_write_bytes as w
-    from simplerecon.viz import atomic_write_bytes as v2
-    from simplerecon.viz.report import atomic_write_bytes as v
-
     assert w is sio.atomic_write_bytes and v is sio.atomic_write_bytes and v2 is sio.atomic_write_bytes
+
+
+# A write that stops half-way (the file is written and flushed, the rename not done yet).
+_SLOW_WRITER = """
+import sys, time
+from simplerecon.core.io import atomic_path
+with atomic_path(sys.argv[1]) as tmp, open(tmp, "wb") as f:
+    f.write(b"half")
+    f.flush()
+    print(tmp, flush=True)
+    time.sleep(600)
+"""
+
+
+def _writer(target: Path) -> tuple[subprocess.Popen, Path]:
+    p = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
+    tmp = Path(p.stdout.readline().strip())
+    assert tmp.is_file() and tmp.parent == target.parent
+    return p, tmp
+
+
+def _kill(p: subprocess.Popen) -> None:
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    p.stdout.close()
+
+
+def test_a_write_killed_midway_leaves_no_orphan_after_the_next_write(tmp_path):
+    """SIGKILL runs no cleanup: the temp file stays until the next atomic write into the folder removes it,
+    while the temp file of a live concurrent writer is left alone."""
+    killed, orphan = _writer(tmp_path / "a.bin")
+    _kill(killed)
+    assert orphan.is_file() and is_stale_temp_file(orphan)
+    live, busy = _writer(tmp_path / "b.bin")
+    try:
+        assert not is_stale_temp_file(busy)
+        atomic_write_bytes(tmp_path / "c.bin", b"c")  # the first write into the folder in this process
+        assert not orphan.exists() and busy.is_file()
+        assert remove_stale_temp_files(tmp_path, older_than=time.time() + 60) == []  # live: kept, whatever its age
+    finally:
+        _kill(live)
+    assert remove_stale_temp_files(tmp_path) == [busy]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.bin"]
+
+
+def test_stale_temp_files_by_pid_host_and_age(tmp_path):
+    """A dead pid of this host: stale at any age. A pid reused by a process started after the file was last
+    written (here: this process, for a file of a day ago): stale. Another host's, or an earlier version's
+    name without a writer: only when older than the given time. Other files: never."""
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(done.stdout)
+    tag = sio._writer_tag()
+    day_ago = time.time() - 86400
+
+    def make(name: str, mtime: float | None = None) -> Path:
+        p = tmp_path / name
+        p.write_bytes(b"x")
+        if mtime is not None:
+            os.utime(p, (mtime, mtime))
+        return p
+
+    dead = make(f".a.npz.tmp-{tag}-{dead_pid}-abc123.npz")
+    reused = make(f".b.png.tmp-{tag}-{os.getpid()}-abc123.png", day_ago)
+    mine = make(f".c.png.tmp-{tag}-{os.getpid()}-abc123.png")
+    other_host = "0" * 8 if tag != "0" * 8 else "1" * 8
+    foreign_old = make(f".d.ckpt.tmp-{other_host}-{os.getpid()}-abc.ckpt", day_ago)
+    foreign_new = make(f".e.ckpt.tmp-{other_host}-{dead_pid}-abc.ckpt")
+    legacy_old = [make(".f.json.k2j4h5g6.tmp.json", day_ago), make(".last.ckpt.1234.tmp", day_ago)]
+    legacy_new = make(".g.json.k2j4h5g6.tmp.json")
+    unrelated = [make("notes.tmp", day_ago), make(".hidden", day_ago), make("x.json.tmp-1-2", day_ago)]
+    assert is_stale_temp_file(dead) and is_stale_temp_file(reused) and not is_stale_temp_file(mine)
+    assert not is_stale_temp_file(foreign_old) and not is_stale_temp_file(legacy_old[0])  # no time given: kept
+    removed = set(remove_stale_temp_files(tmp_path, older_than=time.time() - 60))
+    assert removed == {dead, reused, foreign_old, *legacy_old}
+    assert all(p.exists() for p in (mine, foreign_new, legacy_new, *unrelated))
+
+
+def test_temp_path_for_names_a_file_of_this_writer(tmp_path):
+    t = temp_path_for(tmp_path / "snapshot-000004.ckpt")
+    assert t.parent == tmp_path and t.suffix == ".ckpt" and t.name.startswith(".snapshot-000004.ckpt.tmp-")
+    assert not t.exists() and t != temp_path_for(tmp_path / "snapshot-000004.ckpt")
+    t.write_bytes(b"x")
+    assert not is_stale_temp_file(t)  # this process is alive
+    assert remove_stale_temp_files(tmp_path / "missing") == []

@@ -1,15 +1,27 @@
 """TupleDataset: item layout, the geometric flip keeps geometry consistent, jitter, cache, errors."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from simplerecon.core.errors import ScanError
-from simplerecon.core.geometry import backproject_depth, reproject_depth
+from simplerecon.core.geometry import backproject_depth, reproject_depth, scale_intrinsics
 from simplerecon.data.formats import load_scan
-from simplerecon.data.tuples import FrameTuple
-from simplerecon.training.data import FrameCache, TupleDataset, flip_K, flip_pose
+from simplerecon.data.formats.sevenscenes import (
+    SEVENSCENES_COLOR_T_DEPTH,
+    SEVENSCENES_K,
+    SEVENSCENES_RAW_DEPTH_K,
+    SEVENSCENES_SIZE,
+)
+from simplerecon.data.formats.writers import write_sevenscenes
+from simplerecon.data.scan import Scan, register_depth, register_depth_grid
+from simplerecon.data.tuples import FrameTuple, write_tuples
+from simplerecon.training.config import DataConfig, TrainConfig
+from simplerecon.training.data import FrameCache, ResumableSampler, TupleDataset, flip_K, flip_pose
+from simplerecon.training.module import DepthDataModule, _usable_file_tuples, check_depth_targets
 
 SIZE = (96, 64)
 
@@ -127,7 +139,7 @@ def test_memory_cache_keeps_to_its_byte_budget(scan):
     cache = FrameCache(max_bytes=3 * one)
     for f in scan.frames[:5]:
         cache.color(f, SIZE)
-    assert len(cache._mem) == 3 and cache._mem_bytes == 3 * one  # the two oldest were evicted
+    assert len(cache._mem) == 3 and cache._mem.nbytes == 3 * one  # the two oldest were evicted
     assert all(cache._key("c", f.color_path, SIZE) in cache._mem for f in scan.frames[2:5])
 
 
@@ -142,8 +154,6 @@ def test_bad_tuples_give_clear_errors(scan):
 
 
 def test_resumable_sampler_shards_shuffles_and_starts_mid_epoch():
-    from simplerecon.training.data import ResumableSampler
-
     full = list(ResumableSampler(10, seed=3))
     idx = [i for i, _ in full]
     assert sorted(idx) == list(range(10)) and idx != list(range(10))  # a permutation, shuffled
@@ -193,15 +203,6 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
     """Raw Kinect depth (its own camera: focal 585, 2.6 cm and 0.5 degrees from the colour camera) read by
     the 7-Scenes reader becomes a target pixel for pixel with the colour image (focal 525): equal to the
     depth rendered through the colour camera."""
-    from simplerecon.core.geometry import scale_intrinsics
-    from simplerecon.data.formats.sevenscenes import (
-        SEVENSCENES_COLOR_T_DEPTH,
-        SEVENSCENES_K,
-        SEVENSCENES_RAW_DEPTH_K,
-        SEVENSCENES_SIZE,
-    )
-    from simplerecon.data.formats.writers import write_sevenscenes
-    from simplerecon.data.scan import register_depth, register_depth_grid
 
     look_at, render = room_render
     size = (160, 120)
@@ -242,10 +243,6 @@ def test_raw_7scenes_depth_is_registered_to_colour(tmp_path, room_render):
 def test_depth_targets_without_valid_pixels_are_refused(scan):
     """Depth in the wrong units (here: read with depth_scale 1, i.e. millimetres taken as metres) would
     train on loss 0; it is refused naming the file, the raw range and the scale."""
-    from dataclasses import replace
-
-    from simplerecon.data.scan import Scan
-    from simplerecon.training.module import check_depth_targets
 
     check_depth_targets({scan.name: scan}, FrameCache(), (48, 32))  # usable depth passes
     bad = Scan(scan.name, scan.root, [replace(f, depth_scale=1.0) for f in scan.frames])
@@ -257,8 +254,6 @@ def test_depth_targets_without_valid_pixels_are_refused(scan):
 
 
 def test_tuple_file_lines_with_missing_frames_are_skipped_and_named(scan, tmp_path, caplog):
-    from simplerecon.training.module import _usable_file_tuples
-
     ids = scan.frame_ids
     p = tmp_path / "tuples.txt"
     p.write_text(
@@ -286,9 +281,6 @@ def test_long_tuples_are_cut_to_their_first_sources_then_sorted(scan):
 
 def test_a_tuple_file_loads_only_the_scans_it_names(room_root, tmp_path):
     """An unrelated broken scan under the data folder does not stop training on a tuple file."""
-    from simplerecon.data.tuples import write_tuples
-    from simplerecon.training.config import DataConfig, TrainConfig
-    from simplerecon.training.module import DepthDataModule
 
     root = tmp_path / "scans"
     root.mkdir()

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
 import pickle
+import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -10,16 +14,35 @@ import pytorch_lightning as pl
 import torch
 
 from simplerecon.cli import main
+from simplerecon.core.errors import ConfigError
 from simplerecon.data.formats import load_scan
 from simplerecon.data.tuples import FrameTuple, write_tuples
-from simplerecon.training.config import DataConfig, TrainConfig
-from simplerecon.training.module import DepthDataModule, DepthTrainingModule, lr_factor
-from simplerecon.training.train import export_checkpoint, train, validate
+from simplerecon.model import load_model
+from simplerecon.model.depth_model import DepthModel
+from simplerecon.model.presets import get_preset
+from simplerecon.training.config import TrainConfig, config_from_dict
+from simplerecon.training.init import plane_resampling_matrix, resample_planes
+from simplerecon.training.module import (
+    AtomicCheckpointIO,
+    DepthDataModule,
+    DepthTrainingModule,
+    build_model_for,
+    lr_factor,
+)
+from simplerecon.training.train import (
+    TrainingStopped,
+    average_checkpoints,
+    export_checkpoint,
+    train,
+    validate,
+)
 
 TINY = {"num_planes": 8, "cv_channels": [16, 32, 48, 64], "dec_channels": [16, 16, 32, 48], "mlp_hidden": [16, 16]}
 
 
 def tiny_config(room_root: Path, out: Path, **kw) -> TrainConfig:
+    """A tiny CPU run; ``kw`` are config keys, flat ones of the older layout (``lr``, ``max_steps``,
+    ``model_overrides``, ...) included, and ``data`` a dict of data settings."""
     data = dict(
         train_root=str(room_root),
         num_views=3,
@@ -46,7 +69,7 @@ def tiny_config(room_root: Path, out: Path, **kw) -> TrainConfig:
         devices=1,
     )
     base.update(kw)
-    return TrainConfig(data=DataConfig(**data), **base)
+    return config_from_dict({"data": data, **base})
 
 
 @pytest.fixture(scope="module")
@@ -100,15 +123,10 @@ class _SigtermAt(pl.Callback):
 
     def on_train_batch_end(self, trainer, *a):
         if trainer.global_step == self.step:
-            import os
-            import signal
-
             os.kill(os.getpid(), signal.SIGTERM)
 
 
 def test_sigterm_writes_the_finished_step_and_resume_matches(room_root, tuple_file, tmp_path):
-    from simplerecon.training.train import TrainingStopped
-
     torch.set_num_threads(1)
     # augmentation on, one worker process: order, flips and jitter must all come back the same
     common = dict(
@@ -152,7 +170,7 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     assert first.global_step == 4
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     ck = torch.load(last, map_location="cpu", weights_only=False)
-    assert ck["global_step"] == 4 and "rng_states" in ck and ck["hyper_parameters"]["config"]["max_steps"] == 8
+    assert ck["global_step"] == 4 and "rng_states" in ck and ck["hyper_parameters"]["config"]["optim"]["max_steps"] == 8
     assert ck["optimizer_states"][0]["state"]  # Adam moments saved
     snap4 = torch.load(
         tmp_path / "run" / "checkpoints" / "snapshot-000004.ckpt", map_location="cpu", weights_only=False
@@ -173,9 +191,13 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     w_ref, w_res = _weights(ref), _weights(resumed)
     for k in w_ref:
         assert torch.allclose(w_ref[k].float(), w_res[k].float(), atol=1e-5), k
-    # export of the finished run loads as a model
-    from simplerecon.model import load_model
+    sd = _check_exports_and_validation(room_root, tmp_path, last, w_res)
+    _check_a_fresh_run_moves_the_earlier_one_aside(room_root, tmp_path, common, snaps, sd)
 
+
+def _check_exports_and_validation(room_root: Path, tmp_path: Path, last: Path, w_res: dict) -> dict:
+    """The finished run's export loads as a model; --export, --validate and --half of its last.ckpt work.
+    Returns the exported model's state dict."""
     exported = tmp_path / "run" / "model.safetensors"
     assert exported.is_file()
     m = load_model(exported)
@@ -204,9 +226,13 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     for k in ("cost_volume.linear_ramp_1d11", "cost_volume.projector.eps"):
         assert torch.equal(bh[k], bf[k]) and float(bh[k].flatten()[-1]) > 0, k
     assert not torch.equal(bf["cost_volume.linear_ramp_1d11"].half().float(), bf["cost_volume.linear_ramp_1d11"])
+    return sd
 
-    # a fresh run into the same folder first moves the earlier run's checkpoints aside, so it never
-    # mixes its snapshots with them or exports them; 3 steps with a checkpoint every 4: the end is saved
+
+def _check_a_fresh_run_moves_the_earlier_one_aside(room_root, tmp_path, common: dict, snaps: list, sd: dict):
+    """A fresh run into the same folder first moves the earlier run's checkpoints aside, so it never
+    mixes its snapshots with them or exports them; 3 steps with a checkpoint every 4: the end is saved."""
+    exported = tmp_path / "run" / "model.safetensors"
     ckdir = tmp_path / "run" / "checkpoints"
     fresh = train(
         tiny_config(room_root, tmp_path / "run", **{**common, "max_steps": 3}), resume=None, logger=False, export=True
@@ -215,7 +241,7 @@ def test_resume_continues_where_it_stopped(room_root, tuple_file, tmp_path):
     (earlier,) = ckdir.glob("earlier-*")
     assert sorted(p.name for p in earlier.iterdir()) == ["last.ckpt", *snaps]
     assert torch.load(earlier / "last.ckpt", map_location="cpu", weights_only=True)["global_step"] == 8
-    assert not list(ckdir.glob("snapshot-*")) and not list(ckdir.glob("*.tmp"))
+    assert not list(ckdir.glob("snapshot-*")) and not [p for p in ckdir.iterdir() if ".tmp" in p.name]
     ck3 = torch.load(ckdir / "last.ckpt", map_location="cpu", weights_only=True)
     assert ck3["global_step"] == 3
     m3 = load_model(exported).state_dict()  # the export is this run's last state, not the earlier run's
@@ -265,8 +291,6 @@ def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
 
 def _fake_checkpoint(path: Path, cfg: TrainConfig, seed: int) -> dict[str, torch.Tensor]:
     """A checkpoint file as Lightning writes it (config + ``model.``-prefixed state dict), random weights."""
-    from simplerecon.training.module import build_model_for
-
     torch.manual_seed(seed)
     model = build_model_for(cfg)
     with torch.no_grad():
@@ -285,9 +309,6 @@ def _fake_checkpoint(path: Path, cfg: TrainConfig, seed: int) -> dict[str, torch
 
 
 def test_export_averages_the_weights_of_several_checkpoints(room_root, tmp_path):
-    from simplerecon.model import load_model
-    from simplerecon.training.train import average_checkpoints
-
     cfg = tiny_config(room_root, tmp_path / "run")
     sds = [_fake_checkpoint(tmp_path / f"s{i}.ckpt", cfg, seed=i) for i in range(3)]
     model, _, last = average_checkpoints([tmp_path / f"s{i}.ckpt" for i in range(3)])
@@ -336,26 +357,25 @@ class _WeightsAtStart(pl.Callback):
         self.sd = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
 
 
+def _weights_at_start(room_root: Path, out: Path, **kw) -> dict[str, torch.Tensor]:
+    """The model weights a 1-step run of ``tiny_config(room_root, out, **kw)`` starts training from."""
+    seen = _WeightsAtStart()
+    cfg = tiny_config(room_root, out, max_steps=1, **kw)
+    t = train(cfg, resume=None, extra_callbacks=[seen], logger=False, export=False)
+    assert t.global_step == 1
+    return seen.sd
+
+
 def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, capsys):
     torch.set_num_threads(1)
     cfg = tiny_config(room_root, tmp_path / "run")
     src_sd = _fake_checkpoint(tmp_path / "src.ckpt", cfg, seed=3)
     shipped = tmp_path / "shipped.safetensors"
     export_checkpoint(tmp_path / "src.ckpt", shipped, half=True)  # as the package ships its weights
-    seen = _WeightsAtStart()
-    t = train(
-        tiny_config(room_root, tmp_path / "new", max_steps=1, init_weights=str(shipped)),
-        resume="auto",
-        extra_callbacks=[seen],
-        logger=False,
-        export=False,
-    )
-    assert t.global_step == 1
-    from simplerecon.training.module import build_model_for
-
+    seen = _weights_at_start(room_root, tmp_path / "new", init_weights=str(shipped))
     params = {k for k, _ in build_model_for(cfg).named_parameters()}
     n = 0
-    for k, v in seen.sd.items():
+    for k, v in seen.items():
         if v.is_floating_point():
             n += 1
             # parameters in float16 storage: equal to half precision, buffers exact; the run trains in float32
@@ -363,54 +383,25 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
             assert v.dtype == torch.float32 and torch.equal(v, want), k
     assert n > 10
     # without init weights the same config starts elsewhere
-    fresh = _WeightsAtStart()
-    train(
-        tiny_config(room_root, tmp_path / "fresh", max_steps=1),
-        resume=None,
-        extra_callbacks=[fresh],
-        logger=False,
-        export=False,
-    )
+    fresh = _weights_at_start(room_root, tmp_path / "fresh")
     k = next(k for k, v in src_sd.items() if v.is_floating_point() and k.endswith("weight"))
-    assert not torch.allclose(fresh.sd[k], seen.sd[k])
+    assert not torch.allclose(fresh[k], seen[k])
     # another input size is the same architecture: accepted, same weights
-    resized = _WeightsAtStart()
-    train(
-        tiny_config(
-            room_root,
-            tmp_path / "big",
-            max_steps=1,
-            init_weights=str(shipped),
-            data={"image_width": 96, "image_height": 64},
-        ),
-        resume=None,
-        extra_callbacks=[resized],
-        logger=False,
-        export=False,
+    resized = _weights_at_start(
+        room_root, tmp_path / "big", init_weights=str(shipped), data={"image_width": 96, "image_height": 64}
     )
-    assert torch.equal(resized.sd[k], seen.sd[k])
+    assert torch.equal(resized[k], seen[k])
     # another plane count is accepted: the plane-indexed weights are resampled (exactly: 15 planes hold the 8)
-    replaned = _WeightsAtStart()
-    train(
-        tiny_config(
-            room_root,
-            tmp_path / "p",
-            max_steps=1,
-            init_weights=str(shipped),
-            model_overrides={**TINY, "num_planes": 15},
-        ),
-        resume=None,
-        extra_callbacks=[replaned],
-        logger=False,
-        export=False,
+    replaned = _weights_at_start(
+        room_root, tmp_path / "p", init_weights=str(shipped), model_overrides={**TINY, "num_planes": 15}
     )
-    w8 = seen.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
-    w15 = replaned.sd["cost_volume_net.convs.ds_conv_0.conv1.weight"]
+    w8 = seen["cost_volume_net.convs.ds_conv_0.conv1.weight"]
+    w15 = replaned["cost_volume_net.convs.ds_conv_0.conv1.weight"]
     assert w15.shape[1] == 15 and torch.equal(w15[:, ::2], w8) and torch.all(w15[:, 1::2] == 0)
-    s8 = seen.sd["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]  # 8 planes -> 16 channels: a 1x1 conv
-    s15 = replaned.sd["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]
+    s8 = seen["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]  # 8 planes -> 16 channels: a 1x1 conv
+    s15 = replaned["cost_volume_net.convs.ds_conv_0.downsample.0.weight"]
     assert torch.equal(s15[:, ::2], s8) and torch.all(s15[:, 1::2] == 0)
-    assert torch.equal(replaned.sd[k], seen.sd[k])
+    assert torch.equal(replaned[k], seen[k])
     # another architecture: refused before training, naming the file and the differing field
     other = tiny_config(
         room_root,
@@ -422,20 +413,8 @@ def test_init_weights_starts_a_new_run_from_a_saved_model(room_root, tmp_path, c
     with pytest.raises(ValueError, match=r"shipped\.safetensors.*mlp_hidden=\(16, 16\) \(run: \(16, 8\)\)"):
         train(other, resume=None, logger=False, export=False)
     # CLI: a missing file is one clear line
-    assert (
-        main(
-            [
-                "train",
-                "--data",
-                str(room_root),
-                "--out",
-                str(tmp_path / "c"),
-                "--init-weights",
-                str(tmp_path / "nope.safetensors"),
-            ]
-        )
-        == 2
-    )
+    missing = str(tmp_path / "nope.safetensors")
+    assert main(["train", "--data", str(room_root), "--out", str(tmp_path / "c"), "--init-weights", missing]) == 2
     assert "nope.safetensors: init weights file not found" in capsys.readouterr().err
 
 
@@ -445,10 +424,6 @@ def test_plane_resampling_keeps_the_cost_volume_encoder(src, dst):
     sweep, for any cost that is linear in log depth between the new planes (then the old planes' values
     are the interpolation R @ new): exact for every pair, including the shortcut changes (16 = the
     block's width: identity -> 1x1 conv) and fewer planes."""
-    from simplerecon.model.depth_model import DepthModel
-    from simplerecon.model.presets import get_preset
-    from simplerecon.training.init import plane_resampling_matrix, resample_planes
-
     R = plane_resampling_matrix(src, dst)
     assert R.shape == (src, dst) and torch.allclose(R.sum(1), torch.ones(src, dtype=R.dtype))
     assert torch.all(R >= 0) and R[0, 0] == 1 and R[-1, -1] == 1  # the end planes coincide
@@ -469,10 +444,6 @@ def test_plane_resampling_keeps_the_cost_volume_encoder(src, dst):
 def test_plane_resampling_nested_sweeps_keep_the_depth_output():
     """When the new planes include the old ones (8 -> 15: every second plane), the whole model's output is
     unchanged on a real multi-view input."""
-    from simplerecon.model.depth_model import DepthModel
-    from simplerecon.model.presets import get_preset
-    from simplerecon.training.init import resample_planes
-
     torch.manual_seed(0)
     arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
     a = DepthModel(get_preset("lite", **{**arch, "num_planes": 8})).eval()
@@ -493,10 +464,6 @@ def test_plane_resampling_nested_sweeps_keep_the_depth_output():
 
 
 def test_plane_resampling_refuses_what_it_cannot_hold():
-    from simplerecon.model.depth_model import DepthModel
-    from simplerecon.model.presets import get_preset
-    from simplerecon.training.init import resample_planes
-
     arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
     a = DepthModel(get_preset("lite", **{**arch, "num_planes": 6}))
     # 16 planes = the encoder's first width: its shortcut is the identity, the old 1x1 projection does not fit
@@ -506,8 +473,6 @@ def test_plane_resampling_refuses_what_it_cannot_hold():
 
 
 def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file, tmp_path):
-    from simplerecon.training.config import ConfigError
-
     cfg = tiny_config(room_root, tmp_path / "run", data={"train_tuples": str(tuple_file)}, max_steps=2)
     train(cfg, resume="auto", logger=False, export=False)
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
@@ -530,8 +495,12 @@ def test_resume_refuses_a_truncated_or_foreign_checkpoint(room_root, tuple_file,
         train(more, resume="auto", logger=False, export=False)
 
 
-def test_resume_after_a_session_shorter_than_the_checkpoint_interval_is_exact(room_root, tuple_file, tmp_path):
-    """The end-of-run last.ckpt of a session with no periodic checkpoint continues like any other."""
+def test_resume_after_a_session_shorter_than_the_checkpoint_interval_is_exact(
+    room_root, tuple_file, tmp_path, killed_writer, live_writer
+):
+    """The end-of-run last.ckpt of a session with no periodic checkpoint continues like any other, also when
+    an older version wrote it (flat config), and the resumed run removes the temporary files that writers
+    killed mid-write left, but not a live writer's."""
     torch.set_num_threads(1)
     common = dict(
         data={"train_tuples": str(tuple_file), "color_jitter": 0.2, "flip_prob": 0.5},
@@ -545,17 +514,45 @@ def test_resume_after_a_session_shorter_than_the_checkpoint_interval_is_exact(ro
         tiny_config(room_root, tmp_path / "run", max_steps=2, **common), resume="auto", logger=False, export=False
     )
     assert first.global_step == 2
-    resumed = train(
-        tiny_config(room_root, tmp_path / "run", max_steps=6, **common), resume="auto", logger=False, export=False
-    )
+    # as left by an older version: its flat config in the checkpoint and config.json ...
+    run, ckdir = tmp_path / "run", tmp_path / "run" / "checkpoints"
+    _flatten_stored_configs(run)
+    # ... and the temporary files of writes killed mid-way: this host's (a writer SIGKILLed while writing
+    # last.ckpt), another host's, an earlier version's, all from before the run; and one of a live writer
+    orphans = [killed_writer(ckdir / "last.ckpt"), killed_writer(run / "config.json")]
+    orphans += [_old_file(ckdir / ".last.ckpt.tmp-0123abcd-4242-xyz.ckpt"), _old_file(ckdir / ".last.ckpt.1234.tmp")]
+    orphans += [_old_file(ckdir / "snapshot-000002.ckpt.tmp"), _old_file(run / ".config.json.k2j4h5g6.tmp.json")]
+    with live_writer(ckdir / "best.ckpt") as live:
+        resumed = train(tiny_config(room_root, run, max_steps=6, **common), resume="auto", logger=False, export=False)
+        assert live.exists()  # a concurrent writer's file is kept
     assert resumed.global_step == 6
+    assert not [p for p in orphans if p.exists()]
+    left = [p for p in [*run.iterdir(), *ckdir.iterdir()] if ".tmp" in p.name]
+    assert left == [live]  # (its writer was killed after the run: the next run removes it)
     w_ref, w_res = _weights(ref), _weights(resumed)
     assert max(float((w_ref[k].float() - w_res[k].float()).abs().max()) for k in w_ref) < 1e-5
 
 
-def test_checkpoint_writes_are_atomic(tmp_path):
-    from simplerecon.training.module import AtomicCheckpointIO
+def _flatten_stored_configs(run: Path) -> None:
+    """Rewrite the config in ``run``'s last.ckpt and config.json in the flat layout of older versions."""
+    ck_path = run / "checkpoints" / "last.ckpt"
+    ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+    flat = ck["hyper_parameters"]["config"]
+    for section in ("model", "optim"):
+        flat.update(flat.pop(section))
+    assert "max_steps" in flat and "optim" not in flat
+    torch.save(ck, ck_path)
+    (run / "config.json").write_text(json.dumps(flat))
 
+
+def _old_file(path: Path) -> Path:
+    """An empty file at ``path`` last modified an hour ago."""
+    path.write_bytes(b"")
+    os.utime(path, (time.time() - 3600, time.time() - 3600))
+    return path
+
+
+def test_checkpoint_writes_are_atomic(tmp_path):
     io = AtomicCheckpointIO()
     path = tmp_path / "last.ckpt"
     io.save_checkpoint({"global_step": 1, "w": torch.ones(3)}, path)
@@ -567,8 +564,6 @@ def test_checkpoint_writes_are_atomic(tmp_path):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
 def test_gpu_accelerator_without_cuda_is_a_config_error(room_root, tmp_path):
-    from simplerecon.training.config import ConfigError
-
     with pytest.raises(ConfigError, match="no CUDA device"):
         train(tiny_config(room_root, tmp_path / "g", accelerator="gpu", max_steps=1), resume=None, logger=False)
 
@@ -590,8 +585,6 @@ def test_mixed_precision_steps_run_on_the_cpu(room_root, tuple_file, tmp_path):
     assert t.global_step == 3
     m = t.callback_metrics
     assert 0 < float(m["val/loss"]) < 100 and 0 <= float(m["val_metrics/abs_rel"]) < 10
-    from simplerecon.model import load_model
-
     model = load_model(tmp_path / "bf16" / "model.safetensors")
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
 
@@ -611,8 +604,6 @@ def test_official_presets_train_and_export(preset, room_root, tuple_file, tmp_pa
     )
     t = train(cfg, resume=None, logger=False, export=True)
     assert t.global_step == 2
-    from simplerecon.model import load_model
-
     m = load_model(tmp_path / preset / "model.safetensors")
     assert m.config.image_encoder == "tf_efficientnetv2_s" and m.config.num_planes == 8
     assert (m.config.volume == "dot_product") == (preset == "dot_product")

@@ -4,7 +4,7 @@ Examples::
 
     simplerecon train --data data_cache/synth_train --val-data data_cache/synth_test --out runs/lite
     simplerecon train --data D --preset hero --steps 110000 --devices 2 --strategy ddp --out runs/hero
-    simplerecon train --data D --out runs/lite --set data.batch_size=4 --set lr_steps=[7000,8000]
+    simplerecon train --data D --out runs/lite --set data.batch_size=4 --set optim.lr_steps=[7000,8000]
     simplerecon train --data-config scannet --data scans/ --train-tuples train_eight_view_deepvmvs.txt \
         --preset hero --out runs/hero
 
@@ -16,11 +16,53 @@ writes the average of their weights (snapshots of one run).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 from pathlib import Path
+from typing import Any
+
+from simplerecon.core.errors import ConfigError, UserError
+from simplerecon.training.config import (
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    data_config_names,
+    load_data_config,
+)
+
+#: top-level modules of the ``train`` extra (and of what it pulls in): missing, the command says what to install
+_TRAIN_EXTRA_MODULES = frozenset(
+    {"pytorch_lightning", "lightning_fabric", "lightning_utilities", "torchmetrics", "tensorboard", "tensorboardX"}
+)
+_INSTALL_TRAIN = "pip install 'simplerecon[train]'"
+
+#: flag (argparse dest) -> the config key it sets; a flag not given (None, or an empty string) keeps the config's value
+_FLAG_KEYS = {
+    "data": "data.train_root",
+    "val_data": "data.val_root",
+    "train_tuples": "data.train_tuples",
+    "val_tuples": "data.val_tuples",
+    "batch_size": "data.batch_size",
+    "num_workers": "data.num_workers",
+    "cache_dir": "data.cache_dir",
+    "preset": "model.preset",
+    "init_weights": "model.init_weights",
+    "out": "out_dir",
+    "steps": "optim.max_steps",
+    "lr": "optim.lr",
+    "val_interval": "val_interval",
+    "val_batches": "val_batches",
+    "accelerator": "accelerator",
+    "num_nodes": "num_nodes",
+    "strategy": "strategy",
+    "precision": "precision",
+    "threads": "threads",
+    "seed": "seed",
+}
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    d = TrainConfig()  # every default shown below comes from the config dataclasses
     p = subparsers.add_parser(
         "train",
         help="train a depth model (Lightning; CPU, GPU, multi-GPU)",
@@ -35,26 +77,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--preset",
         choices=["lite", "hero", "dot_product"],
-        help="model preset (default: the --config file's, else lite)",
+        help=f"model preset (default: the --config file's, else {d.model.preset})",
     )
     p.add_argument("--out", help="run folder (checkpoints, tensorboard, exported model)")
-    p.add_argument("--steps", type=int, help="optimisation steps (default 110000)")
-    p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
-    p.add_argument("--lr-steps", help="comma-separated steps where the LR drops 10x (default 70000,80000)")
-    p.add_argument("--batch-size", type=int, help="per process (default 16)")
+    p.add_argument("--steps", type=int, help=f"optimisation steps (default {d.optim.max_steps})")
+    p.add_argument("--lr", type=float, help=f"AdamW learning rate (default {d.optim.lr:g})")
+    p.add_argument(
+        "--lr-steps",
+        help=f"comma-separated steps where the LR is multiplied by lr_gamma ({d.optim.lr_gamma:g}) "
+        f"(default {','.join(str(s) for s in d.optim.lr_steps)})",
+    )
+    p.add_argument("--batch-size", type=int, help=f"per process (default {d.data.batch_size})")
     p.add_argument("--image-size", help="network input WxH, multiples of 32 (default: the preset's)")
     p.add_argument("--planes", type=int, help="cost-volume depth planes (default: the preset's)")
-    p.add_argument("--num-workers", type=int, help="DataLoader workers per process (default 2)")
+    p.add_argument("--num-workers", type=int, help=f"DataLoader workers per process (default {d.data.num_workers})")
     p.add_argument("--cache-dir", help="folder for resized frames (default: in memory)")
-    p.add_argument("--val-interval", type=int, help="validate every N steps (default 1000)")
-    p.add_argument("--val-batches", type=int, help="batches per validation (default 100)")
-    p.add_argument("--accelerator", help="cpu | gpu | auto (default auto)")
-    p.add_argument("--devices", help="devices per node, e.g. 2 or auto")
-    p.add_argument("--num-nodes", type=int, help="nodes for DDP (default 1)")
-    p.add_argument("--strategy", help="Lightning strategy, e.g. ddp (default auto)")
-    p.add_argument("--precision", help="Lightning precision (default: 16-mixed on GPU, 32-true on CPU)")
-    p.add_argument("--threads", type=int, help="torch CPU threads per process")
-    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--val-interval", type=int, help=f"validate every N steps (default {d.val_interval})")
+    p.add_argument("--val-batches", type=int, help=f"batches per validation (default {d.val_batches})")
+    p.add_argument("--accelerator", help=f"cpu | gpu | auto (default {d.accelerator})")
+    p.add_argument("--devices", help=f"devices per node, e.g. 2 or auto (default {d.devices})")
+    p.add_argument("--num-nodes", type=int, help=f"nodes for DDP (default {d.num_nodes})")
+    p.add_argument("--strategy", help=f"Lightning strategy, e.g. ddp (default {d.strategy})")
+    p.add_argument("--precision", help=f"Lightning precision (default {d.precision}: 16-mixed on GPU, 32-true on CPU)")
+    p.add_argument("--threads", type=int, help=f"torch CPU threads per process (default {d.threads}: torch's own)")
+    p.add_argument("--seed", type=int, help=f"random seed (default {d.seed})")
     p.add_argument(
         "--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights"
     )
@@ -67,7 +113,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--data-config",
         metavar="NAME|FILE",
-        help="data settings: a shipped config (scannet, 7scenes, synthetic) or a JSON file of data.* "
+        help=f"data settings: a shipped config ({', '.join(data_config_names())}) or a JSON file of data.* "
         "fields; applied after --config, before the other flags",
     )
     p.add_argument(
@@ -90,134 +136,143 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def build_config(args: argparse.Namespace, need_train_data: bool = True):
-    """TrainConfig from the parsed arguments (``--config`` file, then flags, then ``--set``).
-    ``need_train_data=False`` (``--validate``): only the validation data is required."""
-    from simplerecon.core.errors import UserError
-    from simplerecon.training.config import ConfigError, TrainConfig, apply_overrides, config_from_dict
-
+def _base_config(path: str | None) -> TrainConfig:
+    """The ``--config`` file's config (flat files of older versions too), else the defaults."""
+    if not path:
+        return TrainConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: config file not found")
     try:
-        if args.config:
-            path = Path(args.config)
-            if not path.is_file():
-                raise UserError(f"{path}: config file not found")
-            try:
-                cfg = config_from_dict(json.loads(path.read_text()))
-            except json.JSONDecodeError as e:
-                raise UserError(f"{path}: not valid JSON ({e})") from None
-        else:
-            cfg = TrainConfig()
-        if args.data_config:
-            from simplerecon.training.config import load_data_config
+        return config_from_dict(json.loads(p.read_text()))
+    except json.JSONDecodeError as e:
+        raise UserError(f"{p}: not valid JSON ({e})") from None
 
+
+def _assign(cfg: TrainConfig, key: str, value: Any) -> None:
+    *sections, name = key.split(".")
+    obj: Any = cfg
+    for s in sections:
+        obj = getattr(obj, s)
+    setattr(obj, name, value)
+
+
+def _apply_flags(cfg: TrainConfig, args: argparse.Namespace) -> None:
+    """Set the config values that flags were given for."""
+    for dest, key in _FLAG_KEYS.items():
+        v = getattr(args, dest)
+        if v is not None and v != "":
+            _assign(cfg, key, v)
+    if args.image_size:
+        try:
+            w, h = (int(x) for x in args.image_size.lower().split("x"))
+        except ValueError:
+            raise UserError(f"--image-size must look like 256x192, got {args.image_size!r}") from None
+        cfg.data.image_width, cfg.data.image_height = w, h
+    if args.lr_steps:
+        try:
+            cfg.optim.lr_steps = [int(s) for s in args.lr_steps.split(",") if s.strip()]
+        except ValueError:
+            raise UserError(f"--lr-steps must be comma-separated integers, got {args.lr_steps!r}") from None
+    if args.planes is not None:
+        cfg.model.model_overrides["num_planes"] = args.planes
+    if args.devices is not None:
+        cfg.devices = int(args.devices) if args.devices.isdigit() else args.devices
+    if args.no_imagenet_init:
+        cfg.model.init_imagenet = False
+
+
+def _check_folders(cfg: TrainConfig, args: argparse.Namespace, need_train_data: bool) -> None:
+    if need_train_data and not cfg.data.train_root:
+        raise UserError("--data is required (a folder of training scans)")
+    if cfg.data.train_root and not Path(cfg.data.train_root).is_dir():
+        raise UserError(f"{cfg.data.train_root}: training data folder not found")
+    if cfg.data.val_root and not Path(cfg.data.val_root).is_dir():
+        raise UserError(f"{cfg.data.val_root}: validation data folder not found")
+    if not args.out and not args.config:
+        raise UserError("--out is required (the run folder)")
+
+
+def build_config(args: argparse.Namespace, need_train_data: bool = True) -> TrainConfig:
+    """TrainConfig from the parsed arguments (``--config`` file, ``--data-config``, then flags, then ``--set``).
+    ``need_train_data=False`` (``--validate``): only the validation data is required."""
+    try:
+        cfg = _base_config(args.config)
+        if args.data_config:
             for k, v in load_data_config(args.data_config).items():
                 setattr(cfg.data, k, v)
-        d = cfg.data
-        if args.data:
-            d.train_root = args.data
-        if args.val_data:
-            d.val_root = args.val_data
-        if args.train_tuples:
-            d.train_tuples = args.train_tuples
-        if args.val_tuples:
-            d.val_tuples = args.val_tuples
-        if args.batch_size is not None:
-            d.batch_size = args.batch_size
-        if args.num_workers is not None:
-            d.num_workers = args.num_workers
-        if args.cache_dir:
-            d.cache_dir = args.cache_dir
-        if args.image_size:
-            try:
-                w, h = (int(x) for x in args.image_size.lower().split("x"))
-            except ValueError:
-                raise UserError(f"--image-size must look like 256x192, got {args.image_size!r}") from None
-            d.image_width, d.image_height = w, h
-        if args.preset:
-            cfg.preset = args.preset
-        if args.out:
-            cfg.out_dir = args.out
-        if args.steps is not None:
-            cfg.max_steps = args.steps
-        if args.lr is not None:
-            cfg.lr = args.lr
-        if args.lr_steps:
-            try:
-                cfg.lr_steps = [int(s) for s in args.lr_steps.split(",") if s.strip()]
-            except ValueError:
-                raise UserError(f"--lr-steps must be comma-separated integers, got {args.lr_steps!r}") from None
-        if args.planes is not None:
-            cfg.model_overrides["num_planes"] = args.planes
-        for key in (
-            "val_interval",
-            "val_batches",
-            "accelerator",
-            "num_nodes",
-            "strategy",
-            "precision",
-            "threads",
-            "seed",
-        ):
-            v = getattr(args, key)
-            if v is not None:
-                setattr(cfg, key, v)
-        if args.devices is not None:
-            cfg.devices = int(args.devices) if args.devices.isdigit() else args.devices
-        if args.no_imagenet_init:
-            cfg.init_imagenet = False
-        if args.init_weights:
-            cfg.init_weights = args.init_weights
+        _apply_flags(cfg, args)
         apply_overrides(cfg, args.set)
-        if need_train_data and not cfg.data.train_root:
-            raise UserError("--data is required (a folder of training scans)")
-        if cfg.data.train_root and not Path(cfg.data.train_root).is_dir():
-            raise UserError(f"{cfg.data.train_root}: training data folder not found")
-        if cfg.data.val_root and not Path(cfg.data.val_root).is_dir():
-            raise UserError(f"{cfg.data.val_root}: validation data folder not found")
-        if not args.out and not args.config:
-            raise UserError("--out is required (the run folder)")
+        _check_folders(cfg, args, need_train_data)
         return cfg.validate()
     except ConfigError as e:
         raise UserError(str(e)) from None
 
 
+def _missing_extra(e: ModuleNotFoundError) -> UserError | None:
+    """The one-line error for a module of the ``train`` extra that is not installed, else None."""
+    missing = (e.name or "").partition(".")[0]
+    if missing not in _TRAIN_EXTRA_MODULES:
+        return None
+    return UserError(f"training needs the `train` extra ({missing} is not installed): {_INSTALL_TRAIN}")
+
+
+def _import_training():
+    """``simplerecon.training.train``, or a :class:`UserError` saying which extra to install."""
+    try:
+        # (torch and the optional `train` extra, pytorch_lightning, are imported only by this command)
+        # lazy: keeps `simplerecon --help` fast and working without the `train` extra
+        from simplerecon.training import train as training
+    except ModuleNotFoundError as e:
+        err = _missing_extra(e)
+        if err is None:
+            raise
+        raise err from None
+    return training
+
+
+def _check_tensorboard() -> None:
+    """Training logs to TensorBoard: without ``tensorboard`` (part of the ``train`` extra), say what to install."""
+    for name in ("tensorboard", "tensorboardX"):
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return
+        except (ImportError, ValueError):  # (ValueError: blocked in sys.modules)
+            pass
+    raise UserError(f"training needs the `train` extra (tensorboard is not installed): {_INSTALL_TRAIN}")
+
+
 def run(args: argparse.Namespace) -> int:
-    from simplerecon.core.errors import UserError
-
+    training = _import_training()
     if args.export:
-        from simplerecon.training.train import export_checkpoint
-
         if not args.to:
             raise UserError("--export needs --to (output .safetensors file or folder)")
         try:
-            out = export_checkpoint(args.export, args.to, half=args.half)
+            out = training.export_checkpoint(args.export, args.to, half=args.half)
         except ValueError as e:
             raise UserError(str(e)) from None
         print(f"wrote {out}")
         return 0
     if args.validate:
-        from simplerecon.training.train import validate
-
         if not args.out:
             args.out = str(Path(args.validate).parent)
         cfg = build_config(args, need_train_data=False)
         if not cfg.data.val_root:
             raise UserError("--validate needs --val-data (a folder of validation scans)")
         try:
-            metrics = validate(cfg, args.validate)
+            metrics = training.validate(cfg, args.validate)
         except ValueError as e:
             raise UserError(str(e)) from None
         print(json.dumps(metrics, indent=2, sort_keys=True))
         return 0
     cfg = build_config(args)
-    from simplerecon.training.train import TrainingStopped, train
-
+    _check_tensorboard()
     resume = None if args.fresh else (args.resume or "auto")
     try:
-        trainer = train(cfg, resume=resume)
+        trainer = training.train(cfg, resume=resume)
     except ValueError as e:  # bad configuration detected while building the model
         raise UserError(str(e)) from None
-    except TrainingStopped as e:
+    except training.TrainingStopped as e:
         print(str(e))
         return 143  # 128 + SIGTERM, as a shell reports a job ended by it
     if trainer.is_global_zero:

@@ -9,23 +9,60 @@ never a half-written file, and an interrupted or failing write leaves no tempora
   name keeps the target's extension (or ``suffix``) for libraries that pick the format from it.
 * :func:`atomic_write_bytes`, :func:`atomic_write_text`, :func:`atomic_write_json` -- one call
   for data already in memory.
+* :func:`remove_stale_temp_files` -- remove the temporary files that writers killed mid-write
+  (SIGKILL, power loss: no ``except`` runs) left in a folder.
 
 The parent folder is created if needed. Files get the usual permissions, ``0o666`` minus the
 process umask (e.g. ``0o644``), not the ``0o600`` of :func:`tempfile.mkstemp`. ``fsync=True``
 flushes the data to disk before the rename (durability across power loss; off by default).
+
+Temporary names are ``.<name>.tmp-<writer>-<pid>-<random><ext>``: ``writer`` is 8 hex digits
+identifying the host and PID namespace of the writing process, ``pid`` its process id. That is
+what makes a leftover safe to remove: a file of this host whose process is gone (or whose PID now
+belongs to a process started after the file was last written) can have no live writer. The
+first atomic write into a folder in a process removes such leftovers there; a live concurrent
+writer's temporary file is never touched.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
+import logging
 import os
+import re
+import socket
+import stat
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "file_mode"]
+__all__ = [
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "file_mode",
+    "temp_path_for",
+    "is_stale_temp_file",
+    "remove_stale_temp_files",
+]
+
+log = logging.getLogger(__name__)
+
+#: ``.<name>.tmp-<writer tag>-<pid>-<anything>``: the temporary names this module gives.
+TEMP_NAME_RE = re.compile(r"\.(?P<name>.+)\.tmp-(?P<writer>[0-9a-f]{8})-(?P<pid>\d+)-.+")
+#: Names of earlier versions without a writer tag (``.<name>.<random>.tmp<ext>`` of ``atomic_path``,
+#: ``.<name>.<pid>.tmp`` of the training checkpoint writer): removed only when older than a given time.
+LEGACY_TEMP_NAME_RE = re.compile(r"\.(?P<name>.+)\.(?:[a-z0-9_]{8}|\d+)\.tmp(?:\..*)?")
+# A PID's process that started this long after the temporary file was last written is not its writer
+# (the PID was reused). The margin covers wall-clock steps and the 1 s granularity of the boot time.
+_REUSED_PID_MARGIN_S = 60.0
+
+_swept: set[tuple[int, str]] = set()  # (pid, folder) already swept by this process
 
 
 def _umask() -> int:
@@ -47,14 +84,135 @@ def file_mode() -> int:
     return 0o666 & ~_umask()
 
 
+@functools.lru_cache(maxsize=1)
+def _writer_tag() -> str:
+    """8 hex digits naming this host and PID namespace: PIDs are comparable only between equal tags."""
+    try:
+        pid_ns = os.readlink("/proc/self/ns/pid")  # containers on one host: other namespaces, other PIDs
+    except OSError:
+        pid_ns = ""
+    return hashlib.sha1(f"{socket.gethostname()}|{pid_ns}".encode()).hexdigest()[:8]
+
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}.tmp-{_writer_tag()}-{os.getpid()}-"
+
+
+def temp_path_for(path: str | os.PathLike, suffix: str | None = None) -> Path:
+    """A fresh temporary name next to ``path`` in this module's pattern (the file is not created).
+
+    For writers that must hand a name to code that creates the file itself; :func:`atomic_path`
+    is the usual way. ``suffix``: as in :func:`atomic_path`.
+    """
+    path = Path(path)
+    ext = path.suffix if suffix is None else suffix
+    return path.with_name(f"{_temp_prefix(path)}{os.urandom(4).hex()}{ext}")
+
+
+def _boot_time() -> float | None:
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("btime "):
+                    return float(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _process_start_time(pid: int) -> float | None:
+    """Wall-clock start time of process ``pid`` (Linux ``/proc``), or None where unknown."""
+    boot = _boot_time()
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        ticks = int(fields[19])  # field 22 of stat(5), "starttime", in clock ticks since boot
+        return None if boot is None else boot + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _writer_alive(pid: int, last_written: float) -> bool:
+    """Whether process ``pid`` of this host may still be writing a file last modified at ``last_written``.
+
+    Unsure means yes: the file is then kept.
+    """
+    if pid != os.getpid():
+        if os.name != "posix":
+            return True  # (os.kill(pid, 0) would terminate the process on Windows)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except (OSError, OverflowError):
+            pass  # PermissionError: it exists, under another user
+    started = _process_start_time(pid)
+    return started is None or started <= last_written + _REUSED_PID_MARGIN_S
+
+
+def is_stale_temp_file(path: str | os.PathLike, older_than: float | None = None) -> bool:
+    """Whether ``path`` is a temporary file of this module that no live writer can still be writing.
+
+    True for a regular file named in this module's pattern by a process of this host that has ended
+    (or whose PID was reused since); for one of another host or PID namespace, or one named in an
+    earlier version's pattern, only when it was last modified before ``older_than`` (a ``time.time()``
+    value; None: never). Any other file: False.
+    """
+    path = Path(path)
+    m = TEMP_NAME_RE.fullmatch(path.name)
+    if m is None and LEGACY_TEMP_NAME_RE.fullmatch(path.name) is None:
+        return False
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    if not stat.S_ISREG(st.st_mode):
+        return False
+    if m is not None and m["writer"] == _writer_tag():
+        return not _writer_alive(int(m["pid"]), st.st_mtime)
+    return older_than is not None and st.st_mtime < older_than
+
+
+def remove_stale_temp_files(folder: str | os.PathLike, older_than: float | None = None) -> list[Path]:
+    """Remove the files of ``folder`` (not its sub-folders) that :func:`is_stale_temp_file` calls stale.
+
+    ``older_than``: also remove leftovers of other hosts and of earlier versions last modified before
+    this time (e.g. the start of a run that alone writes into the folder). Returns the removed paths.
+    """
+    removed = []
+    try:
+        entries = [Path(e.path) for e in os.scandir(folder) if e.name.startswith(".") and ".tmp" in e.name]
+    except OSError:
+        return removed
+    for p in entries:
+        if is_stale_temp_file(p, older_than):
+            with contextlib.suppress(FileNotFoundError):  # (removed meanwhile by another sweeper)
+                p.unlink()
+                removed.append(p)
+    if removed:
+        log.info("removed %d temporary file(s) of interrupted writes in %s", len(removed), folder)
+    return removed
+
+
+def _sweep_once(folder: Path) -> None:
+    """:func:`remove_stale_temp_files` of ``folder``, the first time this process writes there."""
+    key = (os.getpid(), os.path.abspath(folder))
+    if key not in _swept:
+        _swept.add(key)
+        with contextlib.suppress(OSError):
+            remove_stale_temp_files(folder)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None, *, fsync: bool = False) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is moved onto ``path``.
 
-    The temporary file (``.<name>.<random>.tmp<ext>`` in the same folder, created empty) may be
-    overwritten or reopened freely by the body. When the body returns, the file gets the
-    umask-derived mode (:func:`file_mode`), is optionally fsync'ed, and is ``os.replace``'d onto
-    ``path``. When the body raises, the temporary file is removed and ``path`` is untouched.
+    The temporary file (``.<name>.tmp-<writer>-<pid>-<random><ext>`` in the same folder, created
+    empty) may be overwritten or reopened freely by the body. When the body returns, the file gets
+    the umask-derived mode (:func:`file_mode`), is optionally fsync'ed, and is ``os.replace``'d onto
+    ``path``. When the body raises, the temporary file is removed and ``path`` is untouched. The first
+    call for a folder in a process removes the leftovers of killed writers there
+    (:func:`remove_stale_temp_files`).
 
     Args:
         path: final file name; its parent folder is created if missing.
@@ -64,8 +222,9 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None, *, fsync: bo
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _sweep_once(path.parent)
     ext = path.suffix if suffix is None else suffix
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{ext}", dir=path.parent)
+    fd, name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=ext, dir=path.parent)
     os.close(fd)
     tmp = Path(name)
     try:

@@ -33,19 +33,22 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
+import torchvision.transforms as T
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
+from simplerecon.core.cache import LRUCache
+from simplerecon.core.errors import ScanError
 from simplerecon.core.geometry import flip_K, flip_pose
 from simplerecon.core.io import atomic_path
-from simplerecon.data.scan import Frame, Scan, ScanError
+from simplerecon.data.scan import Frame, Scan
 from simplerecon.model.depth_model import normalize_images, order_sources
+from simplerecon.training.config import DataConfig
 
 __all__ = [
     "TupleSpec",
@@ -58,6 +61,10 @@ __all__ = [
 
 #: (scan name, reference frame id, source frame ids)
 TupleSpec = tuple[str, str, Sequence[str]]
+
+
+def _nbytes(a: np.ndarray) -> int:
+    return a.nbytes  # (a module function, not a lambda: a FrameCache must pickle for spawned workers)
 
 
 class FrameCache:
@@ -74,8 +81,7 @@ class FrameCache:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.max_items = max_items
         self.max_bytes = max_bytes  # per process (each DataLoader worker holds its own in-memory cache)
-        self._mem: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._mem_bytes = 0
+        self._mem: LRUCache[np.ndarray] = LRUCache(capacity=max_items, max_bytes=max_bytes, size_of=_nbytes)
 
     def _key(self, kind: str, path: Path, size: tuple[int, int]) -> str:
         try:
@@ -87,15 +93,7 @@ class FrameCache:
 
     def _get(self, key: str, make) -> np.ndarray:
         if self.dir is None:
-            if key in self._mem:
-                self._mem.move_to_end(key)
-                return self._mem[key]
-            arr = make()
-            self._mem[key] = arr
-            self._mem_bytes += arr.nbytes
-            while len(self._mem) > 1 and (len(self._mem) > self.max_items or self._mem_bytes > self.max_bytes):
-                self._mem_bytes -= self._mem.popitem(last=False)[1].nbytes
-            return arr
+            return self._mem.get_or_make(key, make)
         p = self.dir / key[:8] / f"{key}.npy"
         if p.is_file():
             try:
@@ -190,10 +188,10 @@ class TupleDataset(Dataset):
         scans: dict[str, Scan],
         tuples: Sequence[TupleSpec],
         image_size: tuple[int, int],
-        num_views: int = 8,
+        num_views: int = DataConfig.num_views,
         train: bool = True,
-        color_jitter: float = 0.2,
-        flip_prob: float = 0.5,
+        color_jitter: float = DataConfig.color_jitter,
+        flip_prob: float = DataConfig.flip_prob,
         sort_sources: bool = True,
         cache: FrameCache | None = None,
     ):
@@ -222,8 +220,6 @@ class TupleDataset(Dataset):
             self.items.append((scan_name, idx[0], idx[1:]))
         self._jitter = None
         if train and color_jitter > 0:
-            import torchvision.transforms as T
-
             self._jitter = T.ColorJitter(color_jitter, color_jitter, color_jitter, min(color_jitter, 0.5))
 
     def __len__(self) -> int:

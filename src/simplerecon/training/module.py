@@ -1,6 +1,6 @@
 """PyTorch Lightning training of SimpleRecon: :class:`DepthTrainingModule` and :class:`DepthDataModule`.
 
-* Optimiser: AdamW (lr, weight decay from :class:`~simplerecon.training.config.TrainConfig`), LR
+* Optimiser: AdamW (lr, weight decay from :class:`~simplerecon.training.config.OptimConfig`), LR
   multiplied by ``lr_gamma`` at every step of ``lr_steps`` (``LambdaLR`` stepped per step).
 * Image-prior flip: with probability 0.5 per training batch, the image-prior pathway sees
   mirrored images (the model's ``flip_prior`` forward argument).
@@ -19,7 +19,6 @@ from __future__ import annotations
 import inspect
 import logging
 import math
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -27,12 +26,23 @@ from typing import Any
 import numpy as np
 import pytorch_lightning as pl
 import torch
-from pytorch_lightning.callbacks import ModelCheckpoint
+from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 from pytorch_lightning.plugins.io import TorchCheckpointIO
+from pytorch_lightning.utilities.exceptions import SIGTERMException
 from torch.utils.data import DataLoader
 
+from simplerecon.core.errors import ScanError
+from simplerecon.core.io import atomic_path, temp_path_for
+from simplerecon.data.formats import list_scans, load_scan
+from simplerecon.data.scan import read_depth_raw
+from simplerecon.data.tuples import make_tuples, read_tuples_numbered
+from simplerecon.evaluation import DEPTH_METRIC_KEYS, depth_metrics
+from simplerecon.model import build_model, get_preset
 from simplerecon.training.config import TrainConfig, config_from_dict
+from simplerecon.training.data import FrameCache, ResumableSampler, TupleDataset
+from simplerecon.training.init import init_from_lite0_imagenet
 from simplerecon.training.losses import LossWeights, compute_losses
+from simplerecon.viz.colormaps import depth_to_rgb, error_to_rgb, hstack
 
 __all__ = [
     "DepthTrainingModule",
@@ -58,22 +68,18 @@ def lr_factor(step: int, lr_steps: list[int], gamma: float) -> float:
 
 
 def model_config_for(cfg: TrainConfig):
-    """The ``ModelConfig`` of ``cfg.preset`` with ``cfg.model_overrides`` (and the data image size)."""
-    from simplerecon.model import get_preset
-
-    overrides = dict(cfg.model_overrides)
+    """The ``ModelConfig`` of ``cfg.model.preset`` with ``cfg.model.model_overrides`` (and the data image size)."""
+    overrides = dict(cfg.model.model_overrides)
     if cfg.data.image_width is not None:
         overrides.setdefault("image_width", cfg.data.image_width)
     if cfg.data.image_height is not None:
         overrides.setdefault("image_height", cfg.data.image_height)
     overrides.setdefault("num_views", cfg.data.num_views)
-    return get_preset(cfg.preset, **overrides)
+    return get_preset(cfg.model.preset, **overrides)
 
 
 def build_model_for(cfg: TrainConfig) -> torch.nn.Module:
     """The DepthModel of :func:`model_config_for` ``(cfg)`` (random weights, eval mode)."""
-    from simplerecon.model import build_model
-
     return build_model(model_config_for(cfg))
 
 
@@ -99,27 +105,20 @@ class DepthTrainingModule(pl.LightningModule):
         self.cfg: TrainConfig = config_from_dict(config)
         self.model = model if model is not None else build_model_for(self.cfg)
         self.model.train()  # build_model returns eval mode; Lightning keeps submodule modes as found
-        if (
-            model is None
-            and self.cfg.init_imagenet
-            and not self.cfg.init_weights
-            and self._encoder_name() == "efficientnet_lite0"
-        ):
-            from simplerecon.training.init import init_from_lite0_imagenet
-
+        m = self.cfg.model
+        if model is None and m.init_imagenet and not m.init_weights and self._encoder_name() == "efficientnet_lite0":
             enc = _image_encoder(self.model)
             if enc is not None:
                 init_from_lite0_imagenet(enc)
-        if self.cfg.channels_last:
+        if m.channels_last:
             # (in place: parameters keep their identity; checkpoints store values, any layout loads)
             self.model.to(memory_format=torch.channels_last)
-        w = {"ms": 1.0, "grad": 1.0, "normals": 1.0, "mv": 0.2, **self.cfg.loss_weights}
-        self.loss_weights = LossWeights(**w)
+        self.loss_weights = LossWeights(**self.cfg.optim.loss_weights)  # weights not given: LossWeights'
         try:
             self._prior_flip_ok = "flip_prior" in inspect.signature(self.model.forward).parameters
         except (TypeError, ValueError):
             self._prior_flip_ok = False
-        if self.cfg.image_prior_flip and not self._prior_flip_ok:
+        if m.image_prior_flip and not self._prior_flip_ok:
             log.warning("model forward has no flip_prior argument; image-prior flip disabled")
         self._val_metrics: list[dict[str, float]] = []
 
@@ -153,7 +152,7 @@ class DepthTrainingModule(pl.LightningModule):
         )
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
-        flip = bool(self.cfg.image_prior_flip and self._prior_flip_ok and torch.rand(()).item() < 0.5)
+        flip = bool(self.cfg.model.image_prior_flip and self._prior_flip_ok and torch.rand(()).item() < 0.5)
         out = self(batch, flip_prior=flip)
         losses = self._losses(batch, out)
         B = batch["images_v3hw"].shape[0]
@@ -177,8 +176,6 @@ class DepthTrainingModule(pl.LightningModule):
         losses = self._losses(batch, out)
         B = batch["images_v3hw"].shape[0]
         self.log_dict({f"val/{k}": v for k, v in losses.items()}, batch_size=B, sync_dist=True, on_epoch=True)
-        from simplerecon.evaluation import depth_metrics
-
         pred = out["depth_s0"].detach().float().cpu().numpy()
         gt = batch["depth_v1hw"][:, 0].float().cpu().numpy()
         for b in range(B):
@@ -187,8 +184,6 @@ class DepthTrainingModule(pl.LightningModule):
             self._log_images("val", batch, out)
 
     def on_validation_epoch_end(self) -> None:
-        from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS
-
         # Sums and counts of finite per-frame values, reduced over ranks: every rank logs the same keys
         # and values (a rank whose frames lack a metric must not skip a collective the others make).
         frames = self._val_metrics
@@ -215,10 +210,6 @@ class DepthTrainingModule(pl.LightningModule):
         exp = getattr(logger, "experiment", None) if logger is not None else None
         if exp is None or not hasattr(exp, "add_image") or self.global_rank != 0:
             return
-        try:
-            from simplerecon.viz.colormaps import depth_to_rgb, error_to_rgb, hstack
-        except ImportError:
-            return
         gt = batch["depth_v1hw"][0, 0, 0].float().cpu().numpy()
         pred = out["depth_s0"][0, 0].detach().float().cpu().numpy()
         finite = gt[np.isfinite(gt)]
@@ -234,8 +225,9 @@ class DepthTrainingModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ optimiser
     def configure_optimizers(self):
-        opt = torch.optim.AdamW(self.parameters(), lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
-        steps, gamma = list(self.cfg.lr_steps), float(self.cfg.lr_gamma)
+        o = self.cfg.optim
+        opt = torch.optim.AdamW(self.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        steps, gamma = list(o.lr_steps), float(o.lr_gamma)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, steps, gamma))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
 
@@ -278,8 +270,6 @@ class CheckpointOnSigterm(pl.Callback):
         self.path = Path(ckpt_dir) / "last.ckpt"
 
     def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
-        from pytorch_lightning.utilities.exceptions import SIGTERMException
-
         if isinstance(exception, SIGTERMException) and trainer.state.fn == "fit":
             trainer.save_checkpoint(str(self.path))
             if trainer.is_global_zero:
@@ -305,18 +295,17 @@ class FinalCheckpoint(pl.Callback):
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Lightning's torch checkpoint writer, but to a temporary file renamed over the target, so a run
-    killed while writing leaves the previous ``last.ckpt`` intact instead of a truncated one."""
+    """Lightning's torch checkpoint writer, but to a temporary file in the target's folder renamed over
+    the target (``simplerecon.core.io.atomic_path``), so a run killed while writing leaves the previous
+    ``last.ckpt`` intact instead of a truncated one, and its temporary file (named with the writer's
+    pid) is removed by the next run. (Lightning's own writer stages the file in the system temp folder,
+    where a kill leaves a checkpoint-sized orphan.)"""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            super().save_checkpoint(checkpoint, tmp, storage_options)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        if storage_options is not None:  # as TorchCheckpointIO
+            raise TypeError(f"`storage_options` is not supported by {type(self).__name__}")
+        with atomic_path(path) as tmp:
+            torch.save(checkpoint, tmp)
 
 
 class SnapshotCheckpoints(pl.Callback):
@@ -345,7 +334,7 @@ class SnapshotCheckpoints(pl.Callback):
             return
         self._saved_step = step
         final = self.path_for(step)
-        tmp = final.with_name(final.name + ".tmp")
+        tmp = temp_path_for(final)  # (named with rank 0's pid: a leftover of a kill is removed by the next run)
         trainer.save_checkpoint(str(tmp))  # collective under DDP: every rank calls it, rank 0 writes
         if trainer.is_global_zero:
             tmp.replace(final)
@@ -364,8 +353,6 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
     """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, at the end,
     and when stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
     LR monitor."""
-    from pytorch_lightning.callbacks import LearningRateMonitor
-
     cbs: list[pl.Callback] = [
         RNGStateCallback(),
         CheckpointOnSigterm(ckpt_dir),
@@ -405,9 +392,6 @@ def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = Tr
 
 def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> dict[str, Any]:
     """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name."""
-    from simplerecon.core.errors import ScanError
-    from simplerecon.data.formats import list_scans, load_scan
-
     root = Path(root)
     paths = [root / n for n in names] if names else list_scans(root)
     if not paths:
@@ -434,9 +418,6 @@ def _usable_file_tuples(
     with nothing usable is a :class:`ScanError` that does the same. ``numbered``: the file's
     ``read_tuples_numbered`` lines when already read.
     """
-    from simplerecon.core.errors import ScanError
-    from simplerecon.data.tuples import read_tuples_numbered
-
     kept, bad, other_scans = [], [], 0
     ids: dict[str, set[str]] = {}
     for n, t in numbered if numbered is not None else read_tuples_numbered(path):
@@ -481,8 +462,6 @@ def check_depth_targets(scans: dict[str, Any], cache: Any, size: tuple[int, int]
     Such depth would make every loss 0: the run would train on nothing without a word. Raises
     :class:`ScanError` naming the depth file, the raw value range and the depth scale used.
     """
-    from simplerecon.data.scan import ScanError, read_depth_raw
-
     for scan in scans.values():
         idx = np.unique(np.linspace(0, len(scan) - 1, min(frames_per_scan, len(scan))).round().astype(int))
         if any(np.isfinite(cache.depth(scan[i], size)).any() for i in idx):
@@ -539,14 +518,10 @@ class DepthDataModule(pl.LightningDataModule):
     def _read_tuple_file(self, path: str) -> list:
         """``read_tuples_numbered(path)``, read once (it chooses the scans and then gives the tuples)."""
         if path not in self._file_tuples:
-            from simplerecon.data.tuples import read_tuples_numbered
-
             self._file_tuples[path] = read_tuples_numbered(path)
         return self._file_tuples[path]
 
     def _tuples(self, scans, path, kind: str):
-        from simplerecon.data.tuples import make_tuples
-
         n_src = self.cfg.data.num_views - 1
         if path:
             return _usable_file_tuples(path, scans, n_src, self._read_tuple_file(path))
@@ -566,9 +541,6 @@ class DepthDataModule(pl.LightningDataModule):
         return load_scans(root, names, self.cfg.data.format)
 
     def setup(self, stage: str | None = None) -> None:
-        from simplerecon.core.errors import ScanError
-        from simplerecon.training.data import FrameCache, TupleDataset
-
         d = self.cfg.data
         cache = FrameCache(d.cache_dir)
         depth_size = (self.image_size[0] // 2, self.image_size[1] // 2)
@@ -617,8 +589,6 @@ class DepthDataModule(pl.LightningDataModule):
         return batch
 
     def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
-        from simplerecon.training.data import ResumableSampler
-
         nw = self.cfg.data.num_workers
         trainer = getattr(self, "trainer", None)
         world, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)

@@ -3,20 +3,42 @@
 A run folder ``out_dir`` holds ``config.json``, ``checkpoints/{last,best}.ckpt``,
 ``tensorboard/`` and, after training, ``model.safetensors`` + ``model.json`` (the best checkpoint,
 or the last one without validation, written by ``simplerecon.model.save_model``).
-Re-running the same command resumes from ``checkpoints/last.ckpt`` (``resume="auto"``).
+Re-running the same command resumes from ``checkpoints/last.ckpt`` (``resume="auto"``). A run
+first removes the temporary files that writes killed mid-way (SIGKILL, power loss) left in the run
+folder and in ``checkpoints/`` (``simplerecon.core.io.remove_stale_temp_files``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import pytorch_lightning as pl
 import torch
+from lightning_fabric.utilities.exceptions import MisconfigurationException
+from pytorch_lightning.loggers import TensorBoardLogger
+from pytorch_lightning.utilities.exceptions import SIGTERMException
 
-from simplerecon.training.config import ConfigError, TrainConfig, config_from_dict, save_config
+from simplerecon.core.errors import CheckpointError, ConfigError
+from simplerecon.core.io import remove_stale_temp_files
+from simplerecon.model import save_model
+from simplerecon.model.checkpoints import read_checkpoint
+from simplerecon.training.config import TrainConfig, config_from_dict, save_config
+from simplerecon.training.init import init_from_weights
+from simplerecon.training.module import (
+    AtomicCheckpointIO,
+    DepthDataModule,
+    DepthTrainingModule,
+    SnapshotCheckpoints,
+    build_model_for,
+    make_callbacks,
+    model_config_for,
+)
 
 __all__ = [
     "make_trainer",
@@ -42,15 +64,10 @@ def resolve_precision(cfg: TrainConfig) -> str:
 
 def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: bool = True, **overrides: Any):
     """A ``pytorch_lightning.Trainer`` for ``cfg`` (step-based, validation every ``val_interval`` steps)."""
-    import pytorch_lightning as pl
-    from pytorch_lightning.loggers import TensorBoardLogger
-
-    from simplerecon.training.module import AtomicCheckpointIO, make_callbacks
-
     run = Path(cfg.out_dir)
     has_val = bool(cfg.data.val_root)
     kwargs: dict[str, Any] = dict(
-        max_steps=cfg.max_steps,
+        max_steps=cfg.optim.max_steps,
         max_epochs=-1,
         accelerator=cfg.accelerator,
         devices=cfg.devices,
@@ -98,16 +115,12 @@ def _is_rank_zero() -> bool:
 def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
     """Before a fresh run: move an earlier run's best / last / snapshot checkpoints from ``ckpt_dir`` into
     ``ckpt_dir/earlier-<UTC time>/``, so the new run never exports or averages the old model. Returns it."""
-    from simplerecon.training.module import SnapshotCheckpoints
-
     if not ckpt_dir.is_dir():
         return None
     old = [p for p in (ckpt_dir / "best.ckpt", ckpt_dir / "last.ckpt") if p.is_file()]
     old += sorted(ckpt_dir.glob(SnapshotCheckpoints.pattern))
     if not old:
         return None
-    import time
-
     stamp = time.strftime("earlier-%Y%m%d-%H%M%S", time.gmtime())
     for i in range(1000):  # a new folder even for two fresh runs within one second
         dest = ckpt_dir / (stamp if i == 0 else f"{stamp}-{i}")
@@ -125,23 +138,31 @@ def _move_earlier_checkpoints(ckpt_dir: Path) -> Path | None:
     return dest
 
 
+def _remove_orphans(run: Path, started: float) -> None:
+    """Remove what writes killed mid-way left in ``run`` and ``run/checkpoints``: temporary files of dead
+    writers of this host, and those of other hosts or older versions last written before ``started``
+    (the start of this run, which alone writes there; a live writer keeps writing, so its file is newer)."""
+    ckpt_dir = run / "checkpoints"
+    for folder in (run, ckpt_dir):
+        remove_stale_temp_files(folder, older_than=started)
+    for p in ckpt_dir.glob(SnapshotCheckpoints.pattern + ".tmp") if ckpt_dir.is_dir() else ():
+        if p.stat().st_mtime < started:  # (an older version's snapshot temporary name)
+            p.unlink(missing_ok=True)
+
+
 def _read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict:
     """A training checkpoint read safely (``simplerecon.model.checkpoints.read_checkpoint``), or a
-    ValueError naming the file as an unreadable ``what`` (truncated, not a torch file, ...)."""
-    from simplerecon.model.checkpoints import CheckpointError, read_checkpoint
-
+    :class:`CheckpointError` naming the file as an unreadable ``what`` (truncated, not a torch file, ...)."""
     try:
         return read_checkpoint(path)
     except CheckpointError as e:
         reason = str(e).removeprefix(f"{path}: ")
-        raise ValueError(f"{path}: unreadable {what} ({reason})") from None
+        raise CheckpointError(f"{path}: unreadable {what} ({reason})") from None
 
 
 def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
     """Refuse, naming the file and the differing settings, a checkpoint that cannot continue ``model``:
     unreadable (e.g. cut off by a kill while written) or made for another architecture."""
-    from simplerecon.training.module import model_config_for
-
     ck = _read_checkpoint(ckpt, "checkpoint to resume from")
     hint = "start over with --fresh, use another --out, or pick a snapshot with --resume"
     stored = ck.get("hyper_parameters", {}).get("config")
@@ -154,8 +175,6 @@ def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
         return
     new = getattr(model, "config", None)
     if old is not None and new is not None:
-        import dataclasses
-
         # the input size may change (its buffers follow the config); the weights' shapes may not
         free = {"image_width", "image_height"}
         diff = [
@@ -186,7 +205,7 @@ def train(
 ):
     """Train ``cfg`` (resuming per :func:`find_resume_checkpoint`); returns the Lightning trainer.
 
-    A run with nothing to resume starts from ``cfg.init_weights`` when set (fresh optimiser); the
+    A run with nothing to resume starts from ``cfg.model.init_weights`` when set (fresh optimiser); the
     checkpoints of an earlier run in the same folder are moved to ``checkpoints/earlier-<time>/`` first.
     A checkpoint to resume that is unreadable or holds another architecture is refused (ConfigError
     naming the file and the differing settings).
@@ -196,41 +215,23 @@ def train(
     ``last.ckpt`` written (:class:`~simplerecon.training.module.CheckpointOnSigterm`) and raises
     :class:`TrainingStopped`.
     """
-    import pytorch_lightning as pl
-    from pytorch_lightning.utilities.exceptions import SIGTERMException
-
-    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
-
+    started = time.time()
     cfg.validate()
     if cfg.accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         raise ConfigError(f"accelerator {cfg.accelerator!r}: no CUDA device is visible to torch (use cpu or auto)")
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    _set_threads(cfg)
     run = Path(cfg.out_dir)
     ckpt = find_resume_checkpoint(cfg, resume)
-    if not ckpt and _is_rank_zero():
-        _move_earlier_checkpoints(run / "checkpoints")
+    if _is_rank_zero():
+        _remove_orphans(run, started)
+        if not ckpt:
+            _move_earlier_checkpoints(run / "checkpoints")
     run.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run / "config.json")
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = DepthTrainingModule(cfg.to_dict())
-    if ckpt:
-        _check_resume_checkpoint(ckpt, module.model)
-        log.info("resuming from %s", ckpt)
-    elif cfg.init_weights:
-        from simplerecon.training.init import init_from_weights
-
-        init_from_weights(module.model, cfg.init_weights)
-    elif getattr(getattr(module.model, "config", None), "image_encoder", None) != "efficientnet_lite0":
-        log.warning(
-            "preset %s: its image prior starts from random weights: offline ImageNet weights exist only "
-            "for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts from a "
-            "trained model instead",
-            cfg.preset,
-        )
+    _start_weights(cfg, module, ckpt)
     dm = DepthDataModule(cfg, module.model.image_size)
-    from lightning_fabric.utilities.exceptions import MisconfigurationException
-
     try:
         trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
     except MisconfigurationException as e:  # accelerator / devices / strategy Lightning cannot set up
@@ -250,19 +251,37 @@ def train(
     return trainer
 
 
+def _set_threads(cfg: TrainConfig) -> None:
+    # Explicit, and only here: the training entry point sets torch's process-wide CPU thread count
+    # from its config (``threads``; 0 keeps torch's default). Library code never changes it.
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+
+
+def _start_weights(cfg: TrainConfig, module: DepthTrainingModule, ckpt: str | None) -> None:
+    """Check the checkpoint to resume, or load ``cfg.model.init_weights`` into a new run's model."""
+    if ckpt:
+        _check_resume_checkpoint(ckpt, module.model)
+        log.info("resuming from %s", ckpt)
+    elif cfg.model.init_weights:
+        init_from_weights(module.model, cfg.model.init_weights)
+    elif getattr(getattr(module.model, "config", None), "image_encoder", None) != "efficientnet_lite0":
+        log.warning(
+            "preset %s: its image prior starts from random weights: offline ImageNet weights exist only "
+            "for efficientnet_lite0 (the official runs start from ImageNet); --init-weights starts from a "
+            "trained model instead",
+            cfg.model.preset,
+        )
+
+
 def validate(cfg: TrainConfig, ckpt_path: str | Path) -> dict[str, float]:
     """Validation losses and depth metrics (``val/*``, ``val_metrics/*``) of a checkpoint on ``cfg.data.val_root``.
 
     The model architecture comes from the checkpoint's stored config; data settings from ``cfg``.
     """
-    import pytorch_lightning as pl
-
-    from simplerecon.training.module import DepthDataModule, DepthTrainingModule
-
     if not cfg.data.val_root:
-        raise ValueError("validation needs data.val_root (--val-data)")
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+        raise ConfigError("validation needs data.val_root (--val-data)")
+    _set_threads(cfg)
     model, ck_cfg, ck = _model_from_checkpoint(ckpt_path)
     ck_cfg.data = cfg.data
     ck_cfg.val_batches = cfg.val_batches
@@ -284,15 +303,13 @@ def validate(cfg: TrainConfig, ckpt_path: str | Path) -> dict[str, float]:
 
 
 def _model_from_checkpoint(ckpt_path: str | Path):
-    from simplerecon.training.module import build_model_for
-
     ckpt_path = Path(ckpt_path)
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"{ckpt_path}: checkpoint not found")
     ck = _read_checkpoint(ckpt_path)
     hp = ck.get("hyper_parameters", {})
     if "config" not in hp:
-        raise ValueError(f"{ckpt_path}: not a simplerecon training checkpoint (no config in hyper_parameters)")
+        raise CheckpointError(f"{ckpt_path}: not a simplerecon training checkpoint (no config in hyper_parameters)")
     cfg = config_from_dict(hp["config"])
     model = build_model_for(cfg)
     sd = {k[len("model.") :]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
@@ -306,8 +323,8 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer buffers
     (``num_batches_tracked``) are taken from the last checkpoint. Averaging snapshots of the late, flat
     part of a run (stochastic weight averaging) usually generalises better than any one of them.
-    Returns ``(model, config, last checkpoint dict)``. Raises ValueError naming the file whose
-    architecture differs from the first one's.
+    Returns ``(model, config, last checkpoint dict)``. Raises :class:`CheckpointError` naming the file
+    whose architecture differs from the first one's.
     """
     paths = [Path(p) for p in ckpt_paths]
     if not paths:
@@ -320,7 +337,7 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
         other, _, ck = _model_from_checkpoint(p)
         sd = other.state_dict()
         if getattr(other, "config", None) != getattr(model, "config", None) or sd.keys() != acc.keys():
-            raise ValueError(
+            raise CheckpointError(
                 f"{p}: model config differs from {paths[0]}'s; only checkpoints of one architecture can be averaged"
             )
         for k, v in sd.items():
@@ -342,8 +359,6 @@ def export_checkpoint(ckpt_path: str | Path | Sequence[str | Path], out_path: st
     projection epsilon 1e-8 would round to 0, the plane ramp by up to 2e-4, i.e. ~2 mm at 5 m).
     Returns what ``save_model`` wrote.
     """
-    from simplerecon.model import save_model
-
     paths = [ckpt_path] if isinstance(ckpt_path, (str, os.PathLike)) else list(ckpt_path)
     model, _, _ = average_checkpoints(paths)
     if half:
