@@ -1,6 +1,6 @@
 """DVMVS keyframe rules checked against small cases worked out by hand from the docs.
 
-Rules (protocols.md §4, official_architecture.md §13): keyframe when the combined pose distance
+Rules (DeepVideoMVS, as the official SimpleRecon code): keyframe when the combined pose distance
 to the last keyframe is >= 0.1; buffer of 30 holding the new keyframe too (sources from the 29
 before it); sources = lowest penalty
 R² + w (t - 0.15)², w = 5 if t < 0.15 else 1; lost tracking clears the buffer.

@@ -180,7 +180,7 @@ def test_infer_config_from_keys(lite):
 
 
 def test_dot_product_preset_keys_and_inference():
-    """The dot-product model has the hero key list minus the six MLP keys (official §9)."""
+    """The dot-product model has the hero key list minus the six MLP keys (official checkpoint layout)."""
     with torch.device("meta"):
         from simplerecon.model import DepthModel, get_preset
 

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from simplerecon.core.errors import UserError
+from simplerecon.fusion.config import FusionConfig
 from simplerecon.fusion.meshing import marching_cubes_volume
 
 __all__ = ["DenseTSDFVolume"]
@@ -30,9 +31,9 @@ class DenseTSDFVolume:
         self,
         bounds_min: Sequence[float] | np.ndarray,
         bounds_max: Sequence[float] | np.ndarray,
-        voxel_size: float = 0.04,
-        trunc_voxels: float = 3.0,
-        max_depth: float = 3.0,
+        voxel_size: float = FusionConfig.voxel_size,
+        trunc_voxels: float = FusionConfig.trunc_voxels,
+        max_depth: float = FusionConfig.max_depth,
         device: str | torch.device = "cpu",
     ) -> None:
         self.voxel_size = float(voxel_size)

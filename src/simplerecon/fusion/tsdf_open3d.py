@@ -14,6 +14,7 @@ import numpy as np
 
 from simplerecon.core.errors import UserError
 from simplerecon.fusion.blocks import BlockDump, encode_keys
+from simplerecon.fusion.config import FusionConfig
 
 __all__ = ["Open3DTSDFVolume", "open3d_cuda_available"]
 
@@ -47,10 +48,10 @@ class Open3DTSDFVolume:
 
     def __init__(
         self,
-        voxel_size: float = 0.04,
-        trunc_voxels: float = 3.0,
-        max_depth: float = 3.0,
-        block_resolution: int = 8,
+        voxel_size: float = FusionConfig.voxel_size,
+        trunc_voxels: float = FusionConfig.trunc_voxels,
+        max_depth: float = FusionConfig.max_depth,
+        block_resolution: int = FusionConfig.block_resolution,
         device: str = "cpu",
         initial_blocks: int = 10_000,
     ) -> None:

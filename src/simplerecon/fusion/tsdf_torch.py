@@ -44,6 +44,7 @@ import torch.nn.functional as F
 from simplerecon.core.errors import UserError
 from simplerecon.core.native import load_kernel_file, run_parallel
 from simplerecon.fusion.blocks import MAX_BLOCK_COORD, BlockDump, decode_keys, encode_keys
+from simplerecon.fusion.config import FusionConfig
 
 __all__ = ["TorchTSDFVolume"]
 
@@ -103,10 +104,10 @@ class TorchTSDFVolume:
 
     def __init__(
         self,
-        voxel_size: float = 0.04,
-        trunc_voxels: float = 3.0,
-        max_depth: float = 3.0,
-        block_resolution: int = 8,
+        voxel_size: float = FusionConfig.voxel_size,
+        trunc_voxels: float = FusionConfig.trunc_voxels,
+        max_depth: float = FusionConfig.max_depth,
+        block_resolution: int = FusionConfig.block_resolution,
         device: str | torch.device = "cpu",
         initial_blocks: int = 1024,
         serial_bookkeeping: bool = False,

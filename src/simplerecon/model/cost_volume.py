@@ -1,4 +1,4 @@
-"""Plane-sweep cost volumes of SimpleRecon (official §5).
+"""Plane-sweep cost volumes of SimpleRecon (the official architecture).
 
 Both volumes sweep ``num_planes`` fronto-parallel planes, log-spaced between ``min_depth`` and
 ``max_depth`` (metres, plane 0 nearest), through the reference camera on the matching grid
@@ -299,7 +299,7 @@ class _MLP(nn.Module):
 
 
 class FeatureVolume(_PlaneSweep):
-    """Metadata feature volume with an MLP (hero model), official channel layout (§5.3)."""
+    """Metadata feature volume with an MLP (hero model), official channel layout."""
 
     def __init__(
         self,

@@ -1,4 +1,4 @@
-"""Cost-volume encoder and UNet++-like depth decoder of SimpleRecon (official §6-8).
+"""Cost-volume encoder and UNet++-like depth decoder of SimpleRecon (the official architecture).
 
 No normalisation layers; every block is the official ``BasicBlock`` with LeakyReLU(0.2).
 Module names follow the official state dict (``convs.ds_conv_0``, ``convs.in_conv_31``, ...).
