@@ -162,3 +162,18 @@ def test_a_higher_import_is_caught(tmp_path: Path):
     finally:
         fake.unlink()
     assert found == ["simplerecon.pipeline"]
+
+
+MAX_FUNCTION_LINES = 80
+
+
+def test_functions_fit_in_a_head():
+    """No function or method in ``src`` is longer than MAX_FUNCTION_LINES lines (docstring included)."""
+    long = []
+    for path in SOURCES:
+        for n in ast.walk(ast.parse(path.read_text())):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = n.end_lineno - n.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(SRC)}:{n.lineno} {n.name}: {length} lines")
+    assert not long, "\n".join(long)

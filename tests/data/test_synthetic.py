@@ -5,18 +5,28 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+import trimesh
 
+import simplerecon.data.synthetic as synth
 from simplerecon import load_scan
+from simplerecon.cli import main
+from simplerecon.core.errors import UserError
 from simplerecon.core.geometry import relative_pose, reproject_depth
-from simplerecon.data.synthetic import generate_scan, scannet_intrinsics
+from simplerecon.data.synthetic import SynthConfig, generate_scan, scannet_intrinsics
+from simplerecon.data.synthetic.render import available_backends, camera_effects, make_renderer
 from simplerecon.data.synthetic.room import make_room
 from simplerecon.data.synthetic.trajectory import free_space, make_trajectory
+from simplerecon.data.synthetic.writer import frame_done, full_mesh_path, gt_mesh_path
+from simplerecon.evaluation.visibility import observed_vertex_mask
 
 
 def _digest(folder: Path) -> dict[str, str]:
@@ -102,8 +112,7 @@ def test_frames_are_geometrically_consistent(synthetic_scan_dir, gap):
 
 
 def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
-    import open3d as o3d
-    import trimesh
+    import open3d as o3d  # lazy: the optional `open3d` extra
 
     scan = load_scan(synthetic_scan_dir)
     mesh = trimesh.load(scan.gt_mesh_path, process=False)
@@ -128,9 +137,6 @@ def test_gt_mesh_agrees_with_rendered_depth(synthetic_scan_dir):
         assert np.median(diff) < 0.001
         assert np.mean(diff < 0.005) > 0.97  # only pixels on depth edges differ
     # like ScanNet's, the GT mesh is the observed part of the room; the whole room is beside it
-    from simplerecon.data.synthetic.writer import full_mesh_path
-    from simplerecon.evaluation.visibility import observed_vertex_mask
-
     full = trimesh.load(full_mesh_path(scan.root if hasattr(scan, "root") else synthetic_scan_dir), process=False)
     assert full.area > 1.5 * mesh.area
     frames = scan.frames
@@ -174,6 +180,56 @@ def test_different_seeds_give_different_rooms():
     assert not np.array_equal(rooms[0].library.images, rooms[1].library.images)
 
 
+# Layouts recorded from the generator: held-out tables are computed on these scenes, so a change
+# of the random draws (their order, count or ranges) must show up here. A numpy Generator or
+# scikit-image release that changes the bundled photos would change them too.
+_LAYOUTS = {
+    0: (
+        "Bedroom / Hotel",
+        (6.184808, 4.348934, 2.424584),
+        "bed wardrobe cabinet desk shelf plant floor_lamp boxes plant shelf cabinet painting",
+        4,
+        "door window window",
+    ),
+    1: (
+        "Apartment",
+        (3.720798, 7.743247, 2.587099),
+        "sofa table chair bed shelf cabinet plant floor_lamp boxes boxes boxes cabinet boxes painting" + " clutter" * 4,
+        4,
+        "door window",
+    ),
+    2: (
+        "Office",
+        (4.308061, 4.492456, 2.888535),
+        "desk desk shelf shelf cabinet plant boxes boxes boxes cabinet plant painting" + " clutter" * 4,
+        4,
+        "door window window",
+    ),
+}
+
+
+@pytest.mark.parametrize("seed", sorted(_LAYOUTS))
+def test_room_layout_of_a_seed_does_not_change(seed):
+    room = make_room(seed)
+    got = (
+        room.scene_type,
+        tuple(round(v, 6) for v in room.size),
+        " ".join(b.kind for b in room.obstacles),
+        len(room.lights),
+        " ".join(op["kind"] for op in room.openings),
+    )
+    assert got == _LAYOUTS[seed]
+
+
+def test_bad_settings_are_user_errors():
+    with pytest.raises(UserError, match="n_frames must be >= 1"):
+        SynthConfig(0, 0).validate()
+    with pytest.raises(UserError, match="image size"):
+        SynthConfig(0, 4, width=8).validate()
+    with pytest.raises(UserError, match="unknown renderer backend"):
+        make_renderer(make_room(0, 16), 32, 24, scannet_intrinsics(32, 24), "vulkan")
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_furniture_does_not_interpenetrate(seed):
     room = make_room(seed)
@@ -204,8 +260,6 @@ def test_trajectory_is_handheld_like_and_in_free_space(seed):
 
 
 def test_cli_writes_scenes_and_rejects_bad_input(tmp_path, capsys):
-    from simplerecon.cli import main
-
     out = tmp_path / "out"
     assert (
         main(
@@ -246,8 +300,6 @@ def test_cli_writes_scenes_and_rejects_bad_input(tmp_path, capsys):
 
 
 def test_raycast_backend_depth_matches_gl():
-    from simplerecon.data.synthetic.render import available_backends, make_renderer
-
     room = make_room(2)
     K = scannet_intrinsics(96, 72)
     pose = make_trajectory(room, 5, np.random.default_rng(0))[2]
@@ -271,8 +323,6 @@ def test_raycast_backend_depth_matches_gl():
 
 
 def test_gpu_camera_effects_match_numpy_reference():
-    from simplerecon.data.synthetic.render import available_backends, camera_effects, make_renderer
-
     room = make_room(1)
     backend = "gl" if "gl" in available_backends() else "raycast"  # raycast: photo() is the numpy path itself
     r = make_renderer(room, 80, 60, scannet_intrinsics(80, 60), backend)
@@ -291,9 +341,6 @@ def test_gpu_camera_effects_match_numpy_reference():
 def test_torch_compiler_stack_imports_after_a_gl_context():
     """Mesa's LLVM (EGL) and triton's LLVM must coexist: torchvision.ops (-> torch._dynamo -> triton)
     imported after a GL context used to segfault. Run in a fresh process so the import order is real."""
-    import subprocess
-    import sys
-
     code = (
         "from simplerecon.data.synthetic.render import available_backends\n"
         "assert 'gl' in available_backends(), 'no EGL context'\n"
@@ -306,12 +353,6 @@ def test_torch_compiler_stack_imports_after_a_gl_context():
 
 
 def test_old_layout_whole_room_gt_is_converted_on_rerun(tmp_path):
-    import shutil
-
-    import trimesh
-
-    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
-
     a = generate_scan(tmp_path, seed=3, n_frames=4, width=64, height=48)
     full, gt = full_mesh_path(a), gt_mesh_path(a)
     observed_area = trimesh.load(gt, process=False).area
@@ -327,9 +368,6 @@ def test_old_layout_whole_room_gt_is_converted_on_rerun(tmp_path):
 def test_a_stuck_gl_frame_is_ray_cast_instead(tmp_path, monkeypatch):
     """Mesa's llvmpipe can stall forever on rare exact poses; the supervised workers notice that no
     frame was written for STALL_SECONDS, ray cast the stuck frame and finish the scan."""
-    import simplerecon.data.synthetic as synth
-    from simplerecon.data.synthetic.writer import frame_done
-
     monkeypatch.setenv("_SIMPLERECON_SYNTH_STALL", "11:2")  # worker hangs before frame 2 of seed 11
     monkeypatch.setattr(synth, "STALL_SECONDS", 3.0)
     monkeypatch.setattr(synth, "IN_PROCESS_FRAMES", 0)  # use the worker processes even for 5 frames

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import base64
 import re
+from io import BytesIO
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 
+import simplerecon.viz.video as video
 from simplerecon.viz import (
     HtmlReport,
     apply_cmap,
@@ -16,6 +20,7 @@ from simplerecon.viz import (
     depth_normals_rgb,
     depth_to_rgb,
     error_to_rgb,
+    label_image,
     look_at,
     normals_to_rgb,
     orbit_cameras,
@@ -165,7 +170,7 @@ def test_video_mp4_roundtrip(tmp_path):
     assert out.exists() and out.stat().st_size > 0
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left
     if out.suffix == ".mp4":
-        import imageio_ffmpeg
+        import imageio_ffmpeg  # lazy: present only when write_video could write MP4
 
         gen = imageio_ffmpeg.read_frames(str(out))
         w, h = next(gen)["size"]
@@ -187,19 +192,11 @@ def test_html_report_self_contained(tmp_path):
     assert "Demo &lt;1&gt;" in text and "pred &amp; gt" in text and "0.0512" in text
     assert 'src="http' not in text and "<link" not in text
     b64 = re.search(r'src="data:image/png;base64,([^"]+)"', text).group(1)
-    from io import BytesIO
-
-    from PIL import Image
-
     back = np.asarray(Image.open(BytesIO(base64.b64decode(b64))))
     np.testing.assert_array_equal(back, img)
 
 
 def test_video_falls_back_to_gif_without_ffmpeg(tmp_path, monkeypatch):
-    import imageio.v2 as imageio
-
-    import simplerecon.viz.video as video
-
     monkeypatch.setattr(video, "has_mp4_writer", lambda: False)
     frames = [np.full((20, 30, 3), 40 * i, np.uint8) for i in range(5)]
     out = video.write_video(frames, tmp_path / "depth.mp4", fps=5)
@@ -210,8 +207,6 @@ def test_video_falls_back_to_gif_without_ffmpeg(tmp_path, monkeypatch):
 
 
 def test_label_image_draws_text_box():
-    from simplerecon.viz import label_image
-
     img = np.full((60, 120, 3), 90, np.uint8)
     out = label_image(img, "frame 12")
     assert out.shape == img.shape and (img == 90).all()  # input untouched

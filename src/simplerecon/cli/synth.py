@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
+
+from simplerecon.core.errors import SimpleReconError, UserError
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``synth`` command to the ``simplerecon`` sub-command parsers; returns its parser."""
     p = subparsers.add_parser(
         "synth",
         help="generate synthetic indoor RGB-D scans (ScanNet layout)",
@@ -30,11 +35,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-    from pathlib import Path
+    """Generate the scans of ``simplerecon synth`` and print their folders; returns the exit code.
 
-    from simplerecon.core.errors import UserError
-    from simplerecon.data.synthetic import SCANNET_FOCAL_640, SynthConfig, run_jobs
+    Raises :class:`UserError` for bad options, an unusable output folder or no working renderer.
+    """
+    # lazy: the data layer (numpy, torch) and tqdm load only when the command runs, so `simplerecon --help` stays fast
+    from tqdm import tqdm
+
+    from simplerecon.data.synthetic import SCANNET_FOCAL_640, SynthConfig, run_jobs  # lazy: as above
 
     if args.scenes < 1:
         raise UserError(f"--scenes must be >= 1, got {args.scenes}")
@@ -42,29 +50,26 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
-    try:
-        cfgs = [
-            SynthConfig(
-                args.seed + k,
-                args.frames,
-                args.width,
-                args.height,
-                args.focal or SCANNET_FOCAL_640,
-                args.backend,
-                256,
-                args.jpeg_quality,
-            ).validate()
-            for k in range(args.scenes)
-        ]
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    cfgs = [
+        SynthConfig(
+            args.seed + k,
+            args.frames,
+            args.width,
+            args.height,
+            args.focal or SCANNET_FOCAL_640,
+            args.backend,
+            256,
+            args.jpeg_quality,
+        ).validate()
+        for k in range(args.scenes)
+    ]
     total = sum(c.n_frames for c in cfgs)
-    from tqdm import tqdm
-
     with tqdm(total=total, unit="frame", disable=args.no_progress, desc="synth") as bar:
         try:
             dirs = run_jobs(cfgs, out, workers=min(workers, total), progress=bar.update)
-        except (RuntimeError, ValueError) as e:  # no renderer available / settings differ from a previous run
+        except SimpleReconError:  # bad settings, an output folder written by something else, ...
+            raise
+        except (RuntimeError, ValueError) as e:  # no renderer available
             raise UserError(str(e)) from None
     for d in dirs:
         print(d)

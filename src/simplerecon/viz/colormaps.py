@@ -14,6 +14,10 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
+from simplerecon.core.errors import UserError
+from simplerecon.core.geometry import normals_from_depth
+from simplerecon.core.image import resize_nearest
+
 __all__ = [
     "INVALID_RGB",
     "CMAPS",
@@ -76,7 +80,7 @@ def _cmap(name: str) -> np.ndarray:
     try:
         return CMAPS[name]
     except KeyError:
-        raise ValueError(f"unknown colour map {name!r}; use one of {sorted(CMAPS)}") from None
+        raise UserError(f"unknown colour map {name!r}; use one of {sorted(CMAPS)}") from None
 
 
 def apply_cmap(values_hw: np.ndarray, vmin: float, vmax: float, cmap: str = "turbo") -> np.ndarray:
@@ -85,7 +89,7 @@ def apply_cmap(values_hw: np.ndarray, vmin: float, vmax: float, cmap: str = "tur
     Non-finite values are drawn as :data:`INVALID_RGB`.
     """
     if not vmax > vmin:
-        raise ValueError(f"colour scale needs vmax > vmin, got vmin={vmin}, vmax={vmax}")
+        raise UserError(f"colour scale needs vmax > vmin, got vmin={vmin}, vmax={vmax}")
     v = np.asarray(values_hw, dtype=np.float64)
     finite = np.isfinite(v)
     t = np.clip((np.where(finite, v, vmin) - vmin) / (vmax - vmin), 0.0, 1.0)
@@ -180,8 +184,6 @@ def error_to_rgb(
     pred = np.asarray(pred_hw, np.float32)
     gt = np.asarray(gt_hw, np.float32)
     if pred.shape != gt.shape:
-        from simplerecon.data.scan import resize_nearest
-
         pred = resize_nearest(pred, (gt.shape[1], gt.shape[0]))
     err = np.abs(pred - gt)
     err[~(gt > 0)] = np.nan
@@ -212,8 +214,6 @@ def depth_normals_rgb(depth_hw: np.ndarray, K_33: np.ndarray) -> np.ndarray:
 
     Normals come from :func:`simplerecon.core.geometry.normals_from_depth` (blurred depth, camera frame).
     """
-    from simplerecon.core.geometry import normals_from_depth
-
     d = torch.from_numpy(np.asarray(depth_hw, np.float32))[None, None]
     K = np.eye(4)
     K[:3, :3] = np.asarray(K_33, np.float64)

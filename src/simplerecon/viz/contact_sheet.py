@@ -16,15 +16,21 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from simplerecon.core.errors import UserError
+from simplerecon.core.io import atomic_write_bytes
+from simplerecon.data.formats import load_scan
+from simplerecon.data.synthetic import SynthConfig, run_jobs
+from simplerecon.viz.colormaps import depth_to_rgb, label_image
+
 
 def contact_sheet(
     scan_dirs: Sequence[Path], frames_per_scan: int = 3, thumb: tuple[int, int] = (256, 192), max_depth: float = 6.0
 ) -> np.ndarray:
     """uint8 RGB image: one row per scan, ``frames_per_scan`` (colour | depth) pairs spread
-    over the scan; depth colourised on a fixed 0..``max_depth`` m scale (turbo)."""
-    from simplerecon.data.formats import load_scan
-    from simplerecon.viz.colormaps import depth_to_rgb, label_image
-
+    over the scan, each tile ``thumb`` = (width, height) pixels; depth colourised on a fixed
+    0..``max_depth`` m scale (turbo)."""
+    if not scan_dirs or frames_per_scan < 1:
+        raise UserError(f"a contact sheet needs scans and frames, got {len(scan_dirs)} scans, {frames_per_scan} frames")
     rows = []
     for d in scan_dirs:
         scan = load_scan(d)
@@ -42,6 +48,8 @@ def contact_sheet(
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command line (see the module docstring): generate the scenes at 320x240 pixels in a
+    temporary folder and write the sheet as PNG; returns the exit code."""
     ap = argparse.ArgumentParser(description="contact sheet of synthetic scans")
     ap.add_argument("out", type=Path)
     ap.add_argument("--scenes", type=int, default=4)
@@ -49,9 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--per-scan", type=int, default=3)
     args = ap.parse_args(argv)
-    from simplerecon.core.io import atomic_write_bytes
-    from simplerecon.data.synthetic import SynthConfig, run_jobs
-
+    if args.scenes < 1 or args.per_scan < 1:
+        ap.error("--scenes and --per-scan must be >= 1")
     with tempfile.TemporaryDirectory() as tmp:
         cfgs = [SynthConfig(args.seed + k, args.frames, 320, 240) for k in range(args.scenes)]
         dirs = run_jobs(cfgs, Path(tmp), workers=1)

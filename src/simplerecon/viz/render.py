@@ -12,6 +12,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import trimesh
+
+from simplerecon.core.errors import UserError
 
 __all__ = ["look_at", "orbit_cameras", "render_mesh", "render_mesh_views"]
 
@@ -51,7 +54,7 @@ def orbit_cameras(
     """
     v = np.asarray(vertices_n3, np.float64)
     if len(v) == 0:
-        raise ValueError("cannot place cameras around an empty mesh")
+        raise UserError("cannot place cameras around an empty mesh")
     lo, hi = v.min(0), v.max(0)
     centre = (lo + hi) / 2
     radius = max(np.linalg.norm(hi - lo) / 2, 1e-3)
@@ -81,7 +84,7 @@ def _cast(scene, rays_n6: np.ndarray, cull_back_faces: bool, max_layers: int = 8
     Returns t (ray-length units, inf = miss) [N], primitive ids [N], barycentric uvs [N, 2]
     and unit face normals [N, 3].
     """
-    import open3d as o3d
+    import open3d as o3d  # lazy: the optional `open3d` extra, needed only for rendering
 
     n = len(rays_n6)
     t = np.full(n, np.inf, np.float64)
@@ -125,7 +128,7 @@ def render_mesh(
     background: tuple[int, int, int] = (255, 255, 255),
     return_depth: bool = False,
     cull_back_faces: bool = False,
-):
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Render a triangle mesh from one pinhole camera.
 
     Args:
@@ -142,7 +145,7 @@ def render_mesh(
     Returns:
         uint8 RGB image [H, W, 3], or (image, depth) with ``return_depth``.
     """
-    import open3d as o3d
+    import open3d as o3d  # lazy: the optional `open3d` extra, needed only for rendering
 
     w, h = int(size[0]), int(size[1])
     V = np.ascontiguousarray(vertices_n3, np.float32)
@@ -191,7 +194,7 @@ def render_mesh(
 
 
 def render_mesh_views(
-    mesh,
+    mesh: trimesh.Trimesh,
     n_views: int = 4,
     size: tuple[int, int] = (320, 240),
     up: Sequence[float] = (0.0, 0.0, 1.0),

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module)
+from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module, in __all__)
 
 __all__ = ["HtmlReport", "png_bytes", "save_png", "atomic_write_bytes"]
 
@@ -71,6 +71,7 @@ class HtmlReport:
         self._parts: list[str] = []
 
     def heading(self, text: str, level: int = 2) -> HtmlReport:
+        """A heading ``<h{level}>`` (escaped)."""
         self._parts.append(f"<h{level}>{html.escape(text)}</h{level}>")
         return self
 
@@ -105,6 +106,7 @@ class HtmlReport:
         return self
 
     def link(self, href: str, text: str) -> HtmlReport:
+        """A paragraph with a link to ``href`` (e.g. a file next to the report)."""
         self._parts.append(f'<p><a href="{html.escape(href)}">{html.escape(text)}</a></p>')
         return self
 

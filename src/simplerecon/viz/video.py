@@ -7,8 +7,10 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 
+from simplerecon.core.errors import UserError
 from simplerecon.core.io import atomic_path
 
 __all__ = ["write_video", "has_mp4_writer"]
@@ -19,6 +21,7 @@ log = logging.getLogger(__name__)
 def has_mp4_writer() -> bool:
     """True when imageio can write MP4 (the ``imageio-ffmpeg`` package is installed)."""
     try:
+        # lazy: probes whether imageio-ffmpeg is installed (without it videos are written as GIF)
         import imageio_ffmpeg  # noqa: F401
     except ImportError:
         return False
@@ -40,10 +43,8 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
     ``.mp4`` uses H.264 through imageio-ffmpeg; if that package is missing the video is written
     as an animated GIF next to it (``path`` with suffix ``.gif``) and a warning is logged.
     The file appears only when complete (temporary file + ``os.replace``). Returns the path
-    written.
+    written. ``fps``: frames per second.
     """
-    import imageio.v2 as imageio
-
     path = Path(path)
     if path.suffix.lower() == ".mp4" and not has_mp4_writer():
         log.warning("imageio-ffmpeg is not installed; writing %s as GIF instead of MP4", path.name)
@@ -68,5 +69,5 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
                 writer.append_data(_even(np.ascontiguousarray(fr, np.uint8)))
                 n += 1
         if n == 0:
-            raise ValueError(f"{path}: no frames to write")
+            raise UserError(f"{path}: no frames to write")
     return path

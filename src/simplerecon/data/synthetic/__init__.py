@@ -12,37 +12,58 @@ axes, world z up, metres.
 
 from __future__ import annotations
 
+import filecmp
+import json
 import math
+import multiprocessing as mp
 import os
+import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from scipy.ndimage import gaussian_filter1d
+
+from simplerecon.core.cache import LRUCache
+from simplerecon.core.errors import ScanError, UserError
+from simplerecon.core.geometry import make_K
+from simplerecon.core.io import atomic_write_bytes
+from simplerecon.core.mesh import crop_to_observed
+from simplerecon.data.formats import load_scan
+from simplerecon.data.synthetic.render import Renderer, make_renderer
+from simplerecon.data.synthetic.room import Room, make_room
+from simplerecon.data.synthetic.trajectory import make_trajectory
+from simplerecon.data.synthetic.writer import (
+    frame_done,
+    full_mesh_path,
+    gt_mesh_path,
+    scene_name,
+    write_frame,
+    write_intrinsics,
+    write_mesh,
+    write_metadata,
+)
 
 __all__ = ["generate_scan", "SynthConfig", "scene_name", "scannet_intrinsics", "render_frames"]
 
 SCANNET_FOCAL_640 = 577.870605  # ScanNet depth-camera focal length at 640×480 (pixels)
 
 
-def scene_name(seed: int) -> str:
-    """Folder name of the scene generated from ``seed``: ``synth_<seed:05d>``."""
-    from simplerecon.data.synthetic.writer import scene_name as _name
-
-    return _name(seed)
-
-
 def scannet_intrinsics(width: int, height: int, focal_640: float = SCANNET_FOCAL_640) -> np.ndarray:
-    """ScanNet-like 3×3 pinhole K (pixels) for ``width`` × ``height``: fx = focal·W/640,
+    """ScanNet-like 3×3 pinhole K (pixels) for ``width`` × ``height`` pixels: fx = focal·W/640,
     fy = focal·H/480, principal point at the image centre (pixel-corner origin)."""
-    from simplerecon.core.geometry import make_K
-
     return make_K(focal_640 * width / 640.0, focal_640 * height / 480.0, width / 2.0, height / 2.0, size4=False)
 
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """Everything that determines one synthetic scan (hashable; used as a worker cache key)."""
+    """Everything that determines one synthetic scan (hashable; used as a worker cache key).
+
+    Sizes in pixels; ``focal_640``: focal length in pixels at 640×480; ``texture_size``: texture
+    side in pixels; ``backend``: renderer (see :func:`generate_scan`).
+    """
 
     seed: int
     n_frames: int
@@ -54,38 +75,30 @@ class SynthConfig:
     jpeg_quality: int = 90
 
     def validate(self) -> SynthConfig:
+        """Return ``self`` if every setting is in range, else raise :class:`UserError`."""
         if self.n_frames < 1:
-            raise ValueError(f"n_frames must be >= 1, got {self.n_frames}")
+            raise UserError(f"n_frames must be >= 1, got {self.n_frames}")
         if self.width < 16 or self.height < 16 or self.width > 4096 or self.height > 4096:
-            raise ValueError(f"image size must be 16..4096 pixels, got {self.width}x{self.height}")
+            raise UserError(f"image size must be 16..4096 pixels, got {self.width}x{self.height}")
         if not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+            raise UserError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise UserError(f"seed must be >= 0, got {self.seed}")
         return self
 
 
-_ROOMS: dict[tuple[int, int], object] = {}
+_ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and metadata
 
 
-def _room(seed: int, texture_size: int):
-    """make_room with a small per-process cache (the room is needed for mesh, frames, metadata)."""
-    from simplerecon.data.synthetic.room import make_room
-
-    key = (seed, texture_size)
-    if key not in _ROOMS:
-        if len(_ROOMS) >= 2:
-            _ROOMS.pop(next(iter(_ROOMS)))
-        _ROOMS[key] = make_room(seed, texture_size)
-    return _ROOMS[key]
+def _room(seed: int, texture_size: int) -> Room:
+    """:func:`make_room` with a small per-process cache."""
+    return _ROOMS.get_or_make((seed, texture_size), lambda: make_room(seed, texture_size))
 
 
 class _Scene:
     """Room, poses, renderer and per-scene camera settings for one config."""
 
     def __init__(self, cfg: SynthConfig, need_renderer: bool = True):
-        from simplerecon.data.synthetic.trajectory import make_trajectory
-
         self.cfg = cfg
         self.room = _room(cfg.seed, cfg.texture_size)
         self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]))
@@ -96,14 +109,10 @@ class _Scene:
         self.blur = float(rng.uniform(0.4, 0.8))
         self.wb = tuple(float(v) for v in rng.uniform(0.93, 1.07, 3))
         self.exposure = float(rng.uniform(0.85, 1.2))
-        from scipy.ndimage import gaussian_filter1d
-
         drift = gaussian_filter1d(rng.standard_normal(cfg.n_frames + 400), 30.0)
         self.exposure_t = np.exp(0.12 * drift[: cfg.n_frames] / (drift.std() + 1e-12))
-        self.renderer = None
+        self.renderer: Renderer | None = None
         if need_renderer:
-            from simplerecon.data.synthetic.render import make_renderer
-
             self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend)
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -135,11 +144,9 @@ def render_frames(
     """Render and write the given frames of ``cfg`` into ``scene_dir`` (skipping finished ones).
 
     Reuses the scene built for the previous call in this process when the config is the same.
-    Returns the number of frames written.
+    ``on_frame(i)`` is called after frame ``i`` is written. Returns the number of frames written.
     """
     global _WORKER_SCENE
-    from simplerecon.data.synthetic.writer import frame_done, write_frame
-
     todo = [i for i in indices if not frame_done(scene_dir, i)]
     if not todo:
         return 0
@@ -156,7 +163,10 @@ def render_frames(
     return len(todo)
 
 
-def _task(args) -> tuple[int, int]:
+_Task = tuple[SynthConfig, str, list[int]]  # (config, scene folder, frame indices)
+
+
+def _task(args: _Task) -> tuple[int, int]:
     cfg, scene_dir, indices = args
     stall = os.environ.get("_SIMPLERECON_SYNTH_STALL")  # "seed:frame": test hook imitating a stuck GL frame
     if stall:
@@ -164,21 +174,17 @@ def _task(args) -> tuple[int, int]:
         if cfg.seed == seed and frame in indices:
             k = list(indices).index(frame)
             render_frames(cfg, Path(scene_dir), indices[:k])
-            import time
-
             time.sleep(3600)
     return cfg.seed, render_frames(cfg, Path(scene_dir), indices)
 
 
 def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     """Create the scene folder and write the parts that do not need rendering (intrinsics, GT
-    mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing)."""
-    import json
-    from dataclasses import asdict
+    mesh); returns the folder. Cheap to call again on resume (files are only rewritten if missing).
 
-    from simplerecon.core.io import atomic_write_bytes
-    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path, write_intrinsics, write_mesh
-
+    Raises :class:`UserError` if the folder holds a scan generated with other settings, or files
+    this generator did not write.
+    """
     scene_dir = Path(out_root) / scene_name(cfg.seed)
     settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}
     stamp = scene_dir / ".synth_config.json"
@@ -188,12 +194,12 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
         except (OSError, ValueError):
             old = None
         if old != settings:
-            raise ValueError(
+            raise UserError(
                 f"{scene_dir} was generated with other settings ({old}); to resume use the same settings, "
                 f"or write to another folder (requested {settings})"
             )
     elif scene_dir.exists() and any(scene_dir.iterdir()):
-        raise ValueError(f"{scene_dir} exists and was not written by this generator; choose another output folder")
+        raise UserError(f"{scene_dir} exists and was not written by this generator; choose another output folder")
     (scene_dir / "sensor_data").mkdir(parents=True, exist_ok=True)
     if not stamp.is_file():
         atomic_write_bytes(stamp, (json.dumps(settings, sort_keys=True) + "\n").encode())
@@ -212,10 +218,6 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
 def _gt_mesh_is_observed_part(scene_dir: Path) -> bool:
     """Whether ``<scene>_vh_clean_2.ply`` exists and is the cropped observed part (older versions
     wrote the whole room there, which :func:`prepare_scene` copied to ``_full.ply``)."""
-    import filecmp
-
-    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
-
     gt, full = gt_mesh_path(scene_dir), full_mesh_path(scene_dir)
     if not gt.is_file():
         return False
@@ -224,15 +226,9 @@ def _gt_mesh_is_observed_part(scene_dir: Path) -> bool:
 
 def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None) -> Path:
     """Write ``<scene>_vh_clean_2.ply``: the part of ``<scene>_full.ply`` that the frames' GT depth
-    observed (:func:`simplerecon.evaluation.visibility.crop_to_observed`, 5 cm edges), like a
-    ScanNet GT mesh, which is fused from the capture itself. ``size``: depth resolution used."""
-    import trimesh
-
-    from simplerecon.core.io import atomic_write_bytes
-    from simplerecon.core.mesh import crop_to_observed
-    from simplerecon.data.formats import load_scan
-    from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
-
+    observed (:func:`simplerecon.core.mesh.crop_to_observed`, 5 cm edges), like a ScanNet GT
+    mesh, which is fused from the capture itself. ``size``: depth resolution (width, height) in
+    pixels used for the check (default: as stored). Returns the path written."""
     scene_dir = Path(scene_dir)
     scan = load_scan(scene_dir, format="scannet")
     depths, Ks, poses = [], [], []
@@ -250,12 +246,10 @@ def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None)
 
 def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
     """Write the observed GT mesh and ``<scene>.txt`` (the completion marker, last) once every
-    frame exists."""
-    from simplerecon.data.synthetic.writer import frame_done, write_metadata
-
+    frame exists; raises :class:`ScanError` if a frame is missing."""
     missing = [i for i in range(cfg.n_frames) if not frame_done(scene_dir, i)]
     if missing:
-        raise RuntimeError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
+        raise ScanError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
     if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
     K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
@@ -266,7 +260,46 @@ IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the call
 STALL_SECONDS = 120.0  # no frame written for this long: a worker is stuck (normal frames take < 2 s)
 
 
-def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None] | None) -> None:
+def _advance(pending: list[_Task], pos: list[int]) -> int:
+    """Move ``pos[k]`` past the frames of task ``k`` written so far (a task writes its frames in
+    order, so this counts the done prefix); returns the number of frames newly found."""
+    n = 0
+    for k, (_c, d, idx) in enumerate(pending):
+        while pos[k] < len(idx) and frame_done(Path(d), idx[pos[k]]):
+            pos[k] += 1
+            n += 1
+    return n
+
+
+def _run_pool(pending: list[_Task], workers: int, progress: Callable[[int], None] | None) -> bool:
+    """Run ``pending`` in ``workers`` spawned processes until all finish or no frame has been
+    written for ``STALL_SECONDS`` seconds; returns True if it stopped because of a stall."""
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        results = [pool.apply_async(_task, (t,)) for t in pending]
+        pos = [0] * len(pending)
+        _advance(pending, pos)
+        last_change = time.monotonic()
+        while not all(r.ready() for r in results):
+            time.sleep(0.5)
+            n = _advance(pending, pos)
+            if n:
+                if progress is not None:
+                    progress(n)
+                last_change = time.monotonic()
+            elif time.monotonic() - last_change > STALL_SECONDS:
+                break
+        stalled = not all(r.ready() for r in results)
+        for r in results:
+            if r.ready():
+                r.get()  # re-raise a worker's error
+        pool.terminate()
+    n = _advance(pending, pos)
+    if progress is not None and n:
+        progress(n)
+    return stalled
+
+
+def _render_supervised(tasks: list[_Task], workers: int, progress: Callable[[int], None] | None) -> None:
     """Render ``tasks`` in spawned worker processes, watching the frames written.
 
     Mesa's llvmpipe (the CPU OpenGL) can stall forever on rare exact camera poses (seen once in
@@ -274,51 +307,15 @@ def _render_supervised(tasks: list, workers: int, progress: Callable[[int], None
     seconds, the workers are stopped, the first missing frame of every unfinished task is ray
     cast in this process (same depth, numpy camera effects) and the rest is handed out again.
     """
-    import dataclasses
-    import multiprocessing as mp
-    import time
-
-    from simplerecon.data.synthetic.writer import frame_done, write_frame
-
     pending = list(tasks)
     while pending:
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-            results = [pool.apply_async(_task, (t,)) for t in pending]
-            pos = [0] * len(pending)  # frames of a task are written in order: count the done prefix
-
-            def advance() -> int:
-                n = 0
-                for k, (_c, d, idx) in enumerate(pending):
-                    while pos[k] < len(idx) and frame_done(Path(d), idx[pos[k]]):
-                        pos[k] += 1
-                        n += 1
-                return n
-
-            advance()
-            last_change = time.monotonic()
-            while not all(r.ready() for r in results):
-                time.sleep(0.5)
-                n = advance()
-                if n:
-                    if progress is not None:
-                        progress(n)
-                    last_change = time.monotonic()
-                elif time.monotonic() - last_change > STALL_SECONDS:
-                    break
-            stalled = not all(r.ready() for r in results)
-            for r in results:
-                if r.ready():
-                    r.get()  # re-raise a worker's error
-            pool.terminate()
-        n = advance()
-        if progress is not None and n:
-            progress(n)
+        stalled = _run_pool(pending, workers, progress)
         left = [(c, d, [i for i in idx if not frame_done(Path(d), i)]) for c, d, idx in pending]
         left = [t for t in left if t[2]]
         if not stalled or not left:
             break
         for c, d, idx in left:  # the stuck frame is the first missing one of some task
-            sc = _Scene(dataclasses.replace(c, backend="raycast"))
+            sc = _Scene(replace(c, backend="raycast"))
             colour, depth, pose = sc.frame(idx[0])
             write_frame(Path(d), idx[0], colour, depth, pose, c.jpeg_quality)
             if progress is not None:
@@ -333,10 +330,9 @@ def run_jobs(
     progress: Callable[[int], None] | None = None,
     chunk: int = 40,
 ) -> list[Path]:
-    """Generate several scans, frames spread over ``workers`` processes; ``progress(n)`` is
-    called with the number of frames just finished. Finished frames are skipped (resume)."""
-    from simplerecon.data.synthetic.writer import frame_done
-
+    """Generate several scans into ``out_root``, frames spread over ``workers`` processes (at
+    most ``chunk`` frames per task); ``progress(n)`` is called with the number of frames just
+    finished. Finished frames are skipped (resume). Returns the scene folders."""
     out_root = Path(out_root)
     dirs = [prepare_scene(c.validate(), out_root) for c in cfgs]
     tasks = []
@@ -382,10 +378,11 @@ def generate_scan(
         focal_640: focal length in pixels at 640×480, scaled with the image (ScanNet: 577.87).
         workers: processes to render with (frames are split between them).
         backend: renderer, "auto" | "gl" (moderngl + EGL) | "raycast" (Open3D).
-        jpeg_quality: JPEG quality of the colour images.
+        jpeg_quality: JPEG quality of the colour images (1-100).
         progress: called with the number of frames just finished.
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
+    Raises :class:`UserError` for settings out of range.
     """
     cfg = SynthConfig(
         int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality)

@@ -18,11 +18,14 @@ tone curve, slight blur, shot/read noise (JPEG compression happens when writing)
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
+from collections.abc import Callable
 
 import numpy as np
 
+from simplerecon.core.errors import UserError
 from simplerecon.core.geometry import invert_pose
 from simplerecon.data.synthetic.room import Room
 
@@ -166,16 +169,16 @@ def _preload_triton() -> None:
     first, both coexist, so do it whenever a GL context is made in a process that has torch.
     """
     try:
-        import importlib.util
-
         if importlib.util.find_spec("triton") is not None:
+            # lazy: triton is optional, and loading it before the EGL context is the point of this function
             import triton  # noqa: F401
     except Exception:  # triton absent or broken: nothing to protect against
         pass
 
 
 def _gl_context():
-    import moderngl
+    """A headless EGL OpenGL context (triton's LLVM loaded first, see :func:`_preload_triton`)."""
+    import moderngl  # lazy: the optional `render` extra; imported only when a GL context is wanted
 
     _preload_triton()
     return moderngl.create_standalone_context(backend="egl")
@@ -191,6 +194,7 @@ def available_backends() -> list[str]:
     except Exception:
         pass
     try:
+        # lazy: open3d is the optional `open3d` extra; this probes whether it is installed
         import open3d  # noqa: F401
 
         out.append("raycast")
@@ -209,15 +213,19 @@ class Renderer:
         self.K = np.asarray(K, np.float64)[:3, :3]
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(linear radiance float32 [H, W, 3], z-depth float32 [H, W] m, NaN where nothing is hit)
+        seen from ``world_T_cam`` [4, 4] (camera -> world)."""
         raise NotImplementedError
 
-    def photo(self, world_T_cam: np.ndarray, rng: np.random.Generator, **effects) -> tuple[np.ndarray, np.ndarray]:
+    def photo(
+        self, world_T_cam: np.ndarray, rng: np.random.Generator, **effects: float | tuple[float, float, float]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(uint8 RGB [H, W, 3] with :func:`camera_effects` ``effects``, depth float32 [H, W] m)."""
         rad, depth = self.render(world_T_cam)
         return camera_effects(rad, rng, **effects), depth
 
     def close(self) -> None:
-        pass
+        """Release the renderer's resources (GL context); it cannot render afterwards."""
 
 
 class GLRenderer(Renderer):
@@ -227,8 +235,6 @@ class GLRenderer(Renderer):
 
     def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
         super().__init__(room, width, height, K)
-        import moderngl
-
         self.ctx = ctx = _gl_context()
         m = room.mesh
         data = np.concatenate([m.pos, m.normal, m.uv, m.layer[:, None], m.tint, m.emit[:, None]], 1).astype("f4")
@@ -242,13 +248,13 @@ class GLRenderer(Renderer):
         L, S = imgs.shape[0], imgs.shape[1]
         self.tex = ctx.texture_array((S, S, L), 3, np.ascontiguousarray(imgs).tobytes())
         self.tex.build_mipmaps()
-        self.tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.tex.filter = (ctx.LINEAR_MIPMAP_LINEAR, ctx.LINEAR)
         self.tex.anisotropy = 4.0
         self.tex.repeat_x = self.tex.repeat_y = True
         self._shadows()
         W, H = self.width, self.height
         self.col_tex = ctx.texture((W, H), 4, dtype="f4")
-        self.col_tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.NEAREST)
+        self.col_tex.filter = (ctx.LINEAR_MIPMAP_LINEAR, ctx.NEAREST)
         self.dep_rb = ctx.renderbuffer((W, H), 1, dtype="f4")
         self.zbuf = ctx.depth_renderbuffer((W, H))
         self.fbo = ctx.framebuffer([self.col_tex, self.dep_rb], self.zbuf)
@@ -262,8 +268,6 @@ class GLRenderer(Renderer):
     def _shadows(self) -> None:
         """Cube shadow maps of every light (one GL pass per face), baked into a 3-D visibility
         texture: Lambertian lighting is view independent, so shadows cost one lookup per pixel."""
-        import moderngl
-
         ctx, S = self.ctx, SHADOW_SIZE
         lights = self.room.lights[:MAX_LIGHTS]
         nl = max(len(lights), 1)
@@ -271,8 +275,8 @@ class GLRenderer(Renderer):
         zb = ctx.depth_renderbuffer((6 * S, nl * S))
         fbo = ctx.framebuffer([atlas], zb)
         fbo.use()
-        ctx.enable(moderngl.DEPTH_TEST)
-        ctx.disable(moderngl.CULL_FACE)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
         fbo.clear(1e4, 1e4, 1e4, 1e4, depth=1.0)
         self.dist_prog["intr"].value = (S / 2, S / 2, S / 2, S / 2)
         self.dist_prog["size"].value = (S, S)
@@ -297,7 +301,7 @@ class GLRenderer(Renderer):
         origin, extent, vis = visibility_volume(self.room, visible)
         Z, Y, X = vis.shape[:3]
         self.vis_tex = ctx.texture3d((X, Y, Z), 4, np.ascontiguousarray(vis).tobytes())
-        self.vis_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.vis_tex.filter = (ctx.LINEAR, ctx.LINEAR)
         self.vis_tex.repeat_x = self.vis_tex.repeat_y = self.vis_tex.repeat_z = False
         pos = np.zeros((MAX_LIGHTS, 3), "f4")
         col = np.zeros((MAX_LIGHTS, 3), "f4")
@@ -314,6 +318,7 @@ class GLRenderer(Renderer):
         self.prog["vis"].value = 1
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """See :meth:`Renderer.render`."""
         self._draw(world_T_cam)
         col = np.frombuffer(self.fbo.read(components=4, dtype="f4", attachment=0), "f4").reshape(
             self.height, self.width, 4
@@ -321,14 +326,12 @@ class GLRenderer(Renderer):
         return np.ascontiguousarray(col, dtype=np.float32), self._depth()
 
     def _draw(self, world_T_cam: np.ndarray) -> None:
-        import moderngl
-
         ctx, W, H = self.ctx, self.width, self.height
         world_T_cam = np.asarray(world_T_cam, np.float64)
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)
-        ctx.enable(moderngl.DEPTH_TEST)
-        ctx.disable(moderngl.CULL_FACE)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.prog["cam_T_world"].write(invert_pose(world_T_cam).T.astype("f4").tobytes())
         self.prog["intr"].value = (self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2])
@@ -355,12 +358,10 @@ class GLRenderer(Renderer):
         vignetting: float = 0.3,
         blur_sigma_px: float = 0.6,
         noise: float = 0.012,
-        white_balance=(1.0, 1.0, 1.0),
+        white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0),
     ) -> tuple[np.ndarray, np.ndarray]:
         """The camera effects of :func:`camera_effects` done on the GPU (auto exposure from the
         mip-mapped log luminance, blur, vignetting, tone curve, hashed Gaussian noise)."""
-        import moderngl
-
         self._draw(world_T_cam)
         depth = self._depth()
         self.col_tex.build_mipmaps()
@@ -377,13 +378,14 @@ class GLRenderer(Renderer):
         p["rad"].value = 0
         self.post_fbo.use()
         self.ctx.viewport = (0, 0, self.width, self.height)
-        self.ctx.disable(moderngl.DEPTH_TEST)
+        self.ctx.disable(self.ctx.DEPTH_TEST)
         self.col_tex.use(0)
         self.post_vao.render()
         img = np.frombuffer(self.post_fbo.read(components=3), np.uint8).reshape(self.height, self.width, 3).copy()
         return img, depth
 
     def close(self) -> None:
+        """Release the GL context."""
         self.ctx.release()
 
 
@@ -408,10 +410,13 @@ def _cube_lookup(maps: np.ndarray, light_pos: np.ndarray, P: np.ndarray) -> np.n
     return (stored + 0.02 + 0.01 * dist >= dist).astype(np.float32)
 
 
-def visibility_volume(room: Room, visible, voxel: float | None = None):
+def visibility_volume(
+    room: Room, visible: Callable[[int, np.ndarray], np.ndarray], voxel: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-light visibility sampled on a voxel grid over the room.
 
-    ``visible(i, P [N, 3]) -> [N]`` in [0, 1] for light i. Returns (origin [3], extent [3], vis
+    ``visible(i, P [N, 3] m) -> [N]`` in [0, 1] for light i; ``voxel``: grid spacing in metres
+    (default: about 6e5 voxels, at least 5 cm). Returns (origin [3], extent [3], vis
     uint8 [Z, Y, X, 4]) where texture coordinate (0..1)^3 spans origin .. origin + extent.
     """
     W, D, H = room.size
@@ -439,7 +444,7 @@ class RaycastRenderer(Renderer):
 
     def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
         super().__init__(room, width, height, K)
-        import open3d as o3d
+        import open3d as o3d  # lazy: the optional `open3d` extra, needed only by this backend
 
         m = room.mesh
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -458,6 +463,7 @@ class RaycastRenderer(Renderer):
         return self.scene.cast_rays(self.o3d.core.Tensor(rays))
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """See :meth:`Renderer.render`; shadows by ray casting towards every light."""
         T = np.asarray(world_T_cam, np.float64)
         d = self.rays_cam @ T[:3, :3].T
         o = np.broadcast_to(T[:3, 3], d.shape)
@@ -535,7 +541,7 @@ def make_renderer(room: Room, width: int, height: int, K: np.ndarray, backend: s
             return RaycastRenderer(room, width, height, K)
         except ImportError as e:
             raise RuntimeError(f"no renderer available: install moderngl (EGL) or open3d ({e})") from None
-    raise ValueError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")
+    raise UserError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")
 
 
 _VIGNETTE_CACHE: dict[tuple[int, int, float], np.ndarray] = {}
@@ -579,7 +585,7 @@ def camera_effects(
     vignetting: float = 0.3,
     blur_sigma_px: float = 0.6,
     noise: float = 0.012,
-    white_balance=(1.0, 1.0, 1.0),
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0),
 ) -> np.ndarray:
     """Simulate a phone camera: linear radiance [H, W, 3] -> uint8 RGB [H, W, 3].
 

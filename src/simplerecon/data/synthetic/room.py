@@ -15,11 +15,13 @@ coordinates, texture layer, tint and emission, ready for the renderer.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
+from numpy.typing import ArrayLike
 
 from simplerecon.data.synthetic.textures import Material, MaterialLibrary, make_library
 
@@ -40,6 +42,7 @@ class SceneMesh:
 
     @property
     def n_triangles(self) -> int:
+        """Number of triangles."""
         return self.pos.shape[0] // 3
 
     def faces(self) -> np.ndarray:
@@ -70,6 +73,7 @@ class Box3:
     kind: str = ""
 
     def corners2d(self) -> np.ndarray:
+        """Footprint corners [4, 2] (x, y metres, world), counter-clockwise."""
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         R = np.array([[c, -s], [s, c]])
         loc = np.array([[-self.hx, -self.hy], [self.hx, -self.hy], [self.hx, self.hy], [-self.hx, self.hy]])
@@ -114,7 +118,7 @@ class MeshBuilder:
         self._chunks: list[tuple[np.ndarray, ...]] = []
 
     @contextmanager
-    def frame(self, T: np.ndarray):
+    def frame(self, T: np.ndarray) -> Iterator[None]:
         """Compose ``T`` (local -> parent, 4×4) onto the current frame inside the ``with`` block."""
         old = self._T
         self._T = old @ T
@@ -123,7 +127,9 @@ class MeshBuilder:
         finally:
             self._T = old
 
-    def _add(self, pos: np.ndarray, nrm: np.ndarray, uv: np.ndarray, mat: Material, tint, emit: float) -> None:
+    def _add(
+        self, pos: np.ndarray, nrm: np.ndarray, uv: np.ndarray, mat: Material, tint: ArrayLike, emit: float
+    ) -> None:
         R, t = self._T[:3, :3], self._T[:3, 3]
         pos = pos @ R.T + t
         nrm = nrm @ R.T
@@ -142,10 +148,19 @@ class MeshBuilder:
             )
         )
 
-    def quad(self, p0, du, dv, mat: str | Material, tint=(1.0, 1.0, 1.0), emit: float = 0.0, uv0=(0.0, 0.0)) -> None:
+    def quad(
+        self,
+        p0: ArrayLike,
+        du: ArrayLike,
+        dv: ArrayLike,
+        mat: str | Material,
+        tint: ArrayLike = (1.0, 1.0, 1.0),
+        emit: float = 0.0,
+        uv0: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
         """Rectangle with corners p0, p0+du, p0+du+dv, p0+dv (local metres).
 
-        Repeating materials map ``tile_m`` metres to one texture repeat (offset ``uv0``); image
+        ``tint``: linear RGB factor on the texture; ``emit``: emission strength. Repeating materials map ``tile_m`` metres to one texture repeat (offset ``uv0``); image
         materials are stretched once over the face, upright when ``dv`` points up.
         """
         m = self.lib[mat] if isinstance(mat, str) else mat
@@ -162,15 +177,16 @@ class MeshBuilder:
 
     def box(
         self,
-        center,
-        size,
+        center: ArrayLike,
+        size: ArrayLike,
         mat: str | Material | dict,
-        tint=(1.0, 1.0, 1.0),
+        tint: ArrayLike = (1.0, 1.0, 1.0),
         emit: float = 0.0,
-        skip=("bottom",),
-        uv0=(0.0, 0.0),
+        skip: Sequence[str] = ("bottom",),
+        uv0: tuple[float, float] = (0.0, 0.0),
     ) -> None:
-        """Axis-aligned box (local frame) given centre and full size (sx, sy, sz), metres.
+        """Axis-aligned box (local frame) given centre and full size (sx, sy, sz), metres; the
+        faces named in ``skip`` are left out.
 
         ``mat`` may be a dict with per-face materials ("top", "bottom", "front" (-y), "back" (+y),
         "left" (-x), "right" (+x)) and a "default".
@@ -194,17 +210,18 @@ class MeshBuilder:
 
     def frustum(
         self,
-        base,
+        base: ArrayLike,
         r0: float,
         r1: float,
         height: float,
         mat: str,
-        tint=(1.0, 1.0, 1.0),
+        tint: ArrayLike = (1.0, 1.0, 1.0),
         emit: float = 0.0,
         segments: int = 16,
-        caps=(True, True),
+        caps: tuple[bool, bool] = (True, True),
     ) -> None:
-        """Upright truncated cone (cylinder if r0 == r1) from ``base`` (local) up by ``height``."""
+        """Upright truncated cone (cylinder if r0 == r1) from ``base`` (local) up by ``height``;
+        radii ``r0`` (bottom), ``r1`` (top) and height in metres; ``caps``: (bottom, top) discs."""
         m = self.lib[mat]
         b = np.asarray(base, np.float64)
         a = np.linspace(0, 2 * np.pi, segments + 1)
@@ -240,9 +257,16 @@ class MeshBuilder:
             self._add(np.array(P), np.tile([0.0, 0.0, up], (len(P), 1)), np.array(UV), m, tint, emit)
 
     def sphere(
-        self, center, radii, mat: str, tint=(1.0, 1.0, 1.0), emit: float = 0.0, n_lat: int = 8, n_lon: int = 12
+        self,
+        center: ArrayLike,
+        radii: ArrayLike,
+        mat: str,
+        tint: ArrayLike = (1.0, 1.0, 1.0),
+        emit: float = 0.0,
+        n_lat: int = 8,
+        n_lon: int = 12,
     ) -> None:
-        """Ellipsoid with semi-axes ``radii`` (local metres)."""
+        """Ellipsoid with semi-axes ``radii`` (local metres), ``n_lat`` × ``n_lon`` quads."""
         m = self.lib[mat]
         c, r = np.asarray(center, np.float64), np.asarray(radii, np.float64)
         th = np.linspace(0, np.pi, n_lat + 1)
@@ -264,6 +288,7 @@ class MeshBuilder:
         self._add(np.array(P), np.array(N), np.array(UV), m, tint, emit)
 
     def build(self) -> SceneMesh:
+        """All triangles added so far as one :class:`SceneMesh`."""
         cols = list(zip(*self._chunks))
         return SceneMesh(*(np.concatenate(c) for c in cols))
 
@@ -286,11 +311,9 @@ class Room:
     openings: list[dict] = field(default_factory=list)
     n_structure: int = 0  # the first n_structure mesh vertices are room structure (not objects)
 
-    def gt_trimesh(self):
+    def gt_trimesh(self) -> trimesh.Trimesh:
         """The ground-truth mesh as a ``trimesh.Trimesh`` (world metres, vertex colours, merged
         duplicate vertices)."""
-        import trimesh
-
         cols = (np.clip(self.mesh.colour, 0, 1) * 255).astype(np.uint8)
         cols = np.concatenate([cols, np.full((len(cols), 1), 255, np.uint8)], 1)
         m = trimesh.Trimesh(self.mesh.pos.astype(np.float64), self.mesh.faces(), vertex_colors=cols, process=False)
@@ -308,15 +331,18 @@ class Room:
 Support = tuple[float, float, float, float, float]
 
 
-def _pick(rng, seq):
+def _pick(rng: np.random.Generator, seq: Sequence[str]) -> str:
     return seq[int(rng.integers(len(seq)))]
 
 
-def _tint(rng, amount=0.15):
+def _tint(rng: np.random.Generator, amount: float = 0.15) -> tuple[float, float, float]:
     return tuple(float(v) for v in rng.uniform(1 - amount, 1 + amount, 3))
 
 
-def table(b: MeshBuilder, rng, lib, w, d, h) -> list[Support]:
+def table(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Table: top 2.5-5 cm thick on four square legs; the top is a support. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("wood_") + ["speckle"])
     t = float(rng.uniform(0.025, 0.05))
     tint = _tint(rng)
@@ -335,7 +361,8 @@ def table(b: MeshBuilder, rng, lib, w, d, h) -> list[Support]:
     return [(0.0, 0.0, w / 2 - 0.03, d / 2 - 0.03, h)]
 
 
-def desk(b, rng, lib, w, d, h) -> list[Support]:
+def desk(b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float) -> list[Support]:
+    """Desk against a wall: top, a drawer block (3 handles) on the right, a side panel on the left. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("wood_") + ["white", "speckle"])
     t = 0.03
     b.box((0, 0, h - t / 2), (w, d, t), mat, skip=())
@@ -353,7 +380,10 @@ def desk(b, rng, lib, w, d, h) -> list[Support]:
     return [(-0.05 * w, 0.05, w / 2 - 0.05, d / 2 - 0.05, h)]
 
 
-def chair(b, rng, lib, w, d, h) -> list[Support]:
+def chair(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Chair: four legs, seat 42-48 cm high, a back rest at +y. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("wood_") + ["metal"])
     seat_mat = _pick(rng, lib.names("fabric_") + lib.names("wood_"))
     sh = float(rng.uniform(0.42, 0.48))
@@ -367,7 +397,10 @@ def chair(b, rng, lib, w, d, h) -> list[Support]:
     return []
 
 
-def shelf(b, rng, lib, w, d, h) -> list[Support]:
+def shelf(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Bookshelf against a wall: sides, back, 30-42 cm levels filled with rows of books. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("wood_") + ["white"])
     tint = _tint(rng, 0.1)
     t = 0.02
@@ -406,7 +439,10 @@ def shelf(b, rng, lib, w, d, h) -> list[Support]:
     return [(0.0, 0.0, w / 2 - 0.05, d / 2 - 0.05, h)]
 
 
-def cabinet(b, rng, lib, w, d, h) -> list[Support]:
+def cabinet(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Cabinet or wardrobe against a wall: body with 40-60 cm doors and handles. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("wood_") + ["white", "plaster_accent"])
     tint = _tint(rng, 0.1)
     body_d = d - 0.02
@@ -427,7 +463,8 @@ def cabinet(b, rng, lib, w, d, h) -> list[Support]:
     return [(0.0, 0.01, w / 2 - 0.04, body_d / 2 - 0.04, h)]
 
 
-def bed(b, rng, lib, w, d, h) -> list[Support]:
+def bed(b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float) -> list[Support]:
+    """Bed against a wall: 30 cm frame, headboard at +y, mattress, blanket, 1-2 pillows. Size ``w`` × ``d`` × ``h`` m."""
     frame = _pick(rng, lib.names("wood_"))
     fh = 0.3
     b.box((0, 0, fh / 2), (w, d, fh), frame, skip=("bottom",))
@@ -449,7 +486,8 @@ def bed(b, rng, lib, w, d, h) -> list[Support]:
     return []
 
 
-def sofa(b, rng, lib, w, d, h) -> list[Support]:
+def sofa(b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float) -> list[Support]:
+    """Sofa against a wall: base, back rest, two arm rests and 60 cm seat cushions. Size ``w`` × ``d`` × ``h`` m."""
     mat = _pick(rng, lib.names("fabric_"))
     tint = _tint(rng, 0.1)
     sh, arm = 0.42, float(rng.uniform(0.12, 0.22))
@@ -470,7 +508,10 @@ def sofa(b, rng, lib, w, d, h) -> list[Support]:
     return []
 
 
-def floor_lamp(b, rng, lib, w, d, h) -> list[Support]:
+def floor_lamp(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Floor lamp: round foot, thin pole and a glowing shade (its light is added by make_room). Size ``w`` × ``d`` × ``h`` m."""
     r = w / 2
     b.frustum((0, 0, 0), r * 0.8, r * 0.7, 0.03, "metal")
     b.frustum((0, 0, 0.03), 0.012, 0.012, h - 0.33, "metal", caps=(False, False), segments=8)
@@ -480,7 +521,10 @@ def floor_lamp(b, rng, lib, w, d, h) -> list[Support]:
     return []
 
 
-def plant(b, rng, lib, w, d, h) -> list[Support]:
+def plant(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Potted plant: a pot 25-40 % of the height and 3-6 ellipsoid leaf clusters. Size ``w`` × ``d`` × ``h`` m."""
     pr = w / 2 * float(rng.uniform(0.5, 0.7))
     ph = h * float(rng.uniform(0.25, 0.4))
     b.frustum(
@@ -504,7 +548,10 @@ def plant(b, rng, lib, w, d, h) -> list[Support]:
     return []
 
 
-def cardboard_boxes(b, rng, lib, w, d, h) -> list[Support]:
+def cardboard_boxes(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """A stack of 1-2 cardboard boxes, each smaller than the one below. Size ``w`` × ``d`` × ``h`` m."""
     n = int(rng.integers(1, 3))
     z = 0.0
     sw, sd = w, d
@@ -780,49 +827,95 @@ def _build_walls(b: MeshBuilder, rng, lib, W, D, H, openings: list[dict], wall_m
     return boxes
 
 
-def make_room(seed: int, texture_size: int = 256) -> Room:
-    """Generate the room for ``seed`` (deterministic): layout, furniture, lights, textures."""
-    rng = np.random.default_rng([seed, 0])
-    lib = make_library(np.random.default_rng([seed, 1]), texture_size)
-    # room shape: 3-8 m across, diagonal kept under 9.5 m (depth stays inside ScanNet's 10 m).
+# ----------------------------------------------------------------------------------------------
+# Room generation. make_room runs the steps below in a fixed order on one random stream
+# (np.random.default_rng([seed, 0])): every step draws its numbers in the order it always has,
+# so a seed keeps giving the same room.
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Layout:
+    """What the steps of :func:`make_room` share: the random stream, the mesh being built, the room
+    size (m) and everything placed so far."""
+
+    rng: np.random.Generator
+    lib: MaterialLibrary
+    b: MeshBuilder
+    W: float
+    D: float
+    H: float
+    openings: list[dict] = field(default_factory=list)
+    placed: list[Box3] = field(default_factory=list)  # furniture and paintings (camera obstacles)
+    blockers: list[Box3] = field(default_factory=list)  # everything new objects must not overlap
+    supports: list[tuple[np.ndarray, Support, Box3]] = field(default_factory=list)  # (world_T_local, support, parent)
+    clutter: list[Box3] = field(default_factory=list)  # small objects on supports
+    lights: list[Light] = field(default_factory=list)
+
+    def fits(self, box: Box3) -> bool:
+        """True if ``box`` is inside the room, below the ceiling (5 cm gap) and clear (2 cm) of
+        every blocker."""
+        corners = box.corners2d()
+        if (
+            corners.min() < -1e-9
+            or corners[:, 0].max() > self.W + 1e-9
+            or corners[:, 1].max() > self.D + 1e-9
+            or box.z1 > self.H - 0.05
+        ):
+            return False
+        return not any(box.overlaps(o, margin=0.02) for o in self.blockers)
+
+
+def _room_shape(rng: np.random.Generator) -> tuple[float, float, float]:
+    """(W, D, H) metres: 3-8 m across, diagonal kept under 9.5 m (depth stays inside ScanNet's
+    10 m), 2.4-3 m high."""
     while True:
         W, D = (float(v) for v in rng.uniform(3.0, 8.0, 2))
         if math.hypot(W, D) < 9.5:
             break
     H = float(rng.uniform(2.4, 3.0))
-    scene_type = _pick(rng, list(ROOM_TYPES))
-    b = MeshBuilder(lib)
+    return W, D, H
 
-    # floor and ceiling
+
+def _floor_and_ceiling(lay: _Layout) -> str:
+    """Floor and ceiling quads; returns the floor material (door thresholds use it too)."""
+    rng, lib, W, D, H = lay.rng, lay.lib, lay.W, lay.D, lay.H
     floor_mat = _pick(rng, lib.names("wood_") + lib.names("tiles_") + ["carpet"])
-    b.quad((0, 0, 0), (W, 0, 0), (0, D, 0), floor_mat, _tint(rng, 0.08))
-    b.quad((0, D, H), (W, 0, 0), (0, -D, 0), "plaster_ceiling")
+    lay.b.quad((0, 0, 0), (W, 0, 0), (0, D, 0), floor_mat, _tint(rng, 0.08))
+    lay.b.quad((0, D, H), (W, 0, 0), (0, -D, 0), "plaster_ceiling")
+    return floor_mat
 
+
+def _wall_materials(rng: np.random.Generator, lib: MaterialLibrary) -> list[str]:
+    """Materials of walls 0..3: plaster, with a 60 % chance of one accent wall."""
     wall_mats = ["plaster_wall"] * 4
     if rng.random() < 0.6:
         wall_mats[int(rng.integers(4))] = _pick(
             rng, ["plaster_accent"] + [n for n in ("brick",) if n in lib.materials] + lib.names("tiles_")[:1]
         )
+    return wall_mats
 
-    # openings: one door, 1-2 windows, on different spans
-    openings: list[dict] = []
-    keepout: list[Box3] = []
+
+def _opening_span(lay: _Layout, k: int, width: float, z0: float, z1: float, kind: str) -> dict | None:
+    """A free span of ``width`` m on wall ``k`` (30 cm from corners and other openings), as an
+    opening dict, or None after 20 tries."""
+    L = (lay.W, lay.D, lay.W, lay.D)[k]
+    for _ in range(20):
+        s0 = float(lay.rng.uniform(0.3, L - width - 0.3)) if L - width - 0.6 > 0 else None
+        if s0 is None:
+            return None
+        s1 = s0 + width
+        if all(op["wall"] != k or s1 + 0.3 < op["s0"] or s0 > op["s1"] + 0.3 for op in lay.openings):
+            return {"wall": k, "s0": s0, "s1": s1, "z0": z0, "z1": z1, "kind": kind}
+    return None
+
+
+def _place_openings(lay: _Layout, floor_mat: str) -> None:
+    """One door and 1-2 windows (photos seen through them), on non-overlapping wall spans."""
+    rng, lib, H = lay.rng, lay.lib, lay.H
     door_wall = int(rng.integers(4))
-    walls_len = [W, D, W, D]
-
-    def place_opening(k, width, z0, z1, kind) -> dict | None:
-        L = walls_len[k]
-        for _ in range(20):
-            s0 = float(rng.uniform(0.3, L - width - 0.3)) if L - width - 0.6 > 0 else None
-            if s0 is None:
-                return None
-            s1 = s0 + width
-            if all(op["wall"] != k or s1 + 0.3 < op["s0"] or s0 > op["s1"] + 0.3 for op in openings):
-                return {"wall": k, "s0": s0, "s1": s1, "z0": z0, "z1": z1, "kind": kind}
-        return None
-
-    door = place_opening(
-        door_wall, float(rng.uniform(0.8, 0.95)), 0.0, float(rng.uniform(2.0, min(2.15, H - 0.2))), "door"
+    door = _opening_span(
+        lay, door_wall, float(rng.uniform(0.8, 0.95)), 0.0, float(rng.uniform(2.0, min(2.15, H - 0.2))), "door"
     )
     if door:
         door.update(
@@ -831,7 +924,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
             jamb_mat="white",
             sill_mat=floor_mat,
         )
-        openings.append(door)
+        lay.openings.append(door)
     photos = [
         n
         for n in lib.names("image_")
@@ -841,8 +934,8 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
     for _ in range(int(rng.integers(1, 3))):
         k = int(rng.integers(4))
         z0 = float(rng.uniform(0.75, 1.0))
-        win = place_opening(
-            k, float(rng.uniform(0.7, 1.6)), z0, float(min(H - 0.25, z0 + rng.uniform(0.9, 1.4))), "window"
+        win = _opening_span(
+            lay, k, float(rng.uniform(0.7, 1.6)), z0, float(min(H - 0.25, z0 + rng.uniform(0.9, 1.4))), "window"
         )
         if win:
             win.update(
@@ -852,7 +945,13 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 jamb_mat="white",
                 sill_mat=_pick(rng, ["white", "speckle"]),
             )
-            openings.append(win)
+            lay.openings.append(win)
+
+
+def _opening_keepouts(openings: list[dict], W: float, D: float) -> list[Box3]:
+    """Boxes in front of each opening that furniture must leave free (1 m before a door, 35 cm
+    before a window)."""
+    keepout: list[Box3] = []
     for op in openings:
         o, a, n, _ = _wall_frame(op["wall"], W, D)
         mid = o + a * (op["s0"] + op["s1"]) / 2
@@ -872,108 +971,117 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 "keepout",
             )
         )
+    return keepout
 
-    _build_walls(b, rng, lib, W, D, H, openings, wall_mats)
-    n_structure = sum(len(c[0]) for c in b._chunks)  # vertices of floor, ceiling, walls, openings
 
-    placed: list[Box3] = []  # furniture boxes (camera obstacles)
-    blockers: list[Box3] = list(keepout)
-    supports: list[tuple[np.ndarray, Support, Box3]] = []  # (world_T_local, support, parent)
+def _object_pose(lay: _Layout, on_wall: bool, near: Box3 | None, w: float, d: float) -> tuple[np.ndarray, float] | None:
+    """One random try at a pose for a ``w`` × ``d`` m object: centre [3] (floor, m) and yaw
+    (rad); against a wall, around the table ``near``, or anywhere. None: the wall is too short."""
+    rng, W, D = lay.rng, lay.W, lay.D
+    base_gap = 0.015
+    if on_wall:
+        k = int(rng.integers(4))
+        o, a, n, L = _wall_frame(k, W, D)
+        if L < w + 0.1:
+            return None
+        s = float(rng.uniform(w / 2 + 0.02, L - w / 2 - 0.02))
+        c = o + a * s + n * (base_gap + d / 2)
+        yaw = _wall_yaw(k)
+    elif near is not None:  # chairs around a table
+        side = int(rng.integers(4))
+        ang = near.yaw + side * math.pi / 2
+        reach = (near.hy if side % 2 == 0 else near.hx) + d / 2 - float(rng.uniform(0.0, 0.2))
+        along = float(rng.uniform(-0.4, 0.4)) * (near.hx if side % 2 == 0 else near.hy)
+        dirv = np.array([-math.sin(ang), -math.cos(ang)])
+        perp = np.array([dirv[1], -dirv[0]])
+        c2 = np.array([near.cx, near.cy]) + dirv * reach + perp * along
+        c = np.array([c2[0], c2[1], 0.0])
+        # chair back (+y local) away from the table
+        yaw = math.atan2(-dirv[0], dirv[1]) + math.pi + float(rng.uniform(-0.3, 0.3))
+    else:
+        c = np.array([rng.uniform(0, W), rng.uniform(0, D), 0.0])
+        yaw = float(rng.choice([0, math.pi / 2, math.pi, -math.pi / 2])) + (
+            float(rng.normal(0, 0.25)) if rng.random() < 0.5 else 0.0
+        )
+    return c, yaw
 
-    def fits(box: Box3) -> bool:
-        corners = box.corners2d()
-        if (
-            corners.min() < -1e-9
-            or corners[:, 0].max() > W + 1e-9
-            or corners[:, 1].max() > D + 1e-9
-            or box.z1 > H - 0.05
-        ):
-            return False
-        return not any(box.overlaps(o, margin=0.02) for o in blockers)
 
-    def add_object(kind: str, near: Box3 | None = None) -> Box3 | None:
-        fn, lo, hi, on_wall, has_top = FURNITURE[kind]
-        w, d, h = (float(v) for v in rng.uniform(lo, hi))
-        h = min(h, H - 0.2)
-        base_gap = 0.015
-        for _ in range(40):
-            if on_wall:
-                k = int(rng.integers(4))
-                o, a, n, L = _wall_frame(k, W, D)
-                if L < w + 0.1:
-                    continue
-                s = float(rng.uniform(w / 2 + 0.02, L - w / 2 - 0.02))
-                c = o + a * s + n * (base_gap + d / 2)
-                yaw = _wall_yaw(k)
-            elif near is not None:  # chairs around a table
-                side = int(rng.integers(4))
-                ang = near.yaw + side * math.pi / 2
-                reach = (near.hy if side % 2 == 0 else near.hx) + d / 2 - float(rng.uniform(0.0, 0.2))
-                along = float(rng.uniform(-0.4, 0.4)) * (near.hx if side % 2 == 0 else near.hy)
-                dirv = np.array([-math.sin(ang), -math.cos(ang)])
-                perp = np.array([dirv[1], -dirv[0]])
-                c2 = np.array([near.cx, near.cy]) + dirv * reach + perp * along
-                c = np.array([c2[0], c2[1], 0.0])
-                # chair back (+y local) away from the table
-                yaw = math.atan2(-dirv[0], dirv[1]) + math.pi + float(rng.uniform(-0.3, 0.3))
-            else:
-                c = np.array([rng.uniform(0, W), rng.uniform(0, D), 0.0])
-                yaw = float(rng.choice([0, math.pi / 2, math.pi, -math.pi / 2])) + (
-                    float(rng.normal(0, 0.25)) if rng.random() < 0.5 else 0.0
-                )
-            box = Box3(float(c[0]), float(c[1]), w / 2, d / 2, float(yaw), 0.0, h, kind)
-            if not fits(box):
-                continue
-            T = _translate(c[0], c[1], 0.0) @ _rot_z(yaw)
-            with b.frame(T):
-                sup = fn(b, rng, lib, w, d, h)
-            placed.append(box)
-            blockers.append(box)
-            if has_top:
-                supports.extend((T, s, box) for s in sup)
-            return box
-        return None
+def _add_object(lay: _Layout, kind: str, near: Box3 | None = None) -> Box3 | None:
+    """Build one piece of furniture of ``kind`` (:data:`FURNITURE`) at the first of 40 random
+    poses where it fits; returns its box, or None if none fits."""
+    rng = lay.rng
+    fn, lo, hi, on_wall, has_top = FURNITURE[kind]
+    w, d, h = (float(v) for v in rng.uniform(lo, hi))
+    h = min(h, lay.H - 0.2)
+    for _ in range(40):
+        pose = _object_pose(lay, on_wall, near, w, d)
+        if pose is None:
+            continue
+        c, yaw = pose
+        box = Box3(float(c[0]), float(c[1]), w / 2, d / 2, float(yaw), 0.0, h, kind)
+        if not lay.fits(box):
+            continue
+        T = _translate(c[0], c[1], 0.0) @ _rot_z(yaw)
+        with lay.b.frame(T):
+            sup = fn(lay.b, rng, lay.lib, w, d, h)
+        lay.placed.append(box)
+        lay.blockers.append(box)
+        if has_top:
+            lay.supports.extend((T, s, box) for s in sup)
+        return box
+    return None
 
+
+def _place_furniture(lay: _Layout, scene_type: str) -> None:
+    """The furniture of :data:`ROOM_TYPES` ``scene_type`` (about one item per 1.3-2.2 m² of floor,
+    extras when the list runs out); chairs go around the last table with 80 % chance."""
+    rng = lay.rng
     items = list(ROOM_TYPES[scene_type])
-    area = W * D
+    area = lay.W * lay.D
     n_items = int(np.clip(round(area / rng.uniform(1.3, 2.2)), 4, len(items) + 5))
     extra = ["boxes", "plant", "chair", "shelf", "cabinet"]
     order = items[:n_items] + [_pick(rng, extra) for _ in range(max(0, n_items - len(items)))]
     last_table = None
     for kind in order:
         near = last_table if kind == "chair" and last_table is not None and rng.random() < 0.8 else None
-        box = add_object(kind, near)
+        box = _add_object(lay, kind, near)
         if box is not None and kind in ("table", "coffee_table", "desk"):
             last_table = box
 
-    # clutter on supports: each item's world box (a circle-bounding square) may touch only its support
-    clutter_boxes: list[Box3] = []
-    for T, (sx, sy, hx, hy, z), parent in supports:
+
+def _place_clutter(lay: _Layout) -> None:
+    """0-3 small objects (:data:`CLUTTER`) on every support surface; each item's world box (a
+    circle-bounding square) may touch only its support."""
+    rng, lib, b = lay.rng, lay.lib, lay.b
+    for T, (sx, sy, hx, hy, z), parent in lay.supports:
         for _ in range(int(rng.integers(0, 4))):
             name, fn = CLUTTER[int(rng.integers(len(CLUTTER)))]
             sub = MeshBuilder(lib)
             w, d, h = fn(sub, rng, lib)
             r = math.hypot(w, d) / 2
-            if r > min(hx, hy) or z + h > H - 0.1:
+            if r > min(hx, hy) or z + h > lay.H - 0.1:
                 continue
             px, py = float(rng.uniform(sx - hx + r, sx + hx - r)), float(rng.uniform(sy - hy + r, sy + hy - r))
             Tw = T @ _translate(px, py, z) @ _rot_z(float(rng.uniform(-math.pi, math.pi)))
             box = Box3(float(Tw[0, 3]), float(Tw[1, 3]), r, r, 0.0, z, z + h, "clutter")
-            if any(box.overlaps(o, margin=0.01) for o in clutter_boxes + blockers if o is not parent):
+            if any(box.overlaps(o, margin=0.01) for o in lay.clutter + lay.blockers if o is not parent):
                 continue
             for chunk in sub._chunks:
                 pos = chunk[0].astype(np.float64) @ Tw[:3, :3].T + Tw[:3, 3]
                 nrm = chunk[1].astype(np.float64) @ Tw[:3, :3].T
                 b._chunks.append((pos.astype(np.float32), nrm.astype(np.float32)) + tuple(chunk[2:]))
-            clutter_boxes.append(box)
+            lay.clutter.append(box)
 
-    # paintings / posters on walls
+
+def _hang_paintings(lay: _Layout) -> None:
+    """1-4 framed pictures (0.3-1.1 m wide) on free wall space, bottom edge at least 0.9 m up."""
+    rng, lib, b, H = lay.rng, lay.lib, lay.b, lay.H
     images = lib.names("image_")
     for _ in range(int(rng.integers(1, 5))):
         if not images:
             break
         k = int(rng.integers(4))
-        o, a, n, L = _wall_frame(k, W, D)
+        o, a, n, L = _wall_frame(k, lay.W, lay.D)
         pw, ph = float(rng.uniform(0.3, 1.1)), float(rng.uniform(0.3, 0.9))
         if L < pw + 0.4:
             continue
@@ -986,7 +1094,7 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
         box = Box3(
             float(c[0]), float(c[1]), pw / 2, t / 2, math.atan2(a[1], a[0]), zc - ph / 2, zc + ph / 2, "painting"
         )
-        if any(box.overlaps(o2, margin=0.02) for o2 in blockers + clutter_boxes):
+        if any(box.overlaps(o2, margin=0.02) for o2 in lay.blockers + lay.clutter):
             continue
         R = np.eye(4)
         R[:3, 0], R[:3, 1], R[:3, 2] = a, -n, np.array([0.0, 0, 1])
@@ -994,24 +1102,31 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
         with b.frame(R):
             frame_mat = _pick(rng, lib.names("wood_") + ["metal", "white"])
             b.box((0, 0, 0), (pw, t, ph), {"default": frame_mat, "front": _pick(rng, images)}, skip=("back",))
-        blockers.append(box)
-        placed.append(box)
+        lay.blockers.append(box)
+        lay.placed.append(box)
 
-    # rug in free floor space (the camera may walk over it)
+
+def _lay_rug(lay: _Layout) -> None:
+    """With 60 % chance a rug (1-2.5 m × 0.7-1.8 m, 8 mm thick) in free floor space; the camera
+    may walk over it, so it is a blocker but no obstacle."""
+    rng, lib = lay.rng, lay.lib
     if rng.random() < 0.6:
         for _ in range(30):
             rw, rd = float(rng.uniform(1.0, 2.5)), float(rng.uniform(0.7, 1.8))
-            c = (float(rng.uniform(0, W)), float(rng.uniform(0, D)))
+            c = (float(rng.uniform(0, lay.W)), float(rng.uniform(0, lay.D)))
             box = Box3(c[0], c[1], rw / 2, rd / 2, 0.0, 0.0, 0.008, "rug")
-            if fits(box) and box.corners2d().min() > 0.1:
-                mat = _pick(rng, lib.names("fabric_") + ["carpet"] + images[:3])
-                b.box((c[0], c[1], 0.004), (rw, rd, 0.008), mat, skip=("bottom",))
-                blockers.append(box)
+            if lay.fits(box) and box.corners2d().min() > 0.1:
+                mat = _pick(rng, lib.names("fabric_") + ["carpet"] + lib.names("image_")[:3])
+                lay.b.box((c[0], c[1], 0.004), (rw, rd, 0.008), mat, skip=("bottom",))
+                lay.blockers.append(box)
                 break
 
-    # ceiling lights (fixture on the ceiling, light just below) and lamp lights
-    lights: list[Light] = []
-    n_ceiling = int(np.clip(round(area / rng.uniform(8, 16)), 1, 3))
+
+def _add_lights(lay: _Layout) -> None:
+    """1-3 ceiling lights (emissive fixture on the ceiling, point light 12 cm below it, about one
+    per 8-16 m²), then a light in each floor lamp and in front of each window, 4 at most."""
+    rng, W, D, H, lights = lay.rng, lay.W, lay.D, lay.H, lay.lights
+    n_ceiling = int(np.clip(round(W * D / rng.uniform(8, 16)), 1, 3))
     warm = rng.random() < 0.5
     for _i in range(n_ceiling):
         for _ in range(20):
@@ -1021,28 +1136,51 @@ def make_room(seed: int, texture_size: int = 256) -> Room:
                 break
         r = float(rng.uniform(0.12, 0.25))
         fh = float(rng.uniform(0.04, 0.1))
-        b.frustum((x, y, H - fh), r * 0.8, r, fh, "white", emit=3.0, caps=(True, False))
+        lay.b.frustum((x, y, H - fh), r * 0.8, r, fh, "white", emit=3.0, caps=(True, False))
         col = (1.0, 0.86, 0.7) if warm else (1.0, 0.97, 0.93)
         lights.append(Light((x, y, H - fh - 0.12), col, float(rng.uniform(2.0, 4.0))))
-    for box in placed:
+    for box in lay.placed:
         if box.kind == "floor_lamp" and len(lights) < 4:
             lights.append(Light((box.cx, box.cy, box.z1 - 0.15), (1.0, 0.8, 0.6), float(rng.uniform(0.4, 0.8))))
-    for op in openings:
+    for op in lay.openings:
         if op["kind"] == "window" and len(lights) < 4:
             o, a, n, _ = _wall_frame(op["wall"], W, D)
             p = o + a * (op["s0"] + op["s1"]) / 2 + np.array([0, 0, (op["z0"] + op["z1"]) / 2]) + n * 0.25
             lights.append(Light(tuple(float(v) for v in p), (0.85, 0.92, 1.0), float(rng.uniform(0.8, 2.0))))
 
-    obstacles = placed + clutter_boxes
+
+def make_room(seed: int, texture_size: int = 256) -> Room:
+    """Generate the room for ``seed`` (deterministic): layout, furniture, lights, textures.
+
+    ``texture_size``: side of every texture in pixels. The room spans [0, W] × [0, D] × [0, H]
+    metres (z up); see :class:`Room`.
+    """
+    rng = np.random.default_rng([seed, 0])
+    lib = make_library(np.random.default_rng([seed, 1]), texture_size)
+    W, D, H = _room_shape(rng)
+    scene_type = _pick(rng, list(ROOM_TYPES))
+    lay = _Layout(rng, lib, MeshBuilder(lib), W, D, H)
+    floor_mat = _floor_and_ceiling(lay)
+    wall_mats = _wall_materials(rng, lib)
+    _place_openings(lay, floor_mat)
+    keepout = _opening_keepouts(lay.openings, W, D)
+    _build_walls(lay.b, rng, lib, W, D, H, lay.openings, wall_mats)
+    n_structure = sum(len(c[0]) for c in lay.b._chunks)  # vertices of floor, ceiling, walls, openings
+    lay.blockers.extend(keepout)
+    _place_furniture(lay, scene_type)
+    _place_clutter(lay)
+    _hang_paintings(lay)
+    _lay_rug(lay)
+    _add_lights(lay)
     return Room(
         seed,
         (W, D, H),
         scene_type,
-        b.build(),
+        lay.b.build(),
         lib,
-        lights,
-        obstacles,
+        lay.lights,
+        lay.placed + lay.clutter,
         float(rng.uniform(0.12, 0.25)),
-        openings,
+        lay.openings,
         n_structure,
     )

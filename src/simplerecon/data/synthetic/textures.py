@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import skimage.data as skd
+from numpy.typing import ArrayLike
 from PIL import Image
 
 __all__ = ["Material", "MaterialLibrary", "periodic_noise", "make_library", "NATURAL_IMAGES"]
@@ -140,8 +142,11 @@ def tiles(rng: np.random.Generator, size: int) -> np.ndarray:
     return _to_uint8(rgb)
 
 
-def plaster(rng: np.random.Generator, size: int, colour=None, strength: float = 0.025) -> np.ndarray:
-    """Painted plaster: nearly uniform (a low-texture surface) with faint mottling."""
+def plaster(
+    rng: np.random.Generator, size: int, colour: ArrayLike | None = None, strength: float = 0.025
+) -> np.ndarray:
+    """Painted plaster: nearly uniform (a low-texture surface) with faint mottling of relative
+    strength ``strength``; ``colour``: linear RGB in [0, 1] (default random)."""
     colour = np.array(colour if colour is not None else rng.uniform(0.6, 0.95, 3), np.float32)
     v = strength * periodic_noise(rng, size, beta=2.2) + 0.5 * strength * periodic_noise(rng, size, beta=0.5)
     return _to_uint8(colour * (1.0 + v[..., None]))
@@ -236,8 +241,6 @@ def _square(img: np.ndarray, size: int) -> np.ndarray:
 def natural_image(name: str, size: int) -> np.ndarray | None:
     """A skimage.data image as square uint8 RGB, or None if it is not available offline."""
     try:
-        import skimage.data as skd
-
         img = getattr(skd, name)()
     except Exception:  # not bundled in this skimage version / needs a download
         return None

@@ -19,6 +19,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.geometry import rotation_matrix
 from simplerecon.data.synthetic.room import Box3, Room
 
@@ -46,7 +47,7 @@ class FreeSpace:
         self.free = self.clearance >= clearance
         lab, n = ndimage.label(self.free)
         if n == 0:
-            raise ValueError(f"room {room.seed}: no free space for the camera")
+            raise ScanError(f"room {room.seed}: no free space for the camera")
         sizes = ndimage.sum(self.free, lab, range(1, n + 1))
         self.component = lab == (1 + int(np.argmax(sizes)))
         self.X, self.Y = X, Y
@@ -131,7 +132,7 @@ def _plan_path(fs: FreeSpace, rng: np.random.Generator, length: float) -> np.nda
         if len(far) == 0:
             far = np.flatnonzero(np.isfinite(dist) & (dist > 0))
             if len(far) == 0:
-                raise ValueError("the free space for the camera is too small to walk in")
+                raise ScanError("the free space for the camera is too small to walk in")
         goal = int(rng.choice(far))
         chain = [goal]
         while chain[-1] != cur:
@@ -168,28 +169,9 @@ def _surface_points(room: Room, rng: np.random.Generator, n: int, object_share: 
     return (tri[k] * w[..., None]).sum(1)
 
 
-def make_trajectory(
-    room: Room,
-    n_frames: int,
-    rng: np.random.Generator,
-    step_range: tuple[float, float] = (0.01, 0.03),
-    deg_per_frame: float = 1.4,
-    clearance: float = 0.35,
-    max_deg_per_frame: float = 2.5,
-) -> np.ndarray:
-    """Camera poses ``world_T_cam`` [n_frames, 4, 4] (float64) for a handheld walk in ``room``.
-
-    Steps between frames are within ``step_range`` metres (varying smoothly); look-at targets
-    are surface points 0.5-5 m from the camera, switched at about ``deg_per_frame`` degrees of
-    rotation per frame (the turn rate is capped at ``max_deg_per_frame``). The camera stays ``clearance`` m (minus shake) from walls and objects.
-    """
-    if n_frames < 1:
-        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
-    fs = free_space(room, clearance)
-    lo, hi = step_range
-    mean_step = 0.5 * (lo + hi)
-    speed = np.clip(mean_step + (hi - lo) * 0.3 * _smooth_noise(rng, n_frames, 25.0), lo, hi)
-    arc = np.concatenate([[0.0], np.cumsum(speed[:-1])])
+def _walk_xy(fs: FreeSpace, rng: np.random.Generator, arc: np.ndarray, clearance: float) -> np.ndarray:
+    """Floor positions [len(arc), 2] (m) at arc lengths ``arc`` (m) along a smoothed walk through
+    the free space; the smoothing is relaxed until the path keeps 80 % of ``clearance``."""
     poly = _plan_path(fs, rng, float(arc[-1]) + 0.5)
     dense = _resample(poly, 0.01)
     for sigma in (30.0, 15.0, 6.0, 0.0):  # in 1 cm samples
@@ -201,13 +183,41 @@ def make_trajectory(
         reps = int(math.ceil(arc[-1] / max(s[-1], 1e-3))) + 1
         sm = np.concatenate([sm if k % 2 == 0 else sm[::-1] for k in range(reps)])
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sm, axis=0), axis=1))])
-    xy = np.stack([np.interp(arc, s, sm[:, 0]), np.interp(arc, s, sm[:, 1])], 1)
+    return np.stack([np.interp(arc, s, sm[:, 0]), np.interp(arc, s, sm[:, 1])], 1)
+
+
+def _camera_centres(
+    room: Room,
+    fs: FreeSpace,
+    rng: np.random.Generator,
+    n_frames: int,
+    step_range: tuple[float, float],
+    clearance: float,
+) -> np.ndarray:
+    """Camera centres [n_frames, 3] (m): the walk at a smoothly varying speed within
+    ``step_range`` m per frame, at 1.2-1.55 m height with slow bobbing, plus 2 mm hand shake."""
+    lo, hi = step_range
+    mean_step = 0.5 * (lo + hi)
+    speed = np.clip(mean_step + (hi - lo) * 0.3 * _smooth_noise(rng, n_frames, 25.0), lo, hi)
+    arc = np.concatenate([[0.0], np.cumsum(speed[:-1])])
+    xy = _walk_xy(fs, rng, arc, clearance)
     H = room.size[2]
     z = np.clip(rng.uniform(1.2, 1.55) + 0.07 * _smooth_noise(rng, n_frames, 60.0), 0.9, H - 0.35)
     pos = np.concatenate([xy, z[:, None]], 1)
     pos += 0.002 * np.stack([_smooth_noise(rng, n_frames, 2.0) for _ in range(3)], 1)  # hand shake
+    return pos
 
-    # look-at point gliding between surface targets
+
+def _look_targets(
+    room: Room, rng: np.random.Generator, pos: np.ndarray, deg_per_frame: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points to look at and the frames they are reached: (targets [K, 3] m, frames [K]).
+
+    A target is 0.5-5 m from the camera, 60° below to 20° above the horizon and, after the first,
+    20-110° away from the previous viewing direction; the next one is picked after the turn to it
+    takes about ``deg_per_frame`` degrees per frame (12-120 frames).
+    """
+    n_frames = len(pos)
     cand = _surface_points(room, rng, 4000)
     targets, t_keys = [], []
     t = 0
@@ -238,8 +248,12 @@ def make_trajectory(
         else:
             dur = int(rng.integers(20, 60))
         t += dur
-    targets = np.array(targets)
-    t_keys = np.array(t_keys, np.float64)
+    return np.array(targets), np.array(t_keys, np.float64)
+
+
+def _glide(targets: np.ndarray, t_keys: np.ndarray, n_frames: int) -> np.ndarray:
+    """Look-at point [n_frames, 3] (m) gliding (smoothstep, then a 3-frame blur) between
+    ``targets`` [K, 3] reached at frames ``t_keys`` [K]."""
     frames = np.arange(n_frames, dtype=np.float64)
     kk = (
         np.clip(np.searchsorted(t_keys, frames, side="right") - 1, 0, len(t_keys) - 2)
@@ -252,9 +266,14 @@ def make_trajectory(
         look = targets[kk] * (1 - u[:, None]) + targets[kk + 1] * u[:, None]
     else:
         look = np.repeat(targets[:1], n_frames, 0)
-    look = ndimage.gaussian_filter1d(look, 3.0, axis=0, mode="nearest")
-    # viewing directions as (yaw, pitch), pitch within +-60 degrees; the turn rate is capped in
-    # this space, which bounds the camera rotation between frames (the camera is kept upright)
+    return ndimage.gaussian_filter1d(look, 3.0, axis=0, mode="nearest")
+
+
+def _capped_directions(pos: np.ndarray, look: np.ndarray, max_deg_per_frame: float) -> np.ndarray:
+    """Unit viewing directions [N, 3] from ``pos`` towards ``look`` (both [N, 3] m) as (yaw,
+    pitch), pitch within ±60°; the turn rate is capped at ``max_deg_per_frame`` degrees in this
+    space, which bounds the camera rotation between frames (the camera is kept upright)."""
+    n_frames = len(pos)
     want = look - pos
     yaw_w = np.arctan2(want[:, 1], want[:, 0])
     pitch_w = np.clip(np.arctan2(want[:, 2], np.linalg.norm(want[:, :2], axis=1)), -math.radians(60), math.radians(60))
@@ -271,7 +290,13 @@ def make_trajectory(
         yaw[i], pitch[i] = yaw[i - 1] + dy, pitch[i - 1] + dp
     yaw = ndimage.gaussian_filter1d(yaw, 2.0, mode="nearest")
     pitch = ndimage.gaussian_filter1d(pitch, 2.0, mode="nearest")
-    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
+    return np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
+
+
+def _handheld_poses(pos: np.ndarray, fwd: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``world_T_cam`` [N, 4, 4] at ``pos`` [N, 3] (m) looking along ``fwd`` [N, 3], with a slow
+    roll (2° std) and rotational jitter (0.15° std)."""
+    n_frames = len(pos)
     roll = np.radians(2.0) * _smooth_noise(rng, n_frames, 40.0)
     jitter = np.radians(0.15) * np.stack([_smooth_noise(rng, n_frames, 1.5) for _ in range(2)], 1)
     poses = np.zeros((n_frames, 4, 4))
@@ -282,3 +307,28 @@ def make_trajectory(
         T[:3, :3] = R
         poses[i] = T
     return poses
+
+
+def make_trajectory(
+    room: Room,
+    n_frames: int,
+    rng: np.random.Generator,
+    step_range: tuple[float, float] = (0.01, 0.03),
+    deg_per_frame: float = 1.4,
+    clearance: float = 0.35,
+    max_deg_per_frame: float = 2.5,
+) -> np.ndarray:
+    """Camera poses ``world_T_cam`` [n_frames, 4, 4] (float64, metres) for a handheld walk in ``room``.
+
+    Steps between frames are within ``step_range`` metres (varying smoothly); look-at targets
+    are surface points 0.5-5 m from the camera, switched at about ``deg_per_frame`` degrees of
+    rotation per frame (the turn rate is capped at ``max_deg_per_frame`` degrees). The camera
+    stays ``clearance`` m (minus shake) from walls and objects. All randomness comes from ``rng``.
+    """
+    if n_frames < 1:
+        raise UserError(f"n_frames must be >= 1, got {n_frames}")
+    fs = free_space(room, clearance)
+    pos = _camera_centres(room, fs, rng, n_frames, step_range, clearance)
+    targets, t_keys = _look_targets(room, rng, pos, deg_per_frame)
+    fwd = _capped_directions(pos, _glide(targets, t_keys, n_frames), max_deg_per_frame)
+    return _handheld_poses(pos, fwd, rng)

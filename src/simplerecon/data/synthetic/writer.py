@@ -23,9 +23,11 @@ import io
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from PIL import Image
 
-from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module)
+from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module, in __all__)
+from simplerecon.core.mesh import subdivide_mesh
 
 __all__ = [
     "atomic_write_bytes",
@@ -47,6 +49,7 @@ def scene_name(seed: int) -> str:
 
 
 def frame_paths(scene_dir: Path, i: int) -> dict[str, Path]:
+    """The files of frame ``i``: ``{"color": .jpg, "depth": .png, "pose": .txt}``."""
     stem = Path(scene_dir) / "sensor_data" / f"frame-{i:06d}"
     return {"color": Path(f"{stem}.color.jpg"), "depth": Path(f"{stem}.depth.png"), "pose": Path(f"{stem}.pose.txt")}
 
@@ -129,13 +132,10 @@ def gt_mesh_path(scene_dir: Path) -> Path:
     return Path(scene_dir) / f"{Path(scene_dir).name}_vh_clean_2.ply"
 
 
-def write_mesh(scene_dir: Path, mesh, max_edge: float | None = 0.1) -> Path:
+def write_mesh(scene_dir: Path, mesh: trimesh.Trimesh, max_edge: float | None = 0.1) -> Path:
     """The whole-room mesh as binary PLY ``<scene>/<scene>_full.ply``; long edges are subdivided to
-    at most ``max_edge`` metres so that vertex-based metrics see the whole surface."""
-    import trimesh
-
-    from simplerecon.core.mesh import subdivide_mesh
-
+    at most ``max_edge`` metres (None: not at all) so that vertex-based metrics see the whole
+    surface. Returns the path written."""
     if max_edge:
         mesh = subdivide_mesh(mesh, max_edge)
     out = full_mesh_path(scene_dir)
