@@ -33,6 +33,8 @@ COMMANDS: dict[str, str] = {
     "tuples": "simplerecon.cli.tuples",
     "evaluate": "simplerecon.cli.evaluate",
     "train": "simplerecon.cli.train",
+    "weights": "simplerecon.cli.weights",
+    "export": "simplerecon.cli.export",
 }
 
 
