@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import stat
 import subprocess
 import sys
@@ -132,45 +131,16 @@ def test_public_names_reexported():
     assert w is sio.atomic_write_bytes and v is sio.atomic_write_bytes and v2 is sio.atomic_write_bytes
 
 
-# A write that stops half-way (the file is written and flushed, the rename not done yet).
-_SLOW_WRITER = """
-import sys, time
-from simplerecon.core.io import atomic_path
-with atomic_path(sys.argv[1]) as tmp, open(tmp, "wb") as f:
-    f.write(b"half")
-    f.flush()
-    print(tmp, flush=True)
-    time.sleep(600)
-"""
-
-
-def _writer(target: Path) -> tuple[subprocess.Popen, Path]:
-    p = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
-    tmp = Path(p.stdout.readline().strip())
-    assert tmp.is_file() and tmp.parent == target.parent
-    return p, tmp
-
-
-def _kill(p: subprocess.Popen) -> None:
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    p.stdout.close()
-
-
-def test_a_write_killed_midway_leaves_no_orphan_after_the_next_write(tmp_path):
+def test_a_write_killed_midway_leaves_no_orphan_after_the_next_write(tmp_path, killed_writer, live_writer):
     """SIGKILL runs no cleanup: the temp file stays until the next atomic write into the folder removes it,
     while the temp file of a live concurrent writer is left alone."""
-    killed, orphan = _writer(tmp_path / "a.bin")
-    _kill(killed)
+    orphan = killed_writer(tmp_path / "a.bin")
     assert orphan.is_file() and is_stale_temp_file(orphan)
-    live, busy = _writer(tmp_path / "b.bin")
-    try:
+    with live_writer(tmp_path / "b.bin") as busy:
         assert not is_stale_temp_file(busy)
         atomic_write_bytes(tmp_path / "c.bin", b"c")  # the first write into the folder in this process
         assert not orphan.exists() and busy.is_file()
         assert remove_stale_temp_files(tmp_path, older_than=time.time() + 60) == []  # live: kept, whatever its age
-    finally:
-        _kill(live)
     assert remove_stale_temp_files(tmp_path) == [busy]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.bin"]
 

@@ -3,10 +3,6 @@ killed mid-write."""
 
 from __future__ import annotations
 
-import contextlib
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -98,57 +94,3 @@ def room_root(tmp_path_factory) -> Path:
 def room_render():
     """(look_at, render) of the box room, for tests that render their own cameras."""
     return look_at, render
-
-
-# An atomic write (simplerecon.core.io.atomic_path, as AtomicCheckpointIO and save_config use) that
-# stops half-way, for a test to kill or keep alive.
-_SLOW_WRITER = """
-import sys, time
-from simplerecon.core.io import atomic_path
-with atomic_path(sys.argv[1]) as tmp, open(tmp, "wb") as f:
-    f.write(b"half a file")
-    f.flush()
-    print(tmp, flush=True)
-    time.sleep(600)
-"""
-
-
-def _start_writer(target: Path) -> tuple[subprocess.Popen, Path]:
-    p = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
-    tmp = Path(p.stdout.readline().strip())
-    assert tmp.parent == target.parent and tmp.is_file(), tmp
-    return p, tmp
-
-
-def _stop(p: subprocess.Popen) -> None:
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    p.stdout.close()
-
-
-@pytest.fixture
-def killed_writer():
-    """``make(target)``: the temporary file of a real process SIGKILLed while writing ``target``."""
-
-    def make(target: Path) -> Path:
-        p, tmp = _start_writer(target)
-        _stop(p)
-        assert tmp.is_file()
-        return tmp
-
-    return make
-
-
-@pytest.fixture
-def live_writer():
-    """``with make(target) as tmp``: a real process writing ``target`` meanwhile; ``tmp`` its temporary file."""
-
-    @contextlib.contextmanager
-    def make(target: Path):
-        p, tmp = _start_writer(target)
-        try:
-            yield tmp
-        finally:
-            _stop(p)
-
-    return make
