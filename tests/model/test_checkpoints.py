@@ -221,3 +221,175 @@ def test_saved_model_file_is_world_readable(tmp_path):
         os.umask(old)
     assert stat.S_IMODE(p.stat().st_mode) == 0o644
     assert not [q for q in tmp_path.iterdir() if q.name != "m.safetensors"]
+
+
+# ----------------------------------------------------------------------------- safe loading paths
+def test_official_checkpoint_is_read_by_torch_weights_only_loader(tmp_path, lite, monkeypatch):
+    """torch.load(weights_only=True) + safe_globals does the job; the restricted unpickler is not used."""
+    from simplerecon.model import checkpoints
+
+    p = tmp_path / "hero_model.ckpt"
+    _write_official_ckpt(p, lite.state_dict())
+
+    def boom(path):
+        raise AssertionError("restricted unpickler used although torch can read the file")
+
+    monkeypatch.setattr(checkpoints, "_read_with_safe_unpickler", boom)
+    ck = checkpoints.read_checkpoint(p)
+    assert isinstance(ck["hyper_parameters"]["opts"], OfficialOptions)
+    assert ck["hyper_parameters"]["opts"].image_width == 128
+    _same_weights(load_model(p), lite)
+
+
+def test_restricted_unpickler_fallback_without_safe_globals(tmp_path, lite, monkeypatch):
+    """Where torch has no safe_globals (torch < 2.5) the restricted unpickler reads official files and refuses
+    everything else."""
+    p = tmp_path / "hero_model.ckpt"
+    _write_official_ckpt(p, lite.state_dict())
+    evil = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": lite.state_dict(), "hyper_parameters": {"x": _Evil()}}, evil)
+    monkeypatch.delattr(torch.serialization, "safe_globals")
+    _same_weights(load_model(p), lite)
+    with pytest.raises(CheckpointError, match=r"evil\.ckpt.*refusing.*getcwd"):
+        load_model(evil)
+
+
+def test_malicious_object_inside_the_options_is_refused(tmp_path, lite):
+    mod = types.ModuleType("options")
+
+    @dataclasses.dataclass
+    class Options:
+        name: str = "hero_model"
+        payload: object = None
+
+    Options.__module__, Options.__qualname__ = "options", "Options"
+    mod.Options = Options
+    sys.modules["options"] = mod
+    try:
+        p = tmp_path / "sneaky.ckpt"
+        torch.save({"state_dict": lite.state_dict(), "hyper_parameters": {"opts": Options(payload=_Evil())}}, p)
+    finally:
+        del sys.modules["options"]
+    with pytest.raises(CheckpointError, match=r"sneaky\.ckpt.*refusing to load global '(posix|nt)\.getcwd'"):
+        load_model(p)
+
+
+# ----------------------------------------------------------------------------- DoubleTake's SimpleRecon
+def _write_doubletake_ckpt(
+    path, state_dict, *, kind="depth_model", volume="mlp_feature_volume", attribute_dict=False, extra=None
+):
+    """A checkpoint in the layout of DoubleTake's simplerecon_model.ckpt: Lightning 2 (``lightning`` package)
+    hyper-parameters ``{"opts": doubletake.options.Options(...)}`` (a plain dict as Lightning 2 writes them,
+    or its ``AttributeDict``), the SimpleRecon module names (``sr_depth_model.DepthModel``), and, unless
+    stripped, Lightning 2 training state."""
+    volume_type = volume
+    pkg, opt_mod = types.ModuleType("doubletake"), types.ModuleType("doubletake.options")
+    lmods = {n: types.ModuleType(n) for n in ("lightning", "lightning.fabric", "lightning.fabric.utilities")}
+    data_mod = types.ModuleType("lightning.fabric.utilities.data")
+
+    @dataclasses.dataclass
+    class Options:
+        name: str = "simplerecon_model"
+        model_type: str = kind
+        feature_volume_type: str = volume_type
+        image_width: int = 128
+        image_height: int = 96
+        min_matching_depth: float = 0.25
+        max_matching_depth: float = 5.0
+        matching_num_depth_bins: int = 32
+        model_num_views: int = 8
+
+    class AttributeDict(dict):
+        pass
+
+    Options.__module__, Options.__qualname__ = "doubletake.options", "Options"
+    AttributeDict.__module__, AttributeDict.__qualname__ = "lightning.fabric.utilities.data", "AttributeDict"
+    opt_mod.Options, data_mod.AttributeDict, pkg.options = Options, AttributeDict, opt_mod
+    new = {"doubletake": pkg, "doubletake.options": opt_mod, "lightning.fabric.utilities.data": data_mod, **lmods}
+    saved = {k: sys.modules.get(k) for k in new}
+    sys.modules.update(new)
+    try:
+        ck = {
+            "state_dict": state_dict,
+            "hparams_name": "kwargs",
+            "hyper_parameters": AttributeDict(opts=Options()) if attribute_dict else {"opts": Options()},
+            "epoch": 7,
+            "global_step": 80000,
+            "pytorch-lightning_version": "2.0.0",
+            "optimizer_states": [{"state": {0: {"exp_avg": torch.zeros(3)}}, "param_groups": [{"lr": 1e-4}]}],
+            "lr_schedulers": [{"last_epoch": 7, "base_lrs": [1e-4]}],
+            **(extra or {}),
+        }
+        torch.save(ck, path)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+
+
+@pytest.mark.parametrize("attribute_dict", [False, True], ids=["dict", "AttributeDict"])
+def test_doubletake_simplerecon_checkpoint_loads_into_the_same_architecture(
+    tmp_path, lite, attribute_dict, monkeypatch
+):
+    from simplerecon.model import checkpoints
+
+    p = tmp_path / "simplerecon_model.ckpt"
+    _write_doubletake_ckpt(p, lite.state_dict(), attribute_dict=attribute_dict)
+    used = []
+    real = checkpoints._read_with_safe_unpickler
+    monkeypatch.setattr(checkpoints, "_read_with_safe_unpickler", lambda path: used.append(path) or real(path))
+    assert "doubletake" not in sys.modules
+    model = load_model(p)
+    _same_weights(model, lite)
+    assert (model.config.image_width, model.config.image_height) == (128, 96)
+    assert "doubletake" not in sys.modules and "lightning.fabric.utilities.data" not in sys.modules
+    # torch's weights-only loader reads the plain-dict layout; only a dict subclass needs the fallback
+    assert bool(used) == attribute_dict
+
+
+def test_doubletake_training_only_modules_are_dropped(tmp_path, lite):
+    """DoubleTake's model adds ``color_aug`` (kornia ColorJiggle); should it carry state, it is not the network's."""
+    sd = {**lite.state_dict(), "color_aug.transform._param_generator.brightness": torch.tensor([0.8, 1.2])}
+    p = tmp_path / "simplerecon_model.ckpt"
+    _write_doubletake_ckpt(p, sd)
+    _same_weights(load_model(p), lite)
+
+
+def test_doubletake_mesh_hint_model_is_refused_by_name(tmp_path, lite):
+    p = tmp_path / "doubletake_model.ckpt"
+    _write_doubletake_ckpt(p, lite.state_dict(), kind="cv_hint_depth_model", volume="mlp_mesh_hint_feature_volume")
+    with pytest.raises(
+        CheckpointError, match=r"doubletake_model\.ckpt.*cv_hint_depth_model.*mesh-hint.*simplerecon_model"
+    ):
+        load_model(p)
+
+
+# ----------------------------------------------------------------------------- convert / describe
+def test_convert_official_checkpoint_to_safetensors_records_the_source(tmp_path, lite):
+    from safetensors import safe_open
+
+    from simplerecon.core.download import sha256_file
+    from simplerecon.model.checkpoints import convert_checkpoint, describe_checkpoint
+
+    src = tmp_path / "hero_model.ckpt"
+    _write_official_ckpt(src, lite.state_dict(), model_name="hero_model")
+    out = convert_checkpoint(src, tmp_path / "out" / "hero.safetensors")
+    with safe_open(str(out), "pt") as f:
+        meta = f.metadata()
+    assert meta["source_file"] == "hero_model.ckpt" and meta["source_sha256"] == sha256_file(src)
+    assert "source_registry_name" not in meta  # neither a recorded hash nor a cached name: unknown
+    assert meta["source_official_name"] == "hero_model"
+    assert not [p for p in out.parent.iterdir() if p != out]  # atomic: no temp files
+    back = load_model(out)
+    _same_weights(back, lite)
+    assert back.config == load_model(src).config
+    info = describe_checkpoint(out)
+    assert info["architecture"] == "lite" and info["image_size"] == "128x96"
+    assert info["parameters"] == sum(p.numel() for p in lite.parameters())
+    assert info["source_sha256"] == meta["source_sha256"] and info["format"] == "simplerecon-model-v1"
+    ck_info = describe_checkpoint(src)
+    assert ck_info["format"] == "torch checkpoint (Lightning)" and ck_info["official_name"] == "hero_model"
+    with pytest.raises(CheckpointError, match="overwrite"):
+        convert_checkpoint(out, out)
