@@ -317,8 +317,8 @@ def test_unknown_missing_and_wrong_format(tmp_path):
     d = write_sensreader(tmp_path, "scene0020_00", colors, poses, K, depths)
     with pytest.raises(ScanError, match="sensor_data: folder not found"):
         load_scan(d, format="scannet")
-    with pytest.raises(ScanError, match="unknown scan format 'colmap'"):
-        load_scan(d, format="colmap")
+    with pytest.raises(ScanError, match="unknown scan format 'nosuchformat'"):
+        load_scan(d, format="nosuchformat")
 
 
 def test_dataset_root_and_list_scans(tmp_path):

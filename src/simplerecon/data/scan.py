@@ -23,9 +23,17 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from simplerecon.core.camera import Distortion, undistort_image
 from simplerecon.core.errors import FrameDroppedWarning, ScanError, SimpleReconWarning
 from simplerecon.core.geometry import scale_intrinsics
-from simplerecon.core.image import Size, implausible_depth_values, read_depth_raw, resize_color, resize_nearest
+from simplerecon.core.image import (
+    DEFAULT_RESAMPLE,
+    Size,
+    implausible_depth_values,
+    read_depth_raw,
+    resize_color,
+    resize_nearest,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +65,10 @@ class Frame:
             depth map is assumed registered to colour and ``K``/``K_size`` are used.
         color_resample: how :meth:`load_color` resizes by default ("bilinear"; the official 7-Scenes
             loader resizes with "bicubic").
+        distortion: lens distortion of the colour camera at ``K``/``K_size``
+            (:class:`~simplerecon.core.camera.Distortion`), or None for a pinhole camera. Images are
+            undistorted on load into the pinhole camera of the same K, so callers always get pinhole
+            images; depth registered to colour gets the same undistortion (nearest neighbour).
         color_T_depth: optional 4×4 rigid transform from depth-camera to colour-camera points
             (metres) for a depth map with its own camera (``depth_K``); None: the same centre.
         index: position of the frame in the capture, counting frames that were dropped
@@ -75,7 +87,8 @@ class Frame:
     depth_K_size: Size | None = None
     index: int | None = None
     color_T_depth: np.ndarray | None = None
-    color_resample: str = "bilinear"
+    color_resample: str = DEFAULT_RESAMPLE
+    distortion: Distortion | None = None
 
     @property
     def world_T_depth_cam(self) -> np.ndarray:
@@ -96,6 +109,10 @@ class Frame:
         """
         size = tuple(size) if size is not None else tuple(self.K_size)
         img = read_color(self.color_path)
+        if self.distortion is not None and not self.distortion.is_identity:
+            if (img.shape[1], img.shape[0]) != tuple(self.K_size):  # undistort at the calibrated size
+                img = resize_color(img, self.K_size, resample or self.color_resample)
+            img = undistort_image(img, self.K, self.distortion)
         if img.shape[1] != size[0] or img.shape[0] != size[1]:
             img = resize_color(img, size, resample or self.color_resample)
         return img, self.K_at(size)
@@ -124,6 +141,12 @@ class Frame:
         depth = raw.astype(np.float32) / np.float32(self.depth_scale)
         depth[~np.isfinite(depth) | (depth <= min_depth) | (depth >= max_depth)] = np.nan
         native = (depth.shape[1], depth.shape[0])
+        if self.distortion is not None and not self.distortion.is_identity and self.depth_K is None:
+            # depth registered to a distorted colour camera: the same undistortion, nearest neighbour
+            if native != tuple(size0):
+                depth = resize_nearest(depth, size0)
+            depth = undistort_image(depth, K0, self.distortion, nearest=True)
+            native = tuple(size0)
         # Calibration refers to size0; a depth file of another size is first treated as that size.
         size = tuple(size) if size is not None else tuple(size0)
         if native != size:

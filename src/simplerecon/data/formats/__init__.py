@@ -6,6 +6,8 @@
 scannet    ``sensor_data/frame-XXXXXX.color.jpg|.depth.png|.pose.txt`` (official export)
 sensreader ``color/ depth/ pose/ intrinsic/`` (ScanNet SensReader export)
 7scenes    ``frame-XXXXXX.color.png|.pose.txt|.depth[.proj].png`` (a ``seq-XX`` folder)
+nerfstudio ``transforms.json`` (+ ``images/``, optional depth), OpenGL camera-to-world poses
+colmap     ``images/`` + ``sparse/0/cameras|images|points3D.txt|.bin`` (text or binary model)
 generic    ``images/`` + ``K.txt`` + ``poses/`` or ``poses.txt`` (+ optional ``depth/``)
 ========== ===================================================================
 
@@ -19,7 +21,9 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from simplerecon.data.formats.colmap import is_colmap, read_colmap
 from simplerecon.data.formats.generic import is_generic, read_generic
+from simplerecon.data.formats.nerfstudio import is_nerfstudio, read_nerfstudio
 from simplerecon.data.formats.scannet import is_scannet, is_sensreader, read_scannet, read_sensreader
 from simplerecon.data.formats.sevenscenes import is_sevenscenes, read_sevenscenes
 from simplerecon.data.scan import Scan, ScanError
@@ -31,6 +35,8 @@ FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], Scan]]] = {
     "scannet": (is_scannet, read_scannet),
     "sensreader": (is_sensreader, read_sensreader),
     "7scenes": (is_sevenscenes, read_sevenscenes),
+    "nerfstudio": (is_nerfstudio, read_nerfstudio),
+    "colmap": (is_colmap, read_colmap),
     "generic": (is_generic, read_generic),
 }
 
@@ -96,7 +102,8 @@ def load_scan(path: str | os.PathLike, format: str = "auto") -> Scan:
                 raise ScanError(f"{p}: is a dataset root holding {len(scans)} scans (e.g. {eg}); pass one scan folder")
             raise ScanError(
                 f"{p}: unknown scan layout; expected ScanNet (sensor_data/), SensReader (color/, pose/), "
-                f"7-Scenes (frame-XXXXXX.color.png) or generic (images/ + K.txt + poses) - see docs/formats.md"
+                f"7-Scenes (frame-XXXXXX.color.png), nerfstudio (transforms.json), COLMAP (images/ + sparse/) or "
+                f"generic (images/ + K.txt + poses) - see docs/formats.md"
             )
     elif format in FORMATS:
         fmt = format

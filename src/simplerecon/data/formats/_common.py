@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from simplerecon.core.camera import Distortion
 from simplerecon.data.scan import Frame, ScanError, Size, check_pose, read_pose_file
 
 _NUM = re.compile(r"(\d+)")
@@ -60,6 +61,7 @@ class FrameEntry:
     depth_expected: bool = False  # the layout has depth, so a missing depth file drops the frame
     K: np.ndarray | None = None  # per-frame intrinsics override
     K_size: Size | None = None
+    distortion: Distortion | None = None  # lens distortion of this frame's camera (None: pinhole)
 
 
 def build_frames(
@@ -119,6 +121,7 @@ def build_frames(
                 index=e.index,
                 color_T_depth=color_T_depth,
                 color_resample=color_resample,
+                distortion=e.distortion,
             )
         )
     return frames, dropped

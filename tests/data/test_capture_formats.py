@@ -1,0 +1,212 @@
+"""nerfstudio and COLMAP captures: files written here from a synthetic ScanNet-layout scan, following each
+format's own documentation (not the readers' inverse), must give the network exactly what the ScanNet copy
+gives it: the same K at the same size, the same camera-to-world pose in OpenCV axes, the same pixels and the
+same depth prediction. Distorted cameras are undistorted as OpenCV does."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import warnings
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from simplerecon.core.camera import Distortion, undistort_image
+from simplerecon.core.errors import SimpleReconWarning
+from simplerecon.data.formats import detect_format, load_scan
+from simplerecon.model import build_model
+from simplerecon.pipeline.engine import model_input
+
+SIZE = (96, 64)  # network input of the test model
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def reference(synthetic_scan_dir):
+    return load_scan(synthetic_scan_dir)
+
+
+def _copy_images(scan, folder, n=8):
+    (folder / "images").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    names = []
+    for f in scan.frames[:n]:
+        name = f"frame_{int(f.frame_id):05d}"
+        Image.open(f.color_path).save(folder / "images" / f"{name}.png")
+        shutil.copy(f.depth_path, folder / "depth" / f"{name}.png")
+        names.append(name)
+    return names
+
+
+def _write_nerfstudio(scan, folder, applied_scale=1.0, distortion=None):
+    names = _copy_images(scan, folder)
+    K, (w, h) = scan.frames[0].K, scan.frames[0].K_size
+    meta = {"fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": w, "h": h}
+    meta.update({"camera_model": "OPENCV", **(distortion or {})})
+    meta["applied_scale"] = applied_scale
+    frames = []
+    for f, name in zip(scan.frames, names):
+        c2w = np.asarray(f.world_T_cam) @ GL_FROM_CV  # OpenGL camera axes, as nerfstudio stores them
+        c2w[:3, 3] *= applied_scale
+        frames.append(
+            {
+                "file_path": f"images/{name}.png",
+                "depth_file_path": f"depth/{name}.png",
+                "transform_matrix": c2w.tolist(),
+            }
+        )
+    meta["frames"] = frames[::-1]  # order in the file is not capture order
+    (folder / "transforms.json").write_text(json.dumps(meta))
+    return folder
+
+
+def _colmap_records(scan, model_units_per_metre):
+    """(qvec wxyz, tvec) of cam_from_world for each frame, in model units."""
+    out = []
+    for f in scan.frames[:8]:
+        cam_from_world = np.linalg.inv(f.world_T_cam)
+        x, y, z, w = Rotation.from_matrix(cam_from_world[:3, :3]).as_quat()
+        out.append(((w, x, y, z), cam_from_world[:3, 3] * model_units_per_metre))
+    return out
+
+
+def _write_colmap(scan, folder, binary: bool, units_per_metre=2.0):
+    names = _copy_images(scan, folder)
+    model = folder / "sparse" / "0"
+    model.mkdir(parents=True)
+    K, (w, h) = scan.frames[0].K, scan.frames[0].K_size
+    recs = _colmap_records(scan, units_per_metre)
+    if binary:
+        with open(model / "cameras.bin", "wb") as fh:
+            fh.write(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, 1, w, h))  # model id 1 = PINHOLE
+            fh.write(struct.pack("<4d", K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        with open(model / "images.bin", "wb") as fh:
+            fh.write(struct.pack("<Q", len(recs)))
+            for i, ((q, t), name) in enumerate(zip(recs, names)):
+                fh.write(struct.pack("<i7di", i + 1, *q, *t, 1) + f"{name}.png".encode() + b"\x00")
+                fh.write(struct.pack("<Q", 1) + struct.pack("<ddq", 10.0, 20.0, -1))  # one 2D point
+        (model / "points3D.bin").write_bytes(struct.pack("<Q", 0))
+    else:
+        (model / "cameras.txt").write_text(f"# comment\n1 PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+        lines = ["# Image list with two lines of data per image:"]
+        for i, ((q, t), name) in enumerate(zip(recs, names)):
+            lines += [
+                f"{i + 1} {' '.join(repr(float(v)) for v in q)} {' '.join(repr(float(v)) for v in t)} 1 {name}.png",
+                "10.0 20.0 -1",
+            ]
+        (model / "images.txt").write_text("\n".join(lines) + "\n")
+        (model / "points3D.txt").write_text("# empty\n")
+    (folder / "scale.txt").write_text(f"{1.0 / units_per_metre}\n")
+    return folder
+
+
+def _assert_same_inputs(ref, other, fmt):
+    assert other.format == fmt and len(other) == 8
+    model = build_model("lite", image_width=SIZE[0], image_height=SIZE[1]).eval()
+    for a, b in zip(ref.frames[:8], other.frames):
+        np.testing.assert_allclose(b.K, a.K, atol=1e-6)
+        assert b.K_size == a.K_size
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-6)
+        ia, ib = model_input(a, SIZE), model_input(b, SIZE)
+        np.testing.assert_array_equal(ib.image, ia.image)
+        np.testing.assert_allclose(ib.K, ia.K, atol=1e-6)
+        np.testing.assert_array_equal(b.load_depth()[0], a.load_depth()[0])
+    ins_a = [model_input(f, SIZE) for f in ref.frames[:4]]
+    ins_b = [model_input(f, SIZE) for f in other.frames[:4]]
+    pa = model.predict(
+        ins_a[0].image,
+        ins_a[0].K,
+        ins_a[0].world_T_cam,
+        [i.image for i in ins_a[1:]],
+        [i.K for i in ins_a[1:]],
+        [i.world_T_cam for i in ins_a[1:]],
+    )
+    pb = model.predict(
+        ins_b[0].image,
+        ins_b[0].K,
+        ins_b[0].world_T_cam,
+        [i.image for i in ins_b[1:]],
+        [i.K for i in ins_b[1:]],
+        [i.world_T_cam for i in ins_b[1:]],
+    )
+    np.testing.assert_allclose(pb.depth.numpy(), pa.depth.numpy(), rtol=0, atol=1e-6)
+
+
+def test_nerfstudio_gives_the_network_what_scannet_gives(reference, tmp_path):
+    scan = load_scan(_write_nerfstudio(reference, tmp_path / "ns", applied_scale=2.5))
+    assert detect_format(tmp_path / "ns") == "nerfstudio"
+    _assert_same_inputs(reference, scan, "nerfstudio")
+
+
+@pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
+def test_colmap_gives_the_network_what_scannet_gives(reference, tmp_path, binary):
+    folder = _write_colmap(reference, tmp_path / "colmap", binary)
+    assert detect_format(folder) == "colmap"
+    _assert_same_inputs(reference, load_scan(folder), "colmap")
+
+
+def test_colmap_without_a_scale_warns_naming_the_fix(reference, tmp_path):
+    folder = _write_colmap(reference, tmp_path / "colmap", binary=False, units_per_metre=3.0)
+    (folder / "scale.txt").unlink()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        scan = load_scan(folder)
+    msgs = [str(x.message) for x in w if issubclass(x.category, SimpleReconWarning)]
+    assert any("scale.txt" in m and "no metric scale" in m for m in msgs)
+    t_model = scan.frames[1].world_T_cam[:3, 3] - scan.frames[0].world_T_cam[:3, 3]
+    t_metric = reference.frames[1].world_T_cam[:3, 3] - reference.frames[0].world_T_cam[:3, 3]
+    np.testing.assert_allclose(t_model, 3.0 * t_metric, atol=1e-6)  # model units, as the warning says
+
+
+def test_distorted_frames_are_undistorted_as_opencv_does(reference, tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    dist = {"k1": -0.12, "k2": 0.03, "k3": 0.0, "p1": 0.001, "p2": -0.0015}
+    scan = load_scan(_write_nerfstudio(reference, tmp_path / "ns", distortion=dist))
+    f = scan.frames[2]
+    assert f.distortion == Distortion("OPENCV5", (-0.12, 0.03, 0.001, -0.0015, 0.0))
+    raw = np.asarray(Image.open(f.color_path).convert("RGB"))
+    K_cv = f.K.copy()
+    K_cv[:2, 2] -= 0.5  # OpenCV puts pixel centres at integers
+    ref = cv2.undistort(raw, K_cv, np.array([-0.12, 0.03, 0.001, -0.0015, 0.0]))
+    ours = f.load_color()[0]
+    inside = (ref.sum(-1) > 0) & (ours.sum(-1) > 0)
+    assert inside.mean() > 0.8
+    diff = np.abs(ours.astype(int) - ref.astype(int))[inside]
+    assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 2
+    assert not np.array_equal(ours, raw)  # the undistortion did something
+
+
+@pytest.mark.parametrize(
+    "model, params",
+    [
+        ("RADIAL", (-0.1, 0.02)),
+        ("FULL_OPENCV", (-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, 0.01, 0.005)),
+        ("OPENCV_FISHEYE", (0.05, -0.01, 0.002, 0.0)),
+    ],
+)
+def test_undistortion_matches_opencv_for_every_model(model, params):
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(0)
+    img = (np.kron(rng.integers(0, 256, (16, 24, 3)), np.ones((8, 8, 1)))).astype(np.uint8)  # 128 x 192
+    H, W = img.shape[:2]
+    K = np.array([[150.0, 0, W / 2 + 3], [0, 155.0, H / 2 - 2], [0, 0, 1]])
+    K_cv = K.copy()
+    K_cv[:2, 2] -= 0.5
+    d = Distortion(model, params)
+    if model == "OPENCV_FISHEYE":
+        m1, m2 = cv2.fisheye.initUndistortRectifyMap(
+            K_cv, d.opencv_coefficients(), np.eye(3), K_cv, (W, H), cv2.CV_32FC1
+        )
+        ref = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    else:
+        ref = cv2.undistort(img, K_cv, d.opencv_coefficients())
+    ours = undistort_image(img, K, d)
+    inside = (ref.sum(-1) > 0) & (ours.sum(-1) > 0)
+    diff = np.abs(ours.astype(int) - ref.astype(int))[inside]
+    assert (
+        inside.mean() > 0.8 and np.median(diff) <= 1 and np.percentile(diff, 95) <= 8
+    )  # sharp edges: bilinear rounding
