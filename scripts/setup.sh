@@ -10,6 +10,10 @@ if command -v apt-get >/dev/null 2>&1; then
   if [ -n "$need" ]; then
     $SUDO apt-get install -y -qq $need >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq $need; }
   fi
+  # optional: headless Chromium (Debian's package) for the browser test of report.html; the test skips without it
+  if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+    $SUDO apt-get install -y -qq chromium >/dev/null 2>&1 || { $SUDO apt-get update -qq >/dev/null 2>&1 && $SUDO apt-get install -y -qq chromium >/dev/null 2>&1; } || echo "setup: chromium not installed; the report's browser test will be skipped"
+  fi
   # optional: a C compiler builds the fused CPU cost-volume kernel (without one, PyTorch ops are used)
   if ! command -v cc >/dev/null 2>&1; then
     $SUDO apt-get install -y -qq gcc libc6-dev >/dev/null 2>&1 || echo "setup: no C compiler installed; the dot-product CPU kernel falls back to PyTorch"

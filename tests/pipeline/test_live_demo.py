@@ -74,13 +74,15 @@ def test_demo_reduced_setting(tmp_path, tiny_weights, capsys, monkeypatch):
     scores = json.loads((out / "recon" / "scores.json").read_text())
     k = min(4, scores["depth"]["n_frames"])
     n_img = len(re.findall(r'src="data:image/png;base64,', html))
-    assert n_img == k * (1 + 3 + 1) + 3 + 3  # inputs, pred/GT/error, normals; mesh views of pred and GT
+    assert n_img == k * (1 + 3 + 1)  # per keyframe: input, pred/GT/error, normals
     for needle in (
-        "Input frames",
+        "SimpleRecon demo",
+        "Model:",
+        "3D viewer",
+        "sr-viewer-data",
         "ground truth",
         "|error|",
-        "Normals",
-        "Mesh renders",
+        "normals",
         "abs_rel",
         "fscore",
         "p50_ms",
@@ -88,6 +90,7 @@ def test_demo_reduced_setting(tmp_path, tiny_weights, capsys, monkeypatch):
     ):
         assert needle in html, needle
     assert k >= 2 and scores["mesh"] is not None
+    assert (out / "recon" / "mesh.glb").stat().st_size > 0 and 'href="recon/mesh.glb"' in html
     # The synthetic scan is rendered once and then reused from the cache.
     cached = sorted((tmp_path / "cache").rglob("*.color.jpg"))
     assert len(cached) == 20

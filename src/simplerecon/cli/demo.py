@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import argparse
 
-from simplerecon.cli.options import add_model_options, prepare_cpu
+from simplerecon.cli.options import (
+    add_export_option,
+    add_model_options,
+    add_quiet_option,
+    export_formats,
+    prepare_cpu,
+    show_progress,
+)
 from simplerecon.core.tables import format_table
-from simplerecon.pipeline.config import DemoConfig
+from simplerecon.pipeline.config import MESH_EXPORTS, DemoConfig, ReconstructConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -15,7 +22,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "demo",
         help="built-in demo: synthetic room -> depth -> mesh -> report.html",
         description="Render (once, cached) a synthetic room, run the shipped model, fuse, score against the "
-        "ground truth and write DIR/report.html.",
+        "ground truth and write DIR/report.html (interactive 3D viewer, depth strips, metrics, latency).",
     )
     p.add_argument("--out", default="outputs/demo", metavar="DIR", help="output folder (default outputs/demo)")
     p.add_argument(
@@ -29,6 +36,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help=f"rendered resolution (default {d.size[0]}x{d.size[1]})",
     )
     add_model_options(p, devices="cpu | cuda")
+    add_export_option(p, MESH_EXPORTS, ReconstructConfig().exports)
+    add_quiet_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -48,7 +57,15 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.demo import run_demo  # lazy: imports torch (keeps `simplerecon --help` fast)
 
     prepare_cpu(args.threads)
-    out = run_demo(args.out, n_frames=args.frames, weights=args.weights, size=args.size, device=args.device)
+    out = run_demo(
+        args.out,
+        n_frames=args.frames,
+        weights=args.weights,
+        size=args.size,
+        device=args.device,
+        progress=show_progress(args),
+        exports=export_formats(args, ReconstructConfig().exports),
+    )
     res = out["result"]
     print(format_table([res.summary_row()]))
     print(f"demo finished in {out['time']:.0f} s")

@@ -8,10 +8,21 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from simplerecon.cli.options import add_fusion_options, add_model_options, fusion_config, prepare_cpu
+from simplerecon.cli.options import (
+    add_export_option,
+    add_fusion_options,
+    add_model_options,
+    add_quiet_option,
+    add_rerun_options,
+    bar_disable,
+    export_formats,
+    fusion_config,
+    prepare_cpu,
+    show_progress,
+)
 from simplerecon.core.errors import ScanError
 from simplerecon.core.tables import format_table
-from simplerecon.pipeline.config import LiveConfig
+from simplerecon.pipeline.config import MESH_EXPORTS, LiveConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -34,6 +45,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_model_options(p, devices="cpu | cuda")
     add_fusion_options(p, d.fusion)
     p.add_argument("--no-feature-cache", action="store_true", help="recompute matching features (for comparison)")
+    p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
+    add_export_option(p, MESH_EXPORTS, d.exports)
+    add_rerun_options(p)
+    add_quiet_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -45,6 +60,10 @@ def config_from_args(args: argparse.Namespace) -> LiveConfig:
         device=args.device,
         mesh_every=args.every,
         use_feature_cache=not args.no_feature_cache,
+        color=args.color,
+        exports=export_formats(args, LiveConfig().exports),
+        rerun=args.rerun,
+        rerun_save=args.rerun_save,
     ).validate()
 
 
@@ -61,25 +80,32 @@ def run(args: argparse.Namespace) -> int:
     scan = drop_bad_poses(load_scan(args.scan))
     model = load_pipeline_model(args.weights, args.device)
     with output_folder(args.out or Path("outputs") / "live" / depth_file_stem(scan.name)) as out:
-        live = LiveReconstructor(model, cfg)
-        _replay(scan, live)
-        live.finish(out)
+        live = LiveReconstructor(model, cfg, name=scan.name)
+        try:
+            _replay(scan, live, show_progress(args))
+        finally:
+            live.finish(out)
     lat = live.latency()
     rows = [{"stage": k, **lat[k]} for k in ("depth", "fusion", "mesh_update")]
     print(f"{lat['frames']} frames, {lat['keyframes']} keyframes, {lat['predicted']} depth maps")
     print(format_table(rows, ["stage", "n", "p50_ms", "p95_ms", "mean_ms"]))
-    print(f"mesh: {out / 'mesh.ply'}\nlatency: {out / 'latency.json'}")
+    print(f"mesh: {out / 'mesh.ply'}")
+    for fmt in cfg.exports:
+        print(f"mesh: {out / f'mesh.{fmt}'}")
+    if cfg.rerun_save:
+        print(f"rerun recording: {cfg.rerun_save}")
+    print(f"latency: {out / 'latency.json'}")
     return 0
 
 
-def _replay(scan, live) -> None:
+def _replay(scan, live, progress: bool = True) -> None:
     """Offer every frame of ``scan`` to ``live`` in capture order, with the gaps of dropped frames.
 
     Frames are loaded at the network's input size with the scan's own resize filter, exactly as
     ``reconstruct`` loads them, so both modes give the same depth for the same keyframe and sources.
     """
     prev_index = None
-    for i, frame in enumerate(tqdm(scan.frames, desc=f"live {scan.name}", unit="frame")):
+    for i, frame in enumerate(tqdm(scan.frames, desc=f"live {scan.name}", unit="frame", disable=bar_disable(progress))):
         idx = frame.index if frame.index is not None else i
         gap = 1 if prev_index is None else max(1, idx - prev_index)
         prev_index = idx

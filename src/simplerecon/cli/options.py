@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from simplerecon.fusion.config import BACKENDS, FusionConfig
 
 __all__ = [
     "positive_float",
+    "add_quiet_option",
+    "show_progress",
+    "bar_disable",
+    "add_rerun_options",
+    "add_export_option",
+    "export_formats",
     "add_model_options",
     "add_fusion_options",
     "fusion_config",
@@ -26,13 +33,65 @@ def positive_float(s: str) -> float:
     return v
 
 
+def add_quiet_option(p: argparse.ArgumentParser) -> None:
+    """``--quiet``: no progress bar (there is none either when stderr is not a terminal)."""
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar (none either when not a terminal)")
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """Whether progress bars may be drawn: ``--quiet`` was not given. The bars themselves stay quiet
+    when stderr is not a terminal (tqdm's ``disable=None``, see :func:`bar_disable`)."""
+    return not getattr(args, "quiet", False)
+
+
+def bar_disable(progress: bool) -> bool | None:
+    """tqdm's ``disable`` for a bar: True (off) without ``progress``, else None (on only in a terminal)."""
+    return None if progress and sys.stderr is not None else True
+
+
+def add_rerun_options(p: argparse.ArgumentParser) -> None:
+    """``--rerun`` (spawn a Rerun viewer) and ``--rerun-save FILE.rrd`` (record, no viewer)."""
+    g = p.add_argument_group("live view (needs the rerun extra: pip install 'simplerecon[rerun]')")
+    g.add_argument(
+        "--rerun",
+        action="store_true",
+        help="watch the reconstruction grow in the Rerun viewer: each keyframe's RGB, depth and camera, the mesh",
+    )
+    g.add_argument(
+        "--rerun-save",
+        metavar="FILE.rrd",
+        default=None,
+        help="record the same to FILE.rrd without a viewer (open later with `rerun FILE.rrd`)",
+    )
+
+
+def add_export_option(p: argparse.ArgumentParser, choices: tuple[str, ...], default: tuple[str, ...]) -> None:
+    """``--export FORMAT`` (repeatable or comma-separated): mesh formats added to the default ones."""
+    p.add_argument(
+        "--export",
+        action="append",
+        default=[],
+        metavar="FORMAT",
+        help=f"also write the mesh as FORMAT ({', '.join(choices)}; repeatable or comma-separated); "
+        f"mesh.ply and mesh.{' mesh.'.join(default)} are always written",
+    )
+
+
+def export_formats(args: argparse.Namespace, default: tuple[str, ...]) -> tuple[str, ...]:
+    """The default mesh formats plus those of ``--export`` (in order, once each)."""
+    extra = [f.strip().lower().lstrip(".") for v in args.export for f in v.split(",") if f.strip()]
+    return tuple(dict.fromkeys([*default, *extra]))
+
+
 def add_model_options(p: argparse.ArgumentParser, devices: str = "cpu | cuda | cuda:N") -> None:
     """``--weights``, ``--device``, ``--threads``."""
     p.add_argument(
         "--weights",
-        metavar="PATH",
+        metavar="PATH|NAME",
         default=None,
-        help="model: project checkpoint (.json/.safetensors) or official SimpleRecon .ckpt (default: the shipped model)",
+        help="model: published weights fetched with `simplerecon weights fetch NAME` (see `simplerecon weights "
+        "list`), a project checkpoint (.json/.safetensors) or an official SimpleRecon/DoubleTake .ckpt "
+        "(default: the shipped model)",
     )
     p.add_argument("--device", default="cpu", help=f"{devices} (default cpu)")
     p.add_argument(

@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from simplerecon.cli.options import add_fusion_options, add_model_options, fusion_config, prepare_cpu
+from simplerecon.cli.options import (
+    add_export_option,
+    add_fusion_options,
+    add_model_options,
+    add_quiet_option,
+    add_rerun_options,
+    export_formats,
+    fusion_config,
+    prepare_cpu,
+    show_progress,
+)
 from simplerecon.core.errors import UserError
 from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
-from simplerecon.pipeline.config import DEPTH_SOURCES, TUPLE_CHOICES, ReconstructConfig
+from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, TUPLE_CHOICES, ReconstructConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -18,8 +29,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="posed RGB scan(s) -> depth maps, TSDF mesh, scores",
         description=(
             "Predict depth for the keyframes of a scan, fuse them into a mesh and, when the scan has GT depth "
-            "or a GT mesh, score them. SCAN is a scan folder, a dataset root holding many scans, or a .txt file "
-            "listing scans; with several scans each gets DIR/<scan>/ and DIR/scores.json combines them. "
+            "or a GT mesh, score them. Writes DIR/mesh.ply, DIR/mesh.glb and DIR/report.html (open it in a "
+            "browser: interactive 3D viewer, depth strips, metrics, latency; works offline). SCAN is a scan "
+            "folder, a dataset root holding many scans, or a .txt file listing scans; with several scans each "
+            "gets DIR/<scan>/ and DIR/scores.json combines them. "
             "Re-running with the same --out resumes from the depth maps already written."
         ),
     )
@@ -36,6 +49,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
     p.add_argument("--points", action="store_true", help="also write points.ply (point-cloud fusion)")
     p.add_argument("--video", action="store_true", help="also write depth.mp4")
+    add_export_option(p, MESH_EXPORTS, d.exports)
+    p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--no-eval", action="store_true", help="do not score against GT")
     p.add_argument("--no-resume", action="store_true", help="recompute depth maps even if present")
     p.add_argument(
@@ -71,6 +86,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="LIST",
         help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)",
     )
+    add_rerun_options(p)
+    p.add_argument(
+        "--rerun-mesh-every",
+        type=int,
+        default=d.rerun_mesh_every,
+        metavar="N",
+        help=f"with --rerun/--rerun-save: log the growing mesh every N keyframes ({d.rerun_mesh_every}; 0: at the end)",
+    )
+    add_quiet_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -90,6 +114,12 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
         resume=not args.no_resume,
         depth_source=args.depth_source,
         flip_average=args.flip_average,
+        exports=export_formats(args, ReconstructConfig().exports),
+        report=not args.no_report,
+        rerun=args.rerun,
+        rerun_save=args.rerun_save,
+        rerun_mesh_every=args.rerun_mesh_every,
+        progress=show_progress(args),
     ).validate()
 
 
@@ -113,6 +143,9 @@ def run(args: argparse.Namespace) -> int:
         prepare_cpu(args.threads)
     scans = expand_scan_args(args.scans)
     _, world, _ = dist_env()
+    if cfg.rerun_save and "{scan}" not in cfg.rerun_save and (len(scans) > 1 or world > 1):
+        p = Path(cfg.rerun_save)  # one recording per scan
+        cfg = cfg.replace(rerun_save=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
         scan = load_scan(scans[0])
         res = Reconstructor(load_pipeline_model(args.weights, args.device), cfg).run(scan, args.out)
@@ -132,7 +165,9 @@ def _print_outputs(res) -> None:
         f"{res.n_skipped} skipped)"
     )
     print(f"mesh: {res.mesh_path}")
-    for label, p in (("points", res.points_path), ("video", res.video_path)):
+    outputs = [("mesh", res.glb_path), ("mesh", res.obj_path), ("points", res.points_path)]
+    outputs += [("video", res.video_path), ("rerun recording", res.rerun_path), ("report", res.report_path)]
+    for label, p in outputs:
         if p is not None:
             print(f"{label}: {p}")
     if res.scores is not None:

@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from simplerecon.cli.options import add_quiet_option, bar_disable, show_progress
 from simplerecon.core.errors import SimpleReconError, UserError
 
 
@@ -29,7 +30,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--workers", type=int, default=0, help="processes (default: number of CPU cores)")
     p.add_argument("--backend", choices=["auto", "gl", "raycast"], default="auto", help="renderer (default auto)")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality (default 90)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
+    add_quiet_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -64,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
         for k in range(args.scenes)
     ]
     total = sum(c.n_frames for c in cfgs)
-    with tqdm(total=total, unit="frame", disable=args.no_progress, desc="synth") as bar:
+    with tqdm(
+        total=total, unit="frame", disable=bar_disable(show_progress(args) and not args.no_progress), desc="synth"
+    ) as bar:
         try:
             dirs = run_jobs(cfgs, out, workers=min(workers, total), progress=bar.update)
         except SimpleReconError:  # bad settings, an output folder written by something else, ...

@@ -21,6 +21,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from simplerecon.cli.options import add_quiet_option
 from simplerecon.core.errors import ConfigError, UserError
 from simplerecon.training.config import (
     TrainConfig,
@@ -70,6 +71,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="\n".join(__doc__.splitlines()[2:]),
     )
+    add_quiet_option(p)
     p.add_argument("--data", help="folder of training scans (one sub-folder per scan)")
     p.add_argument("--val-data", help="folder of held-out validation scans")
     p.add_argument("--train-tuples", help="tuple file for training (default: DVMVS train crawl of every scan)")
@@ -269,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
     _check_tensorboard()
     resume = None if args.fresh else (args.resume or "auto")
     try:
-        trainer = training.train(cfg, resume=resume)
+        trainer = training.train(cfg, resume=resume, **({"enable_progress_bar": False} if args.quiet else {}))
     except ValueError as e:  # bad configuration detected while building the model
         raise UserError(str(e)) from None
     except training.TrainingStopped as e:

@@ -331,3 +331,51 @@ def save_mesh_ply(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
         colors = np.asarray(mesh.visual.vertex_colors)[:, :3]
     normals = np.asarray(mesh.vertex_normals) if len(mesh.vertices) else None
     return write_ply(path, mesh.vertices, mesh.faces, normals, colors)
+
+
+#: Mesh file formats written through trimesh next to ``mesh.ply``.
+EXPORT_FORMATS = ("glb", "obj")
+
+
+def up_to_y_transform(up: np.ndarray | None) -> np.ndarray:
+    """4x4 rotation taking the world's ``up`` direction to +y (glTF's up); identity for None."""
+    if up is None:
+        return np.eye(4)
+    u = np.asarray(up, np.float64)
+    if not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+        return np.eye(4)
+    return trimesh.geometry.align_vectors(u / np.linalg.norm(u), [0.0, 1.0, 0.0])
+
+
+def mesh_bytes(mesh: trimesh.Trimesh, file_type: str, up: np.ndarray | None = None) -> bytes:
+    """``mesh`` encoded as ``file_type`` ("glb" or "obj") by trimesh, with its vertex colours.
+
+    GLB: the vertices stay in the scan's world frame (metres); the node carries the rotation that
+    takes ``up`` to glTF's +y, so viewers (Blender, phones) show the room upright. OBJ: vertex
+    colours as ``v x y z r g b``."""
+    if file_type not in EXPORT_FORMATS:
+        raise ValueError(f"unknown mesh format {file_type!r}; use one of {', '.join(EXPORT_FORMATS)}")
+    if file_type == "glb":
+        if not len(mesh.faces):
+            return _empty_glb()
+        scene = trimesh.Scene()
+        scene.add_geometry(mesh, node_name="mesh", geom_name="mesh", transform=up_to_y_transform(up))
+        return scene.export(file_type="glb")
+    out = mesh.export(file_type="obj", include_color=True, include_normals=True)
+    return out.encode("utf-8") if isinstance(out, str) else out
+
+
+def _empty_glb() -> bytes:
+    """A valid glTF 2.0 binary holding an empty scene (trimesh refuses to export one)."""
+    doc = b'{"asset":{"version":"2.0","generator":"simplerecon"},"scene":0,"scenes":[{"nodes":[]}]}'
+    doc += b" " * (-len(doc) % 4)
+    header = np.array([0x46546C67, 2, 12 + 8 + len(doc)], "<u4").tobytes()
+    return header + np.array([len(doc), 0x4E4F534A], "<u4").tobytes() + doc
+
+
+def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, up: np.ndarray | None = None) -> Path:
+    """Write ``mesh`` atomically in the format of ``path``'s suffix (.ply, .glb or .obj)."""
+    kind = Path(path).suffix.lower().lstrip(".")
+    if kind == "ply":
+        return save_mesh_ply(mesh, path)
+    return atomic_write_bytes(path, mesh_bytes(mesh, kind, up))

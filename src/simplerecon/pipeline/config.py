@@ -12,12 +12,30 @@ from simplerecon.core.errors import UserError
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.fusion.config import FusionConfig
 
-__all__ = ["TUPLE_CHOICES", "DEPTH_SOURCES", "ReconstructConfig", "LiveConfig", "split_fusion_kwargs"]
+__all__ = [
+    "TUPLE_CHOICES",
+    "DEPTH_SOURCES",
+    "MESH_EXPORTS",
+    "ReconstructConfig",
+    "LiveConfig",
+    "split_fusion_kwargs",
+]
 
 #: Tuple types chosen on the fly from the poses (a tuple file path is the other choice).
 TUPLE_CHOICES = ("default", "dense", "offline", "dense_offline")
 #: "model": predict; "gt": fuse the scan's GT depth (the upper bound of fusion and protocol).
 DEPTH_SOURCES = ("model", "gt")
+#: Mesh formats written next to ``mesh.ply`` (through trimesh): "glb" (vertex colours; web, phones, Blender), "obj".
+MESH_EXPORTS = ("glb", "obj")
+#: Faces per mesh the report's viewer draws at most (larger meshes are decimated for display only).
+REPORT_MAX_FACES = 400_000
+
+
+def _check_rerun(save: str | None, mesh_every: int, what: str) -> None:
+    if save is not None and not str(save).endswith(".rrd"):
+        raise UserError(f"--rerun-save {save}: the recording file must end in .rrd")
+    if int(mesh_every) < 0:
+        raise UserError(f"{what} must be >= 0, got {mesh_every}")
 
 
 def split_fusion_kwargs(kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -43,11 +61,18 @@ class ReconstructConfig:
         evaluate: write ``scores.json`` when GT depth or a GT mesh exists.
         mesh_eval_points: points sampled on the predicted mesh for the mesh metrics.
         mesh_protocol: one of :data:`~simplerecon.evaluation.protocols.PROTOCOLS`.
-        progress: show a progress bar.
+        progress: show a progress bar (only when stderr is a terminal).
         resume: reuse depth ``.npz`` files already in ``<out>/depth``.
         keep_predictions: keep the depth maps in memory (``result.predictions``) for reports.
         depth_source: one of :data:`DEPTH_SOURCES`.
         flip_average: also predict each keyframe mirrored and keep the geometric mean (twice the work).
+        exports: mesh formats written next to ``mesh.ply`` (of :data:`MESH_EXPORTS`; ``mesh.glb`` by default).
+        report: write ``report.html`` (viewer, depth strips, metrics, latency).
+        report_max_faces: faces per mesh the report's viewer draws at most (decimated above).
+        rerun: stream keyframes, depth, cameras and the growing mesh to a spawned Rerun viewer.
+        rerun_save: record the same to this ``.rrd`` file instead (no viewer); ``{scan}`` is
+            replaced by the scan's name.
+        rerun_mesh_every: with Rerun, re-extract and log the mesh every N keyframes (0: at the end).
     """
 
     tuples: str = "default"
@@ -64,6 +89,17 @@ class ReconstructConfig:
     keep_predictions: bool = False
     depth_source: str = "model"
     flip_average: bool = False
+    exports: tuple[str, ...] = ("glb",)
+    report: bool = True
+    report_max_faces: int = REPORT_MAX_FACES
+    rerun: bool = False
+    rerun_save: str | None = None
+    rerun_mesh_every: int = 10
+
+    @property
+    def rerun_enabled(self) -> bool:
+        """Whether keyframes are streamed to Rerun (a viewer or a recording)."""
+        return bool(self.rerun or self.rerun_save)
 
     @classmethod
     def from_kwargs(cls, base: ReconstructConfig | None = None, **kwargs: Any) -> ReconstructConfig:
@@ -76,6 +112,10 @@ class ReconstructConfig:
             raise TypeError(f"unknown reconstruction setting(s): {', '.join(unknown)}")
         if "tuples" in rest:
             rest["tuples"] = str(rest["tuples"])
+        if "exports" in rest:
+            rest["exports"] = tuple(rest["exports"])
+        if rest.get("rerun_save") is not None:
+            rest["rerun_save"] = str(rest["rerun_save"])
         return replace(base, fusion=base.fusion.replace(**fusion_kw), **rest)
 
     def replace(self, **changes: Any) -> ReconstructConfig:
@@ -91,6 +131,12 @@ class ReconstructConfig:
             raise UserError(f"unknown depth source {self.depth_source!r}; use one of {', '.join(DEPTH_SOURCES)}")
         if int(self.mesh_eval_points) <= 0:
             raise UserError(f"mesh_eval_points must be positive, got {self.mesh_eval_points}")
+        bad = [e for e in self.exports if e not in MESH_EXPORTS]
+        if bad:
+            raise UserError(f"--export {bad[0]}: unknown mesh format; use one of {', '.join(MESH_EXPORTS)}")
+        if int(self.report_max_faces) < 1000:
+            raise UserError(f"report_max_faces must be >= 1000, got {self.report_max_faces}")
+        _check_rerun(self.rerun_save, self.rerun_mesh_every, "rerun_mesh_every")
         return self
 
 
@@ -104,6 +150,9 @@ class LiveConfig:
         mesh_every: re-extract the mesh every N keyframes (0: only at the end).
         use_feature_cache: reuse the matching features of earlier frames (off only to measure it).
         color: fuse colour.
+        rerun: stream keyframes, depth, cameras and each mesh update to a spawned Rerun viewer.
+        rerun_save: record the same to this ``.rrd`` file instead (no viewer).
+        exports: mesh formats written next to ``mesh.ply`` by ``finish(out_dir)``.
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -111,19 +160,33 @@ class LiveConfig:
     mesh_every: int = 10
     use_feature_cache: bool = True
     color: bool = False
+    rerun: bool = False
+    rerun_save: str | None = None
+    exports: tuple[str, ...] = ("glb",)
+
+    @property
+    def rerun_enabled(self) -> bool:
+        """Whether keyframes are streamed to Rerun (a viewer or a recording)."""
+        return bool(self.rerun or self.rerun_save)
 
     @classmethod
     def from_kwargs(cls, base: LiveConfig | None = None, **kwargs: Any) -> LiveConfig:
         """``base`` with keyword changes; fusion settings may be given flat, as for :class:`ReconstructConfig`."""
         base = base or cls()
         fusion_kw, rest = split_fusion_kwargs(kwargs)
+        if "exports" in rest:
+            rest["exports"] = tuple(rest["exports"])
+        if rest.get("rerun_save") is not None:
+            rest["rerun_save"] = str(rest["rerun_save"])
         return replace(base, fusion=base.fusion.replace(**fusion_kw), **rest)
 
     def validate(self) -> LiveConfig:
         """Raise :class:`UserError` naming the first bad value; returns self."""
         self.fusion.validate()
-        if int(self.mesh_every) < 0:
-            raise UserError(f"--every must be >= 0, got {self.mesh_every}")
+        _check_rerun(self.rerun_save, self.mesh_every, "--every")
+        bad = [e for e in self.exports if e not in MESH_EXPORTS]
+        if bad:
+            raise UserError(f"--export {bad[0]}: unknown mesh format; use one of {', '.join(MESH_EXPORTS)}")
         return self
 
 

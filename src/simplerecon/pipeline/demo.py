@@ -3,7 +3,8 @@
 The synthetic scan (:func:`simplerecon.data.synthetic.generate_scan`) is rendered once and
 cached (``$SIMPLERECON_CACHE``, else ``~/.cache/simplerecon``, else ``<out>/cache`` when the home
 cache cannot be written). The reconstruction is a :class:`~simplerecon.pipeline.reconstruct.Reconstructor` run
-into ``<out>/recon``; the report embeds its pictures (self-contained HTML).
+into ``<out>/recon``; ``<out>/report.html`` is the report every reconstruction writes
+(:func:`simplerecon.pipeline.report.write_report`), titled for the demo, with the model named.
 """
 
 from __future__ import annotations
@@ -16,29 +17,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import trimesh
-
-from simplerecon.core.errors import ScanError, UserError
-from simplerecon.core.image import resize_nearest
-from simplerecon.core.mesh import load_mesh
+from simplerecon.core.errors import UserError
 from simplerecon.data.formats import detect_format, load_scan
-from simplerecon.data.scan import Scan
 from simplerecon.data.synthetic import generate_scan
-from simplerecon.evaluation.mesh import MESH_METRIC_KEYS
 from simplerecon.fusion.config import FusionConfig
 from simplerecon.pipeline.config import DemoConfig, ReconstructConfig
 from simplerecon.pipeline.outputs import output_folder
-from simplerecon.pipeline.reconstruct import DEPTH_VMAX, Reconstructor, ReconstructResult, latency_stats
+from simplerecon.pipeline.reconstruct import Reconstructor
+from simplerecon.pipeline.report import write_report
 from simplerecon.pipeline.weights import load_pipeline_model
-from simplerecon.viz import (
-    HtmlReport,
-    depth_normals_rgb,
-    depth_to_rgb,
-    error_to_rgb,
-    orbit_cameras,
-    render_mesh_views,
-)
 
 log = logging.getLogger(__name__)
 
@@ -100,119 +87,6 @@ def demo_scan(
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _pick(n: int, k: int) -> list[int]:
-    return sorted(set(np.linspace(0, n - 1, min(k, n)).round().astype(int).tolist())) if n else []
-
-
-def write_report(
-    scan: Scan,
-    res: ReconstructResult,
-    out_path: Path,
-    title: str = "SimpleRecon demo",
-    n_show: int = 4,
-    extra_text: str | None = None,
-) -> Path:
-    """Write the HTML report of a reconstruction (``res`` from a run with ``keep_predictions=True``)."""
-    rep = HtmlReport(title)
-    rep.text(
-        f"Scan {scan.name}: {len(scan)} frames, {res.n_keyframes} keyframes "
-        f"({res.n_predicted} predicted, {res.n_resumed} reused, {res.n_skipped} skipped). "
-        f"Total time {res.total_time:.1f} s."
-    )
-    if extra_text:
-        rep.text(extra_text)
-    ids = list(res.predictions)
-    show = [ids[i] for i in _pick(len(ids), n_show)]
-    rep.heading("Input frames (keyframes)")
-    rep.images([(f"frame {fid}", scan[scan.index_of(fid)].load_color()[0]) for fid in show], width=320)
-    _depth_section(rep, scan, res.predictions, show)
-    _mesh_section(rep, scan, res)
-    _metrics_section(rep, res.scores or {})
-    _latency_section(rep, res)
-    return rep.write(out_path)
-
-
-def _display_size(scan: Scan, show: list[str]) -> tuple[int, int]:
-    if not show:
-        return (320, 240)
-    w, h = scan[scan.index_of(show[0])].K_size
-    return (320, max(32, round(320 * h / w)))
-
-
-def _depth_section(rep: HtmlReport, scan: Scan, preds: dict[str, dict[str, Any]], show: list[str]) -> None:
-    """Predicted, GT and error depth per shown keyframe, then normals."""
-    rep.heading(f"Depth: predicted, ground truth, |error| (fixed scales 0-{DEPTH_VMAX:g} m, 0-0.2 m)")
-    disp = _display_size(scan, show)
-    for fid in show:
-        pred = resize_nearest(preds[fid]["depth"], disp)  # nearest upsampling for display only
-        row = [(f"{fid}: predicted", depth_to_rgb(pred, 0.0, DEPTH_VMAX))]
-        frame = scan[scan.index_of(fid)]
-        if frame.depth_path is not None:
-            try:
-                gt, _ = frame.load_depth(size=disp, in_color=True)
-                row.append((f"{fid}: ground truth", depth_to_rgb(gt, 0.0, DEPTH_VMAX)))
-                row.append((f"{fid}: |error|", error_to_rgb(pred, gt, vmax=0.2)))
-            except ScanError as e:  # GT unreadable: show the prediction only
-                log.warning("frame %s: GT depth not shown: %s", fid, e)
-        rep.images(row)
-    rep.heading("Normals (from predicted depth, camera frame)")
-    rep.images(
-        [
-            (f"{fid}: normals", resize_nearest(depth_normals_rgb(preds[fid]["depth"], preds[fid]["K"]), disp))
-            for fid in show
-        ]
-    )
-
-
-def _mesh_section(rep: HtmlReport, scan: Scan, res: ReconstructResult) -> None:
-    """Renders of the predicted and GT meshes from the same orbit cameras."""
-    rep.heading("Mesh renders (same cameras for prediction and ground truth)")
-    centre = np.mean([f.world_T_cam[:3, 3] for f in scan.frames], axis=0)
-    mesh = load_mesh(res.mesh_path)
-    gt_mesh = None
-    if scan.gt_mesh_path is not None and Path(scan.gt_mesh_path).is_file():
-        gt_mesh = load_mesh(scan.gt_mesh_path)
-        if not (isinstance(gt_mesh, trimesh.Trimesh) and len(gt_mesh.faces)):
-            gt_mesh = None
-    ref = gt_mesh if gt_mesh is not None else (mesh if len(mesh.faces) else None)
-    if ref is None:
-        rep.text("The fused mesh is empty.")
-        return
-    cams = orbit_cameras(ref.vertices, 3, (320, 240), elevation_deg=55)
-    for label, m in (("prediction", mesh), ("ground truth", gt_mesh)):
-        if m is not None and len(m.faces):
-            views = render_mesh_views(m, cameras=cams, inside_point=centre)
-            rep.images([(f"{label}, view {i + 1}", im) for i, im in enumerate(views)])
-        elif m is not None:
-            rep.text(f"The {label} mesh is empty.")
-
-
-def _metrics_section(rep: HtmlReport, scores: dict[str, Any]) -> None:
-    rep.heading("Metrics")
-    if scores.get("depth"):
-        rep.text("Depth (SimpleRecon protocol, frame average; abs_diff and rmse in metres, a5..a3 in %):")
-        rep.table([dict(scores["depth"])])
-    if scores.get("mesh"):
-        rep.text("Mesh (TransformerFusion protocol; acc, comp, chamfer in metres, 5 cm threshold):")
-        rep.table([{k: scores["mesh"][k] for k in MESH_METRIC_KEYS if k in scores["mesh"]}])
-        for key in ("pred_points", "gt_points"):
-            if scores["mesh"].get(key):
-                rep.text(f"{key.replace('_', ' ')}: {scores['mesh'][key]}")
-    if not scores:
-        rep.text("No ground truth: no scores.")
-
-
-def _latency_section(rep: HtmlReport, res: ReconstructResult) -> None:
-    rep.heading("Per-frame latency")
-    lat = latency_stats(res.depth_times, res.fusion_times)
-    rep.table([{"stage": k, **v} for k, v in lat.items()], ["stage", "n", "p50_ms", "p95_ms", "mean_ms"])
-    if res.depth_times:
-        rows = [{"keyframe": i, "depth_ms": 1000 * t} for i, t in enumerate(res.depth_times)]
-        for r, ft in zip(rows, res.fusion_times):
-            r["fusion_ms"] = 1000 * ft
-        rep.table(rows)
-
-
 def run_demo(
     out_dir: str | os.PathLike = "outputs/demo",
     n_frames: int = DEMO_FRAMES,
@@ -221,6 +95,7 @@ def run_demo(
     device: str = "cpu",
     mesh_eval_points: int = DEMO_MESH_EVAL_POINTS,
     progress: bool = True,
+    exports: tuple[str, ...] = ("glb",),
 ) -> dict[str, Any]:
     """Run the demo; returns ``{"report": Path, "result": ReconstructResult, "scan": Path, "time": s}``."""
     t0 = time.perf_counter()
@@ -233,15 +108,19 @@ def run_demo(
         config = ReconstructConfig(
             fusion=FusionConfig(max_depth=DEMO_MAX_DEPTH),
             device=device,
+            color=True,  # the viewer shows the mesh in the room's colours
             keep_predictions=True,
             mesh_eval_points=mesh_eval_points,
             progress=progress,
+            exports=tuple(exports),
+            report=False,  # the demo's report is written below, with the model named
         )
         res = Reconstructor(model, config).run(scan, out / "recon")
         report = write_report(
             scan,
             res,
             out / "report.html",
+            title="SimpleRecon demo",
             extra_text=f"Model: {getattr(model.config, 'name', '?')} at "
             f"{model.image_size[0]}x{model.image_size[1]}; weights: "
             f"{weights or 'shipped default'}.",

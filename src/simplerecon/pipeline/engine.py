@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ __all__ = [
     "KeyframeInput",
     "KeyframeResult",
     "LatencyLog",
+    "EngineObserver",
     "ReconstructionEngine",
     "clean_depth",
     "color_for_depth",
@@ -132,6 +133,15 @@ def latency_summary(times_ms: Sequence[float]) -> dict[str, Any]:
     }
 
 
+class EngineObserver(Protocol):
+    """Watches an engine (e.g. :class:`~simplerecon.pipeline.rerun_log.RerunLogger`): called after each
+    fused keyframe (with the keyframe's input image at any size, or None) and each mesh extraction."""
+
+    def on_keyframe(self, kf: KeyframeResult, image: np.ndarray | None) -> None: ...
+
+    def on_mesh(self, mesh: trimesh.Trimesh) -> None: ...
+
+
 class ReconstructionEngine:
     """Depth for keyframes and their fusion into one TSDF, timed per stage.
 
@@ -143,6 +153,8 @@ class ReconstructionEngine:
         flip_average: predict each keyframe also mirrored and keep the geometric mean.
         feature_cache: a :class:`~simplerecon.model.MatchingFeatureCache` to reuse the matching
             features of frames seen before (streaming), or None.
+        observer: an :class:`EngineObserver` told of every fused keyframe and mesh extraction
+            (the Rerun live view), or None. It sees the results; it changes nothing.
     """
 
     def __init__(
@@ -153,8 +165,10 @@ class ReconstructionEngine:
         color: bool = False,
         flip_average: bool = False,
         feature_cache: MatchingFeatureCache | None = None,
+        observer: EngineObserver | None = None,
     ) -> None:
         self.model = model
+        self.observer = observer
         self.fusion = (fusion or FusionConfig()).validate()
         self.fuser = TSDFFuser.from_config(self.fusion, device)
         self.color = color
@@ -202,11 +216,17 @@ class ReconstructionEngine:
         self.latency.add("fusion", ms)
         return KeyframeResult(frame_id, depth_hw, K_33, np.asarray(world_T_cam), color=col, fusion_ms=ms)
 
+    def notify(self, kf: KeyframeResult, image: np.ndarray | None = None) -> None:
+        """Tell the observer (if any) of a fused keyframe."""
+        if self.observer is not None:
+            self.observer.on_keyframe(kf, image)
+
     def step(self, ref: KeyframeInput, sources: Sequence[KeyframeInput]) -> KeyframeResult:
-        """Predict ``ref``'s depth from ``sources`` and fuse it."""
+        """Predict ``ref``'s depth from ``sources`` and fuse it (the observer is told)."""
         depth, K, depth_ms = self.predict(ref, sources)
         out = self.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image)
         out.source_ids, out.depth_ms = tuple(s.frame_id for s in sources), depth_ms
+        self.notify(out, ref.image)
         return out
 
     def extract_mesh(self, single_walled: bool = True) -> trimesh.Trimesh:
@@ -214,4 +234,6 @@ class ReconstructionEngine:
         t0 = time.perf_counter()
         mesh = self.fuser.extract_mesh(single_walled=single_walled)
         self.latency.add("mesh_update", 1000 * (time.perf_counter() - t0))
+        if self.observer is not None:
+            self.observer.on_mesh(mesh)
         return mesh

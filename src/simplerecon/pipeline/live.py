@@ -12,6 +12,10 @@ for a keyframe with sources, the shared per-keyframe step of every mode
 and reused whenever it serves as a source later; clean; fuse), and the mesh is re-extracted every
 ``mesh_every`` keyframes (incrementally: only changed chunks are re-meshed). Poses are
 ``world_T_cam`` (camera-to-world, metres); a pose that is None or not finite counts as lost tracking.
+
+With ``rerun`` / ``rerun_save`` (:class:`~simplerecon.pipeline.rerun_log.RerunLogger`, the same
+engine observer as ``reconstruct``) each keyframe's colour, depth and camera and every mesh update
+go to the Rerun viewer or an ``.rrd`` recording; :meth:`LiveReconstructor.finish` closes it.
 """
 
 from __future__ import annotations
@@ -30,10 +34,13 @@ from simplerecon.core.cache import LRUCache
 from simplerecon.core.image import DEFAULT_RESAMPLE
 from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
 from simplerecon.fusion import save_mesh_ply
+from simplerecon.fusion.meshing import save_mesh
 from simplerecon.model import DepthModel, MatchingFeatureCache
 from simplerecon.pipeline.config import LiveConfig
 from simplerecon.pipeline.engine import KeyframeInput, ReconstructionEngine, resize_input
 from simplerecon.pipeline.outputs import atomic_write_json
+from simplerecon.pipeline.report import scan_up
+from simplerecon.pipeline.rerun_log import RerunLogger, open_rerun
 
 __all__ = ["LiveFrameResult", "LiveReconstructor"]
 
@@ -64,21 +71,28 @@ class LiveReconstructor:
         config: :class:`~simplerecon.pipeline.config.LiveConfig` (fusion settings, device,
             ``mesh_every``, ``use_feature_cache``, ``color``); keyword arguments change single fields,
             with fusion settings flat (``voxel_size=``, ``max_depth=``, ``trunc_voxels=``, ``fuser=``).
+        name: the stream's name (the Rerun recording id).
     """
 
-    def __init__(self, model: DepthModel, config: LiveConfig | None = None, **settings: Any) -> None:
+    def __init__(
+        self, model: DepthModel, config: LiveConfig | None = None, name: str = "live", **settings: Any
+    ) -> None:
         self.config = LiveConfig.from_kwargs(config, **settings).validate()
         cfg = self.config
         self.model = model
         self.size = tuple(model.image_size)
         self.selector = KeyframeSelector(num_sources=model.config.num_sources)
         self.cache = MatchingFeatureCache(capacity=_KEEP_FRAMES) if cfg.use_feature_cache else None
-        self.engine = ReconstructionEngine(model, cfg.fusion, cfg.device, cfg.color, feature_cache=self.cache)
+        self.rerun: RerunLogger | None = open_rerun(cfg.rerun, cfg.rerun_save, name) if cfg.rerun_enabled else None
+        self.engine = ReconstructionEngine(
+            model, cfg.fusion, cfg.device, cfg.color, feature_cache=self.cache, observer=self.rerun
+        )
         self.fuser = self.engine.fuser
         self.mesh_every = int(cfg.mesh_every)
         self._inputs: LRUCache[KeyframeInput] = LRUCache(_KEEP_FRAMES)  # keyframes that can still be sources
         self.mesh: trimesh.Trimesh | None = None
         self.n_frames = self.n_keyframes = self.n_predicted = 0
+        self.keyframe_poses: list[np.ndarray] = []
 
     @property
     def depth_ms(self) -> list[float]:
@@ -120,6 +134,7 @@ class LiveReconstructor:
         if not is_kf:
             return out
         self.n_keyframes += 1
+        self.keyframe_poses.append(np.asarray(world_T_cam, np.float64))
         ref = resize_input(fid, image, K_33, world_T_cam, self.size, resample)
         srcs = [self._inputs[s] for s in sources if s in self._inputs]
         self._inputs.put(fid, ref)
@@ -145,11 +160,18 @@ class LiveReconstructor:
         }
 
     def finish(self, out_dir: str | os.PathLike | None = None) -> trimesh.Trimesh:
-        """Final mesh; with ``out_dir`` also writes ``mesh.ply`` and ``latency.json``."""
-        self.mesh = self.fuser.extract_mesh()
+        """Final mesh; with ``out_dir`` also writes ``mesh.ply``, the ``exports`` (``mesh.glb``) and
+        ``latency.json``. Closes the Rerun recording."""
+        try:
+            self.mesh = self.engine.extract_mesh()
+        finally:
+            if self.rerun is not None:
+                self.rerun.close()
         if out_dir is not None:
             out = Path(out_dir)
             out.mkdir(parents=True, exist_ok=True)
             save_mesh_ply(self.mesh, out / "mesh.ply")
+            for fmt in self.config.exports:
+                save_mesh(self.mesh, out / f"mesh.{fmt}", up=scan_up(np.asarray(self.keyframe_poses)))
             atomic_write_json(out / "latency.json", self.latency())
         return self.mesh

@@ -27,6 +27,7 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
 from simplerecon.core.errors import SimpleReconError, UserError
 from simplerecon.core.io import atomic_write_bytes
@@ -183,7 +184,8 @@ def _run_workers(paths: list[str], out_root: Path, weights, config: ReconstructC
     n = min(workers, len(paths))
     initargs = (None if weights is None else str(weights), devs, counter, n)
     with ctx.Pool(n, initializer=_worker_init, initargs=initargs) as pool:
-        return pool.map(_worker_task, jobs, chunksize=1)
+        it = pool.imap(_worker_task, jobs, chunksize=1)
+        return list(tqdm(it, total=len(jobs), desc="scans", unit="scan", disable=None if config.progress else True))
 
 
 def reconstruct_many(

@@ -7,10 +7,18 @@ for every keyframe and writes, under ``out_dir``:
 * ``depth/<frame>.png``: uint16 millimetres (0 = invalid) at the model's output resolution;
 * ``depth/<frame>.npz``: ``depth`` float32 [h, w] metres (NaN invalid), ``K`` [3, 3] (pixels, at
   the depth resolution), ``world_T_cam`` [4, 4] (camera-to-world), ``frame_id``, ``source_ids``;
-* ``mesh.ply`` (vertex colours with ``color``), ``points.ply`` with ``points``;
+* ``mesh.ply`` (vertex colours with ``color``), ``mesh.glb`` (the same, glTF binary for the web,
+  phones and Blender; ``exports``) and ``mesh.obj`` with ``exports=("glb", "obj")``; ``points.ply`` with ``points``;
+* ``report.html`` (``report``): a self-contained page with an interactive 3D viewer of the mesh (and the
+  GT mesh), the camera path and keyframes, depth / error / normal strips, metrics and latency plots
+  (:mod:`simplerecon.pipeline.report`);
 * ``depth.mp4`` with ``video`` (colourised depth, fixed scale);
 * ``scores.json`` when the scan has GT depth or a GT mesh (depth metrics, frame-averaged, and
   mesh metrics of the chosen protocol), plus ``summary.json`` (counts and timings) always.
+
+With ``rerun`` / ``rerun_save`` every fused keyframe (colour, depth, camera) and the mesh every
+``rerun_mesh_every`` keyframes go to the Rerun viewer or an ``.rrd`` recording
+(:mod:`simplerecon.pipeline.rerun_log`).
 
 Every file is written atomically. A depth ``.npz`` is the "done" marker of its frame: an
 interrupted run started again with the same ``out_dir`` skips those frames (still fusing them).
@@ -32,13 +40,14 @@ import numpy as np
 from tqdm import tqdm
 
 from simplerecon.core.cache import LRUCache
-from simplerecon.core.errors import FrameDroppedWarning, ScanError, UserError
+from simplerecon.core.errors import FrameDroppedWarning, ScanError, SimpleReconWarning, UserError
 from simplerecon.core.runtime import configure_threads  # noqa: F401  (re-exported here)
 from simplerecon.core.tables import format_table  # noqa: F401  (re-exported here)
 from simplerecon.data.scan import Scan
 from simplerecon.data.tuples import FrameTuple, make_tuples, read_tuples
 from simplerecon.evaluation import average_frames, depth_metrics, evaluate_mesh
 from simplerecon.fusion import fuse_point_cloud, save_mesh_ply, save_point_cloud_ply
+from simplerecon.fusion.meshing import save_mesh
 from simplerecon.model import DepthModel
 from simplerecon.pipeline.config import TUPLE_CHOICES, ReconstructConfig
 from simplerecon.pipeline.engine import KeyframeInput, ReconstructionEngine, latency_summary, model_input
@@ -51,6 +60,8 @@ from simplerecon.pipeline.outputs import (  # noqa: F401  (save_depth ... re-exp
     output_folder,
     save_depth,
 )
+from simplerecon.pipeline.report import pick_shown, scan_up, write_report
+from simplerecon.pipeline.rerun_log import RerunLogger, open_rerun
 from simplerecon.pipeline.weights import DEFAULT_WEIGHTS, default_weights_path, load_pipeline_model  # noqa: F401
 from simplerecon.viz import depth_to_rgb, write_video
 
@@ -176,6 +187,11 @@ class ReconstructResult:
     mesh_path: Path | None = None
     points_path: Path | None = None
     video_path: Path | None = None
+    glb_path: Path | None = None
+    obj_path: Path | None = None
+    report_path: Path | None = None
+    rerun_path: Path | None = None
+    keyframes: list[str] = field(default_factory=list)
     scores: dict[str, Any] | None = None
     mesh_vertices: int = 0
     mesh_faces: int = 0
@@ -228,6 +244,10 @@ class _Run:
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict)
     video_frames: list[np.ndarray] = field(default_factory=list)
     depth_scores: dict[str, dict[str, float]] = field(default_factory=dict)
+    shown: dict[str, dict[str, Any]] = field(default_factory=dict)  # depth of the report's keyframes
+    show_ids: frozenset = frozenset()
+    rerun: RerunLogger | None = None
+    n_fused: int = 0
 
     @property
     def depth_dir(self) -> Path:
@@ -260,15 +280,20 @@ class Reconstructor:
             raise ScanError(f"{scan.root}: scan {scan.name} has no GT depth to fuse (depth source gt)")
         with output_folder(out_dir) as out:
             run = self._start(scan, out)
-            bar = tqdm(run.plan, desc=scan.name, unit="frame", disable=not cfg.progress, dynamic_ncols=True)
-            for tup in bar:
-                self._keyframe(run, tup)
-                if cfg.progress and run.res.depth_times:
-                    bar.set_postfix(depth_fps=f"{len(run.res.depth_times) / sum(run.res.depth_times):.2f}")
-            bar.close()
-            if run.res.n_predicted + run.res.n_resumed == 0:
-                raise ScanError(f"{scan.root}: no frame of scan {scan.name} could be processed (see warnings)")
-            return self._finish(run, t_start)
+            try:
+                # disable=None: tqdm's own test, quiet when stderr is not a terminal
+                bar = tqdm(run.plan, desc=scan.name, unit="frame", disable=None if cfg.progress else True)
+                for tup in bar:
+                    self._keyframe(run, tup)
+                    if cfg.progress and run.res.depth_times:
+                        bar.set_postfix(depth_fps=f"{len(run.res.depth_times) / sum(run.res.depth_times):.2f}")
+                bar.close()
+                if run.res.n_predicted + run.res.n_resumed == 0:
+                    raise ScanError(f"{scan.root}: no frame of scan {scan.name} could be processed (see warnings)")
+                return self._finish(run, t_start)
+            finally:
+                if run.rerun is not None:
+                    run.rerun.close()
 
     def _start(self, scan: Scan, out: Path) -> _Run:
         cfg = self.config
@@ -280,7 +305,10 @@ class Reconstructor:
                 f"{scan.root}: scan {scan.name} gives no keyframe with source frames "
                 f"({len(scan)} frames; is the camera moving?)"
             )
-        engine = ReconstructionEngine(self.model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average)
+        rerun = None
+        if cfg.rerun_enabled:
+            rerun = open_rerun(cfg.rerun, cfg.rerun_save, scan.name, up=scan_up(scan.poses()))
+        engine = ReconstructionEngine(self.model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average, observer=rerun)
         res = ReconstructResult(
             scan.name,
             out,
@@ -291,7 +319,11 @@ class Reconstructor:
             trunc_voxels=cfg.fusion.trunc_voxels,
         )
         res.skipped = [(fid, reason) for fid, reason in scan.dropped]
-        return _Run(scan, out, plan, engine, _InputCache(scan, self.input_size), res)
+        res.keyframes = [t.ref for t in plan]
+        res.rerun_path = None if rerun is None else rerun.path
+        run = _Run(scan, out, plan, engine, _InputCache(scan, self.input_size), res, rerun=rerun)
+        run.show_ids = frozenset(pick_shown(res.keyframes, 4)) if cfg.report else frozenset()
+        return run
 
     def _keyframe(self, run: _Run, tup: FrameTuple) -> None:
         """Depth (GT, resumed or predicted) for one keyframe, then fusion, scoring and what is kept."""
@@ -299,10 +331,13 @@ class Reconstructor:
         rec = self._depth(run, tup, frame)
         if rec is None:
             return
-        ref = run.inputs.get(tup.ref) if cfg.color else None
+        ref = run.inputs.get(tup.ref) if (cfg.color or run.rerun is not None) else None
         image = ref.image if ref is not None else None
         kf = run.engine.fuse(tup.ref, rec["depth"], rec["K"], rec["world_T_cam"], image)
         run.res.fusion_times.append(kf.fusion_ms / 1000)
+        self._observe(run, kf, rec, image)
+        if tup.ref in run.show_ids:
+            run.shown[tup.ref] = rec
         if cfg.evaluate and run.scan.has_depth:
             try:
                 gt, _ = frame.load_depth(in_color=True)  # pixel for pixel with the prediction
@@ -313,6 +348,28 @@ class Reconstructor:
             run.video_frames.append(depth_to_rgb(rec["depth"], 0.0, DEPTH_VMAX))
         if cfg.keep_predictions or cfg.points:
             run.predictions[tup.ref] = rec if kf.color is None else dict(rec, color=kf.color)
+
+    def _observe(self, run: _Run, kf, rec: dict[str, Any], image) -> None:
+        """The live view: the fused keyframe, and the mesh every ``rerun_mesh_every`` keyframes."""
+        run.n_fused += 1
+        if run.rerun is None:
+            return
+        kf.depth_ms = rec.get("depth_ms")
+        run.engine.notify(kf, image)
+        every = self.config.rerun_mesh_every
+        if every > 0 and run.n_fused % every == 0:
+            run.engine.extract_mesh()
+
+    def _report(self, run: _Run, mesh) -> None:
+        """``report.html``; a report that cannot be made is a warning, not the loss of the run's outputs."""
+        cfg, res = self.config, run.res
+        preds = run.predictions if cfg.keep_predictions and run.predictions else run.shown
+        try:
+            write_report(run.scan, res, res.report_path, predictions=preds, mesh=mesh, max_faces=cfg.report_max_faces)
+        except Exception as e:  # noqa: BLE001  (the depth maps and meshes are written; keep them)
+            res.report_path = None
+            msg = f"scan {run.scan.name}: {run.out / 'report.html'} not written: {type(e).__name__}: {e}"
+            warnings.warn(msg, SimpleReconWarning, stacklevel=2)
 
     def _depth(self, run: _Run, tup: FrameTuple, frame) -> dict[str, Any] | None:
         """``{"depth", "K", "world_T_cam"}`` of a keyframe, or None (recorded as skipped)."""
@@ -341,14 +398,19 @@ class Reconstructor:
         source_ids = [s.frame_id for s in sources]
         save_depth(run.depth_dir, tup.ref, depth, K, frame.world_T_cam, source_ids, cfg.flip_average)
         res.n_predicted += 1
-        return {"depth": depth, "K": K, "world_T_cam": frame.world_T_cam}
+        return {"depth": depth, "K": K, "world_T_cam": frame.world_T_cam, "depth_ms": ms}
 
     def _finish(self, run: _Run, t_start: float) -> ReconstructResult:
         """Mesh, optional points and video, scores and ``summary.json``."""
         cfg, res, out = self.config, run.res, run.out
-        mesh = run.engine.fuser.extract_mesh(single_walled=True)
+        mesh = run.engine.extract_mesh(single_walled=True)
         res.mesh_vertices, res.mesh_faces = len(mesh.vertices), len(mesh.faces)
         res.mesh_path = save_mesh_ply(mesh, out / "mesh.ply")
+        up = scan_up(run.scan.poses())
+        if "glb" in cfg.exports:
+            res.glb_path = save_mesh(mesh, out / "mesh.glb", up=up)
+        if "obj" in cfg.exports:
+            res.obj_path = save_mesh(mesh, out / "mesh.obj")
         if cfg.points:
             res.points_path = _write_points(run.predictions, out / "points.ply", cfg.fusion.max_depth)
         if cfg.video and run.video_frames:
@@ -357,7 +419,11 @@ class Reconstructor:
             res.scores = _scores(run.scan, mesh, run.depth_scores, cfg.mesh_eval_points, cfg.mesh_protocol)
             atomic_write_json(out / "scores.json", res.scores)
         res.total_time = time.perf_counter() - t_start
+        if cfg.report:
+            res.report_path = out / "report.html"
         atomic_write_json(out / "summary.json", res.to_json())
+        if cfg.report:
+            self._report(run, mesh)
         if cfg.keep_predictions:
             res.predictions = run.predictions
         return res

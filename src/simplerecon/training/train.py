@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,6 +43,7 @@ from simplerecon.training.module import (
 
 __all__ = [
     "make_trainer",
+    "progress_bar_enabled",
     "train",
     "TrainingStopped",
     "validate",
@@ -60,6 +62,17 @@ def resolve_precision(cfg: TrainConfig) -> str:
         return cfg.precision
     use_gpu = cfg.accelerator in ("gpu", "cuda") or (cfg.accelerator == "auto" and torch.cuda.is_available())
     return "16-mixed" if use_gpu else "32-true"
+
+
+def progress_bar_enabled() -> bool:
+    """Lightning's progress bar: on when stderr is a terminal; ``SIMPLERECON_PROGRESS=1`` forces it on
+    (logs of a cluster job), ``SIMPLERECON_PROGRESS=0`` off (``simplerecon train --quiet``)."""
+    env = os.environ.get("SIMPLERECON_PROGRESS", "").strip().lower()
+    if env in ("0", "false", "no", "off"):
+        return False
+    if env:
+        return True
+    return bool(sys.stderr is not None and sys.stderr.isatty())
 
 
 def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: bool = True, **overrides: Any):
@@ -82,7 +95,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         check_val_every_n_epoch=None,
         limit_val_batches=cfg.val_batches if has_val else 0,
         num_sanity_val_steps=0,
-        enable_progress_bar=bool(os.environ.get("SIMPLERECON_PROGRESS", "")),
+        enable_progress_bar=progress_bar_enabled(),
         enable_model_summary=False,
         default_root_dir=str(run),
         benchmark=torch.cuda.is_available(),

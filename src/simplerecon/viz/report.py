@@ -1,6 +1,7 @@
-"""A self-contained HTML report: headings, text, tables and images embedded as base64 PNG.
+"""A self-contained HTML report: headings, text, tables, images embedded as base64 PNG, inline SVG
+plots and the interactive mesh viewer (:mod:`simplerecon.viz.viewer`, its script inlined).
 
-One file, no external assets, so it can be mailed or opened from any folder. Written
+One file, no external assets and no network, so it can be mailed or opened from any folder. Written
 atomically (temporary file in the same folder, then ``os.replace``).
 """
 
@@ -18,6 +19,7 @@ import numpy as np
 from PIL import Image
 
 from simplerecon.core.io import atomic_write_bytes  # re-exported (public name of this module, in __all__)
+from simplerecon.viz.viewer import viewer_html
 
 __all__ = ["HtmlReport", "png_bytes", "save_png", "atomic_write_bytes"]
 
@@ -26,10 +28,14 @@ body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;mar
 h1{font-size:1.6em} h2{font-size:1.25em;margin-top:1.6em;border-bottom:1px solid #ddd}
 table{border-collapse:collapse;margin:8px 0} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
-.row{display:flex;flex-wrap:wrap;gap:10px;align-items:flex-start}
+.row{display:flex;flex-wrap:wrap;gap:10px;align-items:flex-start} .row.strip{flex-wrap:nowrap;overflow-x:auto}
 figure{margin:0} figcaption{font-size:.85em;color:#555}
 img{image-rendering:auto;border:1px solid #ddd}
 pre{background:#f7f7f7;padding:6px}
+.sr-viewer{display:block;border:1px solid #ccc;background:#f5f5f7;touch-action:none;cursor:grab}
+.sr-viewer-controls{display:flex;flex-wrap:wrap;gap:14px;margin:6px 0;font-size:.9em}
+.sr-viewer-help,.sr-viewer-note{font-size:.85em;color:#555;margin:2px 0}.sr-viewer-error{color:#b00}
+.summary td{text-align:left} .summary td:first-child{font-weight:600}
 """
 
 
@@ -92,8 +98,11 @@ class HtmlReport:
         self._parts.append(f"<table><tr>{head}</tr>{body}</table>")
         return self
 
-    def images(self, items: Sequence[tuple[str, np.ndarray]], width: int | None = None) -> HtmlReport:
-        """A row of captioned images (uint8 arrays), embedded as base64 PNG."""
+    def images(
+        self, items: Sequence[tuple[str, np.ndarray]], width: int | None = None, strip: bool = False
+    ) -> HtmlReport:
+        """A row of captioned images (uint8 arrays), embedded as base64 PNG; ``strip``: one line that
+        scrolls sideways on narrow screens instead of wrapping."""
         figs = []
         for caption, img in items:
             b64 = base64.b64encode(png_bytes(img)).decode("ascii")
@@ -102,8 +111,18 @@ class HtmlReport:
                 f'<figure><img alt="{html.escape(caption)}"{wattr} src="data:image/png;base64,{b64}">'
                 f"<figcaption>{html.escape(caption)}</figcaption></figure>"
             )
-        self._parts.append('<div class="row">' + "".join(figs) + "</div>")
+        cls = "row strip" if strip else "row"
+        self._parts.append(f'<div class="{cls}">' + "".join(figs) + "</div>")
         return self
+
+    def raw(self, fragment: str) -> HtmlReport:
+        """An HTML fragment as is (trusted: made by this package, e.g. an SVG plot or the viewer)."""
+        self._parts.append(fragment)
+        return self
+
+    def viewer(self, meshes, trajectory=None, frustums=None, up=None, height: int = 560) -> HtmlReport:
+        """The interactive mesh viewer (:func:`simplerecon.viz.viewer.viewer_html` arguments)."""
+        return self.raw(viewer_html(meshes, trajectory, frustums, up, height))
 
     def link(self, href: str, text: str) -> HtmlReport:
         """A paragraph with a link to ``href`` (e.g. a file next to the report)."""
@@ -115,6 +134,7 @@ class HtmlReport:
         t = html.escape(self.title)
         return (
             f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{t}</title>'
+            '<meta name="viewport" content="width=device-width,initial-scale=1">'
             f"<style>{_CSS}</style></head><body><h1>{t}</h1>\n" + "\n".join(self._parts) + "\n</body></html>\n"
         )
 
