@@ -210,3 +210,80 @@ def test_undistortion_matches_opencv_for_every_model(model, params):
     assert (
         inside.mean() > 0.8 and np.median(diff) <= 1 and np.percentile(diff, 95) <= 8
     )  # sharp edges: bilinear rounding
+
+
+def _write_tum(scan, folder, k_txt=True):
+    (folder / "rgb").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    t0 = 1305031102.0
+    rgb, depth, gt = ["# color images", "# file: 'x.bag'", "# timestamp filename"], ["# depth maps"], ["# ground truth"]
+    for i, f in enumerate(scan.frames[:8]):
+        t = t0 + i / 30
+        Image.open(f.color_path).convert("RGB").save(folder / "rgb" / f"{t:.6f}.png")
+        d = f.load_depth()[0]
+        mm5000 = np.where(np.isfinite(d), np.round(d * 5000), 0).astype(np.uint16)
+        Image.fromarray(mm5000).save(folder / "depth" / f"{t + 0.007:.6f}.png")
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth.append(f"{t + 0.007:.6f} depth/{t + 0.007:.6f}.png")
+        T = np.asarray(f.world_T_cam)
+        qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+        gt.append(f"{t:.6f} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {qx:.12f} {qy:.12f} {qz:.12f} {qw:.12f}")
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
+        (folder / name).write_text("\n".join(lines) + "\n")
+    if k_txt:
+        K = scan.frames[0].K
+        (folder / "K.txt").write_text(" ".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])) + "\n")
+    return folder
+
+
+def test_tum_associates_timestamps_and_reads_depth_at_5000(reference, tmp_path):
+    scan = load_scan(_write_tum(reference, tmp_path / "rgbd_dataset_freiburg3_synth"))
+    assert scan.format == "tum" and len(scan) == 8
+    for a, b in zip(reference.frames[:8], scan.frames):
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-6)
+        np.testing.assert_allclose(b.K, a.K, atol=1e-9)
+        np.testing.assert_array_equal(model_input(b, SIZE).image, model_input(a, SIZE).image)
+        np.testing.assert_allclose(b.load_depth()[0], a.load_depth()[0], atol=1e-4, equal_nan=True)
+
+
+def test_tum_uses_the_published_camera_of_the_recording(reference, tmp_path):
+    scan = load_scan(_write_tum(reference, tmp_path / "rgbd_dataset_freiburg1_desk", k_txt=False))
+    f = scan.frames[0]
+    np.testing.assert_allclose([f.K[0, 0], f.K[1, 1], f.K[0, 2], f.K[1, 2]], [517.3, 516.5, 318.6, 255.3])
+    assert f.K_size == (640, 480) and f.distortion == Distortion("OPENCV5", (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
+
+
+def test_tum_pose_between_two_ground_truth_samples_is_interpolated():
+    from simplerecon.data.formats.tum import _interpolated_poses
+
+    r0, r1 = Rotation.from_euler("z", 0.0), Rotation.from_euler("z", 0.2)
+    gt = np.array([[10.0, 0, 0, 0, *r0.as_quat()], [10.02, 1.0, 2.0, 0, *r1.as_quat()]])
+    T = _interpolated_poses(np.array([10.005, 10.5]), gt)
+    np.testing.assert_allclose(T[0][:3, 3], [0.25, 0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_matrix(T[0][:3, :3]).as_euler("xyz")[2], 0.05, atol=1e-9)
+    assert T[1] is None  # no ground truth within 0.05 s: no pose
+
+
+def test_replica_layout_with_its_depth_scale(reference, tmp_path):
+    root = tmp_path / "Replica"
+    scene = root / "room0"
+    (scene / "results").mkdir(parents=True)
+    K, (w, h) = reference.frames[0].K, reference.frames[0].K_size
+    cam = {"w": w, "h": h, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "scale": 6553.5}
+    (root / "cam_params.json").write_text(json.dumps({"camera": cam}))
+    traj = []
+    for i, f in enumerate(reference.frames[:8]):
+        shutil.copy(f.color_path, scene / "results" / f"frame{i:06d}.jpg")
+        d = f.load_depth()[0]
+        Image.fromarray(np.where(np.isfinite(d), np.round(d * 6553.5), 0).astype(np.uint16)).save(
+            scene / "results" / f"depth{i:06d}.png"
+        )
+        traj.append(" ".join(f"{v:.12e}" for v in np.asarray(f.world_T_cam).ravel()))
+    (scene / "traj.txt").write_text("\n".join(traj) + "\n")
+    scan = load_scan(scene)
+    assert scan.format == "replica" and len(scan) == 8
+    for a, b in zip(reference.frames[:8], scan.frames):
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-9)
+        np.testing.assert_allclose(b.K, a.K, atol=1e-9)
+        np.testing.assert_array_equal(model_input(b, SIZE).image, model_input(a, SIZE).image)
+        np.testing.assert_allclose(b.load_depth()[0], a.load_depth()[0], atol=1e-4, equal_nan=True)

@@ -8,6 +8,8 @@ sensreader ``color/ depth/ pose/ intrinsic/`` (ScanNet SensReader export)
 7scenes    ``frame-XXXXXX.color.png|.pose.txt|.depth[.proj].png`` (a ``seq-XX`` folder)
 nerfstudio ``transforms.json`` (+ ``images/``, optional depth), OpenGL camera-to-world poses
 colmap     ``images/`` + ``sparse/0/cameras|images|points3D.txt|.bin`` (text or binary model)
+tum        ``rgb.txt`` + ``depth.txt`` + ``groundtruth.txt`` (TUM RGB-D benchmark)
+replica    ``results/frame*.jpg|depth*.png`` + ``traj.txt`` (NICE-SLAM / iMAP Replica)
 generic    ``images/`` + ``K.txt`` + ``poses/`` or ``poses.txt`` (+ optional ``depth/``)
 ========== ===================================================================
 
@@ -24,8 +26,10 @@ from pathlib import Path
 from simplerecon.data.formats.colmap import is_colmap, read_colmap
 from simplerecon.data.formats.generic import is_generic, read_generic
 from simplerecon.data.formats.nerfstudio import is_nerfstudio, read_nerfstudio
+from simplerecon.data.formats.replica import is_replica, read_replica
 from simplerecon.data.formats.scannet import is_scannet, is_sensreader, read_scannet, read_sensreader
 from simplerecon.data.formats.sevenscenes import is_sevenscenes, read_sevenscenes
+from simplerecon.data.formats.tum import is_tum, read_tum
 from simplerecon.data.scan import Scan, ScanError
 
 __all__ = ["load_scan", "list_scans", "detect_format", "FORMATS"]
@@ -37,6 +41,8 @@ FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], Scan]]] = {
     "7scenes": (is_sevenscenes, read_sevenscenes),
     "nerfstudio": (is_nerfstudio, read_nerfstudio),
     "colmap": (is_colmap, read_colmap),
+    "tum": (is_tum, read_tum),
+    "replica": (is_replica, read_replica),
     "generic": (is_generic, read_generic),
 }
 
@@ -102,7 +108,8 @@ def load_scan(path: str | os.PathLike, format: str = "auto") -> Scan:
                 raise ScanError(f"{p}: is a dataset root holding {len(scans)} scans (e.g. {eg}); pass one scan folder")
             raise ScanError(
                 f"{p}: unknown scan layout; expected ScanNet (sensor_data/), SensReader (color/, pose/), "
-                f"7-Scenes (frame-XXXXXX.color.png), nerfstudio (transforms.json), COLMAP (images/ + sparse/) or "
+                f"7-Scenes (frame-XXXXXX.color.png), nerfstudio (transforms.json), COLMAP (images/ + sparse/), TUM RGB-D (rgb.txt + "
+                f"groundtruth.txt), Replica (results/ + traj.txt) or "
                 f"generic (images/ + K.txt + poses) - see docs/formats.md"
             )
     elif format in FORMATS:
