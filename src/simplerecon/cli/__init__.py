@@ -27,6 +27,7 @@ __all__ = ["COMMANDS", "UserError", "build_parser", "main"]
 # name -> module; order is the order of ``--help``.
 COMMANDS: dict[str, str] = {
     "demo": "simplerecon.cli.demo",
+    "info": "simplerecon.cli.info",
     "reconstruct": "simplerecon.cli.reconstruct",
     "live": "simplerecon.cli.live",
     "synth": "simplerecon.cli.synth",

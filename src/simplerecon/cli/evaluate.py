@@ -38,6 +38,7 @@ import logging
 import math
 from pathlib import Path
 
+from simplerecon.cli.options import add_format_option
 from simplerecon.core.errors import UserError
 from simplerecon.core.io import atomic_write_text
 from simplerecon.core.tables import format_table
@@ -76,7 +77,7 @@ def add_parser(subparsers) -> None:
         type=Path,
         help="scan folder or dataset root (repeatable, pairs with --pred)",
     )
-    d.add_argument("--format", default="auto", help="scan format (default: auto)")
+    add_format_option(d)
     d.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     d.set_defaults(func=run)
 
@@ -117,7 +118,7 @@ def add_parser(subparsers) -> None:
     m.add_argument(
         "--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)"
     )
-    m.add_argument("--format", default="auto", help="scan format (default: auto)")
+    add_format_option(m)
     m.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     m.set_defaults(func=run)
 

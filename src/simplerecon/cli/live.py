@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from simplerecon.cli.options import (
     add_export_option,
+    add_format_option,
     add_fusion_options,
     add_model_options,
     add_quiet_option,
@@ -43,6 +44,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help=f"update the mesh every N keyframes ({d.mesh_every})",
     )
     add_model_options(p, devices="cpu | cuda")
+    add_format_option(p)
     add_fusion_options(p, d.fusion)
     p.add_argument("--no-feature-cache", action="store_true", help="recompute matching features (for comparison)")
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
@@ -69,6 +71,7 @@ def config_from_args(args: argparse.Namespace) -> LiveConfig:
 
 def run(args: argparse.Namespace) -> int:
     # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
+    from simplerecon.data.checks import warn_conventions
     from simplerecon.data.formats import load_scan
     from simplerecon.pipeline.live import LiveReconstructor
     from simplerecon.pipeline.outputs import depth_file_stem, output_folder
@@ -77,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     prepare_cpu(args.threads)
-    scan = drop_bad_poses(load_scan(args.scan))
+    scan = drop_bad_poses(load_scan(args.scan, format=args.format))
+    warn_conventions(scan)  # before any network work
     model = load_pipeline_model(args.weights, args.device)
     with output_folder(args.out or Path("outputs") / "live" / depth_file_stem(scan.name)) as out:
         live = LiveReconstructor(model, cfg, name=scan.name)

@@ -83,6 +83,21 @@ def export_formats(args: argparse.Namespace, default: tuple[str, ...]) -> tuple[
     return tuple(dict.fromkeys([*default, *extra]))
 
 
+#: Capture formats ``load_scan`` reads (a light copy of ``simplerecon.data.formats.FORMATS``' keys, for
+#: --help without importing the readers; a test checks they agree).
+SCAN_FORMATS = ("auto", "scannet", "sensreader", "7scenes", "nerfstudio", "colmap", "tum", "replica", "generic")
+
+
+def add_format_option(p: argparse.ArgumentParser) -> None:
+    """``--format``: the capture format (default: detected from the files)."""
+    p.add_argument(
+        "--format",
+        default="auto",
+        choices=SCAN_FORMATS,
+        help="capture format of SCAN (default auto: detected from the files)",
+    )
+
+
 def add_model_options(p: argparse.ArgumentParser, devices: str = "cpu | cuda | cuda:N") -> None:
     """``--weights``, ``--device``, ``--threads``."""
     p.add_argument(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from simplerecon.cli.options import (
     add_export_option,
+    add_format_option,
     add_fusion_options,
     add_model_options,
     add_quiet_option,
@@ -39,6 +40,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folder, dataset root, or .txt list of scans")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_model_options(p)
+    add_format_option(p)
     p.add_argument(
         "--tuples",
         default=d.tuples,
@@ -103,6 +105,7 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     """The :class:`ReconstructConfig` the flags describe (validated)."""
     return ReconstructConfig(
         tuples=args.tuples,
+        scan_format=args.format,
         fusion=fusion_config(args),
         device=args.device,
         color=args.color,
@@ -147,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         p = Path(cfg.rerun_save)  # one recording per scan
         cfg = cfg.replace(rerun_save=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
-        scan = load_scan(scans[0])
+        scan = load_scan(scans[0], format=cfg.scan_format)
         res = Reconstructor(load_pipeline_model(args.weights, args.device), cfg).run(scan, args.out)
         print(format_table([res.summary_row()]))
         _print_outputs(res)

@@ -7,6 +7,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from simplerecon.cli.options import add_format_option
 from simplerecon.core.errors import FrameDroppedWarning, UserError
 
 TYPES = ("default", "dense", "offline", "dense_offline", "train")
@@ -24,7 +25,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("scan", metavar="SCAN", help="scan folder (ScanNet, SensReader, 7-Scenes, generic) or dataset root")
     p.add_argument("--type", dest="kind", choices=TYPES, default="default", help="tuple type (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE", help="tuple file to write")
-    p.add_argument("--format", default="auto", help="scan layout (default: detect)")
+    add_format_option(p)
     p.add_argument("--num-sources", type=int, default=7, help="source frames per tuple (default: %(default)s)")
     p.add_argument(
         "--seed", type=int, default=42, help="seed for filling short tuples / shuffling (default: %(default)s)"

@@ -53,6 +53,7 @@ class ReconstructConfig:
 
     Attributes:
         tuples: one of :data:`TUPLE_CHOICES` (chosen from the poses) or the path of a tuple file.
+        scan_format: capture format of the scans ("auto": detected; see ``simplerecon.data.formats.FORMATS``).
         fusion: TSDF settings (voxel size, max depth, truncation, backend).
         device: torch device of the fuser ("cpu", "cuda"); the model stays on its own device.
         color: fuse colour and write a coloured mesh.
@@ -76,6 +77,7 @@ class ReconstructConfig:
     """
 
     tuples: str = "default"
+    scan_format: str = "auto"
     fusion: FusionConfig = field(default_factory=FusionConfig)
     device: str = "cpu"
     color: bool = False

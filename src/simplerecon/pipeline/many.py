@@ -128,7 +128,7 @@ def _run_one(scan_path: str, out_root: str, model: DepthModel, config: Reconstru
     """Reconstruct one scan; returns its summary row (an ``error`` entry instead of raising)."""
     name = Path(scan_path).name
     try:
-        scan = load_scan(scan_path)
+        scan = load_scan(scan_path, format=config.scan_format)
         name = scan.name
         res = Reconstructor(model, config).run(scan, scan_out_dir(Path(out_root), scan.name))
         return res.summary_row()

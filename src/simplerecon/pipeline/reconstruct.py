@@ -43,6 +43,7 @@ from simplerecon.core.cache import LRUCache
 from simplerecon.core.errors import FrameDroppedWarning, ScanError, SimpleReconWarning, UserError
 from simplerecon.core.runtime import configure_threads  # noqa: F401  (re-exported here)
 from simplerecon.core.tables import format_table  # noqa: F401  (re-exported here)
+from simplerecon.data.checks import warn_conventions
 from simplerecon.data.scan import Scan
 from simplerecon.data.tuples import FrameTuple, make_tuples, read_tuples
 from simplerecon.evaluation import average_frames, depth_metrics, evaluate_mesh
@@ -299,6 +300,7 @@ class Reconstructor:
         cfg = self.config
         (out / "depth").mkdir(exist_ok=True)
         drop_bad_poses(scan)
+        warn_conventions(scan)  # before any network work
         plan = plan_tuples(scan, cfg.tuples, num_sources=self.model.config.num_sources)
         if not plan:
             raise ScanError(
