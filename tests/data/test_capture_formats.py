@@ -9,6 +9,7 @@ import json
 import shutil
 import struct
 import warnings
+import zlib
 
 import numpy as np
 import pytest
@@ -287,3 +288,45 @@ def test_replica_layout_with_its_depth_scale(reference, tmp_path):
         np.testing.assert_allclose(b.K, a.K, atol=1e-9)
         np.testing.assert_array_equal(model_input(b, SIZE).image, model_input(a, SIZE).image)
         np.testing.assert_allclose(b.load_depth()[0], a.load_depth()[0], atol=1e-4, equal_nan=True)
+
+
+def _write_sens(scan, path, lost=()):
+    """A ScanNet .sens stream (version 4, JPEG colour, zlib depth) as ScanNet's SensReader documents it."""
+    f0 = scan.frames[0]
+    w, h = f0.K_size
+    K4 = np.eye(4)
+    K4[:3, :3] = f0.K
+    head = struct.pack("<I", 4) + struct.pack("<Q", 6) + b"kinect"
+    head += struct.pack("<64f", *K4.ravel(), *np.eye(4).ravel(), *K4.ravel(), *np.eye(4).ravel())
+    head += struct.pack("<ii", 2, 1) + struct.pack("<IIII", w, h, w, h) + struct.pack("<f", 1000.0)
+    frames = scan.frames[:8]
+    body = b""
+    for i, f in enumerate(frames):
+        pose = np.full((4, 4), -np.inf) if i in lost else np.asarray(f.world_T_cam)
+        color = f.color_path.read_bytes()  # the scan's JPEG as it is
+        d = np.asarray(Image.open(f.depth_path), dtype="<u2")
+        depth = zlib.compress(d.tobytes())
+        body += struct.pack("<16f", *pose.ravel()) + struct.pack("<QQQQ", i, i, len(color), len(depth)) + color + depth
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(head + struct.pack("<Q", len(frames)) + body)
+    return path.parent
+
+
+def test_sens_stream_gives_the_network_what_the_export_gives(reference, tmp_path):
+    folder = _write_sens(reference, tmp_path / "scene0001_00" / "scene0001_00.sens")
+    assert detect_format(folder) == "sens"
+    scan = load_scan(folder)
+    assert scan.format == "sens" and len(scan) == 8
+    for a, b in zip(reference.frames[:8], scan.frames):
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-6)  # float32 in the stream
+        np.testing.assert_allclose(b.K, a.K, atol=1e-4)
+        np.testing.assert_array_equal(model_input(b, SIZE).image, model_input(a, SIZE).image)
+        np.testing.assert_array_equal(b.load_depth()[0], a.load_depth()[0])
+
+
+def test_sens_lost_tracking_frames_are_dropped(reference, tmp_path):
+    folder = _write_sens(reference, tmp_path / "scene0002_00" / "scene0002_00.sens", lost=(3,))
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        scan = load_scan(folder)
+    assert len(scan) == 7 and [fid for fid, _ in scan.dropped] == ["3"]

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from simplerecon.core.errors import ScanError, UserError
-from simplerecon.core.io import atomic_path
+from simplerecon.core.io import EmbeddedImage, atomic_path
 
 __all__ = [
     "Size",
@@ -93,12 +94,14 @@ def read_depth_raw(path: str | os.PathLike, depth_scale: float | None = None) ->
     With ``depth_scale`` (raw units per metre) the array type is also checked with
     :func:`check_depth_raw` (an 8-bit PNG is refused).
     """
-    path = Path(path)
+    path = path if isinstance(path, EmbeddedImage) else Path(path)
     try:
-        if path.suffix == ".npy":
+        if isinstance(path, EmbeddedImage) and path.codec != "encoded":
+            arr = _decode_ushort(path)
+        elif path.suffix == ".npy":
             arr = np.load(path)
         else:
-            with Image.open(path) as im:
+            with Image.open(path.open() if isinstance(path, EmbeddedImage) else path) as im:
                 im.load()
                 arr = np.asarray(im)
     except FileNotFoundError:
@@ -113,6 +116,20 @@ def read_depth_raw(path: str | os.PathLike, depth_scale: float | None = None) ->
     if depth_scale is not None:
         check_depth_raw(arr, path, depth_scale)
     return arr
+
+
+def _decode_ushort(src: EmbeddedImage) -> np.ndarray:
+    """uint16 [H, W] of a zlib-compressed or raw embedded depth image."""
+    data = src.read_bytes()
+    if src.codec == "zlib_ushort":
+        data = zlib.decompress(data)
+    elif src.codec != "raw_ushort":
+        raise ValueError(f"unknown depth codec {src.codec!r}")
+    h, w = src.shape
+    arr = np.frombuffer(data, dtype="<u2")
+    if arr.size != h * w:
+        raise ValueError(f"{arr.size} depth values for a {w}x{h} image")
+    return arr.reshape(h, w).copy()
 
 
 #: An integer depth image must be able to hold at least this depth (metres) at its depth scale.

@@ -27,8 +27,10 @@ writer's temporary file is never touched.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
+import io
 import json
 import logging
 import os
@@ -49,6 +51,7 @@ __all__ = [
     "temp_path_for",
     "is_stale_temp_file",
     "remove_stale_temp_files",
+    "EmbeddedImage",
 ]
 
 log = logging.getLogger(__name__)
@@ -260,3 +263,53 @@ def atomic_write_json(
 ) -> Path:
     """Write ``obj`` as JSON (``json.dumps(obj, indent=indent, **dumps_kwargs)`` plus a final newline) atomically."""
     return atomic_write_text(path, json.dumps(obj, indent=indent, **dumps_kwargs) + "\n", fsync=fsync)
+
+
+@dataclasses.dataclass(frozen=True)
+class EmbeddedImage:
+    """An image stored inside a larger file (a frame of a ScanNet ``.sens`` stream), read on demand.
+
+    Stands where a frame's ``color_path`` / ``depth_path`` would be: image readers open it with
+    :meth:`open`. ``codec``: "encoded" (a PNG/JPEG byte string), "zlib_ushort" or "raw_ushort" (uint16
+    [H, W] of ``shape``, zlib-compressed or not).
+    """
+
+    file: Path
+    offset: int
+    size: int
+    codec: str = "encoded"
+    shape: tuple[int, int] | None = None
+    label: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"{self.file.name}#{self.label}"
+
+    @property
+    def suffix(self) -> str:
+        return ""
+
+    @property
+    def parent(self) -> Path:
+        return self.file.parent
+
+    @property
+    def cache_key(self) -> str:
+        """A string naming exactly these bytes (for caches keyed on file names)."""
+        return f"{self.file.resolve()}@{self.offset}+{self.size}"
+
+    def read_bytes(self) -> bytes:
+        """The stored bytes (not decoded)."""
+        with open(self.file, "rb") as f:
+            f.seek(self.offset)
+            data = f.read(self.size)
+        if len(data) != self.size:
+            raise OSError(f"{self}: file ends {self.size - len(data)} bytes early")
+        return data
+
+    def open(self) -> io.BytesIO:
+        """A file object of the encoded image (``codec`` "encoded")."""
+        return io.BytesIO(self.read_bytes())
+
+    def __str__(self) -> str:
+        return f"{self.file}#{self.label}" if self.label else f"{self.file}@{self.offset}"

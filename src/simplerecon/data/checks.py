@@ -21,6 +21,7 @@ from PIL import Image
 
 from simplerecon.core.errors import ScanError, SimpleReconWarning
 from simplerecon.core.geometry import invert_pose
+from simplerecon.core.io import EmbeddedImage
 from simplerecon.data.scan import Frame, Scan
 
 __all__ = ["check_conventions", "warn_conventions", "median_baseline", "READINGS"]
@@ -145,7 +146,7 @@ def _image_findings(scan: Scan) -> list[str]:
     f = scan.frames[0]
     out = []
     try:
-        with Image.open(f.color_path) as im:
+        with Image.open(f.color_path.open() if isinstance(f.color_path, EmbeddedImage) else f.color_path) as im:
             orientation = im.getexif().get(0x0112, 1)
             native = im.size
     except OSError:

@@ -34,6 +34,7 @@ from simplerecon.core.image import (
     resize_color,
     resize_nearest,
 )
+from simplerecon.core.io import EmbeddedImage
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +164,7 @@ def warn_implausible_depth(path: Path, raw: np.ndarray, depth_scale: float) -> N
     ``depth_scale`` (:func:`~simplerecon.core.image.implausible_depth_values`), with the likely
     scale; once per folder, since the files of a folder share their units."""
     problem = implausible_depth_values(raw, depth_scale)
-    folder = str(Path(path).parent)
+    folder = str(path.parent if hasattr(path, "parent") else Path(path).parent)
     if problem is None or folder in _DEPTH_WARNED:
         return
     _DEPTH_WARNED.add(folder)
@@ -246,7 +247,7 @@ def read_text_file(path: Path, what: str) -> str:
 def read_color(path: Path) -> np.ndarray:
     """Read an image file as uint8 RGB [H, W, 3]; :class:`ScanError` naming the file if unreadable."""
     try:
-        with Image.open(path) as im:
+        with Image.open(path.open() if isinstance(path, EmbeddedImage) else path) as im:
             im.load()
             return np.asarray(im.convert("RGB"))
     except FileNotFoundError:
@@ -324,6 +325,11 @@ def read_intrinsics_file(path: Path) -> np.ndarray:
 def image_size(path: Path) -> Size:
     """(width, height) of an image file, reading only its header; :class:`ScanError` if unreadable."""
     try:
+        if isinstance(path, EmbeddedImage):
+            if path.shape is not None:
+                return path.shape[1], path.shape[0]
+            with Image.open(path.open()) as im:
+                return im.size
         if Path(path).suffix == ".npy":
             arr = np.load(path, mmap_mode="r")
             return int(arr.shape[1]), int(arr.shape[0])
@@ -429,10 +435,13 @@ class Scan:
 
     def validate_files(self) -> Scan:
         """Drop frames whose colour or depth file is missing (with a warning); return self."""
+        def exists(p) -> bool:  # an image inside a stream file exists when that file does
+            return Path(p.file if isinstance(p, EmbeddedImage) else p).is_file()
+
         for f in list(self.frames):
-            if not Path(f.color_path).is_file():
+            if not exists(f.color_path):
                 self.drop(f.frame_id, f"missing colour image {f.color_path}")
-            elif f.depth_path is not None and not Path(f.depth_path).is_file():
+            elif f.depth_path is not None and not exists(f.depth_path):
                 self.drop(f.frame_id, f"missing depth image {f.depth_path}")
         if not self.frames:
             raise ScanError(f"{self.root}: scan {self.name} has no usable frames")

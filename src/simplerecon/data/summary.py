@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
+from simplerecon.core.errors import ScanError
 from simplerecon.data.checks import median_baseline
 from simplerecon.data.keyframes import KeyframeSelector
-from simplerecon.data.scan import Scan
+from simplerecon.data.scan import Scan, image_size
 
 __all__ = ["summarize", "keyframe_baseline"]
 
@@ -26,9 +26,9 @@ def keyframe_baseline(scan: Scan) -> float:
 
 def _image_size(path) -> str:
     try:
-        with Image.open(path) as im:
-            return f"{im.size[0]}x{im.size[1]}"
-    except OSError as e:
+        w, h = image_size(path)
+        return f"{w}x{h}"
+    except ScanError as e:
         return f"unreadable ({e})"
 
 

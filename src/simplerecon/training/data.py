@@ -84,11 +84,13 @@ class FrameCache:
         self._mem: LRUCache[np.ndarray] = LRUCache(capacity=max_items, max_bytes=max_bytes, size_of=_nbytes)
 
     def _key(self, kind: str, path: Path, size: tuple[int, int]) -> str:
+        file = getattr(path, "file", path)  # an image inside a larger file (.sens): that file's time
         try:
-            mtime = os.stat(path).st_mtime_ns
+            mtime = os.stat(file).st_mtime_ns
         except OSError:
             mtime = 0
-        h = hashlib.sha1(f"{kind}|{Path(path).resolve()}|{mtime}|{size[0]}x{size[1]}".encode()).hexdigest()
+        where = getattr(path, "cache_key", None) or Path(path).resolve()
+        h = hashlib.sha1(f"{kind}|{where}|{mtime}|{size[0]}x{size[1]}".encode()).hexdigest()
         return f"{kind}-{h}"
 
     def _get(self, key: str, make) -> np.ndarray:

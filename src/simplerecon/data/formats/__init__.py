@@ -5,6 +5,7 @@
 ========== ===================================================================
 scannet    ``sensor_data/frame-XXXXXX.color.jpg|.depth.png|.pose.txt`` (official export)
 sensreader ``color/ depth/ pose/ intrinsic/`` (ScanNet SensReader export)
+sens       ``<scene>.sens`` (the raw ScanNet stream, read without an export step)
 7scenes    ``frame-XXXXXX.color.png|.pose.txt|.depth[.proj].png`` (a ``seq-XX`` folder)
 nerfstudio ``transforms.json`` (+ ``images/``, optional depth), OpenGL camera-to-world poses
 colmap     ``images/`` + ``sparse/0/cameras|images|points3D.txt|.bin`` (text or binary model)
@@ -28,6 +29,7 @@ from simplerecon.data.formats.generic import is_generic, read_generic
 from simplerecon.data.formats.nerfstudio import is_nerfstudio, read_nerfstudio
 from simplerecon.data.formats.replica import is_replica, read_replica
 from simplerecon.data.formats.scannet import is_scannet, is_sensreader, read_scannet, read_sensreader
+from simplerecon.data.formats.sens import is_sens, read_sens
 from simplerecon.data.formats.sevenscenes import is_sevenscenes, read_sevenscenes
 from simplerecon.data.formats.tum import is_tum, read_tum
 from simplerecon.data.scan import Scan, ScanError
@@ -38,6 +40,7 @@ __all__ = ["load_scan", "list_scans", "detect_format", "FORMATS"]
 FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], Scan]]] = {
     "scannet": (is_scannet, read_scannet),
     "sensreader": (is_sensreader, read_sensreader),
+    "sens": (is_sens, read_sens),
     "7scenes": (is_sevenscenes, read_sevenscenes),
     "nerfstudio": (is_nerfstudio, read_nerfstudio),
     "colmap": (is_colmap, read_colmap),
