@@ -330,3 +330,23 @@ def test_sens_lost_tracking_frames_are_dropped(reference, tmp_path):
         warnings.simplefilter("always")
         scan = load_scan(folder)
     assert len(scan) == 7 and [fid for fid, _ in scan.dropped] == ["3"]
+
+
+@pytest.mark.parametrize("layout", ["generic", "scannet"])
+def test_convert_writes_a_capture_that_reads_back_with_the_same_cameras(reference, tmp_path, layout, capsys):
+    from simplerecon.cli import main
+
+    src = load_scan(_write_nerfstudio(reference, tmp_path / "ns", applied_scale=2.0))
+    assert main(["convert", str(tmp_path / "ns"), str(tmp_path / "out"), "--to", layout, "--quiet"]) == 0
+    assert f"written as {layout}" in capsys.readouterr().out
+    back = load_scan(tmp_path / "out" / "ns")
+    assert back.format == layout and len(back) == len(src)
+    for a, b in zip(src.frames, back.frames):
+        np.testing.assert_allclose(b.K, a.K, atol=1e-6)
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-6)
+        ia, ib = model_input(a, SIZE).image.astype(int), model_input(b, SIZE).image.astype(int)
+        if layout == "generic":  # PNG: the same pixels
+            np.testing.assert_array_equal(ib, ia)
+        else:  # JPEG quality 95
+            assert np.abs(ib - ia).mean() < 2.0
+        np.testing.assert_allclose(b.load_depth()[0], a.load_depth()[0], atol=1e-3, equal_nan=True)

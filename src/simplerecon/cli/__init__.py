@@ -28,6 +28,7 @@ __all__ = ["COMMANDS", "UserError", "build_parser", "main"]
 COMMANDS: dict[str, str] = {
     "demo": "simplerecon.cli.demo",
     "info": "simplerecon.cli.info",
+    "convert": "simplerecon.cli.convert",
     "reconstruct": "simplerecon.cli.reconstruct",
     "live": "simplerecon.cli.live",
     "synth": "simplerecon.cli.synth",
