@@ -350,3 +350,27 @@ def test_convert_writes_a_capture_that_reads_back_with_the_same_cameras(referenc
         else:  # JPEG quality 95
             assert np.abs(ib - ia).mean() < 2.0
         np.testing.assert_allclose(b.load_depth()[0], a.load_depth()[0], atol=1e-3, equal_nan=True)
+
+
+def test_colmap_scale_is_estimated_from_metric_depth(reference, tmp_path):
+    units = 2.0
+    folder = _write_colmap(reference, tmp_path / "colmap", binary=False, units_per_metre=units)
+    (folder / "scale.txt").unlink()
+    pts = []  # sparse points in model units: pixel centres of a few frames' depth, back-projected
+    for f in reference.frames[:8:3]:
+        d, K = f.load_depth()
+        v, u = np.nonzero(np.isfinite(d))
+        sel = slice(None, None, 97)
+        z = d[v, u][sel]
+        X = np.stack([(u[sel] + 0.5 - K[0, 2]) / K[0, 0] * z, (v[sel] + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+        T = np.asarray(f.world_T_cam)
+        pts.append((X @ T[:3, :3].T + T[:3, 3]) * units)
+    P = np.concatenate(pts)
+    lines = [f"{i + 1} {x!r} {y!r} {z!r} 128 128 128 0.5 1 0" for i, (x, y, z) in enumerate(P.tolist())]
+    (folder / "sparse" / "0" / "points3D.txt").write_text("# points\n" + "\n".join(lines) + "\n")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        scan = load_scan(folder)
+    assert any("estimated from the capture's metric depth" in str(x.message) for x in w)
+    for a, b in zip(reference.frames[:8], scan.frames):
+        np.testing.assert_allclose(b.world_T_cam, a.world_T_cam, atol=1e-5)

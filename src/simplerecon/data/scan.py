@@ -435,6 +435,7 @@ class Scan:
 
     def validate_files(self) -> Scan:
         """Drop frames whose colour or depth file is missing (with a warning); return self."""
+
         def exists(p) -> bool:  # an image inside a stream file exists when that file does
             return Path(p.file if isinstance(p, EmbeddedImage) else p).is_file()
 

@@ -15,7 +15,9 @@ centres at +0.5, the package's convention). Camera models SIMPLE_PINHOLE, PINHOL
 RADIAL, OPENCV, OPENCV_FISHEYE and FULL_OPENCV are read; distortion is undone on load.
 
 COLMAP reconstructions have no metric scale. Positions are multiplied by ``scale.txt`` when it is
-present; otherwise the model units are used as they are and a warning names the file that fixes it.
+present; else, with metric ``depth/``, by the median ratio of that depth to the depth of the model's own
+points (``points3D``) seen in the frames, with a warning saying so; else the model units are used as
+they are and a warning names the file that fixes it.
 """
 
 from __future__ import annotations
@@ -216,6 +218,55 @@ def _entries(root: Path, model: Path) -> list[FrameEntry]:
     return entries
 
 
+def read_points3d(model: Path) -> np.ndarray:
+    """World points [N, 3] (model units) of ``points3D.bin`` / ``points3D.txt``; empty if there is none."""
+    if (model / "points3D.bin").is_file():
+        data, pts, off = (model / "points3D.bin").read_bytes(), [], 8
+        try:
+            (n,) = struct.unpack_from("<Q", data, 0)
+            for _ in range(n):
+                x, y, z = struct.unpack_from("<3d", data, off + 8)
+                (track,) = struct.unpack_from("<Q", data, off + 43)
+                off += 51 + 8 * track  # id, xyz, rgb, error, track length, (image id, point2D index) pairs
+                pts.append((x, y, z))
+        except struct.error:
+            raise ScanError(f"{model / 'points3D.bin'}: truncated COLMAP points3D.bin") from None
+        return np.asarray(pts, np.float64).reshape(-1, 3)
+    if (model / "points3D.txt").is_file():
+        rows = [
+            ln.split()[1:4]
+            for ln in read_text_file(model / "points3D.txt", "COLMAP points").splitlines()
+            if ln.strip() and not ln.startswith("#")
+        ]
+        try:
+            return np.asarray(rows, np.float64).reshape(-1, 3)
+        except ValueError:
+            raise ScanError(f"{model / 'points3D.txt'}: expected POINT3D_ID X Y Z ...") from None
+    return np.zeros((0, 3))
+
+
+def scale_from_depth(frames, points_n3: np.ndarray, max_frames: int = 20) -> float | None:
+    """Metres per model unit: the median ratio of metric depth to the model points' depth where both
+    exist (up to ``max_frames`` frames); None without enough agreement (under 50 samples)."""
+    ratios = []
+    step = max(1, len(frames) // max_frames)
+    for f in frames[::step]:
+        if f.depth_path is None or len(points_n3) == 0:
+            continue
+        depth, K = f.load_depth(size=f.K_size, in_color=True)
+        cam = points_n3 @ invert_pose(f.world_T_cam)[:3, :3].T + invert_pose(f.world_T_cam)[:3, 3]
+        z = cam[:, 2]
+        front = z > 1e-9
+        u = np.floor(K[0, 0] * cam[front, 0] / z[front] + K[0, 2]).astype(int)
+        v = np.floor(K[1, 1] * cam[front, 1] / z[front] + K[1, 2]).astype(int)
+        ok = (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+        d = depth[v[ok], u[ok]]
+        good = np.isfinite(d)
+        ratios.append(d[good] / z[front][ok][good])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    return float(np.median(r)) if r.size >= 50 else None
+
+
 def read_colmap(path: Path) -> Scan:
     """Read a COLMAP model folder (see the module docstring)."""
     root = Path(path)
@@ -224,6 +275,18 @@ def read_colmap(path: Path) -> Scan:
         raise ScanError(f"{root}: no COLMAP model (sparse/0/cameras.bin|txt or sparse/cameras.bin|txt)")
     entries = _entries(root, model)
     scale = _scale(root)
+    first = next((e.depth_path for e in entries if e.depth_path is not None), None)
+    depth_scale = 1.0 if first is not None and first.suffix == ".npy" else 1000.0
+    if scale is None and first is not None:
+        frames, _ = build_frames(entries, None, None, depth_scale=depth_scale)
+        scale = scale_from_depth(frames, read_points3d(model))
+        if scale is not None:
+            warnings.warn(
+                f"{root}: no scale.txt: the COLMAP model's scale was estimated from the capture's metric depth "
+                f"({scale:.6g} m per model unit); write the scale to scale.txt to set it",
+                SimpleReconWarning,
+                stacklevel=3,
+            )
     if scale is None:
         warnings.warn(
             f"{root}: COLMAP models have no metric scale and no scale.txt was found: depth will be in model units. "
@@ -236,7 +299,5 @@ def read_colmap(path: Path) -> Scan:
         if isinstance(e.pose, np.ndarray):
             e.pose = e.pose.copy()
             e.pose[:3, 3] *= scale
-    first = next((e.depth_path for e in entries if e.depth_path is not None), None)
-    depth_scale = 1.0 if first is not None and first.suffix == ".npy" else 1000.0
     frames, dropped = build_frames(entries, None, None, depth_scale=depth_scale)
     return assemble_scan(root.name, root, frames, dropped, "colmap")
