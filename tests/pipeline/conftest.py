@@ -102,3 +102,9 @@ class OracleModel:
 @pytest.fixture
 def oracle():
     return OracleModel()
+
+
+@pytest.fixture(scope="session")
+def oracle_model_class():
+    """The :class:`OracleModel` class, for module-scoped fixtures (``oracle`` is per test)."""
+    return OracleModel

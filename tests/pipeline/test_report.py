@@ -26,13 +26,11 @@ LOADED = "document.body && document.body.dataset.meshLoaded"
 
 
 @pytest.fixture(scope="module")
-def colour_run(tiny_scan_dir, tmp_path_factory):
+def colour_run(tiny_scan_dir, tmp_path_factory, oracle_model_class):
     """A coloured reconstruction with exact depth (oracle), GLB + OBJ, report."""
-    from conftest import OracleModel
-
     out = tmp_path_factory.mktemp("colour_run") / "out"
     res = reconstruct_scan(
-        load_scan(tiny_scan_dir), out, OracleModel(), mesh_eval_points=5000, progress=False, color=True,
+        load_scan(tiny_scan_dir), out, oracle_model_class(), mesh_eval_points=5000, progress=False, color=True,
         exports=("glb", "obj"),
     )  # fmt: skip
     return res

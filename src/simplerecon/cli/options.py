@@ -85,7 +85,21 @@ def export_formats(args: argparse.Namespace, default: tuple[str, ...]) -> tuple[
 
 #: Capture formats ``load_scan`` reads (a light copy of ``simplerecon.data.formats.FORMATS``' keys, for
 #: --help without importing the readers; a test checks they agree).
-SCAN_FORMATS = ("auto", "scannet", "sensreader", "sens", "7scenes", "nerfstudio", "colmap", "tum", "replica", "generic")
+SCAN_FORMATS = (
+    "auto",
+    "scannet",
+    "sensreader",
+    "sens",
+    "7scenes",
+    "nerfstudio",
+    "colmap",
+    "tum",
+    "replica",
+    "arkit",
+    "arkitscenes",
+    "vdr",
+    "generic",
+)
 
 
 def add_format_option(p: argparse.ArgumentParser) -> None:

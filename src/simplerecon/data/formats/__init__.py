@@ -2,17 +2,20 @@
 
 ``load_scan(path, format="auto")`` detects the layout of one scan folder:
 
-========== ===================================================================
-scannet    ``sensor_data/frame-XXXXXX.color.jpg|.depth.png|.pose.txt`` (official export)
-sensreader ``color/ depth/ pose/ intrinsic/`` (ScanNet SensReader export)
-sens       ``<scene>.sens`` (the raw ScanNet stream, read without an export step)
-7scenes    ``frame-XXXXXX.color.png|.pose.txt|.depth[.proj].png`` (a ``seq-XX`` folder)
-nerfstudio ``transforms.json`` (+ ``images/``, optional depth), OpenGL camera-to-world poses
-colmap     ``images/`` + ``sparse/0/cameras|images|points3D.txt|.bin`` (text or binary model)
-tum        ``rgb.txt`` + ``depth.txt`` + ``groundtruth.txt`` (TUM RGB-D benchmark)
-replica    ``results/frame*.jpg|depth*.png`` + ``traj.txt`` (NICE-SLAM / iMAP Replica)
-generic    ``images/`` + ``K.txt`` + ``poses/`` or ``poses.txt`` (+ optional ``depth/``)
-========== ===================================================================
+=========== ===================================================================
+scannet     ``sensor_data/frame-XXXXXX.color.jpg|.depth.png|.pose.txt`` (official export)
+sensreader  ``color/ depth/ pose/ intrinsic/`` (ScanNet SensReader export)
+sens        ``<scene>.sens`` (the raw ScanNet stream, read without an export step)
+7scenes     ``frame-XXXXXX.color.png|.pose.txt|.depth[.proj].png`` (a ``seq-XX`` folder)
+nerfstudio  ``transforms.json`` (+ ``images/``, optional depth), OpenGL camera-to-world poses
+colmap      ``images/`` + ``sparse/0/cameras|images|points3D.txt|.bin`` (text or binary model)
+tum         ``rgb.txt`` + ``depth.txt`` + ``groundtruth.txt`` (TUM RGB-D benchmark)
+replica     ``results/frame*.jpg|depth*.png`` + ``traj.txt`` (NICE-SLAM / iMAP Replica)
+arkit       ``images/00000.png`` + ``poses/`` + ``intrinsics/`` + ``SyncedPoses.txt`` (ios_logger, SimpleRecon preprocessing)
+arkitscenes ``lowres_wide/<video>_<ts>.png`` + ``lowres_wide.traj`` (+ ``lowres_depth/``) (ARKitScenes raw)
+vdr         ``capture.json`` + ``frame_<i>.jpg`` (+ ``depth_<i>.bin``) (SimpleRecon / DoubleTake VDR scans)
+generic     ``images/`` + ``K.txt`` + ``poses/`` or ``poses.txt`` (+ optional ``depth/``)
+=========== ===================================================================
 
 ``list_scans(root)`` finds the scan folders under a dataset root (e.g. ScanNet ``scans_test/``
 or the 7-Scenes root holding ``chess/seq-01``, ...).
@@ -24,6 +27,7 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from simplerecon.data.formats.arkit import is_arkit, is_arkitscenes, read_arkit, read_arkitscenes
 from simplerecon.data.formats.colmap import is_colmap, read_colmap
 from simplerecon.data.formats.generic import is_generic, read_generic
 from simplerecon.data.formats.nerfstudio import is_nerfstudio, read_nerfstudio
@@ -32,6 +36,7 @@ from simplerecon.data.formats.scannet import is_scannet, is_sensreader, read_sca
 from simplerecon.data.formats.sens import is_sens, read_sens
 from simplerecon.data.formats.sevenscenes import is_sevenscenes, read_sevenscenes
 from simplerecon.data.formats.tum import is_tum, read_tum
+from simplerecon.data.formats.vdr import is_vdr, read_vdr
 from simplerecon.data.scan import Scan, ScanError
 
 __all__ = ["load_scan", "list_scans", "detect_format", "FORMATS"]
@@ -46,6 +51,9 @@ FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], Scan]]] = {
     "colmap": (is_colmap, read_colmap),
     "tum": (is_tum, read_tum),
     "replica": (is_replica, read_replica),
+    "arkit": (is_arkit, read_arkit),
+    "arkitscenes": (is_arkitscenes, read_arkitscenes),
+    "vdr": (is_vdr, read_vdr),
     "generic": (is_generic, read_generic),
 }
 
@@ -112,7 +120,9 @@ def load_scan(path: str | os.PathLike, format: str = "auto") -> Scan:
             raise ScanError(
                 f"{p}: unknown scan layout; expected ScanNet (sensor_data/), SensReader (color/, pose/), "
                 f"7-Scenes (frame-XXXXXX.color.png), nerfstudio (transforms.json), COLMAP (images/ + sparse/), TUM RGB-D (rgb.txt + "
-                f"groundtruth.txt), Replica (results/ + traj.txt) or "
+                f"groundtruth.txt), Replica (results/ + traj.txt), ARKit ios_logger "
+                f"(images/ + poses/ + intrinsics/ + SyncedPoses.txt), ARKitScenes (lowres_wide/ + lowres_wide.traj), "
+                f"VDR (capture.json) or "
                 f"generic (images/ + K.txt + poses) - see docs/formats.md"
             )
     elif format in FORMATS:
