@@ -22,7 +22,7 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from simplerecon.core.errors import ScanError, SimpleReconWarning
-from simplerecon.data.formats import FORMATS, detect_format, load_scan
+from simplerecon.data.formats import detect_format, load_scan
 from simplerecon.data.formats.arkit import (
     is_arkit,
     is_arkitscenes,
@@ -129,7 +129,6 @@ def test_ios_logger_matches_reference(reference, tmp_path):
         _same_input(f, r, "bicubic")
 
 
-@pytest.mark.skipif("arkit" not in FORMATS, reason="arkit not registered in data/formats FORMATS yet")
 def test_ios_logger_detected_before_generic(reference, tmp_path):
     folder = _write_ios_logger(reference, tmp_path / "cap")
     assert detect_format(folder) == "arkit"
@@ -207,7 +206,6 @@ def test_arkitscenes_matches_reference(reference, tmp_path):
         assert np.array_equal(d, dr, equal_nan=True) and np.allclose(K, Kr)  # uint16 mm both: exact
 
 
-@pytest.mark.skipif("arkitscenes" not in FORMATS, reason="arkitscenes not registered in data/formats FORMATS yet")
 def test_arkitscenes_detected(reference, tmp_path):
     assert detect_format(_write_arkitscenes(reference, tmp_path)) == "arkitscenes"
 
@@ -316,7 +314,6 @@ def test_vdr_matches_reference(reference, tmp_path):
         assert f.load_depth()[0].shape == (r.K_size[1], r.K_size[0])  # default: the colour size
 
 
-@pytest.mark.skipif("vdr" not in FORMATS, reason="vdr not registered in data/formats FORMATS yet")
 def test_vdr_detected(reference, tmp_path):
     folder, _ = _write_vdr(reference, tmp_path / "house")
     assert detect_format(folder) == "vdr"
