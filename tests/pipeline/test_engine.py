@@ -113,3 +113,14 @@ def test_help_does_not_import_torch():
     code = "import sys; from simplerecon.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_runtime_names_agree_and_cuda_with_a_cpu_runtime_is_refused(tiny_scan_dir, tmp_path, capsys):
+    from simplerecon.model.runtimes import RUNTIMES as model_runtimes
+    from simplerecon.pipeline.config import RUNTIMES
+
+    assert RUNTIMES == model_runtimes
+    assert main(["reconstruct", str(tiny_scan_dir), "--out", str(tmp_path / "o"), "--runtime", "onnxruntime",
+                 "--device", "cuda"]) == 2  # fmt: skip
+    assert "runs on the CPU" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -20,7 +20,7 @@ from simplerecon.cli.options import (
 from simplerecon.core.errors import UserError
 from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
-from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, TUPLE_CHOICES, ReconstructConfig
+from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, RUNTIMES, TUPLE_CHOICES, ReconstructConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -81,6 +81,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="test-time augmentation: also predict each keyframe mirrored left-right and average "
         "the two depths (twice the network work)",
     )
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default=d.runtime,
+        help="where the depth network runs: torch, or onnxruntime / openvino on the CPU (the network is exported "
+        "once per weights and cached)",
+    )
     p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
     p.add_argument(
         "--gpus",
@@ -106,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     return ReconstructConfig(
         tuples=args.tuples,
         scan_format=args.format,
+        runtime=args.runtime,
         fusion=fusion_config(args),
         device=args.device,
         color=args.color,
@@ -131,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.data.formats import load_scan
     from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
     from simplerecon.pipeline.reconstruct import Reconstructor
-    from simplerecon.pipeline.weights import load_pipeline_model
+    from simplerecon.pipeline.weights import load_pipeline_model, with_runtime
 
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
@@ -151,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = cfg.replace(rerun_save=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
         scan = load_scan(scans[0], format=cfg.scan_format)
-        res = Reconstructor(load_pipeline_model(args.weights, args.device), cfg).run(scan, args.out)
+        model = with_runtime(load_pipeline_model(args.weights, args.device), cfg.runtime, args.threads)
+        res = Reconstructor(model, cfg).run(scan, args.out)
         print(format_table([res.summary_row()]))
         _print_outputs(res)
         return 0

@@ -25,6 +25,8 @@ __all__ = [
 TUPLE_CHOICES = ("default", "dense", "offline", "dense_offline")
 #: "model": predict; "gt": fuse the scan's GT depth (the upper bound of fusion and protocol).
 DEPTH_SOURCES = ("model", "gt")
+#: Where the depth network runs (onnxruntime / openvino: the network exported once, CPU only).
+RUNTIMES = ("torch", "onnxruntime", "openvino")
 #: Mesh formats written next to ``mesh.ply`` (through trimesh): "glb" (vertex colours; web, phones, Blender), "obj".
 MESH_EXPORTS = ("glb", "obj")
 #: Faces per mesh the report's viewer draws at most (larger meshes are decimated for display only).
@@ -54,6 +56,7 @@ class ReconstructConfig:
     Attributes:
         tuples: one of :data:`TUPLE_CHOICES` (chosen from the poses) or the path of a tuple file.
         scan_format: capture format of the scans ("auto": detected; see ``simplerecon.data.formats.FORMATS``).
+        runtime: one of :data:`RUNTIMES`; applied by whoever loads the model (the CLI, many-scan workers).
         fusion: TSDF settings (voxel size, max depth, truncation, backend).
         device: torch device of the fuser ("cpu", "cuda"); the model stays on its own device.
         color: fuse colour and write a coloured mesh.
@@ -78,6 +81,7 @@ class ReconstructConfig:
 
     tuples: str = "default"
     scan_format: str = "auto"
+    runtime: str = "torch"
     fusion: FusionConfig = field(default_factory=FusionConfig)
     device: str = "cpu"
     color: bool = False
@@ -131,6 +135,10 @@ class ReconstructConfig:
             raise UserError(f"unknown mesh protocol {self.mesh_protocol!r}; use one of {', '.join(PROTOCOLS)}")
         if self.depth_source not in DEPTH_SOURCES:
             raise UserError(f"unknown depth source {self.depth_source!r}; use one of {', '.join(DEPTH_SOURCES)}")
+        if self.runtime not in RUNTIMES:
+            raise UserError(f"unknown runtime {self.runtime!r}; use one of {', '.join(RUNTIMES)}")
+        if self.runtime != "torch" and str(self.device).startswith("cuda"):
+            raise UserError(f"--runtime {self.runtime} runs on the CPU; use --device cpu (or --runtime torch on CUDA)")
         if int(self.mesh_eval_points) <= 0:
             raise UserError(f"mesh_eval_points must be positive, got {self.mesh_eval_points}")
         bad = [e for e in self.exports if e not in MESH_EXPORTS]

@@ -38,7 +38,7 @@ from simplerecon.model import DepthModel
 from simplerecon.pipeline.config import ReconstructConfig
 from simplerecon.pipeline.outputs import atomic_write_json, check_output_dir, depth_file_stem
 from simplerecon.pipeline.reconstruct import Reconstructor
-from simplerecon.pipeline.weights import load_pipeline_model
+from simplerecon.pipeline.weights import load_pipeline_model, with_runtime
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ def _run_one(scan_path: str, out_root: str, model: DepthModel, config: Reconstru
 _WORKER_MODEL = None
 
 
-def _worker_init(weights: str | None, devices: list[str], counter, n_workers: int) -> None:
+def _worker_init(weights: str | None, devices: list[str], counter, n_workers: int, runtime: str = "torch") -> None:
     global _WORKER_MODEL
     with counter.get_lock():
         i = counter.value
@@ -149,7 +149,7 @@ def _worker_init(weights: str | None, devices: list[str], counter, n_workers: in
     # A worker process of our own: its threads share the cores with the other workers (oversubscribed
     # OpenMP threads are very slow). The caller's process is not changed.
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // n_workers))
-    _WORKER_MODEL = (load_pipeline_model(weights, dev), dev)
+    _WORKER_MODEL = (with_runtime(load_pipeline_model(weights, dev), runtime), dev)
 
 
 def _worker_task(job: tuple[str, str, ReconstructConfig]) -> dict[str, Any]:
@@ -182,7 +182,7 @@ def _run_workers(paths: list[str], out_root: Path, weights, config: ReconstructC
     devs = list(devices or [config.device])
     jobs = [(p, str(out_root), config.replace(progress=False)) for p in paths]
     n = min(workers, len(paths))
-    initargs = (None if weights is None else str(weights), devs, counter, n)
+    initargs = (None if weights is None else str(weights), devs, counter, n, config.runtime)
     with ctx.Pool(n, initializer=_worker_init, initargs=initargs) as pool:
         it = pool.imap(_worker_task, jobs, chunksize=1)
         return list(tqdm(it, total=len(jobs), desc="scans", unit="scan", disable=None if config.progress else True))
@@ -226,7 +226,7 @@ def reconstruct_many(
         if cfg.device.startswith("cuda"):
             cfg = cfg.replace(device=f"cuda:{local}")
     if workers <= 1 or len(paths) <= 1:
-        model = model if model is not None else load_pipeline_model(weights, cfg.device)
+        model = model if model is not None else with_runtime(load_pipeline_model(weights, cfg.device), cfg.runtime)
         rows = [_run_one(p, str(out_root), model, cfg) for p in paths]
     else:
         if model is not None:

@@ -15,6 +15,7 @@ from simplerecon.core.download import download, drive_download_url, drive_file_i
 from simplerecon.core.errors import CheckpointError, ScanError, UserError
 from simplerecon.model import DepthModel, load_model, registry
 from simplerecon.model.presets import PRESET_ALIASES, PRESETS
+from simplerecon.model.runtimes import with_runtime  # noqa: F401  (re-exported here: the pipeline's model loading)
 
 log = logging.getLogger(__name__)
 
