@@ -55,6 +55,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--no-eval", action="store_true", help="do not score against GT")
     p.add_argument("--no-resume", action="store_true", help="recompute depth maps even if present")
+    _add_scoring_options(p, d)
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default=d.runtime,
+        help="where the depth network runs: torch, or onnxruntime / openvino on the CPU (the network is exported "
+        "once per weights and cached)",
+    )
+    p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
+    p.add_argument(
+        "--gpus",
+        default=None,
+        metavar="LIST",
+        help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)",
+    )
+    add_rerun_options(p)
+    p.add_argument(
+        "--rerun-mesh-every",
+        type=int,
+        default=d.rerun_mesh_every,
+        metavar="N",
+        help=f"with --rerun/--rerun-save: log the growing mesh every N keyframes ({d.rerun_mesh_every}; 0: at the end)",
+    )
+    add_quiet_option(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def _add_scoring_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> None:
+    """``--mesh-eval-points``, ``--mesh-protocol``, ``--depth-source``, ``--flip-average``."""
     p.add_argument(
         "--mesh-eval-points",
         type=int,
@@ -81,31 +111,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="test-time augmentation: also predict each keyframe mirrored left-right and average "
         "the two depths (twice the network work)",
     )
-    p.add_argument(
-        "--runtime",
-        choices=RUNTIMES,
-        default=d.runtime,
-        help="where the depth network runs: torch, or onnxruntime / openvino on the CPU (the network is exported "
-        "once per weights and cached)",
-    )
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes for many scans")
-    p.add_argument(
-        "--gpus",
-        default=None,
-        metavar="LIST",
-        help="comma-separated CUDA devices for the workers, e.g. 0,1,2,3 (implies --device cuda)",
-    )
-    add_rerun_options(p)
-    p.add_argument(
-        "--rerun-mesh-every",
-        type=int,
-        default=d.rerun_mesh_every,
-        metavar="N",
-        help=f"with --rerun/--rerun-save: log the growing mesh every N keyframes ({d.rerun_mesh_every}; 0: at the end)",
-    )
-    add_quiet_option(p)
-    p.set_defaults(func=run)
-    return p
 
 
 def config_from_args(args: argparse.Namespace) -> ReconstructConfig:

@@ -96,37 +96,8 @@ class ExportedDepthModel:
     # and _predict_forward of the object they run on).
     _tuple_views = DepthModel._tuple_views
 
-    def predict(
-        self,
-        ref_image: ImageLike,
-        ref_K: Any,
-        ref_world_T_cam: Any,
-        src_images: Sequence[ImageLike],
-        src_Ks: Any,
-        src_world_T_cams: Any,
-        *,
-        precision: str = "fp32",
-        fast: bool = True,
-        feature_cache: MatchingFeatureCache | None = None,
-        frame_ids: Sequence[Any] | None = None,
-        flip_average: bool = False,
-    ) -> DepthPrediction:
-        """:meth:`DepthModel.predict <simplerecon.model.depth_model.DepthModel.predict>` on the exported network
-        (module docstring: ``precision``, ``fast``, ``feature_cache``)."""
-        return DepthModel.predict(
-            self,
-            ref_image,
-            ref_K,
-            ref_world_T_cam,
-            src_images,
-            src_Ks,
-            src_world_T_cams,
-            precision=precision,
-            fast=fast,
-            feature_cache=feature_cache,
-            frame_ids=frame_ids,
-            flip_average=flip_average,
-        )
+    # DepthModel.predict itself: it only calls predict_batch (below) on the object it runs on.
+    predict = DepthModel.predict
 
     def predict_batch(
         self,
