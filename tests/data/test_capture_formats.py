@@ -105,6 +105,14 @@ def _write_colmap(scan, folder, binary: bool, units_per_metre=2.0):
     return folder
 
 
+def _predict(model, frames):
+    """The model's depth for ``frames[0]`` from the other frames, with the network inputs of each."""
+    ref, *src = [model_input(f, SIZE) for f in frames]
+    return model.predict(
+        ref.image, ref.K, ref.world_T_cam, [i.image for i in src], [i.K for i in src], [i.world_T_cam for i in src]
+    )
+
+
 def _assert_same_inputs(ref, other, fmt):
     assert other.format == fmt and len(other) == 8
     model = build_model("lite", image_width=SIZE[0], image_height=SIZE[1]).eval()
@@ -116,24 +124,7 @@ def _assert_same_inputs(ref, other, fmt):
         np.testing.assert_array_equal(ib.image, ia.image)
         np.testing.assert_allclose(ib.K, ia.K, atol=1e-6)
         np.testing.assert_array_equal(b.load_depth()[0], a.load_depth()[0])
-    ins_a = [model_input(f, SIZE) for f in ref.frames[:4]]
-    ins_b = [model_input(f, SIZE) for f in other.frames[:4]]
-    pa = model.predict(
-        ins_a[0].image,
-        ins_a[0].K,
-        ins_a[0].world_T_cam,
-        [i.image for i in ins_a[1:]],
-        [i.K for i in ins_a[1:]],
-        [i.world_T_cam for i in ins_a[1:]],
-    )
-    pb = model.predict(
-        ins_b[0].image,
-        ins_b[0].K,
-        ins_b[0].world_T_cam,
-        [i.image for i in ins_b[1:]],
-        [i.K for i in ins_b[1:]],
-        [i.world_T_cam for i in ins_b[1:]],
-    )
+    pa, pb = _predict(model, ref.frames[:4]), _predict(model, other.frames[:4])
     np.testing.assert_allclose(pb.depth.numpy(), pa.depth.numpy(), rtol=0, atol=1e-6)
 
 

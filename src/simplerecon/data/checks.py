@@ -34,6 +34,7 @@ READINGS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "OpenGL camera axes": lambda T: T @ _GL,
 }
 MIN_BASELINE_M, MAX_BASELINE_M = 1e-3, 1.0
+_CHECK_SIZE = (64, 48)  # depth maps are compared at this size (width, height): cheap, enough to decide
 
 
 def median_baseline(scan: Scan, step: int = 1) -> float:
@@ -61,10 +62,10 @@ def _project(P_n3: np.ndarray, K: np.ndarray, cam_T_world: np.ndarray, size: tup
     return u, v, z, ok
 
 
-def _depth_agreement(a: Frame, b: Frame, read: Callable, size=(64, 48)) -> float:
-    """Fraction of a's depth pixels that land in b's image with b's depth within 5 %."""
-    da, Ka = a.load_depth(size, in_color=True)
-    db, Kb = b.load_depth(size, in_color=True)
+def _depth_agreement(a: Frame, b: Frame, depths: tuple, read: Callable, size=_CHECK_SIZE) -> float:
+    """Fraction of a's depth pixels that land in b's image with b's depth within 5 %; ``depths`` is
+    ((depth_a, K_a), (depth_b, K_b)) at ``size``."""
+    (da, Ka), (db, Kb) = depths
     vv, uu = np.nonzero(np.isfinite(da))
     if len(uu) < 20:
         return float("nan")
@@ -76,6 +77,17 @@ def _depth_agreement(a: Frame, b: Frame, read: Callable, size=(64, 48)) -> float
     d = np.full(len(u), np.nan)
     d[ok] = db[np.clip(v[ok].astype(int), 0, size[1] - 1), np.clip(u[ok].astype(int), 0, size[0] - 1)]
     return float(np.mean(np.abs(d - zb) < 0.05 * zb))  # NaN comparisons count as disagreement
+
+
+def _pair_depths(pairs: list[tuple[Frame, Frame]]) -> list[tuple] | None:
+    """Each pair's depth maps at the check size, each frame read once; None when some cannot be read."""
+    loaded: dict = {}
+    try:
+        for f in {f.frame_id: f for pair in pairs for f in pair}.values():
+            loaded[f.frame_id] = f.load_depth(_CHECK_SIZE, in_color=True)
+    except ScanError:
+        return None
+    return [(loaded[a.frame_id], loaded[b.frame_id]) for a, b in pairs]
 
 
 def _frustum_overlap(a: Frame, b: Frame, read: Callable) -> float:
@@ -94,13 +106,13 @@ def _frustum_overlap(a: Frame, b: Frame, read: Callable) -> float:
 
 def _reading_scores(scan: Scan, n_pairs: int) -> dict[str, float]:
     pairs = _pairs(scan, n_pairs)
-    use_depth = scan.has_depth
+    depths = _pair_depths(pairs) if scan.has_depth else None
     scores = {}
     for name, read in READINGS.items():
-        try:
-            vals = [(_depth_agreement if use_depth else _frustum_overlap)(a, b, read) for a, b in pairs]
-        except ScanError:
-            use_depth, vals = False, [_frustum_overlap(a, b, read) for a, b in pairs]
+        if depths is not None:
+            vals = [_depth_agreement(a, b, d, read) for (a, b), d in zip(pairs, depths)]
+        else:
+            vals = [_frustum_overlap(a, b, read) for a, b in pairs]
         vals = [v for v in vals if np.isfinite(v)]
         scores[name] = float(np.mean(vals)) if vals else float("nan")
     return scores
