@@ -383,3 +383,32 @@ def test_a_stuck_gl_frame_is_ray_cast_instead(tmp_path, monkeypatch):
     b, _ = load_scan(ref)[2].load_depth()
     ok = np.isfinite(a) & np.isfinite(b)
     assert ok.mean() > 0.95 and np.median(np.abs(a[ok] - b[ok])) < 0.002
+
+
+def test_no_synthetic_material_uses_a_validation_only_image():
+    """The Middlebury Motorcycle pair is the real-photograph validation pair: no room texture may come from it."""
+    import skimage.data as skd
+    from PIL import Image
+
+    from simplerecon.data.synthetic.textures import (
+        NATURAL_IMAGES,
+        VALIDATION_ONLY_IMAGES,
+        is_validation_only,
+        make_library,
+    )
+
+    assert "motorcycle_left" in VALIDATION_ONLY_IMAGES and not any(is_validation_only(n) for n in NATURAL_IMAGES)
+    left, right, _ = skd.stereo_motorcycle()
+    for seed in (0, 1, 7):
+        lib = make_library(np.random.default_rng(seed), size=32)
+        names = list(lib.materials)
+        assert names and not any(is_validation_only(n) or "motorcycle" in n for n in names)
+        assert len(lib.names("image_")) >= 6  # the photo textures are still there
+        # no layer is the motorcycle photo under another name (same centre crop and resize as the library)
+        for photo in (left, right):
+            h, w = photo.shape[:2]
+            s = min(h, w)
+            crop = photo[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s]
+            small = np.asarray(Image.fromarray(crop).resize((32, 32), Image.Resampling.BILINEAR)).astype(np.int16)
+            diffs = np.abs(lib.images.astype(np.int16) - small[None]).mean(axis=(1, 2, 3))
+            assert diffs.min() > 10

@@ -929,7 +929,14 @@ def _place_openings(lay: _Layout, floor_mat: str) -> None:
         n
         for n in lib.names("image_")
         if n
-        in ("image_rocket", "image_astronaut", "image_coffee", "image_chelsea", "image_camera", "image_motorcycle_left")
+        in (
+            "image_rocket",
+            "image_astronaut",
+            "image_coffee",
+            "image_chelsea",
+            "image_camera",
+            "image_hubble_deep_field",  # (not the motorcycle photo: it is validation-only, see textures)
+        )
     ] or ["white"]
     for _ in range(int(rng.integers(1, 3))):
         k = int(rng.integers(4))

@@ -18,9 +18,21 @@ import skimage.data as skd
 from numpy.typing import ArrayLike
 from PIL import Image
 
-__all__ = ["Material", "MaterialLibrary", "periodic_noise", "make_library", "NATURAL_IMAGES"]
+__all__ = [
+    "Material",
+    "MaterialLibrary",
+    "periodic_noise",
+    "make_library",
+    "NATURAL_IMAGES",
+    "VALIDATION_ONLY_IMAGES",
+    "is_validation_only",
+]
 
-# skimage.data images bundled with the package (no download needed).
+#: skimage.data images kept out of training data: the Middlebury 2014 Motorcycle stereo pair is the
+#: real-photograph validation pair (``simplerecon.evaluation.real_pair``), so no synthetic room may show it.
+VALIDATION_ONLY_IMAGES = ("motorcycle_left", "motorcycle_right", "stereo_motorcycle")
+
+# skimage.data images bundled with the package (no download needed); none of VALIDATION_ONLY_IMAGES.
 NATURAL_IMAGES = (
     "camera",
     "page",
@@ -29,13 +41,19 @@ NATURAL_IMAGES = (
     "coffee",
     "rocket",
     "hubble_deep_field",
-    "motorcycle_left",
+    "coins",  # (in the slot of the validation-only motorcycle_left: scenes draw the same random numbers)
     "retina",
     "immunohistochemistry",
     "colorwheel",
     "logo",
 )
 _GRAY_NATURAL = ("brick", "grass", "gravel")
+
+
+def is_validation_only(name: str) -> bool:
+    """Whether a skimage.data image name or a material name (``image_<name>``) is a validation-only image."""
+    base = name[len("image_") :] if name.startswith("image_") else name
+    return base in VALIDATION_ONLY_IMAGES
 
 
 @dataclass(frozen=True)
@@ -297,7 +315,7 @@ def make_library(rng: np.random.Generator, size: int = 256) -> MaterialLibrary:
             tint = rng.uniform(0.55, 1.0, 3) if name in ("brick", "gravel", "grass") else np.ones(3)
             add(name, _to_uint8(img.astype(np.float32) / 255.0 * tint), float(rng.uniform(0.8, 1.6)))
     for name in NATURAL_IMAGES:
-        img = _natural_cached(name, size)
+        img = None if is_validation_only(name) else _natural_cached(name, size)
         if img is not None:
             add(f"image_{name}", img, None)
     return MaterialLibrary(np.stack(imgs), mats)
