@@ -50,6 +50,7 @@ _FLAG_KEYS = {
     "init_weights": "model.init_weights",
     "out": "out_dir",
     "steps": "optim.max_steps",
+    "max_minutes": "optim.max_minutes",
     "lr": "optim.lr",
     "val_interval": "val_interval",
     "val_batches": "val_batches",
@@ -83,6 +84,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="run folder (checkpoints, tensorboard, exported model)")
     p.add_argument("--steps", type=int, help=f"optimisation steps (default {d.optim.max_steps})")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        help="wall-clock budget of this call in minutes: stop (last.ckpt written, one more validation) after the "
+        f"step at which it is spent (default {d.optim.max_minutes:g}: none)",
+    )
     p.add_argument("--lr", type=float, help=f"AdamW learning rate (default {d.optim.lr:g})")
     p.add_argument(
         "--lr-steps",

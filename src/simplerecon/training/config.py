@@ -20,7 +20,8 @@ folders (resume), and are mapped to their section:
 
 * ``model.<key>``: ``preset``, ``model_overrides``, ``init_imagenet``, ``init_weights``,
   ``image_prior_flip``, ``channels_last``;
-* ``optim.<key>``: ``lr``, ``weight_decay``, ``lr_steps``, ``lr_gamma``, ``max_steps``, ``loss_weights``
+* ``optim.<key>``: ``lr``, ``weight_decay``, ``lr_steps``, ``lr_gamma``, ``max_steps``, ``max_minutes``,
+  ``loss_weights``
 
 (``model_overrides.num_planes=48`` is ``model.model_overrides.num_planes=48``.) A key given both
 ways in one config is an error; so is any unknown key, named.
@@ -133,6 +134,10 @@ class OptimConfig:
         lr_steps / lr_gamma: the LR is multiplied by ``lr_gamma`` at each step in ``lr_steps``
             (official [70000, 80000], 0.1), stepped every optimisation step.
         max_steps: optimisation steps (official 110000).
+        max_minutes: wall-clock budget of one training call in minutes, counted from its start (setup
+            included; 0: none). The run stops after the step at which it is spent, as at ``max_steps``:
+            ``last.ckpt`` is written at that step and, with validation data, it validates once more. A
+            re-run resumes with a fresh budget.
         loss_weights: grad / normals / mv weights of the total loss (official 1, 1, 0.2; ``ms`` 1);
             weights not given keep those of ``training.losses.LossWeights``.
     """
@@ -142,6 +147,7 @@ class OptimConfig:
     lr_steps: list[int] = field(default_factory=lambda: [70000, 80000])
     lr_gamma: float = 0.1
     max_steps: int = 110000
+    max_minutes: float = 0.0
     loss_weights: dict[str, float] = field(default_factory=lambda: {"grad": 1.0, "normals": 1.0, "mv": 0.2})
 
 
@@ -233,6 +239,8 @@ class TrainConfig:
         o = self.optim
         if o.max_steps <= 0:
             raise ConfigError(f"optim.max_steps must be positive, got {o.max_steps}")
+        if not o.max_minutes >= 0:  # (NaN too)
+            raise ConfigError(f"optim.max_minutes must be >= 0 (0: no time limit), got {o.max_minutes}")
         if o.lr <= 0:
             raise ConfigError(f"optim.lr must be positive, got {o.lr}")
         if list(o.lr_steps) != sorted(o.lr_steps):

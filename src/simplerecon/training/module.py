@@ -20,6 +20,7 @@ import inspect
 import logging
 import math
 import random
+import time
 from pathlib import Path
 from typing import Any
 
@@ -277,21 +278,42 @@ class CheckpointOnSigterm(pl.Callback):
 
 
 class FinalCheckpoint(pl.Callback):
-    """Writes ``last.ckpt`` after the final step (``max_steps``) when the periodic ``last.ckpt`` (every
-    ``every`` steps) did not fall on it, so the last steps are kept and exported.
+    """Writes ``last.ckpt`` after the final step (``max_steps``, or the step at which the time budget
+    ``max_seconds`` ran out) when the periodic ``last.ckpt`` (every ``every`` steps) did not fall on it, so
+    the last steps are kept and exported.
 
     It saves at the end of the step's batch, the moment the periodic checkpoint saves at, so a
-    resume with more steps continues exactly as from any other ``last.ckpt``.
+    resume with more steps continues exactly as from any other ``last.ckpt``. The time budget counts from
+    ``started`` (``time.monotonic()``; None: the start of the training loop); when it is spent the run is
+    stopped (``trainer.should_stop``, rank 0 deciding for all ranks), and Lightning validates once more.
     """
 
-    def __init__(self, ckpt_dir: str | Path, every: int):
+    def __init__(self, ckpt_dir: str | Path, every: int, max_seconds: float = 0.0, started: float | None = None):
         self.path = Path(ckpt_dir) / "last.ckpt"
         self.every = max(1, int(every))
+        self.max_seconds = float(max_seconds)
+        self.started = started
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if self.started is None:
+            self.started = time.monotonic()
+
+    def _out_of_time(self, trainer) -> bool:
+        if self.max_seconds <= 0 or self.started is None:
+            return False
+        spent = time.monotonic() - self.started >= self.max_seconds
+        return bool(trainer.strategy.broadcast(spent, src=0))  # every rank stops at the same step
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
-        if trainer.max_steps > 0 and step == trainer.max_steps and step % self.every:
+        out_of_time = self._out_of_time(trainer)
+        final = out_of_time or (trainer.max_steps > 0 and step == trainer.max_steps)
+        if final and step % self.every:
             trainer.save_checkpoint(str(self.path))  # collective under DDP: every rank calls it
+        if out_of_time and not trainer.should_stop:
+            trainer.should_stop = True
+            if trainer.is_global_zero:
+                log.info("time budget of %.4g min spent: stopped after step %d", self.max_seconds / 60, step)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -349,14 +371,16 @@ class LastCheckpoint(ModelCheckpoint):
         pass
 
 
-def make_callbacks(cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True) -> list[pl.Callback]:
+def make_callbacks(
+    cfg: TrainConfig, ckpt_dir: str | Path, lr_monitor: bool = True, started: float | None = None
+) -> list[pl.Callback]:
     """best.ckpt (min val/loss, after each validation), last.ckpt (every checkpoint_every steps, at the end,
     and when stopped by SIGTERM), kept snapshots (``cfg.snapshot_every`` > 0), RNG states, and (with a logger) the
-    LR monitor."""
+    LR monitor. ``started``: ``time.monotonic()`` at the start of the call, where ``optim.max_minutes`` counts from."""
     cbs: list[pl.Callback] = [
         RNGStateCallback(),
         CheckpointOnSigterm(ckpt_dir),
-        FinalCheckpoint(ckpt_dir, cfg.checkpoint_every),
+        FinalCheckpoint(ckpt_dir, cfg.checkpoint_every, cfg.optim.max_minutes * 60.0, started),
     ]
     last = LastCheckpoint(
         dirpath=str(ckpt_dir),

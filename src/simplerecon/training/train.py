@@ -75,8 +75,15 @@ def progress_bar_enabled() -> bool:
     return bool(sys.stderr is not None and sys.stderr.isatty())
 
 
-def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: bool = True, **overrides: Any):
-    """A ``pytorch_lightning.Trainer`` for ``cfg`` (step-based, validation every ``val_interval`` steps)."""
+def make_trainer(
+    cfg: TrainConfig,
+    extra_callbacks: Sequence[Any] = (),
+    logger: bool = True,
+    started: float | None = None,
+    **overrides: Any,
+):
+    """A ``pytorch_lightning.Trainer`` for ``cfg`` (step-based, validation every ``val_interval`` steps;
+    ``optim.max_minutes`` counted from ``started``, a ``time.monotonic()`` value, else from the training loop's start)."""
     run = Path(cfg.out_dir)
     has_val = bool(cfg.data.val_root)
     kwargs: dict[str, Any] = dict(
@@ -87,7 +94,7 @@ def make_trainer(cfg: TrainConfig, extra_callbacks: Sequence[Any] = (), logger: 
         num_nodes=cfg.num_nodes,
         strategy=cfg.strategy,
         precision=resolve_precision(cfg),
-        callbacks=[*make_callbacks(cfg, run / "checkpoints", lr_monitor=logger), *extra_callbacks],
+        callbacks=[*make_callbacks(cfg, run / "checkpoints", lr_monitor=logger, started=started), *extra_callbacks],
         plugins=[AtomicCheckpointIO()],
         logger=TensorBoardLogger(str(run), name="tensorboard", version="") if logger else False,
         log_every_n_steps=max(1, cfg.log_every),
@@ -224,11 +231,12 @@ def train(
     naming the file and the differing settings).
 
     After training, rank 0 exports the best checkpoint (or the last without validation) to
-    ``out_dir/model.safetensors`` when ``export``. SIGTERM stops the run after the current step with
-    ``last.ckpt`` written (:class:`~simplerecon.training.module.CheckpointOnSigterm`) and raises
-    :class:`TrainingStopped`.
+    ``out_dir/model.safetensors`` when ``export``. ``cfg.optim.max_minutes`` (> 0) ends the run like
+    ``max_steps``, after the step at which that much time has passed since this call started. SIGTERM stops
+    the run after the current step with ``last.ckpt`` written
+    (:class:`~simplerecon.training.module.CheckpointOnSigterm`) and raises :class:`TrainingStopped`.
     """
-    started = time.time()
+    started, clock = time.time(), time.monotonic()  # (wall time for file ages; the clock for max_minutes)
     cfg.validate()
     if cfg.accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         raise ConfigError(f"accelerator {cfg.accelerator!r}: no CUDA device is visible to torch (use cpu or auto)")
@@ -246,7 +254,7 @@ def train(
     _start_weights(cfg, module, ckpt)
     dm = DepthDataModule(cfg, module.model.image_size)
     try:
-        trainer = make_trainer(cfg, extra_callbacks, logger=logger, **trainer_overrides)
+        trainer = make_trainer(cfg, extra_callbacks, logger=logger, started=clock, **trainer_overrides)
     except MisconfigurationException as e:  # accelerator / devices / strategy Lightning cannot set up
         raise ConfigError(
             f"trainer settings (accelerator {cfg.accelerator!r}, devices {cfg.devices!r}, "
