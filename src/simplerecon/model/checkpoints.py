@@ -47,6 +47,7 @@ from simplerecon.core.errors import CheckpointError
 from simplerecon.core.io import atomic_path, atomic_write_text
 from simplerecon.model.depth_model import DepthModel
 from simplerecon.model.encoders import build_image_encoder
+from simplerecon.model.precision import bf16_check_holds
 from simplerecon.model.presets import PRESET_ALIASES, PRESETS, ModelConfig, get_preset
 from simplerecon.model.registry import REGISTRY, entry_for_file, is_weights_name, resolve_weights
 
@@ -502,7 +503,9 @@ def load_model(
     cfg = _model_config(sd, config or file_cfg, info)
     if image_size is not None:
         cfg = cfg.replace(image_width=int(image_size[0]), image_height=int(image_size[1]))
-    return _build_checked(sd, cfg, info["file"] or "state dict").to(device).eval()
+    model = _build_checked(sd, cfg, info["file"] or "state dict")
+    model.bf16_validated = bf16_check_holds(info["metadata"])
+    return model.to(device).eval()
 
 
 def _build_checked(sd: Mapping[str, torch.Tensor], cfg: ModelConfig, name: str) -> DepthModel:

@@ -218,12 +218,13 @@ class DepthDecoderPP(nn.Module):
                     self.convs[f"output_{i}"] = head
 
     def forward(
-        self, feats: Sequence[torch.Tensor], all_heads: bool = False, fused: bool = False
+        self, feats: Sequence[torch.Tensor], all_heads: bool = False, fused: bool = False, fp32_heads: bool = False
     ) -> dict[str, torch.Tensor]:
         """``feats`` = [X00..X40]; returns {"log_depth_s{i}": [B, 1, H_i, W_i]} for i = 3, 2, 1, 0.
 
         ``fused``: oneDNN convolutions with fused LeakyReLU / residual add where possible (CPU
-        float32 channels-last inference; same values)."""
+        float32 channels-last inference; same values). ``fp32_heads``: under autocast, the log-depth heads
+        run in float32 (their output is depth itself, which bf16 would round to 8 mantissa bits)."""
         X = {(i, 0): f for i, f in enumerate(feats)}
         out: dict[str, torch.Tensor] = {}
         for j in range(1, 5):
@@ -236,8 +237,14 @@ class DepthDecoderPP(nn.Module):
                     parts.append(upsample2x(self.convs[f"up_conv_{i + 1}{j}"](X[(i + 1, j)], fused=fused)))
                 X[(i, j)] = _run_seq(self.convs[f"in_conv_{i}{j}"], torch.cat(parts, 1), fused)
                 if all_heads or i + j == 4:
-                    out[f"log_depth_s{i}"] = _run_seq(self.convs[f"output_{i}"], X[(i, j)], fused)
+                    out[f"log_depth_s{i}"] = self._head(i, X[(i, j)], fused, fp32_heads)
             # free nodes no longer needed (column j-1 is consumed)
             for i in range(0, 5 - j + 1):
                 X.pop((i, j - 1), None)
         return {f"log_depth_s{i}": out[f"log_depth_s{i}"] for i in (3, 2, 1, 0)}
+
+    def _head(self, i: int, x: torch.Tensor, fused: bool, fp32: bool) -> torch.Tensor:
+        if fp32 and torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(device_type=x.device.type, enabled=False):
+                return _run_seq(self.convs[f"output_{i}"], x.float(), fused)
+        return _run_seq(self.convs[f"output_{i}"], x, fused)

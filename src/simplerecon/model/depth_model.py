@@ -18,7 +18,6 @@ and ``mask`` [B, H/4, W/4] bool (``None`` for the dot-product volume or ``return
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,6 +34,7 @@ from simplerecon.core.runtime import tune_cpu_allocator  # (re-exported: it live
 from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
 from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
 from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
+from simplerecon.model.precision import BF16_FP32_PARTS, PrecisionChoice, choose_precision, run_part
 from simplerecon.model.presets import ModelConfig
 
 __all__ = [
@@ -234,6 +234,9 @@ class DepthModel(nn.Module):
             self.cost_volume = DotProductVolume(mh, mw, config.num_planes, config.min_depth, config.max_depth)
         self.matching_model = MatchingEncoder(config.matching_dim)
         self.fast = True
+        # Set by the loader when the weights file records a bf16 accuracy check that held
+        # (``precision="auto"`` may then pick bf16 on a CPU with native bf16).
+        self.bf16_validated = False
         # Runs however the model is loaded: directly, or as a submodule (Lightning resume, averaging).
         self.register_load_state_dict_pre_hook(DepthModel._keep_constant_buffers)
 
@@ -373,6 +376,7 @@ class DepthModel(nn.Module):
         return_mask: bool = True,
         flip_prior: bool = False,
         return_cost_volume: bool = False,
+        fp32_parts: frozenset[str] | None = None,
     ) -> dict[str, torch.Tensor | None]:
         """Low-level forward (module docstring). Optional inputs:
 
@@ -383,10 +387,12 @@ class DepthModel(nn.Module):
           [B, V, C, H/4, W/4] (streaming reuse); the images are then only used for the image prior.
         * ``flip_prior``: training augmentation (official in-model flip): the image-prior path sees
           horizontally flipped images; outputs are flipped back.
+        * ``fp32_parts``: under autocast, the parts (:data:`simplerecon.model.precision.PARTS`) that run in
+          float32 (default :data:`~simplerecon.model.precision.BF16_FP32_PARTS`); no effect without autocast.
         """
         fast = self.fast if fast is None else fast
+        keep = BF16_FP32_PARTS if fp32_parts is None else fp32_parts
         self._check_inputs(images_bv3hw, K_bv44, world_T_cam_bv44)
-        B, V, _, H, W = images_bv3hw.shape
         geo = self.prepare_geometry(K_bv44, world_T_cam_bv44, cam_T_world_bv44, ref_invK_s1_b44)
         K_s1, ref_invK, src_T_ref, ref_T_src = (
             geo["K_s1_bv44"],
@@ -401,36 +407,28 @@ class DepthModel(nn.Module):
         ref_image = images[:, 0]
         if fast and ref_image.device.type == "cpu":
             ref_image = ref_image.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
-        cur_feats = self.encoder(ref_image)
+        cur_feats = run_part("image_encoder", keep, self.encoder, ref_image)
 
-        if matching_feats_bvchw is None:
-            flat = images.reshape(B * V, 3, H, W)
-            feats = self.matching_features(flat, batched=fast)
-            feats = feats.view(B, V, *feats.shape[1:])
-            if flip_prior:
-                feats = torch.flip(feats, dims=[-1])
-        else:
-            feats = matching_feats_bvchw
-            if feats.dim() != 5 or feats.shape[:2] != (B, V):
-                raise UserError(f"matching_feats_bvchw must be [B={B}, V={V}, C, h, w], got {tuple(feats.shape)}")
+        feats = self._view_features(images, matching_feats_bvchw, fast, flip_prior, keep)
 
-        cost, argmax_depth, mask = self.cost_volume(
-            feats[:, 0], feats[:, 1:], src_T_ref, ref_T_src, K_s1[:, 1:], ref_invK, return_mask=return_mask, fast=fast
+        cv_args = (feats[:, 0], feats[:, 1:], src_T_ref, ref_T_src, K_s1[:, 1:], ref_invK)
+        cost, argmax_depth, mask = run_part(
+            "cost_volume", keep, self.cost_volume, *cv_args, return_mask=return_mask, fast=fast
         )
         if flip_prior:
             cost = torch.flip(cost, dims=[-1])
         cost_in = cost.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost
         if fast and cost_in.device.type == "cpu":
             cost_in = cost_in.contiguous(memory_format=torch.channels_last)
-        cv_feats = self.cost_volume_net(cost_in, cur_feats[1:], fused=fast)
-        log_depths = self.depth_decoder([cur_feats[0], *cv_feats], all_heads=not fast, fused=fast)
+        cv_feats = run_part("cv_encoder", keep, self.cost_volume_net, cost_in, cur_feats[1:], fused=fast)
+        dec_in = [cur_feats[0], *cv_feats]
+        opts = {"all_heads": not fast, "fused": fast, "fp32_heads": "heads" in keep}
+        log_depths = run_part("decoder", keep, self.depth_decoder, dec_in, **opts)
 
         out: dict[str, torch.Tensor | None] = {}
         for i in (3, 2, 1, 0):
             ld = log_depths[f"log_depth_s{i}"].float()
-            if flip_prior:
-                ld = torch.flip(ld, dims=[-1])
-            out[f"log_depth_s{i}"] = ld
+            out[f"log_depth_s{i}"] = torch.flip(ld, dims=[-1]) if flip_prior else ld
         for i in (3, 2, 1, 0):
             out[f"depth_s{i}"] = torch.exp(out[f"log_depth_s{i}"])
         out["argmax_depth"] = argmax_depth
@@ -439,16 +437,25 @@ class DepthModel(nn.Module):
             out["cost_volume"] = cost
         return out
 
+    def _view_features(self, images_bv3hw, matching_feats_bvchw, fast: bool, flip_prior: bool, keep) -> torch.Tensor:
+        """Matching features [B, V, C, H/4, W/4] of all views: computed, or the given precomputed ones."""
+        B, V, _, H, W = images_bv3hw.shape
+        if matching_feats_bvchw is not None:
+            feats = matching_feats_bvchw
+            if feats.dim() != 5 or feats.shape[:2] != (B, V):
+                raise UserError(f"matching_feats_bvchw must be [B={B}, V={V}, C, h, w], got {tuple(feats.shape)}")
+            return feats
+        flat = images_bv3hw.reshape(B * V, 3, H, W)
+        feats = run_part("matching", keep, self.matching_features, flat, batched=fast)
+        feats = feats.view(B, V, *feats.shape[1:])
+        return torch.flip(feats, dims=[-1]) if flip_prior else feats
+
     # ------------------------------------------------------------------ user API
-    def _autocast(self, precision: str, device: torch.device):
-        if precision in ("fp32", "float32", None):
-            return contextlib.nullcontext()
-        dtypes = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16}
-        if precision not in dtypes:
-            raise UserError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
-        if device.type == "cpu" and dtypes[precision] == torch.float16:
-            raise UserError("fp16 is only supported on CUDA; use precision='bf16' on CPU")
-        return torch.autocast(device_type=device.type, dtype=dtypes[precision])
+    def resolve_precision(self, precision: str | None = "auto") -> PrecisionChoice:
+        """The precision ``predict`` runs for ``precision`` on this model's device (``auto``: bf16 only on a
+        CPU with native bf16 and weights whose bf16 accuracy was validated; see
+        :mod:`simplerecon.model.precision`)."""
+        return choose_precision(precision, self.device, self.bf16_validated)
 
     def predict(
         self,
@@ -459,7 +466,7 @@ class DepthModel(nn.Module):
         src_Ks: Any,
         src_world_T_cams: Any,
         *,
-        precision: str = "fp32",
+        precision: str = "auto",
         fast: bool = True,
         feature_cache: MatchingFeatureCache | None = None,
         frame_ids: Sequence[Any] | None = None,
@@ -499,7 +506,7 @@ class DepthModel(nn.Module):
         src_Ks: Any,
         src_world_T_cams: Any,
         *,
-        precision: str = "fp32",
+        precision: str = "auto",
         fast: bool = True,
         feature_cache: MatchingFeatureCache | None = None,
         frame_ids: Sequence[Sequence[Any]] | None = None,
@@ -512,6 +519,8 @@ class DepthModel(nn.Module):
         geometry the training flip uses), flip that depth back and return the geometric mean of the two
         depths (the network regresses log depth). Twice the compute. ``argmax_depth`` and ``mask`` are the
         unflipped pass's; ``outputs`` holds both passes (first B unflipped).
+        ``precision``: ``auto`` (default), ``fp32``, ``bf16`` (cost volume and depth heads kept fp32),
+        ``bf16-all`` or ``fp16`` (CUDA); see :meth:`resolve_precision`.
         """
         B = len(ref_images)
         if B == 0:
@@ -627,7 +636,8 @@ class DepthModel(nn.Module):
             feats = None
             if feature_cache is not None:
                 feats = self._cached_features(images_bv3hw, ids, feature_cache, fast)
-            with self._autocast(precision, dev):
+            choice = precision if isinstance(precision, PrecisionChoice) else self.resolve_precision(precision)
+            with choice.autocast(dev):
                 return self.forward(
                     images_bv3hw,
                     K_bv44.float().to(dev),
@@ -636,6 +646,7 @@ class DepthModel(nn.Module):
                     matching_feats_bvchw=feats,
                     fast=fast,
                     return_mask=True,
+                    fp32_parts=choice.fp32_parts,
                 )
 
     def _cached_features(self, images_bv3hw, ids, cache: MatchingFeatureCache, fast: bool) -> torch.Tensor:
