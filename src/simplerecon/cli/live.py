@@ -47,6 +47,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_format_option(p)
     add_fusion_options(p, d.fusion)
     p.add_argument("--no-feature-cache", action="store_true", help="recompute matching features (for comparison)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=d.workers,
+        metavar="N",
+        help=f"keyframes predicted at the same time in worker threads ({d.workers}); with N > 1 the "
+        "intra-op threads are split between them (--threads T gives each max(1, T // N))",
+    )
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
     add_export_option(p, MESH_EXPORTS, d.exports)
     add_rerun_options(p)
@@ -66,6 +74,7 @@ def config_from_args(args: argparse.Namespace) -> LiveConfig:
         exports=export_formats(args, LiveConfig().exports),
         rerun=args.rerun,
         rerun_save=args.rerun_save,
+        workers=args.workers,
     ).validate()
 
 
@@ -79,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.weights import load_pipeline_model
 
     cfg = config_from_args(args)
-    prepare_cpu(args.threads)
+    threads = prepare_cpu(args.threads)
+    if cfg.workers > 1:
+        prepare_cpu(max(1, threads // cfg.workers))  # each worker gets its share of the cores
     scan = drop_bad_poses(load_scan(args.scan, format=args.format))
     warn_conventions(scan)  # before any network work
     model = load_pipeline_model(args.weights, args.device)
@@ -114,8 +125,13 @@ def _replay(scan, live, progress: bool = True) -> None:
         gap = 1 if prev_index is None else max(1, idx - prev_index)
         prev_index = idx
         try:
-            img, K = frame.load_color(live.size)
+            # decoded only if the frame becomes a keyframe (most frames are not)
+            live.add_frame(
+                lambda f=frame: f.load_color(live.size)[0],
+                frame.K_at(live.size),
+                frame.world_T_cam,
+                frame_id=frame.frame_id,
+                gap=gap,
+            )
         except ScanError as e:
             warnings.warn(f"frame {frame.frame_id} skipped: {e}", stacklevel=2)
-            continue
-        live.add_frame(img, K, frame.world_T_cam, frame_id=frame.frame_id, gap=gap)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator
 from typing import Generic, TypeVar
@@ -16,7 +17,8 @@ class LRUCache(Generic[V]):
 
     ``size_of(value)`` gives an entry's size in bytes when ``max_bytes`` is set; the most recent
     entry is always kept, even when it alone is over the budget. ``get`` and ``put`` mark an entry
-    as most recently used; ``in`` does not.
+    as most recently used; ``in`` does not. Safe to share between threads (live mode's depth workers
+    share the matching-feature cache): each call holds the cache's lock.
     """
 
     def __init__(self, capacity: int, max_bytes: int | None = None, size_of: Callable[[V], int] | None = None):
@@ -29,16 +31,22 @@ class LRUCache(Generic[V]):
         self._size_of = size_of
         self._d: OrderedDict[Hashable, V] = OrderedDict()
         self.nbytes = 0
+        self._lock = threading.RLock()
 
     def get(self, key: Hashable, default: V | None = None) -> V | None:
         """The value of ``key`` (marked most recent), or ``default``."""
-        if key not in self._d:
-            return default
-        self._d.move_to_end(key)
-        return self._d[key]
+        with self._lock:
+            if key not in self._d:
+                return default
+            self._d.move_to_end(key)
+            return self._d[key]
 
     def put(self, key: Hashable, value: V) -> V:
         """Store ``value`` as the most recent entry, evicting the oldest beyond the limits; returns it."""
+        with self._lock:
+            return self._put(key, value)
+
+    def _put(self, key: Hashable, value: V) -> V:
         old = self._d.pop(key, None)
         if old is not None and self._size_of is not None:
             self.nbytes -= self._size_of(old)
@@ -52,10 +60,11 @@ class LRUCache(Generic[V]):
         return value
 
     def get_or_make(self, key: Hashable, make: Callable[[], V]) -> V:
-        """The cached value of ``key``, or ``make()`` stored under it."""
-        if key in self._d:
-            self._d.move_to_end(key)
-            return self._d[key]
+        """The cached value of ``key``, or ``make()`` stored under it (``make`` runs outside the lock)."""
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key]
         return self.put(key, make())
 
     def _over_budget(self) -> bool:

@@ -650,15 +650,23 @@ class DepthModel(nn.Module):
                 )
 
     def _cached_features(self, images_bv3hw, ids, cache: MatchingFeatureCache, fast: bool) -> torch.Tensor:
+        """Matching features of every view: cached ones reused, the others computed in one batch and cached.
+        Holds its own references, so an entry evicted meanwhile (a cache shared between threads) is no loss."""
         B, V = images_bv3hw.shape[:2]
-        todo = {}
+        have, todo = {}, {}
         for b in range(B):
             for v in range(V):
-                if ids[b][v] not in cache and ids[b][v] not in todo:
-                    todo[ids[b][v]] = images_bv3hw[b, v]
+                key = ids[b][v]
+                if key in have or key in todo:
+                    continue
+                f = cache.get(key)
+                if f is None:
+                    todo[key] = images_bv3hw[b, v]
+                else:
+                    have[key] = f
         if todo:
             keys = list(todo)
             f = self.matching_features(torch.stack([todo[k] for k in keys]), batched=fast)
             for k, fk in zip(keys, f):
-                cache.put(k, fk)
-        return torch.stack([torch.stack([cache.get(ids[b][v]) for v in range(V)]) for b in range(B)])
+                have[k] = cache.put(k, fk)
+        return torch.stack([torch.stack([have[ids[b][v]] for v in range(V)]) for b in range(B)])

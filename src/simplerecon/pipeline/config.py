@@ -163,6 +163,10 @@ class LiveConfig:
         rerun: stream keyframes, depth, cameras and each mesh update to a spawned Rerun viewer.
         rerun_save: record the same to this ``.rrd`` file instead (no viewer).
         exports: mesh formats written next to ``mesh.ply`` by ``finish(out_dir)``.
+        workers: keyframes whose depth is predicted at the same time (1: one after another, each
+            ``add_frame`` returns its keyframe's depth; N > 1: N worker threads predict while the
+            caller's thread fuses in keyframe order, results arrive in ``completed``; give each
+            worker one intra-op thread, e.g. ``--threads 1 --workers 2`` on 2 cores).
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -173,6 +177,7 @@ class LiveConfig:
     rerun: bool = False
     rerun_save: str | None = None
     exports: tuple[str, ...] = ("glb",)
+    workers: int = 1
 
     @property
     def rerun_enabled(self) -> bool:
@@ -197,6 +202,8 @@ class LiveConfig:
         bad = [e for e in self.exports if e not in MESH_EXPORTS]
         if bad:
             raise UserError(f"--export {bad[0]}: unknown mesh format; use one of {', '.join(MESH_EXPORTS)}")
+        if not (isinstance(self.workers, int) and 1 <= self.workers <= 64):
+            raise UserError(f"--workers must be an integer from 1 to 64, got {self.workers!r}")
         return self
 
 

@@ -5,6 +5,12 @@
 ...     r = live.add_frame(image, K, world_T_cam)    # r.is_keyframe, r.depth, r.depth_ms, ...
 >>> mesh = live.finish()                             # trimesh.Trimesh; live.latency() has p50 / p95
 
+With ``workers=N`` (N > 1) the depth of N keyframes is predicted at the same time in worker threads
+(PyTorch releases the GIL; give each worker one intra-op thread), while the calling thread fuses the
+finished ones in keyframe order: ``add_frame`` then returns at once, and each result's ``completed``
+lists the keyframes fused during that call (``finish`` fuses the rest). Depth, fusion order and mesh
+are the same as with one worker.
+
 Per frame: the streaming DVMVS keyframe decision (:class:`~simplerecon.data.keyframes.KeyframeSelector`);
 for a keyframe with sources, the shared per-keyframe step of every mode
 (:class:`~simplerecon.pipeline.engine.ReconstructionEngine`: predict with a
@@ -22,8 +28,10 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Hashable
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Hashable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +69,8 @@ class LiveFrameResult:
     fusion_ms: float | None = None
     mesh_updated: bool = False
     mesh_ms: float | None = None
+    pending: bool = False  # depth still being predicted by a worker (``workers > 1``)
+    completed: list[LiveFrameResult] = field(default_factory=list)  # keyframes fused during this call
 
 
 class LiveReconstructor:
@@ -93,6 +103,9 @@ class LiveReconstructor:
         self.mesh: trimesh.Trimesh | None = None
         self.n_frames = self.n_keyframes = self.n_predicted = 0
         self.keyframe_poses: list[np.ndarray] = []
+        self.workers = int(cfg.workers)
+        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="sr-depth") if self.workers > 1 else None
+        self._pending: deque[tuple[LiveFrameResult, KeyframeInput, list[KeyframeInput], Future]] = deque()
 
     @property
     def depth_ms(self) -> list[float]:
@@ -112,7 +125,7 @@ class LiveReconstructor:
 
     def add_frame(
         self,
-        image: np.ndarray,
+        image: np.ndarray | Callable[[], np.ndarray],
         K_33: np.ndarray,
         world_T_cam: np.ndarray | None,
         frame_id: Hashable | None = None,
@@ -120,6 +133,8 @@ class LiveReconstructor:
         resample: str = DEFAULT_RESAMPLE,
     ) -> LiveFrameResult:
         """Offer the next frame: uint8 RGB [H, W, 3], K [3, 3] (pixels, at that size), 4×4 camera-to-world.
+        ``image`` may also be a function returning the image, called only when the frame is a keyframe
+        (a replay from disk then decodes only keyframes).
 
         ``gap`` = capture frames since the previous call (> 1 when frames were skipped). ``resample``:
         the filter that brings the image to the network's input size (a scan frame's
@@ -135,19 +150,47 @@ class LiveReconstructor:
             return out
         self.n_keyframes += 1
         self.keyframe_poses.append(np.asarray(world_T_cam, np.float64))
+        if callable(image):
+            image = image()
         ref = resize_input(fid, image, K_33, world_T_cam, self.size, resample)
         srcs = [self._inputs[s] for s in sources if s in self._inputs]
         self._inputs.put(fid, ref)
         if not srcs:
             return out
-        kf = self.engine.step(ref, srcs)
+        if self._pool is None:
+            self._fused(out, self.engine.step(ref, srcs))
+            return out
+        out.pending = True
+        self._pending.append((out, ref, srcs, self._pool.submit(self.engine.predict, ref, srcs)))
+        out.completed = self._collect(wait=len(self._pending) > self.workers)
+        return out
+
+    def _fused(self, out: LiveFrameResult, kf) -> None:
+        """Record a fused keyframe in its result; re-extract the mesh on schedule."""
         self.n_predicted += 1
         out.depth, out.K, out.source_ids = kf.depth, kf.K, kf.source_ids
-        out.depth_ms, out.fusion_ms = kf.depth_ms, kf.fusion_ms
+        out.depth_ms, out.fusion_ms, out.pending = kf.depth_ms, kf.fusion_ms, False
+        out.completed = [out]
         if self.mesh_every > 0 and self.n_predicted % self.mesh_every == 0:
             self.mesh = self.engine.extract_mesh()
             out.mesh_ms, out.mesh_updated = self.mesh_ms[-1], True
-        return out
+
+    def _collect(self, wait: bool = False, drain: bool = False) -> list[LiveFrameResult]:
+        """Fuse finished predictions in keyframe order: the done ones at the head of the queue; with
+        ``wait`` until at most ``workers`` are in flight, with ``drain`` all of them."""
+        done = []
+        while self._pending:
+            out, ref, srcs, fut = self._pending[0]
+            if not (fut.done() or drain or (wait and len(self._pending) > self.workers)):
+                break
+            self._pending.popleft()
+            depth, K, depth_ms = fut.result()
+            kf = self.engine.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image)
+            kf.source_ids, kf.depth_ms = tuple(s.frame_id for s in srcs), depth_ms
+            self.engine.notify(kf, ref.image)
+            self._fused(out, kf)
+            done.append(out)
+        return done
 
     def latency(self) -> dict[str, Any]:
         """p50 / p95 / mean (ms) of depth, fusion and mesh updates, plus counts."""
@@ -161,10 +204,14 @@ class LiveReconstructor:
 
     def finish(self, out_dir: str | os.PathLike | None = None) -> trimesh.Trimesh:
         """Final mesh; with ``out_dir`` also writes ``mesh.ply``, the ``exports`` (``mesh.glb``) and
-        ``latency.json``. Closes the Rerun recording."""
+        ``latency.json``. Fuses the keyframes still being predicted first; closes the Rerun recording
+        and the workers."""
         try:
+            self._collect(drain=True)
             self.mesh = self.engine.extract_mesh()
         finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
             if self.rerun is not None:
                 self.rerun.close()
         if out_dir is not None:
