@@ -48,6 +48,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help=f"{' | '.join(TUPLE_CHOICES)} (chosen from the poses), or a tuple file (default {d.tuples})",
     )
     add_fusion_options(p, d.fusion)
+    _add_consistency_options(p, d)
     p.add_argument("--color", action="store_true", help="fuse colour into the mesh")
     p.add_argument("--points", action="store_true", help="also write points.ply (point-cloud fusion)")
     p.add_argument("--video", action="store_true", help="also write depth.mp4")
@@ -81,6 +82,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_quiet_option(p)
     p.set_defaults(func=run)
     return p
+
+
+def _add_consistency_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> None:
+    """``--consistency-views``, ``--consistency-tol``, ``--consistency-min-views`` (FusionConfig defaults)."""
+    f = d.fusion
+    p.add_argument(
+        "--consistency-views",
+        type=int,
+        default=f.consistency_views,
+        metavar="K",
+        help="multi-view consistency filter before fusion: compare each keyframe's depth with its K nearest "
+        f"keyframes (before and after it) and drop the pixels they do not confirm ({f.consistency_views}; 0: off)",
+    )
+    p.add_argument(
+        "--consistency-tol",
+        type=float,
+        default=f.consistency_tol,
+        metavar="FRAC",
+        help=f"relative depth tolerance of the consistency filter ({f.consistency_tol:g} = "
+        f"{100 * f.consistency_tol:g} %%)",
+    )
+    p.add_argument(
+        "--consistency-min-views",
+        type=int,
+        default=f.consistency_min_views,
+        metavar="N",
+        help=f"neighbours that must confirm a pixel (fewer where fewer neighbours see it) ({f.consistency_min_views})",
+    )
 
 
 def _add_scoring_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> None:
@@ -119,7 +148,11 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
         tuples=args.tuples,
         scan_format=args.format,
         runtime=args.runtime,
-        fusion=fusion_config(args),
+        fusion=fusion_config(args).replace(
+            consistency_views=args.consistency_views,
+            consistency_tol=args.consistency_tol,
+            consistency_min_views=args.consistency_min_views,
+        ),
         device=args.device,
         color=args.color,
         points=args.points,

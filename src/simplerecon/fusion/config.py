@@ -23,6 +23,15 @@ class FusionConfig:
         trunc_voxels: truncation distance in voxels (3, i.e. 12 cm at 4 cm voxels).
         backend: "torch" (sparse blocks in PyTorch, CPU or CUDA) or "open3d" (``VoxelBlockGrid``).
         block_resolution: voxels per block edge.
+        consistency_views: multi-view consistency filter before integration
+            (:mod:`simplerecon.fusion.consistency`): each keyframe's depth is checked against its this
+            many nearest keyframes by pose (offline: before and after it; live: earlier ones only).
+            0 turns the filter off (fusion is then exactly the unfiltered one). Default 4 (with tol 0.05,
+            min_views 1): held-out synth_test F@5cm 0.636 -> 0.662 at 5 m, 0.579 -> 0.599 at 3 m.
+        consistency_tol: a pixel agrees with a neighbour when, reprojected into it, its depth is within
+            this fraction of the neighbour's depth at that pixel (relative, e.g. 0.05 = 5 %).
+        consistency_min_views: pixels agreeing with fewer neighbours than this (or than the number of
+            neighbours that see them with valid depth, if fewer) are not fused.
     """
 
     voxel_size: float = 0.04
@@ -30,6 +39,9 @@ class FusionConfig:
     trunc_voxels: float = 3.0
     backend: str = "torch"
     block_resolution: int = 8
+    consistency_views: int = 4
+    consistency_tol: float = 0.05
+    consistency_min_views: int = 1
 
     def validate(self) -> FusionConfig:
         """Raise :class:`UserError` naming the first bad value; returns self."""
@@ -45,7 +57,22 @@ class FusionConfig:
             raise UserError(f"block_resolution must be >= 2, got {self.block_resolution!r}")
         if self.backend not in BACKENDS:
             raise UserError(f"unknown fusion backend {self.backend!r}; use one of {', '.join(BACKENDS)}")
+        self._validate_consistency()
         return self
+
+    def _validate_consistency(self) -> None:
+        views, min_views, tol = self.consistency_views, self.consistency_min_views, self.consistency_tol
+        if not (isinstance(views, int) and not isinstance(views, bool) and views >= 0):
+            raise UserError(f"consistency_views must be an integer >= 0 (0: no filter), got {views!r}")
+        if not (isinstance(min_views, int) and not isinstance(min_views, bool) and min_views >= 1):
+            raise UserError(f"consistency_min_views must be an integer >= 1, got {min_views!r}")
+        if views and min_views > views:
+            raise UserError(
+                f"consistency_min_views ({min_views}) must not exceed consistency_views ({views}), "
+                "the number of neighbours compared"
+            )
+        if not (isinstance(tol, (int, float)) and math.isfinite(tol) and 0 < tol < 1):
+            raise UserError(f"consistency_tol must be a fraction in (0, 1), e.g. 0.05, got {tol!r}")
 
     def replace(self, **changes: Any) -> FusionConfig:
         """A copy with ``changes`` applied."""
@@ -53,5 +80,5 @@ class FusionConfig:
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
-        """Names of the settings (keyword arguments accepted by :class:`~simplerecon.fusion.TSDFFuser`)."""
+        """Names of the settings (flat keyword arguments of ``reconstruct_scan`` and the configs)."""
         return tuple(f.name for f in fields(cls))

@@ -17,8 +17,9 @@ import numpy as np
 import torch
 
 from simplerecon.core.errors import UserError
-from simplerecon.core.geometry import invert_pose, pixel_grid, pose_distance, relative_pose
+from simplerecon.core.geometry import invert_pose, pixel_grid
 from simplerecon.fusion.config import FusionConfig
+from simplerecon.fusion.consistency import depth_agreement, neighbour_lists
 from simplerecon.fusion.meshing import write_ply
 
 __all__ = ["fuse_point_cloud", "voxel_downsample", "save_point_cloud_ply"]
@@ -150,27 +151,17 @@ def _neighbours(T: np.ndarray, n_neighbours: int | None) -> list[list[int]]:
     N = len(T)
     if n_neighbours is None or n_neighbours >= N - 1:
         return [[j for j in range(N) if j != i] for i in range(N)]
-    dist = np.array([[float(pose_distance(relative_pose(T[i], T[j]))[0]) for j in range(N)] for i in range(N)])
-    np.fill_diagonal(dist, np.inf)
-    return [list(np.argsort(dist[i])[:n_neighbours]) for i in range(N)]
+    return neighbour_lists(T, n_neighbours)
 
 
 def _agreeing_views(P, neigh, world, depth, Kt, cTw, hw, z_thresh):
     """For points ``P`` [n, 3] of one frame: the sum of themselves and the agreeing points of the
-    other views [n, 3], and how many views agree [n] (depth within ``z_thresh`` metres)."""
-    H, W = hw
+    other views [n, 3], and how many views agree [n] (depth within ``z_thresh`` metres,
+    :func:`~simplerecon.fusion.consistency.depth_agreement`)."""
     acc = P.clone()
     count = torch.zeros(P.shape[0], dtype=torch.int32, device=P.device)
     for j in neigh:
-        cam = P @ cTw[j, :3, :3].T + cTw[j, :3, 3]
-        z = cam[:, 2]
-        uv = cam @ Kt[j].T
-        u = torch.floor(uv[:, 0] / z)
-        v = torch.floor(uv[:, 1] / z)
-        ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        idx = torch.where(ok, v * W + u, torch.zeros_like(u)).to(torch.int64)
-        dj = depth[j, idx]
-        ok &= (dj > 0) & ((z - dj).abs() < z_thresh)
+        ok, _, idx = depth_agreement(P, depth[j], cTw[j], Kt[j], hw, abs_tol=z_thresh)
         count += ok.to(torch.int32)
         acc += torch.where(ok[:, None], world[j, idx], torch.zeros_like(P))
     return acc, count

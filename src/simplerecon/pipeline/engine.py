@@ -10,6 +10,7 @@ its input size, resized the way the capture format says (:func:`model_input`,
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -23,6 +24,7 @@ from simplerecon.core.image import Size, resize_color
 from simplerecon.data.scan import Frame
 from simplerecon.fusion import TSDFFuser
 from simplerecon.fusion.config import FusionConfig
+from simplerecon.fusion.consistency import ConsistencyFilter, DepthView, nearest_views
 from simplerecon.model import DepthModel, MatchingFeatureCache
 
 __all__ = [
@@ -39,6 +41,8 @@ __all__ = [
 
 #: How colour is brought to the depth resolution for colour fusion.
 COLOR_FUSION_RESAMPLE = "bicubic"
+#: Earlier keyframes kept for the consistency filter of a stream (its neighbours are the nearest of these).
+PAST_VIEWS = 32
 
 
 @dataclass
@@ -55,7 +59,9 @@ class KeyframeInput:
 @dataclass
 class KeyframeResult:
     """A fused keyframe: depth float32 [h, w] metres (NaN invalid) with its K [3, 3], the pose, the
-    sources used, the colour fused (uint8 [h, w, 3] or None) and the stage times (milliseconds)."""
+    sources used, the colour fused (uint8 [h, w, 3] or None) and the stage times (milliseconds).
+    With the consistency filter, ``fused_depth`` is the filtered depth that was fused (``depth`` stays
+    the keyframe's own) and ``kept`` the fraction of its valid pixels that passed (both None without it)."""
 
     frame_id: Hashable
     depth: np.ndarray
@@ -65,6 +71,8 @@ class KeyframeResult:
     color: np.ndarray | None = None
     depth_ms: float | None = None
     fusion_ms: float | None = None
+    kept: float | None = None
+    fused_depth: np.ndarray | None = None
 
 
 def model_input(frame: Frame, size: Size) -> KeyframeInput:
@@ -175,6 +183,8 @@ class ReconstructionEngine:
         self.flip_average = flip_average
         self.feature_cache = feature_cache
         self.latency = LatencyLog()
+        self.consistency = ConsistencyFilter.from_config(self.fusion)
+        self._past: deque[DepthView] = deque(maxlen=PAST_VIEWS)  # a stream's earlier keyframes
 
     @property
     def input_size(self) -> Size:
@@ -206,15 +216,44 @@ class ReconstructionEngine:
         return depth, K, ms
 
     def fuse(
-        self, frame_id: Hashable, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray, image=None
+        self,
+        frame_id: Hashable,
+        depth_hw: np.ndarray,
+        K_33: np.ndarray,
+        world_T_cam: np.ndarray,
+        image=None,
+        neighbours: Sequence[DepthView] | None = None,
     ) -> KeyframeResult:
-        """Integrate one depth map (``image`` at any size: its colour is fused when ``color`` is set)."""
+        """Integrate one depth map (``image`` at any size: its colour is fused when ``color`` is set).
+
+        With the consistency filter (``fusion.consistency_views > 0``) the depth is first checked
+        against ``neighbours`` (offline: the keyframe's nearest before and after it), or, when None,
+        against the nearest of the earlier keyframes fused this way (a stream: past views only).
+        """
         col = color_for_depth(image, depth_hw.shape) if (self.color and image is not None) else None
+        kept = fused = None
+        if self.consistency.enabled:
+            fused, kept = self._filter(depth_hw, K_33, world_T_cam, neighbours)
         t0 = time.perf_counter()
-        self.fuser.integrate(depth_hw, K_33, world_T_cam, col)
+        self.fuser.integrate(depth_hw if fused is None else fused, K_33, world_T_cam, col)
         ms = 1000 * (time.perf_counter() - t0)
         self.latency.add("fusion", ms)
-        return KeyframeResult(frame_id, depth_hw, K_33, np.asarray(world_T_cam), color=col, fusion_ms=ms)
+        out = KeyframeResult(frame_id, depth_hw, K_33, np.asarray(world_T_cam), color=col, fusion_ms=ms, kept=kept)
+        out.fused_depth = fused
+        return out
+
+    def _filter(self, depth_hw, K_33, world_T_cam, neighbours) -> tuple[np.ndarray, float]:
+        """The consistency-filtered depth and the fraction kept, timed as stage "consistency"."""
+        t0 = time.perf_counter()
+        view = DepthView(depth_hw, np.asarray(K_33), np.asarray(world_T_cam))
+        if neighbours is None:  # a stream: the nearest earlier keyframes
+            past = list(self._past)
+            near = nearest_views(view.world_T_cam, [v.world_T_cam for v in past], self.consistency.views)
+            neighbours = [past[i] for i in near]
+            self._past.append(view)
+        depth, kept = self.consistency.apply(view, neighbours)
+        self.latency.add("consistency", 1000 * (time.perf_counter() - t0))
+        return depth, kept
 
     def notify(self, kf: KeyframeResult, image: np.ndarray | None = None) -> None:
         """Tell the observer (if any) of a fused keyframe."""

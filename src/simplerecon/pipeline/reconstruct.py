@@ -48,6 +48,7 @@ from simplerecon.data.scan import Scan
 from simplerecon.data.tuples import FrameTuple, make_tuples, read_tuples
 from simplerecon.evaluation import average_frames, depth_metrics, evaluate_mesh
 from simplerecon.fusion import fuse_point_cloud, save_mesh_ply, save_point_cloud_ply
+from simplerecon.fusion.consistency import DepthView, NeighbourSchedule
 from simplerecon.fusion.meshing import save_mesh
 from simplerecon.model import DepthModel
 from simplerecon.pipeline.config import TUPLE_CHOICES, ReconstructConfig
@@ -199,6 +200,7 @@ class ReconstructResult:
     depth_source: str = "model"  # "gt" when GT depth was fused in place of predictions
     flip_average: bool = False
     trunc_voxels: float = 3.0
+    consistency_kept: list[float] = field(default_factory=list)  # per fused keyframe, with the filter
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
     def skip(self, frame_id: str, reason: str) -> None:
@@ -249,6 +251,7 @@ class _Run:
     show_ids: frozenset = frozenset()
     rerun: RerunLogger | None = None
     n_fused: int = 0
+    schedule: NeighbourSchedule | None = None  # with the consistency filter: fusion held for the neighbours
 
     @property
     def depth_dir(self) -> Path:
@@ -289,6 +292,9 @@ class Reconstructor:
                     if cfg.progress and run.res.depth_times:
                         bar.set_postfix(depth_fps=f"{len(run.res.depth_times) / sum(run.res.depth_times):.2f}")
                 bar.close()
+                if run.schedule is not None:
+                    for fid, _, neighbours, rec in run.schedule.flush():
+                        self._fuse(run, fid, rec, neighbours)
                 if run.res.n_predicted + run.res.n_resumed == 0:
                     raise ScanError(f"{scan.root}: no frame of scan {scan.name} could be processed (see warnings)")
                 return self._finish(run, t_start)
@@ -325,21 +331,24 @@ class Reconstructor:
         res.rerun_path = None if rerun is None else rerun.path
         run = _Run(scan, out, plan, engine, _InputCache(scan, self.input_size), res, rerun=rerun)
         run.show_ids = frozenset(pick_shown(res.keyframes, 4)) if cfg.report else frozenset()
+        if cfg.fusion.consistency_views > 0:
+            poses = [scan[scan.index_of(t.ref)].world_T_cam for t in plan]
+            run.schedule = NeighbourSchedule(res.keyframes, poses, cfg.fusion.consistency_views)
         return run
 
     def _keyframe(self, run: _Run, tup: FrameTuple) -> None:
-        """Depth (GT, resumed or predicted) for one keyframe, then fusion, scoring and what is kept."""
+        """Depth (GT, resumed or predicted) for one keyframe, then fusion (held back until its
+        neighbours have depth, with the consistency filter), scoring and what is kept."""
         cfg, frame = self.config, run.scan[run.scan.index_of(tup.ref)]
         rec = self._depth(run, tup, frame)
+        if run.schedule is not None:
+            view = None if rec is None else DepthView(rec["depth"], rec["K"], np.asarray(rec["world_T_cam"]))
+            for fid, _, neighbours, ready in run.schedule.add(tup.ref, view, rec):
+                self._fuse(run, fid, ready, neighbours)
         if rec is None:
             return
-        ref = run.inputs.get(tup.ref) if (cfg.color or run.rerun is not None) else None
-        image = ref.image if ref is not None else None
-        kf = run.engine.fuse(tup.ref, rec["depth"], rec["K"], rec["world_T_cam"], image)
-        run.res.fusion_times.append(kf.fusion_ms / 1000)
-        self._observe(run, kf, rec, image)
-        if tup.ref in run.show_ids:
-            run.shown[tup.ref] = rec
+        if run.schedule is None:
+            self._fuse(run, tup.ref, rec)
         if cfg.evaluate and run.scan.has_depth:
             try:
                 gt, _ = frame.load_depth(in_color=True)  # pixel for pixel with the prediction
@@ -348,8 +357,21 @@ class Reconstructor:
                 _warn(f"scan {run.scan.name}: frame {tup.ref}: GT depth unreadable, not scored: {e}")
         if cfg.video:
             run.video_frames.append(depth_to_rgb(rec["depth"], 0.0, DEPTH_VMAX))
+
+    def _fuse(self, run: _Run, frame_id: str, rec: dict[str, Any], neighbours=None) -> None:
+        """Fuse one keyframe's depth (filtered against ``neighbours`` with the consistency filter)."""
+        cfg = self.config
+        ref = run.inputs.get(frame_id) if (cfg.color or run.rerun is not None) else None
+        image = ref.image if ref is not None else None
+        kf = run.engine.fuse(frame_id, rec["depth"], rec["K"], rec["world_T_cam"], image, neighbours=neighbours)
+        run.res.fusion_times.append(kf.fusion_ms / 1000)
+        if kf.kept is not None:
+            run.res.consistency_kept.append(kf.kept)
+        self._observe(run, kf, rec, image)
+        if frame_id in run.show_ids:
+            run.shown[frame_id] = rec
         if cfg.keep_predictions or cfg.points:
-            run.predictions[tup.ref] = rec if kf.color is None else dict(rec, color=kf.color)
+            run.predictions[frame_id] = rec if kf.color is None else dict(rec, color=kf.color)
 
     def _observe(self, run: _Run, kf, rec: dict[str, Any], image) -> None:
         """The live view: the fused keyframe, and the mesh every ``rerun_mesh_every`` keyframes."""
