@@ -169,6 +169,21 @@ class _PlaneSweep(nn.Module):
         )
         return X_b4n, pix.view(B, M, 2, H * W), z.view(B, M, 1, H * W), warped.view(B, M, C, H, W)
 
+    def _project_chunk(self, A_m3n, t_m31, d_c):
+        """Source depth z + eps and pixel coords u, v [M, Dc, N] of the points d·ray, d in ``d_c`` [Dc]
+        (elementwise, so a plane's values do not depend on the chunk it is in)."""
+        M, _, N = A_m3n.shape
+        Dc = d_c.numel()
+        eps = float(self.projector.eps.flatten()[0])
+        dd = d_c.view(1, Dc, 1)
+        cam = [A_m3n[:, i].view(M, 1, N) * dd + t_m31[:, i].view(M, 1, 1) for i in range(3)]
+        z = cam[2]
+        ze = z + eps
+        safe = z.abs() > eps
+        u = torch.where(safe, cam[0] / ze, cam[0])
+        v = torch.where(safe, cam[1] / ze, cam[1])
+        return ze, u, v
+
     def _sample_chunk(self, feats_mchw, A_m3n, t_m31, d_c, out_mcdn=None):
         """Fast warp of one batch element for a chunk of planes.
 
@@ -178,14 +193,7 @@ class _PlaneSweep(nn.Module):
         M, C, H, W = feats_mchw.shape
         Dc = d_c.numel()
         N = H * W
-        eps = float(self.projector.eps.flatten()[0])
-        dd = d_c.view(1, Dc, 1)
-        cam = [A_m3n[:, i].view(M, 1, N) * dd + t_m31[:, i].view(M, 1, 1) for i in range(3)]
-        z = cam[2]
-        ze = z + eps
-        safe = z.abs() > eps
-        u = torch.where(safe, cam[0] / ze, cam[0])
-        v = torch.where(safe, cam[1] / ze, cam[1])
+        ze, u, v = self._project_chunk(A_m3n, t_m31, d_c)
         grid = torch.stack([(u / W - 0.5) * 2, (v / H - 0.5) * 2], -1).view(M, Dc * H, W, 2)
         warped = F.grid_sample(feats_mchw.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         warped = warped.view(M, C, Dc, N)
@@ -299,7 +307,15 @@ class _MLP(nn.Module):
 
 
 class FeatureVolume(_PlaneSweep):
-    """Metadata feature volume with an MLP (hero model), official channel layout."""
+    """Metadata feature volume with an MLP (hero model), official channel layout.
+
+    On CPU in float32 the fast path's per-plane MLP inputs are written by a fused C kernel
+    (:class:`_FeatureVarKernel`, ``feature_volume.c``; projection in float64) when it can be built,
+    else by tensor ops (:meth:`_chunk_inputs`). ``use_kernel = False`` forces the latter.
+    """
+
+    use_kernel = True
+    kernel_columns = 1024  # pixels per chunk of the C kernel path (var and the GEMM buffers in cache)
 
     def __init__(
         self,
@@ -455,25 +471,55 @@ class FeatureVolume(_PlaneSweep):
         cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else torch.float32
         mlp = _ChunkedMLP(self.mlp, W_var, dev, cdt)
         H1 = mlp.H1
+        kern = self._var_kernel(dev, cdt, C, mlp.Fv)
+        if kern is not None:  # the fused C kernel writes ``var`` (projection in float64)
+            rays64 = ref_invK_b44.double()[:, :3, :3] @ self.backprojector.pix_coords_13N.double()
+            P64 = (src_K_bm44.double() @ src_T_ref_bm44.double())[:, :, :3]  # [B,M,3,4]
         costs, masks = [], []
         for b in range(B):
-            Dmax = min(self.chunk_planes, self.num_planes)
-            hc_rep = h_const[b][:, None, :].expand(H1, Dmax, N).reshape(H1, Dmax * N).to(cdt)
-            chunks = []
-            for s in range(0, self.num_planes, self.chunk_planes):
-                d_c = planes[s : s + self.chunk_planes]
-                Dc = d_c.numel()
-                var, ze, u, v = self._chunk_inputs(
-                    src_feats_bmchw[b], ref[b], A[b], t[b], rays[b], rnorm[b], centres[b], rdotc[b], d_c, mlp
-                )
-                hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
-                chunks.append(mlp(hc, var).view(Dc, N).float())
-            costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
-            if return_mask:
-                masks.append(self._overall_mask_b(u[:, -1], v[:, -1], ze[:, -1]))
+            if kern is not None:
+                kern.prepare(src_feats_bmchw[b], ref[b], P64[b], rays64[b], ref_T_src_bm44[b, :, :3, 3], planes)
+                costs.append(self._kernel_costs(kern, h_const[b], mlp).view(self.num_planes, H, W))
+            else:
+                Dmax = min(self.chunk_planes, self.num_planes)
+                hc_rep = h_const[b][:, None, :].expand(H1, Dmax, N).reshape(H1, Dmax * N).to(cdt)
+                chunks = []
+                for s in range(0, self.num_planes, self.chunk_planes):
+                    d_c = planes[s : s + self.chunk_planes]
+                    Dc = d_c.numel()
+                    var = self._chunk_inputs(
+                        src_feats_bmchw[b], ref[b], A[b], t[b], rays[b], rnorm[b], centres[b], rdotc[b], d_c, mlp
+                    )[0]
+                    hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
+                    chunks.append(mlp(hc, var).view(Dc, N).float())
+                costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
+            if return_mask:  # (float32 projection of the last plane, as the torch path's chunks)
+                ze, u, v = self._project_chunk(A[b], t[b], planes[-1:])
+                masks.append(self._overall_mask_b(u[:, 0], v[:, 0], ze[:, 0]))
         cost = torch.stack(costs, 0)
         mask = torch.stack(masks, 0) if return_mask else None
         return cost, self._finish(cost), mask
+
+    def _var_kernel(self, dev: torch.device, cdt: torch.dtype, C: int, Fv: int) -> _FeatureVarKernel | None:
+        """The fused C kernel of ``var`` when it applies (CPU, float32 compute, C % 8 == 0, built), else None."""
+        if not self.use_kernel or dev.type != "cpu" or cdt != torch.float32 or C % 8 != 0:
+            return None
+        fn = _load_feature_kernel(C)
+        return None if fn is None else _FeatureVarKernel(fn, Fv, float(self.projector.eps.flatten()[0]))
+
+    def _kernel_costs(self, kern: _FeatureVarKernel, h_const_hn: torch.Tensor, mlp: _ChunkedMLP) -> torch.Tensor:
+        """Cost [D, N] of one batch element with the C kernel (prepared): chunks of about
+        ``kernel_columns`` pixels of one plane, so that ``var`` and the GEMM buffers stay in cache."""
+        N = h_const_hn.shape[1]
+        parts = max(1, round(N / self.kernel_columns))
+        cols = -(-N // (parts * _KERNEL_TILE)) * _KERNEL_TILE
+        cost = torch.empty(self.num_planes, N)
+        for d in range(self.num_planes):
+            for n0 in range(0, N, cols):
+                n1 = min(n0 + cols, N)
+                var = kern.columns(d * N + n0, d * N + n1)
+                cost[d, n0:n1] = mlp(h_const_hn[:, n0:n1], var)[0]
+        return cost
 
     def _chunk_inputs(self, feats_mchw, ref_cn, A_m3n, t_m31, rays_3n, rnorm_n, centres_m3, rdotc_mn, d_c, mlp):
         """Per-plane MLP inputs of one batch element for a chunk of planes ``d_c`` [Dc] (metres).
@@ -567,6 +613,73 @@ class _ChunkedMLP:
             else:
                 h = torch.mm(w, src_buf)
         return h
+
+
+# ---------------------------------------------------------------------------------------------
+# Fused per-plane MLP inputs of the feature volume (CPU): projection, bilinear sampling of
+# channels-last source features, mask, depth, dot product, ray angle, source rays and plane depth of
+# every pixel, plane and source written straight into the ``var`` layout of
+# FeatureVolume._chunk_inputs (``simplerecon/core/kernels/feature_volume.c``).
+
+_KERNEL_TILE = 32  # pixels per tile of feature_volume.c: thread ranges start on tile boundaries
+
+
+def _load_feature_kernel(channels: int):
+    """ctypes function of ``feature_volume.c`` for ``channels`` channels, or None (no compiler, disabled)."""
+    vp, i, lg, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_double
+    return load_kernel_file(
+        "feature_volume.c",
+        "sr_feature_volume",
+        [vp] * 6 + [i] * 3 + [lg, lg, lg, dbl, vp],
+        defines={"NC": int(channels)},
+    )
+
+
+class _FeatureVarKernel:
+    """MLP inputs ``var`` of one batch element with the fused C kernel, for any range of columns.
+
+    Columns are those of the [D, N] volume (q = d·N + n); columns ``s·N .. (s + Dc)·N`` give exactly
+    ``_chunk_inputs``' ``var`` [Fv, Dc, N]. :meth:`prepare` takes a batch element's inputs (features made
+    channels-last once); :meth:`columns` fills a buffer reused per width (consumed by the MLP before the
+    next call), its rows padded to an odd number of cache lines (rows 4 KiB apart would share cache
+    sets), split over threads by column ranges (ctypes releases the GIL).
+    """
+
+    def __init__(self, fn, Fv: int, eps: float):
+        self.fn, self.Fv, self.eps = fn, Fv, eps
+        self._bufs: dict[int, torch.Tensor] = {}
+
+    def prepare(self, feats_mchw, ref_cn, P_m34, rays_3n, centres_m3, planes_d) -> None:
+        """Features [M, C, H, W] and reference features [C, N] (float32); float64 projection P = (K·T)[:3]
+        [M, 3, 4] (a point d·ray projects to d·P[:, :3]·ray + P[:, 3]), rays [3, N], source centres in
+        the reference frame [M, 3]; plane depths [D] (metres)."""
+        self.M, C, self.H, self.W = feats_mchw.shape
+        if self.Fv != self.M * C + 7 * self.M + 1:
+            raise UserError(f"feature volume kernel: {self.Fv} input rows do not fit {self.M} sources of {C}")
+        self.feats = feats_mchw.detach().float().permute(0, 2, 3, 1).contiguous()  # [M, H, W, C]
+        self.ref = ref_cn.detach().float().t().contiguous()  # [N, C]
+        geo = (P_m34, rays_3n, centres_m3, planes_d)
+        self.geo = [x.detach().to("cpu", torch.float64).contiguous() for x in geo]
+
+    def columns(self, q0: int, q1: int) -> torch.Tensor:
+        """``var`` columns q0 .. q1 of the [D, N] volume: a [Fv, q1 - q0] view (row stride padded)."""
+        cols = q1 - q0
+        var = self._bufs.get(cols)
+        if var is None:
+            ld = -(-cols // 16) * 16
+            ld += 16 if ld % 32 == 0 else 0  # an odd number of 64-byte lines
+            var = self._bufs[cols] = torch.empty(self.Fv, ld)[:, :cols]
+        nt = max(1, min(torch.get_num_threads(), cols // (8 * _KERNEL_TILE)))
+        step = -(-cols // (nt * _KERNEL_TILE)) * _KERNEL_TILE
+        ptrs = [self.feats.data_ptr(), self.ref.data_ptr(), *(x.data_ptr() for x in self.geo)]
+        args = (*ptrs, self.M, self.H, self.W)
+        fn, eps, ld, out = self.fn, self.eps, var.stride(0), var.data_ptr()
+        jobs = [
+            lambda lo=lo: fn(*args, q0 + lo, q0 + min(lo + step, cols), ld, eps, out + 4 * lo)
+            for lo in range(0, cols, step)
+        ]
+        run_parallel(jobs)
+        return var
 
 
 # ---------------------------------------------------------------------------------------------
