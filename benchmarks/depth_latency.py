@@ -69,7 +69,11 @@ def run_one(preset: str, path: str, precision: str, device: str, repeats: int, t
 
     import torch
 
+    from simplerecon.core.runtime import tune_cpu_allocator
+
     torch.set_num_threads(threads)
+    if device == "cpu":
+        tune_cpu_allocator()  # as the CLI does (cli.options.prepare_cpu): no fresh mmap per large activation
     model, (images, K, T) = _load(preset, device)
     fast = path in ("fast", "streaming")
     if fast:
@@ -289,8 +293,8 @@ def _measure_all(args, todo) -> tuple[list[dict], dict, dict]:
             rows.append(r)
             print(f"  measured {label}: {r['latency_s']:.3f} s, CPU {r['cpu_s']:.2f} s", file=sys.stderr, flush=True)
     if args.official:
-        for preset in dict.fromkeys(p for p, _, _ in todo):
-            for fast in (False, True) if preset == "hero" else (False,):
+        for preset in dict.fromkeys(p for p, _, _ in todo if p == "hero"):  # the fixture holds hero weights
+            for fast in (False, True):
                 o = run_official(args.official, preset, fast, args.threads, args.repeats)
                 if o is not None:
                     official[(preset, fast)] = o
@@ -313,6 +317,15 @@ def _machine_and_flops(args, todo) -> tuple[dict, dict]:
     return flops, rates
 
 
+def _row_gflop(f: dict | None, path: str) -> float | None:
+    """The dense FLOP count of a row: streaming encodes 1 of the 8 views' matching features."""
+    if not f:
+        return None
+    if path == "streaming":
+        return f["gflop"] - f["parts_gflop"]["matching_model"] * 7 / 8
+    return f["gflop"]
+
+
 def _print_table(args, rows, base_rows, official, flops, rates) -> None:
     extra_h = " baseline latency (s) | baseline CPU s | speed-up vs baseline |" if base_rows else ""
     off_h = " vs official (same run) |" if official else ""
@@ -326,7 +339,7 @@ def _print_table(args, rows, base_rows, official, flops, rates) -> None:
         ratio = f"{base['latency_s'] / r['latency_s']:.2f}x faster" if base else "-"
         off = official.get((r["preset"], False))
         off_c = (f" **{r['latency_s'] / off['latency_s']:.2f}x** |" if off else " - |") if official else ""
-        gf = flops.get(r["preset"], {}).get("gflop")
+        gf = _row_gflop(flops.get(r["preset"]), r["path"])
         rate = f"{gf / r['latency_s']:.0f}" if gf else "-"
         pct = f"{100 * gf / r['latency_s'] / rates[r['precision']]:.0f} %" if gf and rates.get(r["precision"]) else "-"
         extra = ""

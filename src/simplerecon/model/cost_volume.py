@@ -315,7 +315,7 @@ class FeatureVolume(_PlaneSweep):
     """
 
     use_kernel = True
-    kernel_columns = 1024  # pixels per chunk of the C kernel path (var and the GEMM buffers in cache)
+    kernel_columns = 1024  # pixels per chunk and thread of the C kernel path (var and GEMM buffers in cache)
 
     def __init__(
         self,
@@ -511,7 +511,9 @@ class FeatureVolume(_PlaneSweep):
         """Cost [D, N] of one batch element with the C kernel (prepared): chunks of about
         ``kernel_columns`` pixels of one plane, so that ``var`` and the GEMM buffers stay in cache."""
         N = h_const_hn.shape[1]
-        parts = max(1, round(N / self.kernel_columns))
+        # per thread: the kernel and the GEMMs split each chunk over the threads, so wider chunks keep
+        # each thread's share cache-sized and halve the synchronisations at 2 threads (measured)
+        parts = max(1, round(N / (self.kernel_columns * max(1, torch.get_num_threads()))))
         cols = -(-N // (parts * _KERNEL_TILE)) * _KERNEL_TILE
         cost = torch.empty(self.num_planes, N)
         for d in range(self.num_planes):
