@@ -82,11 +82,12 @@ def predict(model, views, choice: PrecisionChoice) -> np.ndarray:
 def evaluate(model, samples, choices: dict[str, PrecisionChoice]) -> list[dict]:
     preds = {name: [] for name in choices}
     times = dict.fromkeys(choices, 0.0)
-    for _scan, views, _gt in samples:
+    for i, (scan, views, _gt) in enumerate(samples):
         for name, choice in choices.items():
             t0 = time.perf_counter()
             preds[name].append(predict(model, views, choice))
             times[name] += time.perf_counter() - t0
+        print(f"  keyframe {i + 1}/{len(samples)} ({scan}) done", file=sys.stderr, flush=True)
     rows = []
     for name in choices:
         frames = [depth_metrics(p, gt) for p, (_s, _v, gt) in zip(preds[name], samples)]

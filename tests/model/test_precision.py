@@ -140,3 +140,12 @@ def test_predict_accepts_a_resolved_choice(model):
     d = run("bf16")
     assert (b - a).abs().max().item() < 1e-6 and (c - a).abs().max().item() < 1e-6
     assert (d - a).abs().max().item() > 1e-4
+
+
+def test_precision_names_agree_with_the_torch_free_config():
+    from simplerecon.pipeline.config import PRECISIONS, LiveConfig, ReconstructConfig
+
+    assert PRECISIONS == prec.PRECISIONS
+    assert ReconstructConfig().precision == LiveConfig().precision == "auto"
+    with pytest.raises(ValueError, match="--precision must be one of"):
+        ReconstructConfig(precision="int8").validate()

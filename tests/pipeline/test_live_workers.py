@@ -57,10 +57,11 @@ def test_workers_setting_is_checked():
         LiveConfig(workers=0).validate()
 
 
-def test_live_cli_workers(tiny_scan_dir, tiny_weights, tmp_path):
+def test_live_cli_workers(tiny_scan_dir, tiny_weights, tmp_path, capsys):
     out = tmp_path / "live"
     argv = ["live", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights), "--workers", "2"]
-    assert main([*argv, "--threads", "2"]) == 0
+    assert main([*argv, "--threads", "2", "--precision", "fp32"]) == 0
+    assert "precision: fp32 (requested)" in capsys.readouterr().out
     lat = json.loads((out / "latency.json").read_text())
     assert lat["frames"] == 12 and lat["depth"]["n"] == lat["predicted"] > 0
     assert (out / "mesh.ply").stat().st_size > 0

@@ -13,12 +13,14 @@ from simplerecon.cli.options import (
     add_format_option,
     add_fusion_options,
     add_model_options,
+    add_precision_option,
     add_quiet_option,
     add_rerun_options,
     bar_disable,
     export_formats,
     fusion_config,
     prepare_cpu,
+    report_precision,
     show_progress,
 )
 from simplerecon.core.errors import ScanError
@@ -44,6 +46,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help=f"update the mesh every N keyframes ({d.mesh_every})",
     )
     add_model_options(p, devices="cpu | cuda")
+    add_precision_option(p, d.precision)
     add_format_option(p)
     add_fusion_options(p, d.fusion)
     p.add_argument("--no-feature-cache", action="store_true", help="recompute matching features (for comparison)")
@@ -75,6 +78,7 @@ def config_from_args(args: argparse.Namespace) -> LiveConfig:
         rerun=args.rerun,
         rerun_save=args.rerun_save,
         workers=args.workers,
+        precision=args.precision,
     ).validate()
 
 
@@ -94,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
     scan = drop_bad_poses(load_scan(args.scan, format=args.format))
     warn_conventions(scan)  # before any network work
     model = load_pipeline_model(args.weights, args.device)
+    report_precision(model, cfg.precision)
     with output_folder(args.out or Path("outputs") / "live" / depth_file_stem(scan.name)) as out:
         live = LiveReconstructor(model, cfg, name=scan.name)
         try:

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from simplerecon.fusion.config import BACKENDS, FusionConfig
+from simplerecon.pipeline.config import PRECISIONS
 
 __all__ = [
     "positive_float",
@@ -130,6 +131,25 @@ def add_model_options(p: argparse.ArgumentParser, devices: str = "cpu | cuda | c
         metavar="N",
         help="CPU threads for torch (default: torch's, 1 when the machine is busy)",
     )
+
+
+def add_precision_option(p: argparse.ArgumentParser, default: str) -> None:
+    """``--precision`` (the network's; "auto" picks bf16 only where the CPU and the weights allow it)."""
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
+        help=f"network precision ({default}: bf16 with the cost volume and depth heads in fp32 on a CPU with "
+        "native bf16 for weights whose bf16 accuracy was validated, else fp32; the choice is printed)",
+    )
+
+
+def report_precision(model, precision: str) -> None:
+    """Print the precision the network runs in and why (models without a choice, e.g. exported, say nothing)."""
+    resolve = getattr(model, "resolve_precision", None)
+    if resolve is not None:
+        choice = resolve(precision)
+        print(f"precision: {choice.name} ({choice.reason})", flush=True)
 
 
 def add_fusion_options(p: argparse.ArgumentParser, defaults: FusionConfig | None = None) -> None:

@@ -10,11 +10,13 @@ from simplerecon.cli.options import (
     add_format_option,
     add_fusion_options,
     add_model_options,
+    add_precision_option,
     add_quiet_option,
     add_rerun_options,
     export_formats,
     fusion_config,
     prepare_cpu,
+    report_precision,
     show_progress,
 )
 from simplerecon.core.errors import UserError
@@ -40,6 +42,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folder, dataset root, or .txt list of scans")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_model_options(p)
+    add_precision_option(p, d.precision)
     add_format_option(p)
     p.add_argument(
         "--tuples",
@@ -148,6 +151,7 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
         tuples=args.tuples,
         scan_format=args.format,
         runtime=args.runtime,
+        precision=args.precision,
         fusion=fusion_config(args).replace(
             consistency_views=args.consistency_views,
             consistency_tol=args.consistency_tol,
@@ -198,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
         scan = load_scan(scans[0], format=cfg.scan_format)
         model = with_runtime(load_pipeline_model(args.weights, args.device), cfg.runtime, args.threads)
+        report_precision(model, cfg.precision)
         res = Reconstructor(model, cfg).run(scan, args.out)
         print(format_table([res.summary_row()]))
         _print_outputs(res)

@@ -116,7 +116,7 @@ def choose_precision(precision: str | None, device: torch.device, bf16_validated
             )
         p, why = "bf16", "auto: bf16 (native bf16 CPU, accuracy validated for these weights)"
     else:
-        why = f"{p} (requested)"
+        why = "requested"
     parts = BF16_FP32_PARTS if p == "bf16" else frozenset()
     return PrecisionChoice(p, _DTYPES.get(p), frozenset(parts), why)
 

@@ -108,14 +108,15 @@ class ExportedDepthModel:
         src_Ks: Any,
         src_world_T_cams: Any,
         *,
-        precision: str = "fp32",
+        precision: str = "auto",
         fast: bool = True,
         feature_cache: MatchingFeatureCache | None = None,
         frame_ids: Sequence[Sequence[Any]] | None = None,
         flip_average: bool = False,
     ) -> DepthPrediction:
         """:meth:`DepthModel.predict_batch <simplerecon.model.depth_model.DepthModel.predict_batch>` on the
-        exported network, one tuple at a time."""
+        exported network, one tuple at a time (``precision`` "auto": the file's own)."""
+        precision = self.precision if precision in (None, "auto") else precision
         if precision not in ("fp32", self.precision):
             raise UserError(
                 f"{self.path}: exported in {self.precision}, cannot run in {precision}; export it again with "

@@ -27,6 +27,8 @@ TUPLE_CHOICES = ("default", "dense", "offline", "dense_offline")
 DEPTH_SOURCES = ("model", "gt")
 #: Where the depth network runs (onnxruntime / openvino: the network exported once, CPU only).
 RUNTIMES = ("torch", "onnxruntime", "openvino")
+#: Network precisions (the names of ``simplerecon.model.precision.PRECISIONS``, here without importing torch).
+PRECISIONS = ("auto", "fp32", "bf16", "bf16-all", "fp16")
 #: Mesh formats written next to ``mesh.ply`` (through trimesh): "glb" (vertex colours; web, phones, Blender), "obj".
 MESH_EXPORTS = ("glb", "obj")
 #: Faces per mesh the report's viewer draws at most (larger meshes are decimated for display only).
@@ -70,6 +72,8 @@ class ReconstructConfig:
         keep_predictions: keep the depth maps in memory (``result.predictions``) for reports.
         depth_source: one of :data:`DEPTH_SOURCES`.
         flip_average: also predict each keyframe mirrored and keep the geometric mean (twice the work).
+        precision: network precision (``simplerecon.model.precision.PRECISIONS``; "auto": bf16 only on a CPU
+            with native bf16 for weights whose bf16 accuracy was validated, else fp32).
         exports: mesh formats written next to ``mesh.ply`` (of :data:`MESH_EXPORTS`; ``mesh.glb`` by default).
         report: write ``report.html`` (viewer, depth strips, metrics, latency).
         report_max_faces: faces per mesh the report's viewer draws at most (decimated above).
@@ -95,6 +99,7 @@ class ReconstructConfig:
     keep_predictions: bool = False
     depth_source: str = "model"
     flip_average: bool = False
+    precision: str = "auto"
     exports: tuple[str, ...] = ("glb",)
     report: bool = True
     report_max_faces: int = REPORT_MAX_FACES
@@ -137,6 +142,7 @@ class ReconstructConfig:
             raise UserError(f"unknown depth source {self.depth_source!r}; use one of {', '.join(DEPTH_SOURCES)}")
         if self.runtime not in RUNTIMES:
             raise UserError(f"unknown runtime {self.runtime!r}; use one of {', '.join(RUNTIMES)}")
+        _check_precision(self.precision)
         if self.runtime != "torch" and str(self.device).startswith("cuda"):
             raise UserError(f"--runtime {self.runtime} runs on the CPU; use --device cpu (or --runtime torch on CUDA)")
         if int(self.mesh_eval_points) <= 0:
@@ -167,6 +173,7 @@ class LiveConfig:
             ``add_frame`` returns its keyframe's depth; N > 1: N worker threads predict while the
             caller's thread fuses in keyframe order, results arrive in ``completed``; give each
             worker one intra-op thread, e.g. ``--threads 1 --workers 2`` on 2 cores).
+        precision: network precision, as :attr:`ReconstructConfig.precision`.
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -178,6 +185,7 @@ class LiveConfig:
     rerun_save: str | None = None
     exports: tuple[str, ...] = ("glb",)
     workers: int = 1
+    precision: str = "auto"
 
     @property
     def rerun_enabled(self) -> bool:
@@ -204,7 +212,13 @@ class LiveConfig:
             raise UserError(f"--export {bad[0]}: unknown mesh format; use one of {', '.join(MESH_EXPORTS)}")
         if not (isinstance(self.workers, int) and 1 <= self.workers <= 64):
             raise UserError(f"--workers must be an integer from 1 to 64, got {self.workers!r}")
+        _check_precision(self.precision)
         return self
+
+
+def _check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise UserError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
 
 
 @dataclass(frozen=True)

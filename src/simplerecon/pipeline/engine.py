@@ -174,8 +174,10 @@ class ReconstructionEngine:
         flip_average: bool = False,
         feature_cache: MatchingFeatureCache | None = None,
         observer: EngineObserver | None = None,
+        precision: str = "auto",
     ) -> None:
         self.model = model
+        self.precision = precision
         self.observer = observer
         self.fusion = (fusion or FusionConfig()).validate()
         self.fuser = TSDFFuser.from_config(self.fusion, device)
@@ -208,6 +210,7 @@ class ReconstructionEngine:
                 feature_cache=self.feature_cache,
                 frame_ids=ids,
                 flip_average=self.flip_average,
+                precision=self.precision,
             )
         depth = clean_depth(pred.depth.float().cpu().numpy())
         K = pred.K.cpu().numpy().astype(np.float64)

@@ -95,7 +95,13 @@ class LiveReconstructor:
         self.cache = MatchingFeatureCache(capacity=_KEEP_FRAMES) if cfg.use_feature_cache else None
         self.rerun: RerunLogger | None = open_rerun(cfg.rerun, cfg.rerun_save, name) if cfg.rerun_enabled else None
         self.engine = ReconstructionEngine(
-            model, cfg.fusion, cfg.device, cfg.color, feature_cache=self.cache, observer=self.rerun
+            model,
+            cfg.fusion,
+            cfg.device,
+            cfg.color,
+            feature_cache=self.cache,
+            observer=self.rerun,
+            precision=cfg.precision,
         )
         self.fuser = self.engine.fuser
         self.mesh_every = int(cfg.mesh_every)

@@ -316,7 +316,9 @@ class Reconstructor:
         rerun = None
         if cfg.rerun_enabled:
             rerun = open_rerun(cfg.rerun, cfg.rerun_save, scan.name, up=scan_up(scan.poses()))
-        engine = ReconstructionEngine(self.model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average, observer=rerun)
+        engine = ReconstructionEngine(
+            self.model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average, observer=rerun, precision=cfg.precision
+        )
         res = ReconstructResult(
             scan.name,
             out,
