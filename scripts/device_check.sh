@@ -19,15 +19,8 @@ cd "$(dirname "$0")/.."
 OUT_DIR="${OUT:-runs/device_check}"
 mkdir -p "$OUT_DIR"
 RESULTS="$OUT_DIR/results.txt"
-if [[ -n "${PYTHON:-}" ]]; then
-  PY="$PYTHON"
-elif [[ -x .venv/bin/python ]]; then
-  PY=.venv/bin/python
-else
-  PY=python3
-fi
+source scripts/find_python.sh  # (after the cd to the repository root)
 export OMP_WAIT_POLICY=PASSIVE HF_HUB_OFFLINE=1 PYTHONUNBUFFERED=1
-export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 
 : >"$RESULTS"
 log() { printf '%s\n' "$*" | tee -a "$RESULTS"; }

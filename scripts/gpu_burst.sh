@@ -106,15 +106,8 @@ finish() { # finish EXIT_CODE: the total time, at the end of results.txt (the su
   exit "$1"
 }
 
-if [[ -n "${PYTHON:-}" ]]; then
-  PY="$PYTHON"
-elif [[ -x .venv/bin/python ]]; then
-  PY=.venv/bin/python
-else
-  PY=python3
-fi
+source scripts/find_python.sh  # (after the cd to the repository root)
 export OMP_WAIT_POLICY=PASSIVE HF_HUB_OFFLINE=1 PYTHONUNBUFFERED=1 SIMPLERECON_PROGRESS=0
-export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 # the NVIDIA EGL vendor file of the device machines, for the OpenGL renderer of synth (moderngl + EGL)
 egl=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 [[ -z "${__EGL_VENDOR_LIBRARY_FILENAMES:-}" && -f $egl ]] && export __EGL_VENDOR_LIBRARY_FILENAMES=$egl
