@@ -2,8 +2,9 @@
 
 For trained weights (default: the shipped model) on the default keyframes of held-out scans, every keyframe
 is predicted in fp32 and under bf16 autocast with different sets of parts kept in fp32 (the parts of
-:data:`simplerecon.model.precision.PARTS`): all parts bf16, one part at a time kept fp32, and the shipped
-policy (:data:`~simplerecon.model.precision.BF16_FP32_PARTS`). Depth metrics (abs_rel, δ<1.05) against GT
+:data:`simplerecon.model.precision.PARTS`): all parts bf16, the shipped policy
+(:data:`~simplerecon.model.precision.BF16_FP32_PARTS`) and that policy with each of its parts in bf16 (with
+``--each-part`` also one part at a time kept fp32). Depth metrics (abs_rel, δ<1.05) against GT
 depth at the output resolution, the relative rise of abs_rel over fp32, and |Δ log depth| against fp32.
 
     .venv/bin/python benchmarks/precision_accuracy.py [--weights W] [--scans data_cache/synth_test]
@@ -37,24 +38,30 @@ from simplerecon.pipeline.reconstruct import plan_tuples
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def policies() -> dict[str, PrecisionChoice]:
-    """fp32, bf16 everywhere, bf16 with one part kept fp32 (each part), and the shipped bf16 policy."""
+def policies(each_part: bool = False) -> dict[str, PrecisionChoice]:
+    """fp32, bf16 everywhere, the shipped bf16 policy and that policy with each of its fp32 parts in bf16;
+    ``each_part``: also bf16 with one part at a time kept fp32."""
     bf = torch.bfloat16
     out = {"fp32": PrecisionChoice("fp32", None, frozenset(), "reference")}
     out["bf16, all parts"] = PrecisionChoice("bf16-all", bf, frozenset(), "")
-    for part in PARTS:
-        out[f"bf16, {part} fp32"] = PrecisionChoice("bf16", bf, frozenset({part}), "")
+    if each_part:
+        for part in PARTS:
+            out[f"bf16, {part} fp32"] = PrecisionChoice("bf16", bf, frozenset({part}), "")
+    for part in sorted(BF16_FP32_PARTS):
+        rest = BF16_FP32_PARTS - {part}
+        out[f"bf16, {' + '.join(sorted(rest)) or 'nothing'} fp32 ({part} bf16)"] = PrecisionChoice("bf16", bf, rest, "")
     out[f"bf16, {' + '.join(sorted(BF16_FP32_PARTS))} fp32 (shipped)"] = PrecisionChoice(
         "bf16", bf, BF16_FP32_PARTS, ""
     )
     return out
 
 
-def keyframe_samples(model, scans_root: Path, per_scan: int) -> list[tuple]:
+def keyframe_samples(model, scans_root: Path, per_scan: int, max_scans: int = 0) -> list[tuple]:
     """(scan, inputs, GT depth at the output size) for up to ``per_scan`` evenly spread default keyframes."""
     size = model.image_size
     out = []
-    for scan_dir in sorted(p for p in scans_root.iterdir() if p.is_dir()):
+    dirs = sorted(p for p in scans_root.iterdir() if p.is_dir())
+    for scan_dir in dirs[:max_scans] if max_scans else dirs:
         scan = load_scan(scan_dir)
         tuples = plan_tuples(scan, "default", model.config.num_sources)
         picks = np.unique(np.linspace(0, len(tuples) - 1, min(per_scan, len(tuples))).round().astype(int))
@@ -140,12 +147,14 @@ def main() -> int:
     ap.add_argument("--scans", default=str(ROOT / "data_cache/synth_test"))
     ap.add_argument("--keyframes", type=int, default=8, help="keyframes per scan (evenly spread)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--scans-max", type=int, default=0, help="only the first N scans (0: all)")
+    ap.add_argument("--each-part", action="store_true", help="also bf16 with one part at a time kept fp32")
     ap.add_argument("--record", action="store_true", help="write the shipped policy's check into the weights file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model = load_model(args.weights).optimize_for_inference()
-    samples = keyframe_samples(model, Path(args.scans), args.keyframes)
-    rows = evaluate(model, samples, policies())
+    samples = keyframe_samples(model, Path(args.scans), args.keyframes, args.scans_max)
+    rows = evaluate(model, samples, policies(args.each_part))
     print(
         f"{Path(args.weights).name} ({model.config.name}, {model.image_size[0]}x{model.image_size[1]}) on "
         f"{len(samples)} keyframes of {args.scans}; {args.threads} threads\n"
