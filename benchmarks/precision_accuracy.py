@@ -138,6 +138,7 @@ def record(weights: Path, row: dict, fp32_abs_rel: float, scans: str, n: int) ->
     )
     tmp = weights.with_name(weights.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
+    tmp.chmod(weights.stat().st_mode & 0o777)
     tmp.replace(weights)
 
 

@@ -131,6 +131,7 @@ def test_pt2_matches_pytorch_on_real_frames(exported, net_inputs, torch_outputs)
 
 def _predict(model, frames, n_sources=7, **kw):
     ref, srcs = frames[0], frames[1 : 1 + n_sources]
+    kw.setdefault("precision", "fp32")  # the shipped weights may pick bf16 under "auto" on a native-bf16 CPU
     return model.predict(
         ref[0], ref[1], ref[2], [s[0] for s in srcs], np.stack([s[1] for s in srcs]), [s[2] for s in srcs], **kw
     )

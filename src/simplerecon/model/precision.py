@@ -3,9 +3,10 @@
 The depth network has six parts (:data:`PARTS`). Under ``bf16`` the parts in :data:`BF16_FP32_PARTS`
 run in float32 (autocast off, inputs cast up) and the rest in bfloat16 autocast; ``bf16-all`` runs every
 part in bf16 (for measurement). The parts kept in fp32 were chosen by measuring depth error on held-out
-scans with trained weights for each part in turn (``benchmarks/precision_accuracy.py``; the table is in
-docs/benchmarks.md): the log-depth heads quantise depth by bf16's 8-bit mantissa (about 0.4 % of depth at
-1 m) and the cost volume's matching scores pick the plane, so both stay fp32.
+scans with the shipped weights (``benchmarks/precision_accuracy.py``; the table is in docs/benchmarks.md):
+the cost volume in bf16 is what moves depth (mean |Δ log depth| against fp32 1.5e-2, δ<1.05 down 2 points;
+with it in fp32 2.9e-3 and no change), and the log-depth heads, whose output bf16 would round to 8 mantissa
+bits, cost one output channel in fp32 (2.6e-3 with both).
 
 ``auto`` (the default of :meth:`DepthModel.predict`) picks ``bf16`` only on a CPU with native bf16
 arithmetic (avx512_bf16 or AMX: elsewhere oneDNN emulates bf16 and it is slower than fp32) and only for
