@@ -47,7 +47,7 @@ def _torch_var(vol, feats, ref, src_T_ref, ref_T_src, K, invK, d_c, mlp):
     rnorm = geometry.vector_norm(rays, dim=1)
     rdotc = torch.einsum("bkx,bxn->bkn", ref_T_src[:, :, :3, 3], geometry.normalize_vectors(rays, dim=1))
     c = ref_T_src[:, :, :3, 3]
-    return vol._chunk_inputs(feats, ref, A[0], t[0], rays[0], rnorm[0], c[0], rdotc[0], d_c, mlp)[0]
+    return vol._chunk_inputs(feats, ref, A[0], t[0], rays[0], rnorm[0], c[0], rdotc[0], d_c, mlp)
 
 
 def test_kernel_var_matches_tensor_ops_and_float64_reference():

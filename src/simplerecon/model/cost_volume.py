@@ -489,7 +489,7 @@ class FeatureVolume(_PlaneSweep):
                     Dc = d_c.numel()
                     var = self._chunk_inputs(
                         src_feats_bmchw[b], ref[b], A[b], t[b], rays[b], rnorm[b], centres[b], rdotc[b], d_c, mlp
-                    )[0]
+                    )
                     hc = hc_rep if Dc == Dmax else hc_rep.view(H1, Dmax, N)[:, :Dc].reshape(H1, Dc * N)
                     chunks.append(mlp(hc, var).view(Dc, N).float())
                 costs.append(torch.cat(chunks, 0).view(self.num_planes, H, W))
@@ -527,8 +527,7 @@ class FeatureVolume(_PlaneSweep):
         """Per-plane MLP inputs of one batch element for a chunk of planes ``d_c`` [Dc] (metres).
 
         Returns ``var`` [Fv, Dc, N] in the fast layout (warped features, mask, z, dot, angle, source
-        rays, plane depth; dtype ``mlp.dtype``) and the chunk's source z + eps and pixel coords u, v
-        [M, Dc, N] (for the mask).
+        rays, plane depth; dtype ``mlp.dtype``).
         """
         M, C = feats_mchw.shape[:2]
         N = ref_cn.shape[1]
@@ -537,7 +536,7 @@ class FeatureVolume(_PlaneSweep):
         dd = d_c.view(1, Dc, 1)
         o_mask, o_z, o_dot, o_ang, o_ray = M * C, M * C + M, M * C + 2 * M, M * C + 3 * M, M * C + 4 * M
         var = torch.empty(mlp.Fv, Dc, N, device=dev, dtype=cdt)
-        warped, ze, u, v = self._sample_chunk(feats_mchw, A_m3n, t_m31, d_c)
+        warped, ze, _, _ = self._sample_chunk(feats_mchw, A_m3n, t_m31, d_c)
         var[: M * C].view(M, C, Dc, N).copy_(warped)
         m = ze > 0
         var[o_mask:o_z].copy_(m)
@@ -561,7 +560,7 @@ class FeatureVolume(_PlaneSweep):
         srays[:, 2].copy_(dz.mul_(invn))
         var[o_ang:o_ray].copy_((dd * rnorm_n.view(1, 1, N) - rdotc_mn.view(M, 1, N)).mul_(invn))
         var[-1].copy_(d_c.view(Dc, 1).expand(Dc, N))
-        return var, ze, u, v
+        return var
 
 
 class _ChunkedMLP:

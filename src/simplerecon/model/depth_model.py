@@ -34,7 +34,7 @@ from simplerecon.core.runtime import tune_cpu_allocator  # (re-exported: it live
 from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
 from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
 from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
-from simplerecon.model.precision import BF16_FP32_PARTS, PrecisionChoice, choose_precision, run_part
+from simplerecon.model.precision import PrecisionChoice, choose_precision, run_part
 from simplerecon.model.presets import ModelConfig
 
 __all__ = [
@@ -388,10 +388,11 @@ class DepthModel(nn.Module):
         * ``flip_prior``: training augmentation (official in-model flip): the image-prior path sees
           horizontally flipped images; outputs are flipped back.
         * ``fp32_parts``: under autocast, the parts (:data:`simplerecon.model.precision.PARTS`) that run in
-          float32 (default :data:`~simplerecon.model.precision.BF16_FP32_PARTS`); no effect without autocast.
+          float32 (default none: everything follows the caller's autocast, as in training; ``predict`` passes
+          :data:`~simplerecon.model.precision.BF16_FP32_PARTS` for bf16); no effect without autocast.
         """
         fast = self.fast if fast is None else fast
-        keep = BF16_FP32_PARTS if fp32_parts is None else fp32_parts
+        keep = frozenset() if fp32_parts is None else fp32_parts
         self._check_inputs(images_bv3hw, K_bv44, world_T_cam_bv44)
         geo = self.prepare_geometry(K_bv44, world_T_cam_bv44, cam_T_world_bv44, ref_invK_s1_b44)
         K_s1, ref_invK, src_T_ref, ref_T_src = (

@@ -165,6 +165,7 @@ class LiveReconstructor:
             return out
         if self._pool is None:
             self._fused(out, self.engine.step(ref, srcs))
+            out.completed = [out]
             return out
         out.pending = True
         self._pending.append((out, ref, srcs, self._pool.submit(self.engine.predict, ref, srcs)))
@@ -176,7 +177,6 @@ class LiveReconstructor:
         self.n_predicted += 1
         out.depth, out.K, out.source_ids = kf.depth, kf.K, kf.source_ids
         out.depth_ms, out.fusion_ms, out.pending = kf.depth_ms, kf.fusion_ms, False
-        out.completed = [out]
         if self.mesh_every > 0 and self.n_predicted % self.mesh_every == 0:
             self.mesh = self.engine.extract_mesh()
             out.mesh_ms, out.mesh_updated = self.mesh_ms[-1], True
