@@ -10,7 +10,7 @@
 # background job ignores SIGINT); the same command resumes exactly.
 # Usage: bash scripts/train_lite_cpu.sh [STEPS] [EXTRA ARGS]
 #   (env: NSCENES=97, SCENES_FROM=0 (first seed), OUT=runs/lite_cpu, NICE=15, LR_STEPS=4000,4500,
-#    VAL=data_cache/synth_val)
+#    DATA=data_cache/synth_train, VAL=data_cache/synth_val)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-5000}
@@ -20,7 +20,7 @@ SIMPLERECON=${SIMPLERECON:-.venv/bin/simplerecon}
 FROM=${SCENES_FROM:-0}
 scans=$(python3 -c "import json; print(json.dumps(['synth_%05d' % i for i in range($FROM, $FROM + $NSCENES)]))")
 export OMP_WAIT_POLICY=PASSIVE
-exec nice -n "${NICE:-15}" "$SIMPLERECON" train --data data_cache/synth_train --val-data "${VAL:-data_cache/synth_val}" \
+exec nice -n "${NICE:-15}" "$SIMPLERECON" train --data "${DATA:-data_cache/synth_train}" --val-data "${VAL:-data_cache/synth_val}" \
   --preset lite --out "$OUT" --steps "$STEPS" --lr 2e-4 --lr-steps "${LR_STEPS:-4000,4500}" --batch-size 2 --threads 2 \
   --num-workers 1 --cache-dir data_cache/frame_cache --val-interval 100 --val-batches 15 \
   --set data.val_batch_size=2 --set data.max_val_tuples=30 --set checkpoint_every=25 --set log_every=10 \

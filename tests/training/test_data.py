@@ -297,3 +297,30 @@ def test_a_tuple_file_loads_only_the_scans_it_names(room_root, tmp_path):
     assert len(dm.train_set) == 1 and list(dm.train_set.scans) == ["scene0000_00"]
     with pytest.raises(ScanError, match="scene0001_00"):  # without the tuple file every scan is read
         DepthDataModule(TrainConfig(data=DataConfig(train_root=str(root), num_views=3)), SIZE).setup("fit")
+
+
+def test_few_views_keeps_a_random_subset_of_sources_and_repeats_it(scan):
+    ids = scan.frame_ids
+    tup = FrameTuple(scan.name, ids[5], (ids[2], ids[3], ids[7], ids[8]))
+    ds = TupleDataset({scan.name: scan}, [tup], SIZE, num_views=5, train=True, color_jitter=0.0, flip_prob=0.0)
+    ds.few_views_prob = 1.0
+    distinct = []
+    for seed in range(30):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            keep = ds._few_views(0)
+        assert keep is not None and 1 <= len(keep) <= 3 and keep == sorted(set(keep))
+        frames = ds.frames_of(0, keep)
+        assert len(frames) == 5 and frames[0].frame_id == ids[5]
+        src = {f.frame_id for f in frames[1:]}
+        assert src == {tup[2][j] for j in keep}  # only the kept sources, repeated to fill 4 slots
+        distinct.append(len(keep))
+    assert set(distinct) == {1, 2, 3}
+    item = ds[(0, 3)]
+    poses = item["world_T_cam_v44"][1:]
+    assert len({tuple(p.flatten().tolist()) for p in poses}) < 4  # repeated sources in the item itself
+    off = TupleDataset({scan.name: scan}, [tup], SIZE, num_views=5, train=False)
+    off.few_views_prob = 0.0
+    assert off._few_views(0) is None
+    with pytest.raises(Exception, match="few_views_prob"):
+        TrainConfig(data=replace(DataConfig(), few_views_prob=1.5)).validate()

@@ -30,6 +30,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--workers", type=int, default=0, help="processes (default: number of CPU cores)")
     p.add_argument("--backend", choices=["auto", "gl", "raycast"], default="auto", help="renderer (default auto)")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality (default 90)")
+    p.add_argument(
+        "--generator",
+        choices=["rooms", "studio"],
+        default="rooms",
+        help="scene generator: rooms = furnished rooms (GL or ray cast, for training); studio = an independently "
+        "written second generator (open-plan studios, ray cast, own textures, shading and camera paths; "
+        "OUT/studio_<seed>/; --style, --focal, --backend and --workers do not apply), to check that a model "
+        "generalises across generators (default rooms)",
+    )
+    p.add_argument(
+        "--style",
+        choices=["base", "wide"],
+        default="base",
+        help="camera variety: base = one ScanNet-like sharp camera; wide = per-scene field of view (45-75 deg), "
+        "principal point, glossy materials, motion blur, defocus, JPEG quality 60-95 and stronger exposure drift (default base)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
     add_quiet_option(p)
     p.set_defaults(func=run)
@@ -48,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenes < 1:
         raise UserError(f"--scenes must be >= 1, got {args.scenes}")
+    if args.generator == "studio":
+        return _run_studio(args)
     workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -62,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
             args.backend,
             256,
             args.jpeg_quality,
+            args.style,
         ).validate()
         for k in range(args.scenes)
     ]
@@ -77,4 +96,17 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(e)) from None
     for d in dirs:
         print(d)
+    return 0
+
+
+def _run_studio(args: argparse.Namespace) -> int:
+    """The ``--generator studio`` branch: one scene after another, one folder per seed."""
+    # lazy: open3d and the generator load only when the command runs
+    from simplerecon.data.synthetic.studio import generate_studio_scan
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    for seed in range(args.seed, args.seed + args.scenes):
+        print(generate_studio_scan(out, seed, args.frames, args.width, args.height, jpeg_quality=args.jpeg_quality))
     return 0

@@ -74,6 +74,9 @@ class DataConfig:
         color_jitter: brightness/contrast/saturation/hue strength of the per-frame ColorJitter
             (official 0.2); 0 disables it.
         flip_prob: probability of the geometric flip per training tuple (official 0.5).
+        few_views_prob: probability per training tuple of keeping only 1 to ``num_views - 2`` of its
+            sources (drawn uniformly), the rest filled by repeating the kept ones, as at inference
+            on short captures or a stereo pair (0: off, the official setting).
         cache_dir: folder for resized frames (None: an in-memory cache per worker).
         batch_size: per process (official 16). val_batch_size: per process.
         num_workers: DataLoader workers per process.
@@ -92,6 +95,7 @@ class DataConfig:
     image_height: int | None = None
     color_jitter: float = 0.2
     flip_prob: float = 0.5
+    few_views_prob: float = 0.0
     cache_dir: str | None = None
     batch_size: int = 16
     val_batch_size: int = 4
@@ -230,6 +234,8 @@ class TrainConfig:
             raise ConfigError("data.batch_size and data.val_batch_size must be >= 1")
         if not 0.0 <= d.flip_prob <= 1.0:
             raise ConfigError(f"data.flip_prob must be in [0, 1], got {d.flip_prob}")
+        if not 0.0 <= d.few_views_prob <= 1.0:
+            raise ConfigError(f"data.few_views_prob must be in [0, 1], got {d.few_views_prob}")
         for k in ("image_width", "image_height"):
             v = getattr(d, k)
             if v is not None and (v <= 0 or v % 32 != 0):

@@ -181,6 +181,8 @@ class TupleDataset(Dataset):
         train: enables colour jitter and the geometric flip.
         color_jitter: ColorJitter strength (brightness, contrast, saturation, hue), per frame.
         flip_prob: probability of the geometric flip per tuple.
+        few_views_prob: probability per tuple (train only) of keeping 1 to ``num_views - 2`` of its
+            sources, drawn uniformly; :meth:`frames_of` then repeats the kept ones.
         sort_sources: order sources by ascending DVMVS pose distance to the reference (official).
         cache: :class:`FrameCache` for resized frames (default: in-memory).
     """
@@ -194,6 +196,7 @@ class TupleDataset(Dataset):
         train: bool = True,
         color_jitter: float = DataConfig.color_jitter,
         flip_prob: float = DataConfig.flip_prob,
+        few_views_prob: float = DataConfig.few_views_prob,
         sort_sources: bool = True,
         cache: FrameCache | None = None,
     ):
@@ -205,6 +208,7 @@ class TupleDataset(Dataset):
         self.num_views = num_views
         self.train = train
         self.flip_prob = flip_prob if train else 0.0
+        self.few_views_prob = few_views_prob if train else 0.0
         self.sort_sources = sort_sources
         self.cache = cache or FrameCache()
         self.scans = scans
@@ -227,8 +231,10 @@ class TupleDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def frames_of(self, i: int) -> list[Frame]:
+    def frames_of(self, i: int, keep: Sequence[int] | None = None) -> list[Frame]:
         """The frames of item ``i``: reference first, then ``num_views - 1`` sources in model order.
+
+        ``keep``: positions (in the tuple's source list, after the cut) of the only sources to use.
 
         A tuple with more sources than ``num_views - 1`` is cut to its first ones, as listed (the
         official loader's truncation). With ``sort_sources`` they are then ordered by
@@ -240,6 +246,8 @@ class TupleDataset(Dataset):
         ref_f = scan.frames[ref]
         n = self.num_views - 1
         src_f = [scan.frames[s] for s in srcs[:n]]
+        if keep is not None:
+            src_f = [src_f[j] for j in keep]
         if not self.sort_sources:
             return [ref_f] + [src_f[j % len(src_f)] for j in range(n)]
         order = order_sources(ref_f.world_T_cam, np.stack([f.world_T_cam for f in src_f]), n)
@@ -255,10 +263,19 @@ class TupleDataset(Dataset):
                 return self._item(i)
         return self._item(int(key))
 
+    def _few_views(self, i: int) -> list[int] | None:
+        """Source positions to keep for item ``i`` (None: all), drawn from the torch RNG only when
+        ``few_views_prob > 0`` so that runs without it see the same random stream as before."""
+        n_src = min(len(self.items[i][2]), self.num_views - 1)
+        if self.few_views_prob <= 0 or n_src < 2 or torch.rand(()).item() >= self.few_views_prob:
+            return None
+        m = int(torch.randint(1, n_src, ()).item())  # 1 .. n_src - 1 distinct sources
+        return sorted(torch.randperm(n_src)[:m].tolist())
+
     def _item(self, i: int) -> dict[str, torch.Tensor]:
-        frames = self.frames_of(i)
         (w, h), (dw, dh) = self.image_size, self.depth_size
         flip = bool(self.flip_prob > 0 and torch.rand(()).item() < self.flip_prob)
+        frames = self.frames_of(i, self._few_views(i))
         images, depths, Ks, Ks0, poses = [], [], [], [], []
         for f in frames:
             rgb = self.cache.color(f, (w, h))

@@ -583,6 +583,7 @@ class DepthDataModule(pl.LightningDataModule):
                 d.num_views,
                 train=True,
                 color_jitter=d.color_jitter,
+                few_views_prob=d.few_views_prob,
                 flip_prob=d.flip_prob,
                 cache=cache,
             )

@@ -28,12 +28,22 @@ from scipy.ndimage import gaussian_filter1d
 
 from simplerecon.core.cache import LRUCache
 from simplerecon.core.errors import ScanError, UserError
-from simplerecon.core.geometry import make_K
+from simplerecon.core.geometry import invert_pose
 from simplerecon.core.io import atomic_write_bytes
 from simplerecon.core.mesh import crop_to_observed
 from simplerecon.data.formats import load_scan
+from simplerecon.data.synthetic.lens import (
+    SCANNET_FOCAL_640,
+    STYLES,
+    SceneCamera,
+    defocus,
+    motion_blur,
+    scannet_intrinsics,
+    scene_camera,
+)
 from simplerecon.data.synthetic.render import Renderer, make_renderer
 from simplerecon.data.synthetic.room import Room, make_room
+from simplerecon.data.synthetic.textures import gloss_table
 from simplerecon.data.synthetic.trajectory import make_trajectory
 from simplerecon.data.synthetic.writer import (
     frame_done,
@@ -46,15 +56,15 @@ from simplerecon.data.synthetic.writer import (
     write_metadata,
 )
 
-__all__ = ["generate_scan", "SynthConfig", "scene_name", "scannet_intrinsics", "render_frames"]
-
-SCANNET_FOCAL_640 = 577.870605  # ScanNet depth-camera focal length at 640×480 (pixels)
-
-
-def scannet_intrinsics(width: int, height: int, focal_640: float = SCANNET_FOCAL_640) -> np.ndarray:
-    """ScanNet-like 3×3 pinhole K (pixels) for ``width`` × ``height`` pixels: fx = focal·W/640,
-    fy = focal·H/480, principal point at the image centre (pixel-corner origin)."""
-    return make_K(focal_640 * width / 640.0, focal_640 * height / 480.0, width / 2.0, height / 2.0, size4=False)
+__all__ = [
+    "generate_scan",
+    "SynthConfig",
+    "scene_name",
+    "scannet_intrinsics",
+    "render_frames",
+    "SCANNET_FOCAL_640",
+    "STYLES",
+]
 
 
 @dataclass(frozen=True)
@@ -62,7 +72,10 @@ class SynthConfig:
     """Everything that determines one synthetic scan (hashable; used as a worker cache key).
 
     Sizes in pixels; ``focal_640``: focal length in pixels at 640×480; ``texture_size``: texture
-    side in pixels; ``backend``: renderer (see :func:`generate_scan`).
+    side in pixels; ``backend``: renderer (see :func:`generate_scan`); ``style``: camera variety
+    (:mod:`.lens`: ``"base"`` one ScanNet-like sharp camera, ``"wide"`` per-scene field of view,
+    principal point, glossy materials, motion blur, defocus, per-frame JPEG quality and stronger
+    exposure drift).
     """
 
     seed: int
@@ -73,6 +86,7 @@ class SynthConfig:
     backend: str = "auto"
     texture_size: int = 256
     jpeg_quality: int = 90
+    style: str = "base"
 
     def validate(self) -> SynthConfig:
         """Return ``self`` if every setting is in range, else raise :class:`UserError`."""
@@ -84,7 +98,18 @@ class SynthConfig:
             raise UserError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
         if self.seed < 0:
             raise UserError(f"seed must be >= 0, got {self.seed}")
+        if self.style not in STYLES:
+            raise UserError(f"unknown generator style {self.style!r}; use one of {', '.join(STYLES)}")
         return self
+
+    def camera(self) -> SceneCamera:
+        """The scan's camera (intrinsics and lens effects, :func:`.lens.scene_camera`)."""
+        return scene_camera(self.style, self.seed, self.width, self.height, self.focal_640)
+
+    def stamp(self) -> dict:
+        """The settings that identify the scan's files (the renderer and a default style are left
+        out, so scans written before ``style`` existed still resume)."""
+        return {k: v for k, v in asdict(self).items() if k != "backend" and not (k == "style" and v == "base")}
 
 
 _ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and metadata
@@ -102,7 +127,8 @@ class _Scene:
         self.cfg = cfg
         self.room = _room(cfg.seed, cfg.texture_size)
         self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]))
-        self.K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+        self.camera = cfg.camera()
+        self.K = self.camera.K_33
         rng = np.random.default_rng([cfg.seed, 4])
         self.vignetting = float(rng.uniform(0.15, 0.4))
         self.noise = float(rng.uniform(0.006, 0.02))
@@ -110,10 +136,12 @@ class _Scene:
         self.wb = tuple(float(v) for v in rng.uniform(0.93, 1.07, 3))
         self.exposure = float(rng.uniform(0.85, 1.2))
         drift = gaussian_filter1d(rng.standard_normal(cfg.n_frames + 400), 30.0)
-        self.exposure_t = np.exp(0.12 * drift[: cfg.n_frames] / (drift.std() + 1e-12))
+        drift_amp = 0.12 if cfg.style == "base" else 0.25
+        self.exposure_t = np.exp(drift_amp * drift[: cfg.n_frames] / (drift.std() + 1e-12))
         self.renderer: Renderer | None = None
         if need_renderer:
-            self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend)
+            gloss = None if cfg.style == "base" else gloss_table(self.room.library, np.random.default_rng([cfg.seed, 9]))
+            self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend, gloss)
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(colour uint8 [H, W, 3], depth float32 [H, W] m (NaN invalid), world_T_cam [4, 4])."""
@@ -128,7 +156,24 @@ class _Scene:
             noise=self.noise,
             white_balance=self.wb,
         )
-        return colour, depth, self.poses[i]
+        return self._lens(colour, depth, i), depth, self.poses[i]
+
+    def _lens(self, colour: np.ndarray, depth: np.ndarray, i: int) -> np.ndarray:
+        """Defocus and motion blur of frame ``i`` (no-ops in the base style)."""
+        cam = self.camera
+        colour = defocus(colour, depth, cam.coc_px_m, cam.focus_m)
+        if cam.exposure_fraction > 0 and len(self.poses) > 1:
+            j = i + 1 if i + 1 < len(self.poses) else i - 1
+            next_T_cam = invert_pose(self.poses[j]) @ self.poses[i]
+            frac = cam.exposure_fraction * float(np.random.default_rng([self.cfg.seed, 8, i]).uniform(0.5, 1.5))
+            colour = motion_blur(colour, depth, self.K, next_T_cam, frac)
+        return colour
+
+    def jpeg_quality(self, i: int) -> int:
+        """JPEG quality of frame ``i``: the config's in the base style, drawn per frame otherwise."""
+        if self.cfg.style == "base":
+            return self.cfg.jpeg_quality
+        return self.camera.jpeg_quality(self.cfg.seed, i)
 
 
 _WORKER_SCENE: _Scene | None = None
@@ -157,7 +202,7 @@ def render_frames(
     sc = _WORKER_SCENE
     for i in todo:
         colour, depth, pose = sc.frame(i)
-        write_frame(scene_dir, i, colour, depth, pose, cfg.jpeg_quality)
+        write_frame(scene_dir, i, colour, depth, pose, sc.jpeg_quality(i))
         if on_frame is not None:
             on_frame(i)
     return len(todo)
@@ -186,7 +231,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     this generator did not write.
     """
     scene_dir = Path(out_root) / scene_name(cfg.seed)
-    settings = {k: v for k, v in asdict(cfg).items() if k != "backend"}
+    settings = cfg.stamp()
     stamp = scene_dir / ".synth_config.json"
     if stamp.is_file():
         try:
@@ -203,7 +248,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
     (scene_dir / "sensor_data").mkdir(parents=True, exist_ok=True)
     if not stamp.is_file():
         atomic_write_bytes(stamp, (json.dumps(settings, sort_keys=True) + "\n").encode())
-    K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+    K = cfg.camera().K_33
     if not (scene_dir / "intrinsic" / "intrinsic_depth.txt").is_file():
         write_intrinsics(scene_dir, K)
     full, gt = full_mesh_path(scene_dir), gt_mesh_path(scene_dir)
@@ -252,7 +297,7 @@ def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
         raise ScanError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
     if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
-    K = scannet_intrinsics(cfg.width, cfg.height, cfg.focal_640)
+    K = cfg.camera().K_33
     write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
 
 
@@ -317,7 +362,7 @@ def _render_supervised(tasks: list[_Task], workers: int, progress: Callable[[int
         for c, d, idx in left:  # the stuck frame is the first missing one of some task
             sc = _Scene(replace(c, backend="raycast"))
             colour, depth, pose = sc.frame(idx[0])
-            write_frame(Path(d), idx[0], colour, depth, pose, c.jpeg_quality)
+            write_frame(Path(d), idx[0], colour, depth, pose, sc.jpeg_quality(idx[0]))
             if progress is not None:
                 progress(1)
         pending = [(c, d, idx[1:]) for c, d, idx in left if idx[1:]]
@@ -367,6 +412,7 @@ def generate_scan(
     backend: str = "auto",
     jpeg_quality: int = 90,
     progress: Callable[[int], None] | None = None,
+    style: str = "base",
 ) -> Path:
     """Generate one synthetic scan and return its folder ``<out_root>/synth_<seed:05d>``.
 
@@ -380,11 +426,13 @@ def generate_scan(
         backend: renderer, "auto" | "gl" (moderngl + EGL) | "raycast" (Open3D).
         jpeg_quality: JPEG quality of the colour images (1-100).
         progress: called with the number of frames just finished.
+        style: camera variety, ``"base"`` or ``"wide"`` (see :class:`SynthConfig`; ``"wide"``
+            draws the field of view per scene and ignores ``focal_640`` and ``jpeg_quality``).
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
     Raises :class:`UserError` for settings out of range.
     """
     cfg = SynthConfig(
-        int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality)
+        int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality), style
     ).validate()
     return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

@@ -3,7 +3,7 @@
 Two backends share one interface (``Renderer.render(world_T_cam) -> (radiance, depth)``):
 
 * ``"gl"``: OpenGL 3.3 through moderngl on a headless EGL context (Mesa llvmpipe on a CPU-only
-  machine). Lambertian shading with point lights and cube shadow maps (rendered once per room),
+  machine). Lambertian shading (plus optional Blinn-Phong highlights per texture layer) with point lights and cube shadow maps (rendered once per room),
   hemispherical ambient light, emissive lamps/windows, 4× supersampled colour.
 * ``"raycast"``: Open3D ``RaycastingScene`` (CPU) for depth plus the same shading in NumPy,
   with shadow rays; used when no OpenGL context can be created. Slower, otherwise equivalent.
@@ -34,6 +34,7 @@ __all__ = ["Renderer", "make_renderer", "camera_effects", "available_backends"]
 NEAR, FAR = 0.02, 30.0
 SHADOW_SIZE = 512
 MAX_LIGHTS = 4
+MAX_LAYERS = 64  # texture layers with their own specular settings
 
 _VS = """
 #version 330
@@ -66,6 +67,8 @@ uniform vec3 light_pos[%(L)s];
 uniform vec3 light_col[%(L)s];
 uniform vec3 cam_pos;
 uniform float ambient;
+uniform float spec_k[%(NL)s];  // Blinn-Phong specular strength per texture layer (0: matte)
+uniform float spec_n[%(NL)s];  // Blinn-Phong exponent per texture layer
 in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in float v_layer; in vec3 v_tint; in float v_emit; in float v_z;
 layout(location = 0) out vec4 out_colour;
 layout(location = 1) out float out_depth;
@@ -81,10 +84,24 @@ void main() {
         light += light_col[i] * (max(dot(n, l) * inversesqrt(d2), 0.0) / (d2 + 0.2) * visible[i]);
     }
     vec3 rgb = albedo * light + albedo * v_emit;
+    int li = int(v_layer + 0.5);
+    float ks = spec_k[li];
+    if (ks > 0.0) {  // energy-normalised Blinn-Phong, relative to the diffuse term's scale
+        vec3 vd = normalize(cam_pos - v_world);
+        float e = spec_n[li];
+        for (int i = 0; i < %(L)s; i++) {
+            vec3 l = light_pos[i] - v_world;
+            float d2 = dot(l, l);
+            vec3 ld = l * inversesqrt(d2);
+            float ndl = max(dot(n, ld), 0.0);
+            float ndh = max(dot(n, normalize(ld + vd)), 0.0);
+            rgb += light_col[i] * (ks * (e + 8.0) / 8.0 * pow(ndh, e) * ndl / (d2 + 0.2) * visible[i]);
+        }
+    }
     out_colour = vec4(rgb, log(dot(rgb, vec3(0.2126, 0.7152, 0.0722)) + 1e-4));  // alpha: for auto exposure
     out_depth = v_z;
 }
-""".replace("%(L)s", str(MAX_LIGHTS))
+""".replace("%(L)s", str(MAX_LIGHTS)).replace("%(NL)s", str(MAX_LAYERS))
 
 _FS_DIST = """
 #version 330
@@ -208,9 +225,19 @@ class Renderer:
 
     backend = ""
 
-    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
+    def __init__(
+        self, room: Room, width: int, height: int, K: np.ndarray, gloss: tuple[np.ndarray, np.ndarray] | None = None
+    ):
         self.room, self.width, self.height = room, int(width), int(height)
         self.K = np.asarray(K, np.float64)[:3, :3]
+        L = room.library.images.shape[0]
+        if L > MAX_LAYERS:
+            raise ValueError(f"{L} texture layers, at most {MAX_LAYERS} supported")
+        # per texture layer (specular strength, Blinn-Phong exponent); None: every surface matte
+        ks, e = gloss if gloss is not None else (np.zeros(L), np.ones(L))
+        self.spec_k = np.zeros(MAX_LAYERS, np.float32)
+        self.spec_n = np.ones(MAX_LAYERS, np.float32)
+        self.spec_k[:L], self.spec_n[:L] = ks, e
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(linear radiance float32 [H, W, 3], z-depth float32 [H, W] m, NaN where nothing is hit)
@@ -233,8 +260,10 @@ class GLRenderer(Renderer):
 
     backend = "gl"
 
-    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
-        super().__init__(room, width, height, K)
+    def __init__(
+        self, room: Room, width: int, height: int, K: np.ndarray, gloss: tuple[np.ndarray, np.ndarray] | None = None
+    ):
+        super().__init__(room, width, height, K, gloss)
         self.ctx = ctx = _gl_context()
         m = room.mesh
         data = np.concatenate([m.pos, m.normal, m.uv, m.layer[:, None], m.tint, m.emit[:, None]], 1).astype("f4")
@@ -314,6 +343,8 @@ class GLRenderer(Renderer):
         self.prog["vis_extent"].value = tuple(float(v) for v in extent)
         self.prog["vis_offset"].value = float(1.0 * extent[0] / X)
         self.prog["ambient"].value = float(self.room.ambient)
+        self.prog["spec_k"].write(self.spec_k.tobytes())
+        self.prog["spec_n"].write(self.spec_n.tobytes())
         self.prog["tex"].value = 0
         self.prog["vis"].value = 1
 
@@ -442,8 +473,10 @@ class RaycastRenderer(Renderer):
 
     backend = "raycast"
 
-    def __init__(self, room: Room, width: int, height: int, K: np.ndarray):
-        super().__init__(room, width, height, K)
+    def __init__(
+        self, room: Room, width: int, height: int, K: np.ndarray, gloss: tuple[np.ndarray, np.ndarray] | None = None
+    ):
+        super().__init__(room, width, height, K, gloss)
         import open3d as o3d  # lazy: the optional `open3d` extra, needed only by this backend
 
         m = room.mesh
@@ -501,6 +534,9 @@ class RaycastRenderer(Renderer):
         albedo = albedo**2.2 * tint
         p = o + d * np.where(ok, t, 0)[:, None]
         light = np.repeat((self.room.ambient * (0.75 + 0.25 * n[:, 2]))[:, None], 3, 1)
+        ks, e = self.spec_k[layer].astype(np.float64), self.spec_n[layer].astype(np.float64)
+        vd = -d / np.linalg.norm(d, axis=1, keepdims=True)
+        spec = np.zeros_like(light)
         for L in self.room.lights[:MAX_LIGHTS]:
             lp = np.asarray(L.position)
             lv = lp - p
@@ -517,13 +553,28 @@ class RaycastRenderer(Renderer):
                 blocked = (th < dist[sel] - 0.02) & (m.emit[np.minimum(pid, m.n_triangles - 1) * 3] <= 0.3)
                 vis[sel] = 1.0 - blocked
             light += (np.asarray(L.colour) * L.intensity)[None] * (ndl * vis / (d2 + 0.2))[:, None]
-        col = albedo * light + albedo * emit[:, None]
+            if ks.any():
+                h = ldir + vd
+                ndh = np.maximum((n * h).sum(1) / (np.linalg.norm(h, axis=1) + 1e-12), 0)
+                s_ = ks * (e + 8.0) / 8.0 * ndh**e * ndl * vis / (d2 + 0.2)
+                spec += (np.asarray(L.colour) * L.intensity)[None] * s_[:, None]
+        col = albedo * light + albedo * emit[:, None] + spec
         col[~ok] = 0
         return col.reshape(self.height, self.width, 3).astype(np.float32), depth
 
 
-def make_renderer(room: Room, width: int, height: int, K: np.ndarray, backend: str = "auto") -> Renderer:
+def make_renderer(
+    room: Room,
+    width: int,
+    height: int,
+    K: np.ndarray,
+    backend: str = "auto",
+    gloss: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Renderer:
     """A renderer for ``room`` at ``width`` × ``height`` with 3×3 intrinsics ``K`` (pixels).
+
+    ``gloss``: per texture layer (specular strength, Blinn-Phong exponent), e.g. from
+    :func:`.textures.gloss_table`; None renders every surface matte (Lambertian).
 
     ``backend``: "gl", "raycast" or "auto" (GL if an EGL context can be created, else raycast).
     The environment variable SIMPLERECON_SYNTH_BACKEND overrides "auto".
@@ -532,13 +583,13 @@ def make_renderer(room: Room, width: int, height: int, K: np.ndarray, backend: s
         backend = os.environ.get("SIMPLERECON_SYNTH_BACKEND", "auto")
     if backend in ("auto", "gl"):
         try:
-            return GLRenderer(room, width, height, K)
+            return GLRenderer(room, width, height, K, gloss)
         except Exception as e:
             if backend == "gl":
                 raise RuntimeError(f"OpenGL (moderngl + EGL) renderer unavailable: {e}") from None
     if backend in ("auto", "raycast"):
         try:
-            return RaycastRenderer(room, width, height, K)
+            return RaycastRenderer(room, width, height, K, gloss)
         except ImportError as e:
             raise RuntimeError(f"no renderer available: install moderngl (EGL) or open3d ({e})") from None
     raise UserError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")

@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike
 from PIL import Image
 
 __all__ = [
+    "gloss_table",
     "Material",
     "MaterialLibrary",
     "periodic_noise",
@@ -319,3 +320,34 @@ def make_library(rng: np.random.Generator, size: int = 256) -> MaterialLibrary:
         if img is not None:
             add(f"image_{name}", img, None)
     return MaterialLibrary(np.stack(imgs), mats)
+
+
+# Specular reflectance ranges (k_s, Blinn-Phong exponent) per material family for glossy scenes:
+# varnished wood, glazed tiles, brushed metal, laminate, glass over photos and screens, eggshell paint.
+_GLOSS_FAMILIES: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "wood": ((0.03, 0.25), (20.0, 150.0)),
+    "tiles": ((0.1, 0.5), (60.0, 400.0)),
+    "metal": ((0.3, 0.8), (20.0, 120.0)),
+    "speckle": ((0.05, 0.35), (30.0, 200.0)),
+    "image": ((0.05, 0.4), (100.0, 600.0)),
+    "white": ((0.05, 0.3), (30.0, 200.0)),
+    "plaster": ((0.0, 0.06), (5.0, 30.0)),
+}
+
+
+def gloss_table(library: MaterialLibrary, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Per texture layer specular strength ``k_s`` [L] and Blinn-Phong exponent [L] (float32) for a
+    glossy scene, drawn per material from :data:`_GLOSS_FAMILIES` (fabrics, carpet, cardboard,
+    leaves, books and rough naturals stay matte, ``k_s = 0``). Each material is glossy with
+    probability 0.7, so a scene mixes glossy and matte versions of a family."""
+    L = library.images.shape[0]
+    ks, n = np.zeros(L, np.float32), np.ones(L, np.float32)
+    for name in sorted(library.materials):
+        family = name.split("_")[0]
+        if family not in _GLOSS_FAMILIES or rng.uniform() > 0.7:
+            continue
+        (k0, k1), (e0, e1) = _GLOSS_FAMILIES[family]
+        layer = library.materials[name].layer
+        ks[layer] = rng.uniform(k0, k1)
+        n[layer] = np.exp(rng.uniform(np.log(e0), np.log(e1)))
+    return ks, n
