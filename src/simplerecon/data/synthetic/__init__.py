@@ -140,7 +140,9 @@ class _Scene:
         self.exposure_t = np.exp(drift_amp * drift[: cfg.n_frames] / (drift.std() + 1e-12))
         self.renderer: Renderer | None = None
         if need_renderer:
-            gloss = None if cfg.style == "base" else gloss_table(self.room.library, np.random.default_rng([cfg.seed, 9]))
+            gloss = (
+                None if cfg.style == "base" else gloss_table(self.room.library, np.random.default_rng([cfg.seed, 9]))
+            )
             self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend, gloss)
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
