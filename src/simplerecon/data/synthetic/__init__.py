@@ -104,7 +104,7 @@ class SynthConfig:
 
     def camera(self) -> SceneCamera:
         """The scan's camera (intrinsics and lens effects, :func:`.lens.scene_camera`)."""
-        return scene_camera(self.style, self.seed, self.width, self.height, self.focal_640)
+        return scene_camera(self.style, self.seed, self.width, self.height, self.focal_640, self.jpeg_quality)
 
     def stamp(self) -> dict:
         """The settings that identify the scan's files (the renderer and a default style are left
@@ -136,13 +136,10 @@ class _Scene:
         self.wb = tuple(float(v) for v in rng.uniform(0.93, 1.07, 3))
         self.exposure = float(rng.uniform(0.85, 1.2))
         drift = gaussian_filter1d(rng.standard_normal(cfg.n_frames + 400), 30.0)
-        drift_amp = 0.12 if cfg.style == "base" else 0.25
-        self.exposure_t = np.exp(drift_amp * drift[: cfg.n_frames] / (drift.std() + 1e-12))
+        self.exposure_t = np.exp(self.camera.exposure_drift * drift[: cfg.n_frames] / (drift.std() + 1e-12))
         self.renderer: Renderer | None = None
         if need_renderer:
-            gloss = (
-                None if cfg.style == "base" else gloss_table(self.room.library, np.random.default_rng([cfg.seed, 9]))
-            )
+            gloss = gloss_table(self.room.library, np.random.default_rng([cfg.seed, 9])) if self.camera.glossy else None
             self.renderer = make_renderer(self.room, cfg.width, cfg.height, self.K, cfg.backend, gloss)
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -172,9 +169,7 @@ class _Scene:
         return colour
 
     def jpeg_quality(self, i: int) -> int:
-        """JPEG quality of frame ``i``: the config's in the base style, drawn per frame otherwise."""
-        if self.cfg.style == "base":
-            return self.cfg.jpeg_quality
+        """JPEG quality of frame ``i`` (the config's in the base style, drawn per frame otherwise)."""
         return self.camera.jpeg_quality(self.cfg.seed, i)
 
 

@@ -42,13 +42,16 @@ JPEG_RANGE = (60, 95)
 class SceneCamera:
     """Camera of one scan: ``K_33`` (pixels), ``exposure_fraction`` (motion blur, 0 = none),
     ``coc_px_m`` and ``focus_m`` (defocus: circle of confusion in pixels per dioptre, 0 = sharp;
-    focus distance in metres) and the JPEG quality range ``jpeg`` (min, max)."""
+    focus distance in metres), the JPEG quality range ``jpeg`` (min, max), the relative std of the
+    slow auto-exposure drift ``exposure_drift`` and whether materials may be ``glossy``."""
 
     K_33: np.ndarray
     exposure_fraction: float = 0.0
     coc_px_m: float = 0.0
     focus_m: float = 1.5
     jpeg: tuple[int, int] = (90, 90)
+    exposure_drift: float = 0.12
+    glossy: bool = False
 
     def jpeg_quality(self, seed: int, i: int) -> int:
         """JPEG quality of frame ``i`` (drawn per frame from ``jpeg``)."""
@@ -62,14 +65,17 @@ def scannet_intrinsics(width: int, height: int, focal_640: float = SCANNET_FOCAL
     return make_K(focal_640 * width / 640.0, focal_640 * height / 480.0, width / 2.0, height / 2.0, size4=False)
 
 
-def scene_camera(style: str, seed: int, width: int, height: int, focal_640: float) -> SceneCamera:
+def scene_camera(
+    style: str, seed: int, width: int, height: int, focal_640: float = SCANNET_FOCAL_640, jpeg_quality: int = 90
+) -> SceneCamera:
     """The camera of the scene ``seed`` in ``style`` (see :data:`STYLES`) at ``width`` x ``height``
     pixels. ``"base"``: fx = focal_640 · W / 640, fy = focal_640 · H / 480, centred principal
-    point, no blur, JPEG 90 (the caller's quality applies). ``"wide"``: horizontal field of view
+    point, no blur, matte materials, JPEG ``jpeg_quality``. ``"wide"``: horizontal field of view
     uniform in :data:`HFOV_RANGE_DEG` (square pixels), principal point within
-    :data:`PRINCIPAL_JITTER`, motion blur, defocus in half the scenes, per-frame JPEG quality."""
+    :data:`PRINCIPAL_JITTER`, motion blur, defocus in half the scenes, per-frame JPEG quality in
+    :data:`JPEG_RANGE`, twice the exposure drift, glossy materials."""
     if style == "base":
-        return SceneCamera(scannet_intrinsics(width, height, focal_640))
+        return SceneCamera(scannet_intrinsics(width, height, focal_640), jpeg=(jpeg_quality, jpeg_quality))
     if style != "wide":
         raise ValueError(f"unknown generator style {style!r}; use one of {STYLES}")
     rng = np.random.default_rng([seed, 6])
@@ -80,7 +86,7 @@ def scene_camera(style: str, seed: int, width: int, height: int, focal_640: floa
     exposure = float(rng.uniform(*EXPOSURE_FRACTION))
     coc = float(rng.uniform(*DEFOCUS_PX_M)) * width / 640.0 if rng.uniform() < DEFOCUS_PROB else 0.0
     focus = float(np.exp(rng.uniform(np.log(0.6), np.log(4.0))))
-    return SceneCamera(make_K(f, f, cx, cy, size4=False), exposure, coc, focus, JPEG_RANGE)
+    return SceneCamera(make_K(f, f, cx, cy, size4=False), exposure, coc, focus, JPEG_RANGE, 0.25, True)
 
 
 def _pixel_flow(depth_hw: np.ndarray, K_33: np.ndarray, next_T_cam_44: np.ndarray) -> np.ndarray:
