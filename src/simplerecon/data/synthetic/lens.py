@@ -132,10 +132,10 @@ def motion_blur(
     fraction: float,
     samples: int = 7,
 ) -> np.ndarray:
-    """Average ``image_hw3`` (uint8) over ``samples`` (or more, two per pixel of the longest smear, at
-    most 10) positions along each pixel's motion during
-    the exposure: ``fraction`` of the flow to the next camera (``next_T_cam_44``: this camera ->
-    next camera), centred on this frame. Returns uint8 [H, W, 3]; ``fraction`` 0 returns the input."""
+    """Average ``image_hw3`` (uint8) over ``samples`` positions (more for long smears: two per pixel
+    of the longest one, at most 10) along each pixel's motion during the exposure: ``fraction`` of
+    the flow to the next camera (``next_T_cam_44``: this camera -> next camera), centred on this
+    frame. Returns uint8 [H, W, 3]; ``fraction`` 0 returns the input."""
     if fraction <= 0:
         return image_hw3
     flow = _pixel_flow(depth_hw, K_33, next_T_cam_44) * float(fraction)
