@@ -36,7 +36,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default="rooms",
         help="scene generator: rooms = furnished rooms (GL or ray cast, for training); studio = an independently "
         "written second generator (open-plan studios, ray cast, own textures, shading and camera paths; "
-        "OUT/studio_<seed>/; --style, --focal, --backend and --workers do not apply), to check that a model "
+        "OUT/studio_<seed>/; --style, --paths, --focal, --backend and --workers do not apply), to check that a model "
         "generalises across generators (default rooms)",
     )
     p.add_argument(
@@ -45,6 +45,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default="base",
         help="camera variety: base = one ScanNet-like sharp camera; wide = per-scene field of view (45-75 deg), "
         "principal point, glossy materials, motion blur, defocus, JPEG quality 60-95 and stronger exposure drift (default base)",
+    )
+    p.add_argument(
+        "--paths",
+        choices=["walk", "varied"],
+        default="walk",
+        help="camera motion: walk = a walk at chest height looking 0.5-5 m away; varied = per-scene height "
+        "(0.6-1.9 m), closer approaches, close-ups within 1.2 m, pitch up to 80 deg down and step size (default walk)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
     add_quiet_option(p)
@@ -81,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
             256,
             args.jpeg_quality,
             args.style,
+            args.paths,
         ).validate()
         for k in range(args.scenes)
     ]

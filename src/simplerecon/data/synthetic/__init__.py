@@ -44,7 +44,7 @@ from simplerecon.data.synthetic.lens import (
 from simplerecon.data.synthetic.render import Renderer, make_renderer
 from simplerecon.data.synthetic.room import Room, make_room
 from simplerecon.data.synthetic.textures import gloss_table
-from simplerecon.data.synthetic.trajectory import make_trajectory
+from simplerecon.data.synthetic.trajectory import PATHS, camera_path, make_trajectory
 from simplerecon.data.synthetic.writer import (
     frame_done,
     full_mesh_path,
@@ -75,7 +75,8 @@ class SynthConfig:
     side in pixels; ``backend``: renderer (see :func:`generate_scan`); ``style``: camera variety
     (:mod:`.lens`: ``"base"`` one ScanNet-like sharp camera, ``"wide"`` per-scene field of view,
     principal point, glossy materials, motion blur, defocus, per-frame JPEG quality and stronger
-    exposure drift).
+    exposure drift); ``paths``: camera motion (:mod:`.trajectory`: ``"walk"`` a walk at chest
+    height, ``"varied"`` per-scene height, clearance, close-ups, steeper pitch and step size).
     """
 
     seed: int
@@ -87,6 +88,7 @@ class SynthConfig:
     texture_size: int = 256
     jpeg_quality: int = 90
     style: str = "base"
+    paths: str = "walk"
 
     def validate(self) -> SynthConfig:
         """Return ``self`` if every setting is in range, else raise :class:`UserError`."""
@@ -100,6 +102,8 @@ class SynthConfig:
             raise UserError(f"seed must be >= 0, got {self.seed}")
         if self.style not in STYLES:
             raise UserError(f"unknown generator style {self.style!r}; use one of {', '.join(STYLES)}")
+        if self.paths not in PATHS:
+            raise UserError(f"unknown camera paths {self.paths!r}; use one of {', '.join(PATHS)}")
         return self
 
     def camera(self) -> SceneCamera:
@@ -107,9 +111,10 @@ class SynthConfig:
         return scene_camera(self.style, self.seed, self.width, self.height, self.focal_640, self.jpeg_quality)
 
     def stamp(self) -> dict:
-        """The settings that identify the scan's files (the renderer and a default style are left
-        out, so scans written before ``style`` existed still resume)."""
-        return {k: v for k, v in asdict(self).items() if k != "backend" and not (k == "style" and v == "base")}
+        """The settings that identify the scan's files (the renderer and a default style and paths
+        are left out, so scans written before those existed still resume)."""
+        defaults = {"style": "base", "paths": "walk"}
+        return {k: v for k, v in asdict(self).items() if k != "backend" and defaults.get(k, object()) != v}
 
 
 _ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and metadata
@@ -126,7 +131,8 @@ class _Scene:
     def __init__(self, cfg: SynthConfig, need_renderer: bool = True):
         self.cfg = cfg
         self.room = _room(cfg.seed, cfg.texture_size)
-        self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]))
+        path = camera_path(cfg.paths, cfg.seed)
+        self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]), path)
         self.camera = cfg.camera()
         self.K = self.camera.K_33
         rng = np.random.default_rng([cfg.seed, 4])
@@ -410,6 +416,7 @@ def generate_scan(
     jpeg_quality: int = 90,
     progress: Callable[[int], None] | None = None,
     style: str = "base",
+    paths: str = "walk",
 ) -> Path:
     """Generate one synthetic scan and return its folder ``<out_root>/synth_<seed:05d>``.
 
@@ -425,11 +432,21 @@ def generate_scan(
         progress: called with the number of frames just finished.
         style: camera variety, ``"base"`` or ``"wide"`` (see :class:`SynthConfig`; ``"wide"``
             draws the field of view per scene and ignores ``focal_640`` and ``jpeg_quality``).
+        paths: camera motion, ``"walk"`` or ``"varied"`` (see :class:`SynthConfig`).
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
     Raises :class:`UserError` for settings out of range.
     """
     cfg = SynthConfig(
-        int(seed), int(n_frames), int(width), int(height), float(focal_640), backend, 256, int(jpeg_quality), style
+        int(seed),
+        int(n_frames),
+        int(width),
+        int(height),
+        float(focal_640),
+        backend,
+        256,
+        int(jpeg_quality),
+        style,
+        paths,
     ).validate()
     return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

@@ -6,6 +6,10 @@ chest-to-eye height with slow bobbing and millimetre hand shake. The camera look
 that glides between targets on surfaces 0.5-5 m away (objects, walls, floor), which gives
 about 1-2 degrees of rotation between frames, plus a slight roll and rotational jitter.
 
+The ``"varied"`` paths (:func:`camera_path`) widen each of these per scene, as phones are held:
+camera height 0.6-1.9 m, 0.2-0.35 m clearance, targets 0.3-6 m away with a share of close-ups
+within 1.2 m, pitch from 80° down to 35° up, and 0.5-4 cm steps.
+
 Poses are ``world_T_cam`` (camera -> world), OpenCV camera axes (x right, y down, z forward),
 world z up, metres.
 """
@@ -13,6 +17,7 @@ world z up, metres.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -23,9 +28,51 @@ from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.geometry import rotation_matrix
 from simplerecon.data.synthetic.room import Box3, Room
 
-__all__ = ["FreeSpace", "free_space", "make_trajectory", "look_at"]
+__all__ = ["FreeSpace", "free_space", "make_trajectory", "look_at", "CameraPath", "camera_path", "PATHS"]
 
 CELL = 0.05  # m
+PATHS = ("walk", "varied")
+
+
+@dataclass(frozen=True)
+class CameraPath:
+    """How a trajectory moves and looks (metres, degrees): steps per frame within ``step_range``,
+    camera height drawn in ``height_m`` (bobbing 7 cm), ``clearance`` from walls and objects,
+    look-at targets ``target_m`` away within the pitch window ``target_pitch_deg``, a
+    ``near_share`` of them picked within ``near_m`` (close-ups), view pitch capped at
+    ``max_pitch_deg``, target switches at ``deg_per_frame`` and turns capped at ``max_deg_per_frame``."""
+
+    step_range: tuple[float, float] = (0.01, 0.03)
+    height_m: tuple[float, float] = (1.2, 1.55)
+    clearance: float = 0.35
+    target_m: tuple[float, float] = (0.5, 5.0)
+    target_pitch_deg: tuple[float, float] = (-60.0, 20.0)
+    near_share: float = 0.0
+    near_m: float = 1.2
+    max_pitch_deg: float = 60.0
+    deg_per_frame: float = 1.4
+    max_deg_per_frame: float = 2.5
+
+
+def camera_path(name: str, seed: int) -> CameraPath:
+    """The :class:`CameraPath` of scene ``seed``: ``"walk"`` the default walk; ``"varied"`` draws
+    height, clearance, close-up share and step size per scene (its own random stream, so the
+    walk's stream is unchanged)."""
+    if name == "walk":
+        return CameraPath()
+    if name != "varied":
+        raise ValueError(f"unknown camera path {name!r}; use one of {PATHS}")
+    rng = np.random.default_rng([seed, 11])
+    lo = float(rng.uniform(0.6, 1.5))
+    return CameraPath(
+        step_range=(0.005, float(rng.uniform(0.02, 0.04))),
+        height_m=(lo, lo + float(rng.uniform(0.05, 0.4))),
+        clearance=float(rng.uniform(0.2, 0.35)),
+        target_m=(0.3, 6.0),
+        target_pitch_deg=(-80.0, 35.0),
+        near_share=float(rng.uniform(0.1, 0.4)),
+        max_pitch_deg=80.0,
+    )
 
 
 class FreeSpace:
@@ -191,34 +238,40 @@ def _camera_centres(
     fs: FreeSpace,
     rng: np.random.Generator,
     n_frames: int,
-    step_range: tuple[float, float],
-    clearance: float,
+    path: CameraPath,
 ) -> np.ndarray:
     """Camera centres [n_frames, 3] (m): the walk at a smoothly varying speed within
-    ``step_range`` m per frame, at 1.2-1.55 m height with slow bobbing, plus 2 mm hand shake."""
-    lo, hi = step_range
+    ``path.step_range`` m per frame, at a height drawn in ``path.height_m`` with slow bobbing,
+    plus 2 mm hand shake."""
+    lo, hi = path.step_range
+    clearance = path.clearance
     mean_step = 0.5 * (lo + hi)
     speed = np.clip(mean_step + (hi - lo) * 0.3 * _smooth_noise(rng, n_frames, 25.0), lo, hi)
     arc = np.concatenate([[0.0], np.cumsum(speed[:-1])])
     xy = _walk_xy(fs, rng, arc, clearance)
     H = room.size[2]
-    z = np.clip(rng.uniform(1.2, 1.55) + 0.07 * _smooth_noise(rng, n_frames, 60.0), 0.9, H - 0.35)
+    z0 = rng.uniform(*path.height_m)
+    z = np.clip(z0 + 0.07 * _smooth_noise(rng, n_frames, 60.0), min(0.9, path.height_m[0]), H - 0.35)
     pos = np.concatenate([xy, z[:, None]], 1)
     pos += 0.002 * np.stack([_smooth_noise(rng, n_frames, 2.0) for _ in range(3)], 1)  # hand shake
     return pos
 
 
 def _look_targets(
-    room: Room, rng: np.random.Generator, pos: np.ndarray, deg_per_frame: float
+    room: Room, rng: np.random.Generator, pos: np.ndarray, path: CameraPath
 ) -> tuple[np.ndarray, np.ndarray]:
     """Surface points to look at and the frames they are reached: (targets [K, 3] m, frames [K]).
 
-    A target is 0.5-5 m from the camera, 60° below to 20° above the horizon and, after the first,
+    A target is ``path.target_m`` from the camera (a ``path.near_share`` of them within
+    ``path.near_m``), within ``path.target_pitch_deg`` of the horizon and, after the first,
     20-110° away from the previous viewing direction; the next one is picked after the turn to it
-    takes about ``deg_per_frame`` degrees per frame (12-120 frames).
+    takes about ``path.deg_per_frame`` degrees per frame (12-120 frames).
     """
+    d_lo, d_hi = path.target_m
+    p_lo, p_hi = path.target_pitch_deg
     n_frames = len(pos)
     cand = _surface_points(room, rng, 4000)
+    near_rng = np.random.default_rng(int(rng.integers(2**31))) if path.near_share > 0 else None
     targets, t_keys = [], []
     t = 0
     heading = None
@@ -227,12 +280,15 @@ def _look_targets(
         v = cand - p
         d = np.linalg.norm(v, axis=1)
         pitch = np.degrees(np.arcsin(np.clip(v[:, 2] / np.maximum(d, 1e-9), -1, 1)))
-        ok = (d > 0.5) & (d < 5.0) & (pitch > -60) & (pitch < 20)
+        ok = (d > d_lo) & (d < d_hi) & (pitch > p_lo) & (pitch < p_hi)
         if heading is not None:
             cosang = (v @ heading) / np.maximum(d, 1e-9)
             ok &= (cosang > math.cos(math.radians(110))) & (cosang < math.cos(math.radians(20)))
+        # close-ups draw from their own stream, so the walk's draws stay as they were
+        if path.near_share > 0 and near_rng.random() < path.near_share and (ok & (d < path.near_m)).any():
+            ok &= d < path.near_m
         if not ok.any():
-            ok = (d > 0.5) & (d < 5.0)
+            ok = (d > d_lo) & (d < d_hi)
         if not ok.any():
             ok = d > 0.3
         k = int(rng.choice(np.flatnonzero(ok)))
@@ -244,7 +300,7 @@ def _look_targets(
         if len(targets) >= 2:
             a = targets[-2] - p
             ang = math.degrees(math.acos(np.clip(a @ heading / max(np.linalg.norm(a), 1e-9), -1, 1)))
-            dur = int(np.clip(ang / deg_per_frame * rng.uniform(0.8, 1.25), 12, 120))
+            dur = int(np.clip(ang / path.deg_per_frame * rng.uniform(0.8, 1.25), 12, 120))
         else:
             dur = int(rng.integers(20, 60))
         t += dur
@@ -269,14 +325,17 @@ def _glide(targets: np.ndarray, t_keys: np.ndarray, n_frames: int) -> np.ndarray
     return ndimage.gaussian_filter1d(look, 3.0, axis=0, mode="nearest")
 
 
-def _capped_directions(pos: np.ndarray, look: np.ndarray, max_deg_per_frame: float) -> np.ndarray:
+def _capped_directions(
+    pos: np.ndarray, look: np.ndarray, max_deg_per_frame: float, max_pitch_deg: float = 60.0
+) -> np.ndarray:
     """Unit viewing directions [N, 3] from ``pos`` towards ``look`` (both [N, 3] m) as (yaw,
-    pitch), pitch within ±60°; the turn rate is capped at ``max_deg_per_frame`` degrees in this
-    space, which bounds the camera rotation between frames (the camera is kept upright)."""
+    pitch), pitch within ±``max_pitch_deg``; the turn rate is capped at ``max_deg_per_frame``
+    degrees in this space, which bounds the camera rotation between frames (the camera is kept upright)."""
     n_frames = len(pos)
     want = look - pos
     yaw_w = np.arctan2(want[:, 1], want[:, 0])
-    pitch_w = np.clip(np.arctan2(want[:, 2], np.linalg.norm(want[:, :2], axis=1)), -math.radians(60), math.radians(60))
+    cap = math.radians(max_pitch_deg)
+    pitch_w = np.clip(np.arctan2(want[:, 2], np.linalg.norm(want[:, :2], axis=1)), -cap, cap)
     yaw = np.empty(n_frames)
     pitch = np.empty(n_frames)
     yaw[0], pitch[0] = yaw_w[0], pitch_w[0]
@@ -309,26 +368,20 @@ def _handheld_poses(pos: np.ndarray, fwd: np.ndarray, rng: np.random.Generator) 
     return poses
 
 
-def make_trajectory(
-    room: Room,
-    n_frames: int,
-    rng: np.random.Generator,
-    step_range: tuple[float, float] = (0.01, 0.03),
-    deg_per_frame: float = 1.4,
-    clearance: float = 0.35,
-    max_deg_per_frame: float = 2.5,
-) -> np.ndarray:
+def make_trajectory(room: Room, n_frames: int, rng: np.random.Generator, path: CameraPath | None = None) -> np.ndarray:
     """Camera poses ``world_T_cam`` [n_frames, 4, 4] (float64, metres) for a handheld walk in ``room``.
 
-    Steps between frames are within ``step_range`` metres (varying smoothly); look-at targets
-    are surface points 0.5-5 m from the camera, switched at about ``deg_per_frame`` degrees of
-    rotation per frame (the turn rate is capped at ``max_deg_per_frame`` degrees). The camera
-    stays ``clearance`` m (minus shake) from walls and objects. All randomness comes from ``rng``.
+    ``path`` (default :class:`CameraPath`'s walk): steps between frames within ``step_range``
+    metres (varying smoothly); look-at targets are surface points ``target_m`` from the camera,
+    switched at about ``deg_per_frame`` degrees of rotation per frame (the turn rate is capped at
+    ``max_deg_per_frame`` degrees). The camera stays ``clearance`` m (minus shake) from walls and
+    objects. All randomness comes from ``rng``.
     """
     if n_frames < 1:
         raise UserError(f"n_frames must be >= 1, got {n_frames}")
-    fs = free_space(room, clearance)
-    pos = _camera_centres(room, fs, rng, n_frames, step_range, clearance)
-    targets, t_keys = _look_targets(room, rng, pos, deg_per_frame)
-    fwd = _capped_directions(pos, _glide(targets, t_keys, n_frames), max_deg_per_frame)
+    path = path or CameraPath()
+    fs = free_space(room, path.clearance)
+    pos = _camera_centres(room, fs, rng, n_frames, path)
+    targets, t_keys = _look_targets(room, rng, pos, path)
+    fwd = _capped_directions(pos, _glide(targets, t_keys, n_frames), path.max_deg_per_frame, path.max_pitch_deg)
     return _handheld_poses(pos, fwd, rng)
