@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simplerecon.data.formats import load_scan
+from simplerecon.pipeline.outputs import saved_depth_and_gt
 
 
 def band_ratios(pred: np.ndarray, gt: np.ndarray, edges: np.ndarray) -> list[np.ndarray]:
@@ -27,21 +27,12 @@ def band_ratios(pred: np.ndarray, gt: np.ndarray, edges: np.ndarray) -> list[np.
     return [p[k == b] / g[k == b] for b in range(len(edges) - 1)]
 
 
-def run_ratios(run: Path, roots: list[Path], edges: np.ndarray) -> list[np.ndarray]:
+def run_ratios(run: Path, roots: list[str], edges: np.ndarray) -> list[np.ndarray]:
     """pred / gt of every GT pixel of every depth map saved under ``run``, one array per band."""
     per_band: list[list[np.ndarray]] = [[] for _ in range(len(edges) - 1)]
-    for scan_dir in sorted(p for p in run.iterdir() if (p / "depth").is_dir()):
-        src = next((r / scan_dir.name for r in roots if (r / scan_dir.name).is_dir()), None)
-        if src is None:
-            print(f"{scan_dir.name}: not found under the scan roots, skipped", file=sys.stderr)
-            continue
-        scan = load_scan(src)
-        for f in sorted((scan_dir / "depth").glob("*.npz")):
-            with np.load(f) as d:
-                pred, frame_id = d["depth"], str(d["frame_id"])
-            gt, _ = scan[scan.index_of(frame_id)].load_depth((pred.shape[1], pred.shape[0]))
-            for b, r in enumerate(band_ratios(pred, gt, edges)):
-                per_band[b].append(r)
+    for _scan, _frame, pred, gt in saved_depth_and_gt(run, roots):
+        for b, r in enumerate(band_ratios(pred, gt, edges)):
+            per_band[b].append(r)
     return [np.concatenate(r) if r else np.zeros(0) for r in per_band]
 
 
@@ -52,7 +43,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--edges", default="0,1,2,3,4,5,100", help="band edges in metres (default 0,1,2,3,4,5,100)")
     a = ap.parse_args(argv)
     edges = np.array([float(x) for x in a.edges.split(",")])
-    roots = [Path(r) for r in a.roots.split(",")]
+    roots = a.roots.split(",")
     print("| run | GT depth (m) | pixel share | abs_rel | δ<1.05 % | median pred/gt |")
     print("|---|---|---|---|---|---|")
     for run in a.runs.split(","):

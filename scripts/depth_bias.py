@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simplerecon.data.formats import load_scan
+from simplerecon.pipeline.outputs import saved_depth_and_gt
 
 
 def frame_stats(
@@ -38,21 +38,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--min-depth", type=float, default=0.25)
     ap.add_argument("--max-depth", type=float, default=5.0)
     a = ap.parse_args(argv)
-    roots = [Path(r) for r in a.roots.split(",")]
     rows: dict[str, list[tuple[float, float, float]]] = {}
-    for scan_dir in sorted(p for p in a.out_dir.iterdir() if (p / "depth").is_dir()):
-        src = next((r / scan_dir.name for r in roots if (r / scan_dir.name).is_dir()), None)
-        if src is None:
-            print(f"{scan_dir.name}: not found under {a.roots}, skipped", file=sys.stderr)
-            continue
-        scan = load_scan(src)
-        for f in sorted((scan_dir / "depth").glob("*.npz")):
-            with np.load(f) as d:
-                pred, frame_id = d["depth"], str(d["frame_id"])
-            gt, _ = scan[scan.index_of(frame_id)].load_depth((pred.shape[1], pred.shape[0]))
-            s = frame_stats(pred, gt, a.min_depth, a.max_depth)
-            if s is not None:
-                rows.setdefault(scan_dir.name, []).append(s)
+    for scan, _frame, pred, gt in saved_depth_and_gt(a.out_dir, a.roots.split(",")):
+        s = frame_stats(pred, gt, a.min_depth, a.max_depth)
+        if s is not None:
+            rows.setdefault(scan, []).append(s)
     if not rows:
         print(f"no depth maps with GT under {a.out_dir}", file=sys.stderr)
         return 1

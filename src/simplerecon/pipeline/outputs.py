@@ -7,6 +7,7 @@ of its frame, so an interrupted run resumes from it.
 from __future__ import annotations
 
 import io
+import logging
 import math
 import os
 import shutil
@@ -22,12 +23,15 @@ from simplerecon.core import io as core_io
 from simplerecon.core.errors import OutputError
 from simplerecon.core.image import write_depth_png
 
+log = logging.getLogger(__name__)
+
 __all__ = [
     "jsonable",
     "atomic_write_json",
     "depth_file_stem",
     "save_depth",
     "load_depth_npz",
+    "saved_depth_and_gt",
     "check_output_dir",
     "output_folder",
 ]
@@ -108,6 +112,32 @@ def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:
     if out["depth"].ndim != 2 or out["K"].shape != (3, 3) or out["world_T_cam"].shape != (4, 4):
         return None
     return out
+
+
+def saved_depth_and_gt(
+    run_dir: str | os.PathLike, scan_roots: Sequence[str | os.PathLike]
+) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(scan, frame_id, depth_hw, gt_hw)`` for every depth map a reconstruction saved under
+    ``run_dir/<scan>/depth/``: the prediction (float32 metres, NaN invalid) and the scan's GT depth
+    resized to it (nearest, metres), the scan found by name under one of ``scan_roots``. Scans not
+    found there, and unreadable depth files, are logged and skipped."""
+    from simplerecon.data.formats import load_scan  # lazy: the readers load only when scoring
+
+    roots = [Path(r) for r in scan_roots]
+    for scan_dir in sorted(p for p in Path(run_dir).iterdir() if (p / "depth").is_dir()):
+        src = next((r / scan_dir.name for r in roots if (r / scan_dir.name).is_dir()), None)
+        if src is None:
+            log.warning("%s: no scan of that name under %s, skipped", scan_dir, ", ".join(map(str, roots)))
+            continue
+        scan = load_scan(src)
+        for f in sorted((scan_dir / "depth").glob("*.npz")):
+            saved = load_depth_npz(f)
+            if saved is None:
+                log.warning("%s: unreadable depth file, skipped", f)
+                continue
+            depth = saved["depth"]
+            gt, _ = scan[scan.index_of(saved["frame_id"])].load_depth((depth.shape[1], depth.shape[0]))
+            yield scan_dir.name, saved["frame_id"], depth, gt
 
 
 def check_output_dir(out_dir: str | os.PathLike) -> Path:
