@@ -327,6 +327,11 @@ def test_export_averages_the_weights_of_several_checkpoints(room_root, tmp_path)
     assert main(["train", "--export", str(tmp_path / "s0.ckpt"), str(tmp_path / "s2.ckpt"), "--to", str(out)]) == 0
     k = next(k for k, v in sds[0].items() if v.is_floating_point() and k.endswith("weight"))
     assert torch.allclose(load_model(out).state_dict()[k], (sds[0][k] + sds[2][k]) / 2, atol=1e-6)
+    # a weights file (e.g. the model a fine-tune started from) averages with checkpoints
+    soup = tmp_path / "soup.safetensors"
+    assert main(["train", "--export", str(out), str(tmp_path / "s1.ckpt"), "--to", str(soup)]) == 0
+    want = ((sds[0][k] + sds[2][k]) / 2 + sds[1][k]) / 2
+    assert torch.allclose(load_model(soup).state_dict()[k], want, atol=1e-6)
 
 
 def test_averaging_checkpoints_of_different_architectures_names_the_file(room_root, tmp_path, capsys):

@@ -338,8 +338,26 @@ def _model_from_checkpoint(ckpt_path: str | Path):
     return model.eval(), cfg, ck
 
 
+def _is_weights_file(path: Path) -> bool:
+    """Model weights in the project format (what ``save_model`` writes), not a training checkpoint."""
+    return path.suffix in (".safetensors", ".json") or path.is_dir()
+
+
+def _model_to_average(path: Path):
+    """(model, training config or None, checkpoint dict or None) of a training checkpoint or weights file."""
+    if _is_weights_file(path):
+        from simplerecon.model.checkpoints import load_model  # the project-format reader
+
+        return load_model(path).eval(), None, None
+    return _model_from_checkpoint(path)
+
+
 def average_checkpoints(ckpt_paths: Sequence[str | Path]):
-    """Uniform average of the model weights of several training checkpoints of one run.
+    """Uniform average of the model weights of several training checkpoints (or weights files).
+
+    Snapshots of one run, or models fine-tuned from one common start together with that start
+    (project-format ``.safetensors`` / ``.json`` / folders are read with ``load_model``; for
+    those the returned config and checkpoint dict are None).
 
     Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer buffers
     (``num_batches_tracked``) are taken from the last checkpoint. Averaging snapshots of the late, flat
@@ -350,12 +368,13 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     paths = [Path(p) for p in ckpt_paths]
     if not paths:
         raise ValueError("average_checkpoints needs at least one checkpoint")
-    model, cfg, ck = _model_from_checkpoint(paths[0])
+    model, cfg, ck = _model_to_average(paths[0])
     if len(paths) == 1:
         return model, cfg, ck
     acc = {k: v.double().clone() if v.is_floating_point() else v.clone() for k, v in model.state_dict().items()}
     for p in paths[1:]:
-        other, _, ck = _model_from_checkpoint(p)
+        other, _, ck_p = _model_to_average(p)
+        ck = ck_p if ck_p is not None else ck
         sd = other.state_dict()
         if getattr(other, "config", None) != getattr(model, "config", None) or sd.keys() != acc.keys():
             raise CheckpointError(
@@ -372,8 +391,8 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
 def export_checkpoint(ckpt_path: str | Path | Sequence[str | Path], out_path: str | Path, half: bool = False) -> Path:
     """Write the model of a training checkpoint in the project format (``simplerecon.model.save_model``).
 
-    ``ckpt_path`` may be a list of checkpoints of one run: their weights are averaged
-    (:func:`average_checkpoints`). ``out_path`` ending in ``.safetensors`` is one file (config in its
+    ``ckpt_path`` may be a list of checkpoints of one run, or of weights files fine-tuned from one
+    start: their weights are averaged (:func:`average_checkpoints`). ``out_path`` ending in ``.safetensors`` is one file (config in its
     metadata); otherwise a folder receiving ``model.safetensors`` and ``config.json``. ``half`` stores
     the parameters as float16 (half the size; ``load_model`` casts them back to the model's float32);
     buffers stay float32: they are small, and some are constants that float16 would change (the
