@@ -134,8 +134,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--export",
         metavar="CKPT",
         nargs="+",
-        help="only export this checkpoint in the project format (several: their weights averaged; weights "
-        ".safetensors files too, e.g. the model a fine-tune started from)",
+        help="only export this checkpoint in the project format (several, or weights files: their average)",
     )
     p.add_argument("--to", help="with --export: output .safetensors file or folder")
     p.add_argument(
