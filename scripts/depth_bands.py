@@ -36,6 +36,11 @@ def run_ratios(run: Path, roots: list[str], edges: np.ndarray) -> list[np.ndarra
     return [np.concatenate(r) if r else np.zeros(0) for r in per_band]
 
 
+def _cells(ratio: np.ndarray) -> str:
+    """abs_rel and δ<1.05 (%) of pred / gt ratios, as two table cells."""
+    return f"{np.mean(np.abs(ratio - 1)):.4f} | {100 * np.mean(np.maximum(ratio, 1 / ratio) < 1.05):.1f}"
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", help="comma-separated reconstruct output folders")
@@ -54,15 +59,10 @@ def main(argv: list[str]) -> int:
             return 1
         for b, r in enumerate(ratios):
             if len(r):
-                a5 = 100 * np.mean(np.maximum(r, 1 / r) < 1.05)
                 print(
-                    f"| {run} | {edges[b]:g}-{edges[b + 1]:g} | {len(r) / n:.3f} | {np.mean(np.abs(r - 1)):.4f} | "
-                    f"{a5:.1f} | {np.median(r):.3f} |"
+                    f"| {run} | {edges[b]:g}-{edges[b + 1]:g} | {len(r) / n:.3f} | {_cells(r)} | {np.median(r):.3f} |"
                 )
-        r = np.concatenate(ratios)
-        print(
-            f"| {run} | all | 1.000 | {np.mean(np.abs(r - 1)):.4f} | {100 * np.mean(np.maximum(r, 1 / r) < 1.05):.1f} | |"
-        )
+        print(f"| {run} | all | 1.000 | {_cells(np.concatenate(ratios))} | |")
     return 0
 
 
