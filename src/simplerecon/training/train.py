@@ -340,7 +340,7 @@ def _model_from_checkpoint(ckpt_path: str | Path):
 
 def _is_weights_file(path: Path) -> bool:
     """Model weights in the project format (what ``save_model`` writes), not a training checkpoint."""
-    return path.suffix in (".safetensors", ".json") or path.is_dir()
+    return path.suffix == ".safetensors" or path.is_dir()
 
 
 def _model_to_average(path: Path):
@@ -356,7 +356,7 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     """Uniform average of the model weights of several training checkpoints (or weights files).
 
     Snapshots of one run, or models fine-tuned from one common start together with that start
-    (project-format ``.safetensors`` / ``.json`` / folders are read with ``load_model``; for
+    (project-format ``.safetensors`` files and folders are read with ``load_model``; for
     those the returned config and checkpoint dict are None).
 
     Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer buffers
