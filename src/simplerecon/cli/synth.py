@@ -36,7 +36,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default="rooms",
         help="scene generator: rooms = furnished rooms (GL or ray cast, for training); studio = an independently "
         "written second generator (open-plan studios, ray cast, own textures, shading and camera paths; "
-        "OUT/studio_<seed>/; --style, --paths, --focal, --backend and --workers do not apply), to check that a model "
+        "OUT/studio_<seed>/; --style, --paths, --rooms, --focal, --backend and --workers do not apply), to check that a model "
         "generalises across generators (default rooms)",
     )
     p.add_argument(
@@ -52,6 +52,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default="walk",
         help="camera motion: walk = a walk at chest height looking 0.5-5 m away; varied = per-scene height "
         "(0.6-1.9 m), closer approaches, close-ups within 1.2 m, pitch up to 80 deg down and step size (default walk)",
+    )
+    p.add_argument(
+        "--rooms",
+        choices=["standard", "large"],
+        default="standard",
+        help="room size: standard = 3-8 m across; large = open-plan spaces and halls 5-12 m across (default standard)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
     add_quiet_option(p)
@@ -89,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             args.jpeg_quality,
             args.style,
             args.paths,
+            args.rooms,
         ).validate()
         for k in range(args.scenes)
     ]

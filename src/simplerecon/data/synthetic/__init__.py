@@ -42,7 +42,7 @@ from simplerecon.data.synthetic.lens import (
     scene_camera,
 )
 from simplerecon.data.synthetic.render import Renderer, make_renderer
-from simplerecon.data.synthetic.room import Room, make_room
+from simplerecon.data.synthetic.room import ROOM_SIZES, Room, make_room
 from simplerecon.data.synthetic.textures import gloss_table
 from simplerecon.data.synthetic.trajectory import PATHS, camera_path, make_trajectory
 from simplerecon.data.synthetic.writer import (
@@ -76,7 +76,9 @@ class SynthConfig:
     (:mod:`.lens`: ``"base"`` one ScanNet-like sharp camera, ``"wide"`` per-scene field of view,
     principal point, glossy materials, motion blur, defocus, per-frame JPEG quality and stronger
     exposure drift); ``paths``: camera motion (:mod:`.trajectory`: ``"walk"`` a walk at chest
-    height, ``"varied"`` per-scene height, clearance, close-ups, steeper pitch and step size).
+    height, ``"varied"`` per-scene height, clearance, close-ups, steeper pitch and step size);
+    ``rooms``: room size (:func:`.room.make_room`: ``"standard"`` 3-8 m across, ``"large"``
+    open-plan spaces 5-12 m across).
     """
 
     seed: int
@@ -89,6 +91,7 @@ class SynthConfig:
     jpeg_quality: int = 90
     style: str = "base"
     paths: str = "walk"
+    rooms: str = "standard"
 
     def validate(self) -> SynthConfig:
         """Return ``self`` if every setting is in range, else raise :class:`UserError`."""
@@ -104,6 +107,8 @@ class SynthConfig:
             raise UserError(f"unknown generator style {self.style!r}; use one of {', '.join(STYLES)}")
         if self.paths not in PATHS:
             raise UserError(f"unknown camera paths {self.paths!r}; use one of {', '.join(PATHS)}")
+        if self.rooms not in ROOM_SIZES:
+            raise UserError(f"unknown room size {self.rooms!r}; use one of {', '.join(ROOM_SIZES)}")
         return self
 
     def camera(self) -> SceneCamera:
@@ -111,18 +116,18 @@ class SynthConfig:
         return scene_camera(self.style, self.seed, self.width, self.height, self.focal_640, self.jpeg_quality)
 
     def stamp(self) -> dict:
-        """The settings that identify the scan's files (the renderer and a default style and paths
-        are left out, so scans written before those existed still resume)."""
-        defaults = {"style": "base", "paths": "walk"}
+        """The settings that identify the scan's files (the renderer and a default style, paths and
+        room size are left out, so scans written before those existed still resume)."""
+        defaults = {"style": "base", "paths": "walk", "rooms": "standard"}
         return {k: v for k, v in asdict(self).items() if k != "backend" and defaults.get(k, object()) != v}
 
 
 _ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and metadata
 
 
-def _room(seed: int, texture_size: int) -> Room:
+def _room(seed: int, texture_size: int, size: str = "standard") -> Room:
     """:func:`make_room` with a small per-process cache."""
-    return _ROOMS.get_or_make((seed, texture_size), lambda: make_room(seed, texture_size))
+    return _ROOMS.get_or_make((seed, texture_size, size), lambda: make_room(seed, texture_size, size))
 
 
 class _Scene:
@@ -130,7 +135,7 @@ class _Scene:
 
     def __init__(self, cfg: SynthConfig, need_renderer: bool = True):
         self.cfg = cfg
-        self.room = _room(cfg.seed, cfg.texture_size)
+        self.room = _room(cfg.seed, cfg.texture_size, cfg.rooms)
         path = camera_path(cfg.paths, cfg.seed)
         self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]), path)
         self.camera = cfg.camera()
@@ -259,7 +264,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
         if gt.is_file():  # layout of older versions: vh_clean_2 was the whole room; keep it until cropped
             atomic_write_bytes(full, gt.read_bytes())
         else:
-            write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size).gt_trimesh())
+            write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size, cfg.rooms).gt_trimesh())
     return scene_dir
 
 
@@ -301,7 +306,9 @@ def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
     if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
     K = cfg.camera().K_33
-    write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size).scene_type)
+    write_metadata(
+        scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size, cfg.rooms).scene_type
+    )
 
 
 IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the calling process
@@ -417,6 +424,7 @@ def generate_scan(
     progress: Callable[[int], None] | None = None,
     style: str = "base",
     paths: str = "walk",
+    rooms: str = "standard",
 ) -> Path:
     """Generate one synthetic scan and return its folder ``<out_root>/synth_<seed:05d>``.
 
@@ -433,6 +441,7 @@ def generate_scan(
         style: camera variety, ``"base"`` or ``"wide"`` (see :class:`SynthConfig`; ``"wide"``
             draws the field of view per scene and ignores ``focal_640`` and ``jpeg_quality``).
         paths: camera motion, ``"walk"`` or ``"varied"`` (see :class:`SynthConfig`).
+        rooms: room size, ``"standard"`` or ``"large"`` (see :class:`SynthConfig`).
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
     Raises :class:`UserError` for settings out of range.
@@ -448,5 +457,6 @@ def generate_scan(
         int(jpeg_quality),
         style,
         paths,
+        rooms,
     ).validate()
     return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

@@ -23,9 +23,12 @@ import numpy as np
 import trimesh
 from numpy.typing import ArrayLike
 
+from simplerecon.core.errors import UserError
 from simplerecon.data.synthetic.textures import Material, MaterialLibrary, make_library
 
-__all__ = ["SceneMesh", "Light", "Box3", "Room", "MeshBuilder", "make_room"]
+__all__ = ["SceneMesh", "Light", "Box3", "Room", "MeshBuilder", "make_room", "ROOM_SIZES"]
+
+ROOM_SIZES = ("standard", "large")  # see make_room
 
 
 @dataclass
@@ -866,14 +869,16 @@ class _Layout:
         return not any(box.overlaps(o, margin=0.02) for o in self.blockers)
 
 
-def _room_shape(rng: np.random.Generator) -> tuple[float, float, float]:
-    """(W, D, H) metres: 3-8 m across, diagonal kept under 9.5 m (depth stays inside ScanNet's
-    10 m), 2.4-3 m high."""
+def _room_shape(rng: np.random.Generator, size: str = "standard") -> tuple[float, float, float]:
+    """(W, D, H) metres. ``"standard"``: 3-8 m across with the diagonal under 9.5 m (depth stays
+    inside ScanNet's 10 m), 2.4-3 m high. ``"large"``: open-plan spaces and halls, 5-12 m across
+    with the diagonal under 14 m, 2.6-3.6 m high, so that far surfaces (5-12 m) are common."""
+    lo, hi, diag, h = (3.0, 8.0, 9.5, (2.4, 3.0)) if size == "standard" else (5.0, 12.0, 14.0, (2.6, 3.6))
     while True:
-        W, D = (float(v) for v in rng.uniform(3.0, 8.0, 2))
-        if math.hypot(W, D) < 9.5:
+        W, D = (float(v) for v in rng.uniform(lo, hi, 2))
+        if math.hypot(W, D) < diag:
             break
-    H = float(rng.uniform(2.4, 3.0))
+    H = float(rng.uniform(*h))
     return W, D, H
 
 
@@ -1156,15 +1161,19 @@ def _add_lights(lay: _Layout) -> None:
             lights.append(Light(tuple(float(v) for v in p), (0.85, 0.92, 1.0), float(rng.uniform(0.8, 2.0))))
 
 
-def make_room(seed: int, texture_size: int = 256) -> Room:
+def make_room(seed: int, texture_size: int = 256, size: str = "standard") -> Room:
     """Generate the room for ``seed`` (deterministic): layout, furniture, lights, textures.
 
-    ``texture_size``: side of every texture in pixels. The room spans [0, W] × [0, D] × [0, H]
-    metres (z up); see :class:`Room`.
+    ``texture_size``: side of every texture in pixels; ``size``: one of :data:`ROOM_SIZES`
+    (``"standard"`` rooms 3-8 m across, ``"large"`` spaces 5-12 m across; furniture and lights
+    scale with the floor area). The room spans [0, W] × [0, D] × [0, H] metres (z up); see
+    :class:`Room`.
     """
+    if size not in ROOM_SIZES:
+        raise UserError(f"unknown room size {size!r}; use one of {', '.join(ROOM_SIZES)}")
     rng = np.random.default_rng([seed, 0])
     lib = make_library(np.random.default_rng([seed, 1]), texture_size)
-    W, D, H = _room_shape(rng)
+    W, D, H = _room_shape(rng, size)
     scene_type = _pick(rng, list(ROOM_TYPES))
     lay = _Layout(rng, lib, MeshBuilder(lib), W, D, H)
     floor_mat = _floor_and_ceiling(lay)
