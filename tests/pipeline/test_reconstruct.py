@@ -184,6 +184,53 @@ def _err(capsys) -> str:
     return err[-1]
 
 
+def test_resume_reuses_only_depth_of_the_same_weights(tiny_scan_dir, tmp_path, tiny_weights):
+    """A run into a folder that holds depth maps of other weights (or of a version that recorded none)
+    warns once and predicts every keyframe again; with the same weights it reuses them all."""
+    from simplerecon.model import load_model, save_model
+    from simplerecon.model.runtimes import weights_fingerprint
+    from simplerecon.pipeline.outputs import save_depth
+
+    a = load_model(tiny_weights)
+    b = load_model(tiny_weights)
+    assert weights_fingerprint(a) == weights_fingerprint(b)
+    with torch.no_grad():
+        next(b.parameters()).add_(0.05)
+    assert weights_fingerprint(a) != weights_fingerprint(b)
+    other = save_model(b, tmp_path / "other.safetensors")
+    out = tmp_path / "out"
+
+    def run(weights):
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            assert (
+                main(
+                    ["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(weights), "--no-eval", "-q"]
+                )
+                == 0
+            )
+        s = json.loads((out / "summary.json").read_text())
+        stale = [x for x in w if "saved depth maps were made with" in str(x.message)]
+        return s["n_predicted"], s["n_resumed"], len(stale)
+
+    first = run(tiny_weights)
+    n = first[0]
+    assert n >= 8 and first[1:] == (0, 0)
+    depth_a = {p.name: load_depth_npz(p)["depth"] for p in (out / "depth").glob("*.npz")}
+    assert {load_depth_npz(p)["weights"] for p in (out / "depth").glob("*.npz")} == {weights_fingerprint(a)}
+    assert run(tiny_weights) == (0, n, 0)
+    assert run(other) == (n, 0, 1)  # one warning for the scan, not one per frame
+    changed = [
+        p for p in (out / "depth").glob("*.npz") if np.abs(load_depth_npz(p)["depth"] - depth_a[p.name]).max() > 1e-4
+    ]
+    assert len(changed) == n and {load_depth_npz(p)["weights"] for p in changed} == {weights_fingerprint(b)}
+    assert run(other) == (0, n, 0)
+    for p in sorted((out / "depth").glob("*.npz"))[:3]:  # as written before the fingerprint existed
+        r = load_depth_npz(p)
+        save_depth(out / "depth", r["frame_id"], r["depth"], r["K"], r["world_T_cam"], r["source_ids"])
+    assert run(other) == (3, n - 3, 1)
+
+
 def test_bad_inputs_give_one_clear_message(tiny_scan_dir, scan_copy, tmp_path, tiny_weights, capsys):
     w = ["--weights", str(tiny_weights)]
     assert main(["reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o1"), *w]) == 2

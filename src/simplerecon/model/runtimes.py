@@ -55,6 +55,7 @@ __all__ = [
     "with_runtime",
     "cached_export_path",
     "export_cache_dir",
+    "weights_fingerprint",
 ]
 
 #: ``--runtime`` choices: the torch model itself, or its ONNX export on onnxruntime / OpenVINO.
@@ -270,15 +271,28 @@ def export_cache_dir() -> Path:
     return Path(env) if env else user_cache_dir("exported")
 
 
-def _export_key(model: DepthModel) -> str:
-    """Hash of what determines the export: weights, configuration, exporter versions."""
+def weights_fingerprint(model: DepthModel | ExportedDepthModel) -> str:
+    """16 hex digits that identify what ``model`` predicts with: its configuration and its weights (a
+    DepthModel's tensors, an exported model's file; other stand-ins: their class). Saved depth maps
+    carry it, so that a resumed run reuses only depth that the same network produced."""
     h = hashlib.sha256()
     h.update(model.config.to_json().encode())
-    h.update(f"{torch.__version__} opset {OPSET}".encode())
-    for name, t in sorted(model.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    h.update(type(model).__qualname__.encode())
+    if isinstance(model, torch.nn.Module):
+        for name, t in sorted(model.state_dict().items()):
+            h.update(name.encode())
+            h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    elif getattr(model, "path", None) is not None:  # an exported network: its file holds the weights
+        with open(model.path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
     return h.hexdigest()[:16]
+
+
+def _export_key(model: DepthModel) -> str:
+    """Hash of what determines the export: weights, configuration, exporter versions."""
+    key = f"{weights_fingerprint(model)} {torch.__version__} opset {OPSET}"
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
 def cached_export_path(model: DepthModel) -> Path:

@@ -72,12 +72,15 @@ def save_depth(
     world_T_cam: np.ndarray,
     source_ids: Sequence[str] = (),
     flip_average: bool = False,
+    weights: str = "",
 ) -> Path:
     """Write ``<frame>.png`` (uint16 mm, 0 invalid) then ``<frame>.npz``, atomically.
 
     The ``.npz`` holds ``depth`` float32 [h, w] metres (NaN invalid), ``K`` [3, 3] pixels at the
-    depth resolution, ``world_T_cam`` [4, 4] camera-to-world, ``frame_id``, ``source_ids`` and
-    ``flip_average``. It is written last, so its presence means the frame is complete.
+    depth resolution, ``world_T_cam`` [4, 4] camera-to-world, ``frame_id``, ``source_ids``,
+    ``flip_average`` and ``weights`` (the network's
+    :func:`~simplerecon.model.runtimes.weights_fingerprint`, "" if unknown). It is written last,
+    so its presence means the frame is complete.
     """
     stem = depth_file_stem(frame_id)
     d = np.asarray(depth_hw, np.float32)
@@ -91,6 +94,7 @@ def save_depth(
         frame_id=np.array(str(frame_id)),
         source_ids=np.array([str(s) for s in source_ids]),
         flip_average=np.array(bool(flip_average)),
+        weights=np.array(str(weights)),
     )
     return core_io.atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
 
@@ -106,6 +110,7 @@ def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:
                 "frame_id": str(z["frame_id"]),
                 "source_ids": [str(s) for s in z["source_ids"]],
                 "flip_average": bool(z["flip_average"]) if "flip_average" in z.files else False,
+                "weights": str(z["weights"]) if "weights" in z.files else "",  # "" in files of older versions
             }
     except Exception:  # any damage means "not done": the frame is predicted again
         return None

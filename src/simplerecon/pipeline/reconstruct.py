@@ -21,7 +21,9 @@ With ``rerun`` / ``rerun_save`` every fused keyframe (colour, depth, camera) and
 (:mod:`simplerecon.pipeline.rerun_log`).
 
 Every file is written atomically. A depth ``.npz`` is the "done" marker of its frame: an
-interrupted run started again with the same ``out_dir`` skips those frames (still fusing them).
+interrupted run started again with the same ``out_dir`` skips those frames (still fusing them),
+if they were predicted by the same weights (the ``.npz`` records their fingerprint) and
+``flip_average``; other depth maps are predicted again, with one warning.
 Frames whose colour image cannot be read or whose pose is not finite are skipped with a
 warning; the run completes without them. A run that fails before writing anything leaves no
 folder behind.
@@ -51,6 +53,7 @@ from simplerecon.fusion import fuse_point_cloud, save_mesh_ply, save_point_cloud
 from simplerecon.fusion.consistency import DepthView, NeighbourSchedule
 from simplerecon.fusion.meshing import save_mesh
 from simplerecon.model import DepthModel
+from simplerecon.model.runtimes import weights_fingerprint
 from simplerecon.pipeline.config import TUPLE_CHOICES, ReconstructConfig
 from simplerecon.pipeline.engine import KeyframeInput, ReconstructionEngine, latency_summary, model_input
 from simplerecon.pipeline.outputs import (  # noqa: F401  (save_depth ... re-exported here)
@@ -252,6 +255,8 @@ class _Run:
     rerun: RerunLogger | None = None
     n_fused: int = 0
     schedule: NeighbourSchedule | None = None  # with the consistency filter: fusion held for the neighbours
+    weights: str = ""  # weights_fingerprint of the network; saved depth of other weights is not reused
+    stale_warned: bool = False
 
     @property
     def depth_dir(self) -> Path:
@@ -332,6 +337,8 @@ class Reconstructor:
         res.keyframes = [t.ref for t in plan]
         res.rerun_path = None if rerun is None else rerun.path
         run = _Run(scan, out, plan, engine, _InputCache(scan, self.input_size), res, rerun=rerun)
+        if cfg.depth_source == "model":
+            run.weights = weights_fingerprint(self.model)
         run.show_ids = frozenset(pick_shown(res.keyframes, 4)) if cfg.report else frozenset()
         if cfg.fusion.consistency_views > 0:
             poses = [scan[scan.index_of(t.ref)].world_T_cam for t in plan]
@@ -411,7 +418,7 @@ class Reconstructor:
             res.n_predicted += 1
             return {"depth": gt_depth, "K": gt_K.astype(np.float64), "world_T_cam": frame.world_T_cam}
         rec = load_depth_npz(run.depth_dir / f"{depth_file_stem(tup.ref)}.npz") if cfg.resume else None
-        if rec is not None and rec["flip_average"] == cfg.flip_average:
+        if rec is not None and self._reusable(run, rec):
             res.n_resumed += 1
             return rec
         ref = run.inputs.get(tup.ref)
@@ -422,9 +429,22 @@ class Reconstructor:
         depth, K, ms = run.engine.predict(ref, sources)
         res.depth_times.append(ms / 1000)
         source_ids = [s.frame_id for s in sources]
-        save_depth(run.depth_dir, tup.ref, depth, K, frame.world_T_cam, source_ids, cfg.flip_average)
+        save_depth(run.depth_dir, tup.ref, depth, K, frame.world_T_cam, source_ids, cfg.flip_average, run.weights)
         res.n_predicted += 1
         return {"depth": depth, "K": K, "world_T_cam": frame.world_T_cam, "depth_ms": ms}
+
+    def _reusable(self, run: _Run, rec: dict[str, Any]) -> bool:
+        """Whether a saved depth map came from this network and settings; warns once per scan when not."""
+        if rec["flip_average"] == self.config.flip_average and rec["weights"] == run.weights:
+            return True
+        if not run.stale_warned:
+            run.stale_warned = True
+            why = "other weights" if rec["weights"] else "weights not recorded (an older version)"
+            if rec["flip_average"] != self.config.flip_average:
+                why = f"flip_average={rec['flip_average']}"
+            msg = f"{run.depth_dir}: saved depth maps were made with {why}; predicting them again and replacing them"
+            warnings.warn(msg, SimpleReconWarning, stacklevel=2)
+        return False
 
     def _finish(self, run: _Run, t_start: float) -> ReconstructResult:
         """Mesh, optional points and video, scores and ``summary.json``."""
