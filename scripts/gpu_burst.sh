@@ -13,7 +13,9 @@
 #   1. synth: the validation scans first (seeds 2000-2002 = synth_val of docs/training.md), then training
 #      scans from seed 600 up (seeds 0-599 trained the shipped model; 1000-1009 are the held-out test scans,
 #      2000-2009 validation: a lane never reaches 1000), one `simplerecon synth --scenes 1` process per scan
-#      in LANES parallel lanes with interleaved seeds, until SYNTH_SECONDS are spent. A scan still being
+#      in LANES parallel lanes with interleaved seeds, until SYNTH_SECONDS are spent. Seed FIRST_SEED + k is
+#      rendered as kind k mod n of SYNTH_KINDS (the kinds of the shipped model's last stage and the large
+#      rooms: synth's --style wide, --paths varied and --rooms large, "-" joins them, "base" is none). A scan still being
 #      rendered then is stopped and removed (its <scene>.txt completion marker is missing); finished scans
 #      are kept. Meanwhile the starting weights are validated on the validation scans (the step-0 row).
 #   2. train: `simplerecon train --init-weights default.safetensors --max-minutes M` on CUDA (mixed
@@ -41,7 +43,8 @@
 # SYNTH_SECONDS (150 [75]), TRAIN_MINUTES (10 [2]), LANES (15 [2]), FRAMES (80 [32]), SYNTH_SIZE (256x192
 # [64x48]), NVAL (3 [1]), FIRST_SEED (600), BATCH (16 [1]), WORKERS (12 [1]), THREADS (2 [2]), LR (5e-5),
 # STEPS (100000 [3]), VAL_INTERVAL (200 [1]), PRECISION (auto), TRAIN_DATA / VAL_DATA (folders of scans to
-# use instead of rendering them), KEEP_CKPT (0), SPLIT_MIB (15), WHEELS (.whl).
+# use instead of rendering them), KEEP_CKPT (0), SPLIT_MIB (15), WHEELS (.whl), SYNTH_KINDS ("wide varied wide
+# varied large-wide large-varied").
 # Exit code: 0 when every phase passed; 1 a phase failed (results.txt says which); 3 no GPU; 4 missing packages.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -74,7 +77,7 @@ else
   : "${CKPT_EVERY:=500}" "${LOG_EVERY:=10}" "${VAL_BS:=6}" "${VAL_BATCHES:=5}"
 fi
 : "${THREADS:=2}" "${LR:=5e-5}" "${PRECISION:=auto}" "${FIRST_SEED:=600}" "${KEEP_CKPT:=0}" "${SPLIT_MIB:=15}"
-: "${WHEELS:=.whl}" "${TRAIN_DATA:=}" "${VAL_DATA:=}"
+: "${WHEELS:=.whl}" "${TRAIN_DATA:=}" "${VAL_DATA:=}" "${SYNTH_KINDS:=wide varied wide varied large-wide large-varied}"
 INIT_WEIGHTS=src/simplerecon/weights/default.safetensors
 VAL_SEED=2000   # synth_val (2000-2002) of docs/training.md; synth_val2 is 2003-2009, synth_test 1000-1009
 LAST_SEED=999   # training seeds stay below the held-out test seeds
@@ -161,11 +164,26 @@ note "== preflight: $((SECONDS - t)) s"
 t=$SECONDS
 synth_deadline=$((SECONDS + SYNTH_SECONDS))
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 # one core per render process
-synth_one() { # synth_one DIR SEED WORKERS: one scan, stopped at the synth deadline
+read -ra KINDS <<<"$SYNTH_KINDS"
+kind_args() { # kind_args KIND: synth options of one kind of SYNTH_KINDS ("large-wide" -> --rooms large --style wide)
+  local part
+  for part in ${1//-/ }; do
+    case $part in
+      base) ;;
+      wide) echo --style wide ;;
+      varied) echo --paths varied ;;
+      large) echo --rooms large ;;
+      *) echo "gpu_burst: unknown kind '$part' in SYNTH_KINDS (base, wide, varied, large)" >&2; return 2 ;;
+    esac
+  done
+}
+for k in "${KINDS[@]}"; do kind_args "$k" >/dev/null || exit 2; done
+synth_one() { # synth_one DIR SEED WORKERS [KIND]: one scan, stopped at the synth deadline
   local limit=$((synth_deadline - SECONDS))
   ((limit > 0)) || return 124
+  # shellcheck disable=SC2046  # the kind's options are words
   timeout --signal=TERM --kill-after=5 "$limit" nice -n "$NICE" "$PY" -m simplerecon.cli synth "$1" --scenes 1 \
-    --frames "$FRAMES" --seed "$2" --width "$SW" --height "$SH" --workers "$3" --quiet
+    --frames "$FRAMES" --seed "$2" --width "$SW" --height "$SH" --workers "$3" --quiet $(kind_args "${4:-base}")
 }
 complete_scans() { # complete_scans DIR: remove unfinished scans (no <scene>.txt marker), print the count of the rest
   local d n=0
@@ -211,7 +229,7 @@ else
         seed=$((FIRST_SEED + j + i * LANES))
         ((seed <= LAST_SEED && seed < FIRST_SEED + MAX_TRAIN_SCANS)) || break
         ((synth_deadline - SECONDS >= 3)) || break
-        synth_one "$DATA" "$seed" 1 || true
+        synth_one "$DATA" "$seed" 1 "${KINDS[$(((seed - FIRST_SEED) % ${#KINDS[@]}))]}" || true
       done
     ) >>"$WORK/logs/synth_lane$j.log" 2>&1 &
   done
@@ -219,7 +237,7 @@ else
   wait_for_lanes
   ntrain=$(complete_scans "$DATA")
   seeds=$(find "$DATA" -mindepth 1 -maxdepth 1 -name 'synth_*' -printf '%f\n' | sed 's/synth_0*//' | sort -n)
-  note "synth: $ntrain training scans in $((SECONDS - t)) s ($LANES lanes, $FRAMES frames, $SYNTH_SIZE; seeds $(head -1 <<<"$seeds")-$(tail -1 <<<"$seeds"))"
+  note "synth: $ntrain training scans in $((SECONDS - t)) s ($LANES lanes, $FRAMES frames, $SYNTH_SIZE, kinds $SYNTH_KINDS; seeds $(head -1 <<<"$seeds")-$(tail -1 <<<"$seeds"))"
 fi
 unset OMP_NUM_THREADS OPENBLAS_NUM_THREADS MKL_NUM_THREADS
 if ((ntrain == 0)); then
