@@ -45,7 +45,8 @@
 # STEPS (100000 [3]), VAL_INTERVAL (200 [1]), PRECISION (auto), TRAIN_DATA / VAL_DATA (folders of scans to
 # use instead of rendering them), KEEP_CKPT (0), SPLIT_MIB (15), WHEELS (.whl), SYNTH_KINDS ("wide varied wide
 # varied large-wide large-varied").
-# Exit code: 0 when every phase passed; 1 a phase failed (results.txt says which); 3 no GPU; 4 missing packages.
+# Exit code: 0 when every phase passed; 1 a phase failed (results.txt says which); 2 a bad SYNTH_KINDS (nothing written); 3 no GPU;
+# 4 missing packages.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 T0=$SECONDS
@@ -82,6 +83,20 @@ INIT_WEIGHTS=src/simplerecon/weights/default.safetensors
 VAL_SEED=2000   # synth_val (2000-2002) of docs/training.md; synth_val2 is 2003-2009, synth_test 1000-1009
 LAST_SEED=999   # training seeds stay below the held-out test seeds
 SW=${SYNTH_SIZE%x*} SH=${SYNTH_SIZE#*x}
+read -ra KINDS <<<"$SYNTH_KINDS"
+kind_args() { # kind_args KIND: synth options of one kind of SYNTH_KINDS ("large-wide" -> --rooms large --style wide)
+  local part
+  for part in ${1//-/ }; do
+    case $part in
+      base) ;;
+      wide) echo --style wide ;;
+      varied) echo --paths varied ;;
+      large) echo --rooms large ;;
+      *) echo "gpu_burst: unknown kind '$part' in SYNTH_KINDS (base, wide, varied, large)" >&2; return 2 ;;
+    esac
+  done
+}
+for k in "${KINDS[@]}"; do kind_args "$k" >/dev/null || exit 2; done  # before anything is written
 
 OUT_DIR=${OUT:-burst_out}
 WORK=${BURST_WORK:-${TMPDIR:-/tmp}/simplerecon_burst}
@@ -164,20 +179,6 @@ note "== preflight: $((SECONDS - t)) s"
 t=$SECONDS
 synth_deadline=$((SECONDS + SYNTH_SECONDS))
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 # one core per render process
-read -ra KINDS <<<"$SYNTH_KINDS"
-kind_args() { # kind_args KIND: synth options of one kind of SYNTH_KINDS ("large-wide" -> --rooms large --style wide)
-  local part
-  for part in ${1//-/ }; do
-    case $part in
-      base) ;;
-      wide) echo --style wide ;;
-      varied) echo --paths varied ;;
-      large) echo --rooms large ;;
-      *) echo "gpu_burst: unknown kind '$part' in SYNTH_KINDS (base, wide, varied, large)" >&2; return 2 ;;
-    esac
-  done
-}
-for k in "${KINDS[@]}"; do kind_args "$k" >/dev/null || exit 2; done
 synth_one() { # synth_one DIR SEED WORKERS [KIND]: one scan, stopped at the synth deadline
   local limit=$((synth_deadline - SECONDS))
   ((limit > 0)) || return 124

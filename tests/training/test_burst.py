@@ -112,3 +112,14 @@ def test_gpu_burst_without_a_gpu_says_so_and_exits_3(tmp_path):
     text = (tmp_path / "out" / "results.txt").read_text()
     assert "no CUDA GPU is visible to torch" in text and "BURST_DRY=1" in text, text
     assert not (tmp_path / "work" / "train").exists()  # nothing was rendered
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_gpu_burst_refuses_an_unknown_scan_kind_before_writing_anything(tmp_path):
+    env = dict(os.environ, OUT=str(tmp_path / "out"), BURST_WORK=str(tmp_path / "work"), SYNTH_KINDS="wide large-huge")
+    r = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "gpu_burst.sh")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "unknown kind 'huge' in SYNTH_KINDS" in r.stderr
+    assert not (tmp_path / "out").exists() and not (tmp_path / "work").exists()
