@@ -439,9 +439,10 @@ class Reconstructor:
             return True
         if not run.stale_warned:
             run.stale_warned = True
-            why = "other weights" if rec["weights"] else "weights not recorded (an older version)"
             if rec["flip_average"] != self.config.flip_average:
                 why = f"flip_average={rec['flip_average']}"
+            else:
+                why = "other weights" if rec["weights"] else "weights not recorded (an older version)"
             msg = f"{run.depth_dir}: saved depth maps were made with {why}; predicting them again and replacing them"
             warnings.warn(msg, SimpleReconWarning, stacklevel=2)
         return False

@@ -125,9 +125,10 @@ class SynthConfig:
 _ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and metadata
 
 
-def _room(seed: int, texture_size: int, size: str = "standard") -> Room:
-    """:func:`make_room` with a small per-process cache."""
-    return _ROOMS.get_or_make((seed, texture_size, size), lambda: make_room(seed, texture_size, size))
+def _room(cfg: SynthConfig) -> Room:
+    """The room of ``cfg`` (:func:`make_room`) with a small per-process cache."""
+    key = (cfg.seed, cfg.texture_size, cfg.rooms)
+    return _ROOMS.get_or_make(key, lambda: make_room(*key))
 
 
 class _Scene:
@@ -135,7 +136,7 @@ class _Scene:
 
     def __init__(self, cfg: SynthConfig, need_renderer: bool = True):
         self.cfg = cfg
-        self.room = _room(cfg.seed, cfg.texture_size, cfg.rooms)
+        self.room = _room(cfg)
         path = camera_path(cfg.paths, cfg.seed)
         self.poses = make_trajectory(self.room, cfg.n_frames, np.random.default_rng([cfg.seed, 3]), path)
         self.camera = cfg.camera()
@@ -264,7 +265,7 @@ def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
         if gt.is_file():  # layout of older versions: vh_clean_2 was the whole room; keep it until cropped
             atomic_write_bytes(full, gt.read_bytes())
         else:
-            write_mesh(scene_dir, _room(cfg.seed, cfg.texture_size, cfg.rooms).gt_trimesh())
+            write_mesh(scene_dir, _room(cfg).gt_trimesh())
     return scene_dir
 
 
@@ -306,9 +307,7 @@ def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
     if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
     K = cfg.camera().K_33
-    write_metadata(
-        scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg.seed, cfg.texture_size, cfg.rooms).scene_type
-    )
+    write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg).scene_type)
 
 
 IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the calling process

@@ -28,7 +28,9 @@ from simplerecon.data.synthetic.textures import Material, MaterialLibrary, make_
 
 __all__ = ["SceneMesh", "Light", "Box3", "Room", "MeshBuilder", "make_room", "ROOM_SIZES"]
 
-ROOM_SIZES = ("standard", "large")  # see make_room
+#: Room sizes (see make_room): side range (m), diagonal limit (m), height range (m).
+_ROOM_SHAPES = {"standard": (3.0, 8.0, 9.5, (2.4, 3.0)), "large": (5.0, 12.0, 14.0, (2.6, 3.6))}
+ROOM_SIZES = tuple(_ROOM_SHAPES)
 
 
 @dataclass
@@ -873,7 +875,7 @@ def _room_shape(rng: np.random.Generator, size: str = "standard") -> tuple[float
     """(W, D, H) metres. ``"standard"``: 3-8 m across with the diagonal under 9.5 m (depth stays
     inside ScanNet's 10 m), 2.4-3 m high. ``"large"``: open-plan spaces and halls, 5-12 m across
     with the diagonal under 14 m, 2.6-3.6 m high, so that far surfaces (5-12 m) are common."""
-    lo, hi, diag, h = (3.0, 8.0, 9.5, (2.4, 3.0)) if size == "standard" else (5.0, 12.0, 14.0, (2.6, 3.6))
+    lo, hi, diag, h = _ROOM_SHAPES[size]
     while True:
         W, D = (float(v) for v in rng.uniform(lo, hi, 2))
         if math.hypot(W, D) < diag:
