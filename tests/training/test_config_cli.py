@@ -154,7 +154,7 @@ def test_cli_defaults_are_the_configs(tmp_path):
         *("--steps", "7", "--lr", "0.5", "--lr-steps", "3,5", "--batch-size", "3", "--num-workers", "0"),
         *("--val-interval", "9", "--val-batches", "4", "--accelerator", "cpu", "--devices", "2"),
         *("--num-nodes", "2", "--strategy", "ddp", "--precision", "bf16-mixed", "--threads", "1", "--seed", "5"),
-        *("--preset", "hero", "--planes", "16", "--image-size", "128x96", "--no-imagenet-init"),
+        *("--preset", "hero", "--planes", "16", "--max-depth", "8", "--image-size", "128x96", "--no-imagenet-init"),
         *("--init-weights", "w.safetensors", "--cache-dir", "c", "--val-data", str(tmp_path)),
     ]
     cfg = build_config(p.parse_args(["train", "--data", str(tmp_path), "--out", "o", *flags]))
@@ -164,7 +164,7 @@ def test_cli_defaults_are_the_configs(tmp_path):
     assert (cfg.strategy, cfg.precision, cfg.threads, cfg.seed) == ("ddp", "bf16-mixed", 1, 5)
     assert (m.preset, m.model_overrides, m.init_imagenet, m.init_weights) == (
         "hero",
-        {"num_planes": 16},
+        {"num_planes": 16, "max_depth": 8.0},
         False,
         "w.safetensors",
     )

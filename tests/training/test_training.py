@@ -21,7 +21,7 @@ from simplerecon.model import load_model
 from simplerecon.model.depth_model import DepthModel
 from simplerecon.model.presets import get_preset
 from simplerecon.training.config import TrainConfig, config_from_dict
-from simplerecon.training.init import plane_resampling_matrix, resample_planes
+from simplerecon.training.init import plane_depths, plane_resampling_matrix, resample_planes
 from simplerecon.training.module import (
     AtomicCheckpointIO,
     DepthDataModule,
@@ -446,6 +446,17 @@ def test_plane_resampling_keeps_the_cost_volume_encoder(src, dst):
     assert b.cost_volume.depth_planes().shape == (dst,)
 
 
+def _wave_tuple():
+    """A 3-view 64x64 tuple of smooth waves with small sideways baselines: images, K, world_T_cam."""
+    yy, xx = torch.meshgrid(torch.linspace(0, 6, 64), torch.linspace(0, 6, 64), indexing="ij")
+    img = torch.stack([torch.sin(xx * 2 + yy), torch.cos(xx - yy * 3), torch.sin(xx * yy)], 0)
+    images = torch.stack([img, img.roll(2, -1), img.roll(-2, -2)])[None]
+    K = torch.tensor([[50.0, 0, 32, 0], [0, 50, 32, 0], [0, 0, 1, 0], [0, 0, 0, 1]]).repeat(1, 3, 1, 1)
+    poses = torch.eye(4).repeat(1, 3, 1, 1)
+    poses[0, 1, 0, 3], poses[0, 2, 1, 3] = 0.1, -0.1
+    return images, K, poses
+
+
 def test_plane_resampling_nested_sweeps_keep_the_depth_output():
     """When the new planes include the old ones (8 -> 15: every second plane), the whole model's output is
     unchanged on a real multi-view input."""
@@ -455,17 +466,37 @@ def test_plane_resampling_nested_sweeps_keep_the_depth_output():
     b = DepthModel(get_preset("lite", **{**arch, "num_planes": 15})).eval()
     b.load_state_dict(resample_planes(a.state_dict(), 8, b))
     assert torch.allclose(b.cost_volume.depth_planes()[::2], a.cost_volume.depth_planes())
-    yy, xx = torch.meshgrid(torch.linspace(0, 6, 64), torch.linspace(0, 6, 64), indexing="ij")
-    img = torch.stack([torch.sin(xx * 2 + yy), torch.cos(xx - yy * 3), torch.sin(xx * yy)], 0)
-    images = torch.stack([img, img.roll(2, -1), img.roll(-2, -2)])[None]
-    K = torch.tensor([[50.0, 0, 32, 0], [0, 50, 32, 0], [0, 0, 1, 0], [0, 0, 0, 1]]).repeat(1, 3, 1, 1)
-    poses = torch.eye(4).repeat(1, 3, 1, 1)
-    poses[0, 1, 0, 3], poses[0, 2, 1, 3] = 0.1, -0.1
+    images, K, poses = _wave_tuple()
     with torch.no_grad():
         ca, cb = (m(images, K, poses, return_cost_volume=True) for m in (a, b))
     vol = next(k for k in ca if "cost" in k)
     assert torch.allclose(cb[vol][:, ::2], ca[vol], atol=1e-5)  # same costs on the shared planes
     assert torch.allclose(ca["log_depth_s0"], cb["log_depth_s0"], atol=1e-5)
+
+
+def test_plane_resampling_extends_the_depth_range_exactly():
+    """A sweep extended beyond its far plane with the same spacing (6 planes over 0.25-2 m -> 8 planes over
+    0.25-2 * r^2 m, r the plane ratio) keeps the old planes, gives the new far planes weight 0 and so keeps
+    the whole model's output; a range cut clamps the lost planes to the new end plane."""
+    torch.manual_seed(1)
+    arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
+    r = (2.0 / 0.25) ** (1 / 5)
+    a = DepthModel(get_preset("lite", **{**arch, "num_planes": 6, "max_depth": 2.0})).eval()
+    b = DepthModel(get_preset("lite", **{**arch, "num_planes": 8, "max_depth": 2.0 * r**2})).eval()
+    R = plane_resampling_matrix(plane_depths(a), plane_depths(b))
+    assert torch.equal(R, torch.eye(6, 8, dtype=R.dtype))  # old planes copied, new ones unread
+    b.load_state_dict(resample_planes(a.state_dict(), plane_depths(a), b))
+    assert torch.allclose(b.cost_volume.depth_planes()[:6], a.cost_volume.depth_planes(), rtol=1e-6)
+    w = b.state_dict()["cost_volume_net.convs.ds_conv_0.conv1.weight"]
+    assert float(w[:, 6:].abs().max()) == 0.0 and float(w[:, :6].abs().max()) > 0
+    images, K, poses = _wave_tuple()
+    with torch.no_grad():
+        ya, yb = (m(images, K, poses)["log_depth_s0"] for m in (a, b))
+    assert torch.allclose(ya, yb, atol=1e-5), float((ya - yb).abs().max())
+    cut = plane_resampling_matrix(plane_depths(b), plane_depths(a))  # 8 -> 6 planes: the two far ones clamp
+    assert torch.equal(cut[6:], torch.zeros(2, 6, dtype=cut.dtype).index_fill_(1, torch.tensor([5]), 1.0))
+    with pytest.raises(ValueError, match="increasing"):
+        plane_resampling_matrix(torch.tensor([1.0, 0.5]), 4)
 
 
 def test_plane_resampling_refuses_what_it_cannot_hold():

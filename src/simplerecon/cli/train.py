@@ -99,6 +99,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help=f"per process (default {d.data.batch_size})")
     p.add_argument("--image-size", help="network input WxH, multiples of 32 (default: the preset's)")
     p.add_argument("--planes", type=int, help="cost-volume depth planes (default: the preset's)")
+    p.add_argument("--max-depth", type=float, help="depth of the farthest plane, metres (default: the preset's)")
     p.add_argument("--num-workers", type=int, help=f"DataLoader workers per process (default {d.data.num_workers})")
     p.add_argument("--cache-dir", help="folder for resized frames (default: in memory)")
     p.add_argument("--val-interval", type=int, help=f"validate every N steps (default {d.val_interval})")
@@ -185,6 +186,8 @@ def _apply_flags(cfg: TrainConfig, args: argparse.Namespace) -> None:
             raise UserError(f"--lr-steps must be comma-separated integers, got {args.lr_steps!r}") from None
     if args.planes is not None:
         cfg.model.model_overrides["num_planes"] = args.planes
+    if args.max_depth is not None:
+        cfg.model.model_overrides["max_depth"] = args.max_depth
     if args.devices is not None:
         cfg.devices = int(args.devices) if args.devices.isdigit() else args.devices
     if args.no_imagenet_init:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from pathlib import Path
 
 import torch
@@ -23,6 +24,7 @@ __all__ = [
     "lite0_imagenet_state_dict",
     "init_from_lite0_imagenet",
     "init_from_weights",
+    "plane_depths",
     "plane_resampling_matrix",
     "resample_planes",
     "WeightsUnavailable",
@@ -31,6 +33,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _HEAD_PREFIXES = ("_conv_head.", "_bn1.", "_fc.")
+_SWEEP_FIELDS = ("num_planes", "min_depth", "max_depth")  # config fields init_from_weights may change
 
 
 def lite0_imagenet_state_dict() -> dict[str, torch.Tensor]:
@@ -75,65 +78,93 @@ def init_from_lite0_imagenet(encoder: nn.Module) -> int:
     return len(new)
 
 
-def plane_resampling_matrix(src_planes: int, dst_planes: int) -> torch.Tensor:
-    """Linear interpolation ``R`` [src_planes, dst_planes] from a ``dst_planes`` sweep to a ``src_planes`` one.
+def _log_positions(planes: int | torch.Tensor) -> torch.Tensor:
+    """Plane positions in log depth (float64): a plane count on a shared range, or plane depths in metres."""
+    if isinstance(planes, int):
+        if planes < 2:
+            raise ValueError(f"plane counts must be >= 2, got {planes}")
+        return torch.arange(planes, dtype=torch.float64) / (planes - 1)  # (log depth up to scale and shift)
+    pos = torch.log(planes.detach().double().flatten())
+    if pos.numel() < 2 or not bool((pos[1:] > pos[:-1]).all()):
+        raise ValueError(f"plane depths must be >= 2 increasing values, got {planes.tolist()}")
+    return pos
 
-    Both sweeps are log-spaced over the same depth range, so plane ``k`` of ``D`` sits at ramp
-    position ``k / (D - 1)``. Row ``k`` holds the weights that linearly interpolate, in log depth,
-    the value at source plane ``k`` from the two nearest destination planes (rows sum to 1).
-    A source layer ``W`` [O, src_planes] that read the old sweep becomes ``W @ R`` on the new one:
-    exact when the new sweep holds the old planes (``dst - 1`` a multiple of ``src - 1``), and for
-    costs that vary linearly between planes.
+
+def plane_resampling_matrix(src: int | torch.Tensor, dst: int | torch.Tensor) -> torch.Tensor:
+    """Linear interpolation ``R`` [S, D] from a D-plane sweep to an S-plane one, in log depth.
+
+    ``src`` / ``dst`` are plane counts of log-spaced sweeps over the same depth range, or the plane
+    depths [S] / [D] (metres, increasing) of sweeps over different ranges. Row ``k`` holds the weights
+    that interpolate the value at source plane ``k`` from the two nearest destination planes (rows sum
+    to 1); a source plane outside the destination range takes the nearest end plane. A source layer
+    ``W`` [O, S] that read the old sweep becomes ``W @ R`` on the new one: exact when the new sweep holds
+    the old planes (e.g. 32 planes over 0.25-5 m extended to 37 over 0.25-8.1 m, where the five new far
+    planes get weight 0), and for costs that vary linearly between planes.
     """
-    if src_planes < 2 or dst_planes < 2:
-        raise ValueError(f"plane counts must be >= 2, got {src_planes} -> {dst_planes}")
-    pos = torch.arange(src_planes, dtype=torch.float64) * (dst_planes - 1) / (src_planes - 1)
-    lo = pos.floor().clamp(max=dst_planes - 2).long()
-    frac = pos - lo
-    R = torch.zeros(src_planes, dst_planes, dtype=torch.float64)
-    rows = torch.arange(src_planes)
+    s_pos, d_pos = _log_positions(src), _log_positions(dst)
+    S, D = len(s_pos), len(d_pos)
+    pos = s_pos.clamp(d_pos[0], d_pos[-1])
+    lo = (torch.searchsorted(d_pos, pos, right=True) - 1).clamp(0, D - 2)
+    frac = (pos - d_pos[lo]) / (d_pos[lo + 1] - d_pos[lo])
+    frac = torch.where(frac.abs() < 1e-6, 0.0, torch.where((1 - frac).abs() < 1e-6, 1.0, frac))  # float32 ramps
+    R = torch.zeros(S, D, dtype=torch.float64)
+    rows = torch.arange(S)
     R[rows, lo] = 1 - frac
     R[rows, lo + 1] += frac
     return R
 
 
-def resample_planes(state_dict: dict[str, torch.Tensor], src_planes: int, model: nn.Module) -> dict[str, torch.Tensor]:
-    """Adapt a DepthModel ``state_dict`` trained with ``src_planes`` depth planes to ``model``'s plane count.
+def plane_depths(model: nn.Module) -> torch.Tensor:
+    """Plane depths [D] (metres, float64) of a DepthModel's sweep, from its config (no float32 ramp rounding)."""
+    cfg = model.config
+    ramp = torch.arange(cfg.num_planes, dtype=torch.float64) / (cfg.num_planes - 1)
+    return torch.exp(math.log(cfg.min_depth) + math.log(cfg.max_depth / cfg.min_depth) * ramp)
 
-    Only the first block of the cost-volume encoder reads the plane axis (its ``conv1`` and its
-    shortcut, which is the identity when the plane count equals its width, else a 1x1 conv); both
-    are composed with :func:`plane_resampling_matrix`, so that the block computes (nearly) what it
-    computed on the old sweep. Plane-indexed buffers are taken from ``model``. Everything else is
-    returned unchanged. Raises :class:`CheckpointError` when the new shortcut cannot hold the old one.
+
+def resample_planes(
+    state_dict: dict[str, torch.Tensor], src_planes: int | torch.Tensor, model: nn.Module
+) -> dict[str, torch.Tensor]:
+    """Adapt a DepthModel ``state_dict`` trained on another depth sweep to ``model``'s sweep.
+
+    ``src_planes``: the old plane count (same depth range as ``model``) or the old plane depths
+    (metres, :func:`plane_depths`), when the range differs too. Only the first block of the
+    cost-volume encoder reads the plane axis (its ``conv1`` and its shortcut, which is the identity
+    when the plane count equals its width, else a 1x1 conv); both are composed with
+    :func:`plane_resampling_matrix`, so that the block computes (nearly) what it computed on the old
+    sweep; new planes beyond the old range start with weight 0. Plane-indexed buffers are taken from
+    ``model``. Everything else is returned unchanged. Raises :class:`CheckpointError` when the new
+    shortcut cannot hold the old one.
     """
     dst_planes = int(model.config.num_planes)
-    if dst_planes == src_planes:
+    dst = plane_depths(model) if isinstance(src_planes, torch.Tensor) else dst_planes
+    R = plane_resampling_matrix(src_planes, dst)
+    if R.shape[0] == R.shape[1] and torch.equal(R, torch.eye(dst_planes, dtype=R.dtype)):
         return dict(state_dict)
-    R = plane_resampling_matrix(src_planes, dst_planes)
-    dst = model.state_dict()
+    n_src = R.shape[0]
+    dst_sd = model.state_dict()
     out = dict(state_dict)
     pre = "cost_volume_net.convs.ds_conv_0."
-    w = state_dict[pre + "conv1.weight"]  # [O, src_planes, 3, 3]
+    w = state_dict[pre + "conv1.weight"]  # [O, n_src, 3, 3]
     out[pre + "conv1.weight"] = torch.einsum("okhw,kj->ojhw", w.double(), R).to(w.dtype)
     O = w.shape[0]
-    if pre + "downsample.0.weight" in state_dict:  # 1x1 shortcut [O, src_planes, 1, 1]
+    if pre + "downsample.0.weight" in state_dict:  # 1x1 shortcut [O, n_src, 1, 1]
         S = state_dict[pre + "downsample.0.weight"][:, :, 0, 0].double()
         bias = state_dict[pre + "downsample.0.bias"]
     else:  # identity shortcut: plane k feeds channel k
-        S, bias = torch.eye(O, src_planes, dtype=torch.float64), torch.zeros(O, dtype=w.dtype)
+        S, bias = torch.eye(O, n_src, dtype=torch.float64), torch.zeros(O, dtype=w.dtype)
     S_new = S @ R
-    if pre + "downsample.0.weight" in dst:
+    if pre + "downsample.0.weight" in dst_sd:
         out[pre + "downsample.0.weight"] = S_new[:, :, None, None].to(w.dtype)
         out[pre + "downsample.0.bias"] = bias
     else:
         if not torch.allclose(S_new, torch.eye(O, dst_planes, dtype=torch.float64), atol=1e-6):
             raise CheckpointError(
-                f"cannot resample {src_planes} -> {dst_planes} planes: the new cost-volume encoder "
+                f"cannot resample {n_src} -> {dst_planes} planes: the new cost-volume encoder "
                 f"has an identity shortcut ({dst_planes} planes = its width) that cannot hold the old one"
             )
         out.pop(pre + "downsample.0.weight", None)
         out.pop(pre + "downsample.0.bias", None)
-    for k, v in dst.items():  # plane-indexed buffers (the depth ramp) come from the new model
+    for k, v in dst_sd.items():  # plane-indexed buffers (the depth ramp) come from the new model
         if k.startswith("cost_volume.") and k in out and out[k].shape != v.shape:
             out[k] = v
     return out
@@ -143,8 +174,9 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     """Copy every tensor of the saved model ``source`` into ``model`` (a DepthModel of the same architecture).
 
     The input size may differ (the weights do not depend on it), and so may the number of depth
-    planes (the plane-indexed weights are resampled by :func:`resample_planes`, e.g. to continue a
-    32-plane model with 64 planes); every other config field must match.
+    planes and the depth range of the sweep (the plane-indexed weights are resampled by
+    :func:`resample_planes`, e.g. to continue a 32-plane model with 64 planes, or to extend its 0.25-5 m
+    sweep to 8.1 m with 5 more planes of the same spacing); every other config field must match.
 
     ``source`` is anything :func:`simplerecon.model.load_model` reads (exported ``.safetensors``,
     a training ``.ckpt``, an official checkpoint); float16 files are cast to the model's dtypes.
@@ -165,23 +197,28 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     diff = [
         f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
         for f in dataclasses.fields(got)
-        if f.name != "num_planes" and getattr(got, f.name) != getattr(want, f.name)
-    ]  # (planes: resampled)
+        if f.name not in _SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
+    ]  # (the sweep: resampled)
     if diff:
         raise CheckpointError(
             f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
             "pick the matching --preset / --set model_overrides"
         )
     try:
-        sd = resample_planes(src.state_dict(), got.num_planes, model)
+        sd = resample_planes(src.state_dict(), plane_depths(src), model)
     except ValueError as e:  # (CheckpointError, or plane counts the sweep cannot have)
         raise CheckpointError(f"{path}: {e}") from None
     dst = model.state_dict()
     model.load_state_dict({k: v.to(dst[k].dtype) for k, v in sd.items()}, strict=True)
-    if got.num_planes != want.num_planes:
-        # fewer planes lose what the dropped ones carried: say so louder than the (near-exact) refinement
-        (log.warning if want.num_planes < got.num_planes else log.info)(
-            "%s: resampled the cost-volume encoder from %d to %d depth planes", path, got.num_planes, want.num_planes
+    sweeps = [(c.num_planes, c.min_depth, c.max_depth) for c in (got, want)]
+    if sweeps[0] != sweeps[1]:
+        # planes dropped or a range cut lose what they carried: say so louder than a (near-exact) refinement
+        lost = want.num_planes < got.num_planes or want.min_depth > got.min_depth or want.max_depth < got.max_depth
+        (log.warning if lost else log.info)(
+            "%s: resampled the cost-volume encoder from %d planes over %g-%g m to %d over %g-%g m",
+            path,
+            *sweeps[0],
+            *sweeps[1],
         )
     log.info("initialised %d tensors from %s", len(dst), path)
     return len(dst)
