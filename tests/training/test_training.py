@@ -28,6 +28,7 @@ from simplerecon.training.module import (
     DepthTrainingModule,
     build_model_for,
     lr_factor,
+    lr_groups,
 )
 from simplerecon.training.train import (
     TrainingStopped,
@@ -82,6 +83,34 @@ def tuple_file(room_root, tmp_path_factory) -> Path:
 
 def test_lr_schedule_steps():
     assert [lr_factor(s, [10, 20], 0.1) for s in (0, 9, 10, 19, 20, 99)] == pytest.approx([1, 1, 0.1, 0.1, 0.01, 0.01])
+
+
+def test_lr_multipliers_give_a_part_of_the_network_its_own_rate():
+    """The longest matching prefix sets a parameter's LR factor; the rest keep the base rate, which the
+    schedule then scales group by group; a prefix that matches nothing or a bad factor is refused."""
+    model = DepthModel(get_preset("lite", **{**TINY, "image_width": 64, "image_height": 64, "num_views": 3}))
+    block, conv1 = "cost_volume_net.convs.ds_conv_0.", "cost_volume_net.convs.ds_conv_0.conv1."
+    groups = lr_groups(model, {block: 20, conv1: 5})
+    by_id = {id(p): f for f, ps in groups.items() for p in ps}
+    names = dict(model.named_parameters())
+    assert by_id[id(names[conv1 + "weight"])] == 5 and by_id[id(names[block + "conv2.weight"])] == 20
+    assert sum(len(ps) for ps in groups.values()) == len(names) and len(groups[1.0]) == sum(
+        not n.startswith(block) for n in names
+    )
+    cfg = TrainConfig()
+    cfg.optim.lr, cfg.optim.lr_steps, cfg.optim.lr_gamma, cfg.optim.lr_multipliers = 1e-3, [2], 0.5, {block: 20}
+    module = DepthTrainingModule(cfg.to_dict(), model=model)
+    opt_sched = module.configure_optimizers()
+    opt, sched = opt_sched["optimizer"], opt_sched["lr_scheduler"]["scheduler"]
+    assert [g["lr"] for g in opt.param_groups] == pytest.approx([1e-3, 2e-2])
+    for _ in range(2):
+        opt.step()
+        sched.step()
+    assert [g["lr"] for g in opt.param_groups] == pytest.approx([5e-4, 1e-2])
+    with pytest.raises(ConfigError, match="no parameter of the model starts with 'decoder.nope'"):
+        lr_groups(model, {"decoder.nope": 2})
+    with pytest.raises(ConfigError, match="positive number"):
+        lr_groups(model, {block: 0})
 
 
 def test_tiny_model_overfits_one_tuple(room_root, tuple_file, tmp_path):

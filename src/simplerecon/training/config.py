@@ -144,6 +144,9 @@ class OptimConfig:
             re-run resumes with a fresh budget.
         loss_weights: grad / normals / mv weights of the total loss (official 1, 1, 0.2; ``ms`` 1);
             weights not given keep those of ``training.losses.LossWeights``.
+        lr_multipliers: LR factor per parameter-name prefix of the depth model (the longest matching
+            prefix wins), e.g. ``{"cost_volume_net.convs.ds_conv_0.": 20}`` so that planes added to a
+            fine-tuned sweep (weight 0 at the start) learn faster than the converged rest; {}: one rate.
     """
 
     lr: float = 1e-4
@@ -153,6 +156,7 @@ class OptimConfig:
     max_steps: int = 110000
     max_minutes: float = 0.0
     loss_weights: dict[str, float] = field(default_factory=lambda: {"grad": 1.0, "normals": 1.0, "mv": 0.2})
+    lr_multipliers: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
