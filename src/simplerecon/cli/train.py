@@ -63,6 +63,26 @@ _FLAG_KEYS = {
 }
 
 
+def _add_model_options(p: argparse.ArgumentParser, d: TrainConfig) -> None:
+    """The model flags of ``train``: preset, input size, plane sweep, initial weights."""
+    p.add_argument(
+        "--preset",
+        choices=["lite", "hero", "dot_product"],
+        help=f"model preset (default: the --config file's, else {d.model.preset})",
+    )
+    p.add_argument("--image-size", help="network input WxH, multiples of 32 (default: the preset's)")
+    p.add_argument("--planes", type=int, help="cost-volume depth planes (default: the preset's)")
+    p.add_argument("--max-depth", type=float, help="depth of the farthest plane, metres (default: the preset's)")
+    p.add_argument(
+        "--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights"
+    )
+    p.add_argument(
+        "--init-weights",
+        metavar="PATH",
+        help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser",
+    )
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     d = TrainConfig()  # every default shown below comes from the config dataclasses
     p = subparsers.add_parser(
@@ -77,11 +97,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--val-data", help="folder of held-out validation scans")
     p.add_argument("--train-tuples", help="tuple file for training (default: DVMVS train crawl of every scan)")
     p.add_argument("--val-tuples", help="tuple file for validation (default: keyframe test tuples)")
-    p.add_argument(
-        "--preset",
-        choices=["lite", "hero", "dot_product"],
-        help=f"model preset (default: the --config file's, else {d.model.preset})",
-    )
+    _add_model_options(p, d)
     p.add_argument("--out", help="run folder (checkpoints, tensorboard, exported model)")
     p.add_argument("--steps", type=int, help=f"optimisation steps (default {d.optim.max_steps})")
     p.add_argument(
@@ -97,9 +113,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         f"(default {','.join(str(s) for s in d.optim.lr_steps)})",
     )
     p.add_argument("--batch-size", type=int, help=f"per process (default {d.data.batch_size})")
-    p.add_argument("--image-size", help="network input WxH, multiples of 32 (default: the preset's)")
-    p.add_argument("--planes", type=int, help="cost-volume depth planes (default: the preset's)")
-    p.add_argument("--max-depth", type=float, help="depth of the farthest plane, metres (default: the preset's)")
     p.add_argument("--num-workers", type=int, help=f"DataLoader workers per process (default {d.data.num_workers})")
     p.add_argument("--cache-dir", help="folder for resized frames (default: in memory)")
     p.add_argument("--val-interval", type=int, help=f"validate every N steps (default {d.val_interval})")
@@ -111,14 +124,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--precision", help=f"Lightning precision (default {d.precision}: 16-mixed on GPU, 32-true on CPU)")
     p.add_argument("--threads", type=int, help=f"torch CPU threads per process (default {d.threads}: torch's own)")
     p.add_argument("--seed", type=int, help=f"random seed (default {d.seed})")
-    p.add_argument(
-        "--no-imagenet-init", action="store_true", help="lite preset: start the image prior from random weights"
-    )
-    p.add_argument(
-        "--init-weights",
-        metavar="PATH",
-        help="start a new run from these model weights (e.g. the shipped default.safetensors); fresh optimiser",
-    )
     p.add_argument("--config", help="JSON config to start from (e.g. OUT/config.json)")
     p.add_argument(
         "--data-config",
