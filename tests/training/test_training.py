@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import pytorch_lightning as pl
 import torch
+import torch.nn as nn
 
 from simplerecon.cli import main
 from simplerecon.core.errors import ConfigError
@@ -28,8 +29,8 @@ from simplerecon.training.module import (
     DepthTrainingModule,
     build_model_for,
     lr_factor,
-    lr_groups,
 )
+from simplerecon.training.rates import element_rates, install_element_rates, lr_groups
 from simplerecon.training.train import (
     TrainingStopped,
     average_checkpoints,
@@ -111,6 +112,62 @@ def test_lr_multipliers_give_a_part_of_the_network_its_own_rate():
         lr_groups(model, {"decoder.nope": 2})
     with pytest.raises(ConfigError, match="positive number"):
         lr_groups(model, {block: 0})
+
+
+def test_indexed_lr_multiplier_is_a_learning_rate_of_those_elements_alone():
+    """``NAME[index]`` keys give some elements of one parameter their own AdamW rate: the same trajectory
+    as those elements in a parameter group of their own, while the other elements keep the base rate."""
+
+    class One(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.weight = nn.Parameter(torch.randn(4, 6, generator=torch.Generator().manual_seed(0)))
+
+    m = One()
+    a = nn.Parameter(m.weight.detach()[:, :2].clone())
+    b = nn.Parameter(m.weight.detach()[:, 2:].clone())
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-2, weight_decay=0.1)
+    install_element_rates(opt, element_rates(m, {"weight[:, 2:]": 20}))
+    ref = torch.optim.AdamW([{"params": [a]}, {"params": [b], "lr": 0.2}], lr=1e-2, weight_decay=0.1)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(5):
+        g = torch.randn(4, 6, generator=gen)
+        m.weight.grad, a.grad, b.grad = g.clone(), g[:, :2].clone(), g[:, 2:].clone()
+        opt.step()
+        ref.step()
+    moved = (m.weight.detach() - One().weight.detach()).abs()
+    assert moved[:, 2:].mean() > 10 * moved[:, :2].mean()
+    # (tolerance: 20x the rounding of a float32 step)
+    torch.testing.assert_close(m.weight.detach(), torch.cat([a, b], 1).detach(), rtol=1e-5, atol=2e-5)
+    # through the training module, relative to a prefix group's factor
+    model = DepthModel(get_preset("lite", **{**TINY, "image_width": 64, "image_height": 64, "num_views": 3}))
+    block, w1 = "cost_volume_net.convs.ds_conv_0.", "cost_volume_net.convs.ds_conv_0.conv1.weight"
+    deltas = []
+    for mult in ({block: 2}, {block: 2, w1 + "[:, 1:]": 10}):
+        cfg = TrainConfig()
+        cfg.optim.lr, cfg.optim.lr_multipliers = 1e-3, mult
+        start = {n: p.detach().clone() for n, p in model.named_parameters()}
+        opt = DepthTrainingModule(cfg.to_dict(), model=model).configure_optimizers()["optimizer"]
+        for p in model.parameters():
+            p.grad = torch.ones_like(p)
+        opt.step()
+        deltas.append(dict(model.named_parameters())[w1].detach() - start[w1])
+        with torch.no_grad():
+            for n, p in model.named_parameters():
+                p.copy_(start[n])
+    torch.testing.assert_close(deltas[1][:, :1], deltas[0][:, :1])
+    torch.testing.assert_close(deltas[1][:, 1:], 5 * deltas[0][:, 1:])
+    for bad, match in (
+        ({w1 + "[:, 99:]": 2}, "selects no element"),
+        ({w1 + "[:, :, :, :, 0]": 2}, "too many indices"),
+        ({"decoder.nope.weight[0]": 2}, "no trainable parameter"),
+        ({w1 + "[:, x]": 2}, "not an integer or a start:stop slice"),
+        ({w1 + "[:, 1:": 2}, "NAME\\[i, a:b"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            element_rates(model, bad)
+    with pytest.raises(ConfigError, match="positive number"):
+        config_from_dict({"optim": {"lr_multipliers": {w1 + "[0]": -1}}}).validate()  # before any model
 
 
 def test_tiny_model_overfits_one_tuple(room_root, tuple_file, tmp_path):

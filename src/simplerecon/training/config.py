@@ -41,6 +41,7 @@ from typing import Any
 
 from simplerecon.core.errors import ConfigError
 from simplerecon.core.io import atomic_write_json
+from simplerecon.training.rates import check_multipliers
 
 __all__ = [
     "DataConfig",
@@ -145,8 +146,10 @@ class OptimConfig:
         loss_weights: grad / normals / mv weights of the total loss (official 1, 1, 0.2; ``ms`` 1);
             weights not given keep those of ``training.losses.LossWeights``.
         lr_multipliers: LR factor per parameter-name prefix of the depth model (the longest matching
-            prefix wins), e.g. ``{"cost_volume_net.convs.ds_conv_0.": 20}`` so that planes added to a
-            fine-tuned sweep (weight 0 at the start) learn faster than the converged rest; {}: one rate.
+            prefix wins), e.g. ``{"cost_volume_net.convs.ds_conv_0.": 20}``, or per indexed part of one
+            parameter, e.g. ``{"cost_volume_net.convs.ds_conv_0.conv1.weight[:, 32:]": 20}`` so that planes
+            added to a fine-tuned sweep (weight 0 at the start) learn faster than the converged rest
+            (:mod:`simplerecon.training.rates`); {}: one rate.
     """
 
     lr: float = 1e-4
@@ -258,6 +261,7 @@ class TrainConfig:
         unknown = set(o.loss_weights) - {"ms", "grad", "normals", "mv"}
         if unknown:
             raise ConfigError(f"optim.loss_weights has unknown keys {sorted(unknown)} (use grad, normals, mv)")
+        check_multipliers(o.lr_multipliers)  # the names are checked against the model when it is built
 
 
 #: section name -> its dataclass

@@ -27,13 +27,12 @@ from typing import Any
 import numpy as np
 import pytorch_lightning as pl
 import torch
-import torch.nn as nn
 from pytorch_lightning.callbacks import LearningRateMonitor, ModelCheckpoint
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 from pytorch_lightning.utilities.exceptions import SIGTERMException
 from torch.utils.data import DataLoader
 
-from simplerecon.core.errors import ConfigError, ScanError
+from simplerecon.core.errors import ScanError
 from simplerecon.core.io import atomic_path, temp_path_for
 from simplerecon.data.formats import list_scans, load_scan
 from simplerecon.data.scan import read_depth_raw
@@ -44,6 +43,7 @@ from simplerecon.training.config import TrainConfig, config_from_dict
 from simplerecon.training.data import FrameCache, ResumableSampler, TupleDataset
 from simplerecon.training.init import init_from_lite0_imagenet
 from simplerecon.training.losses import LossWeights, compute_losses
+from simplerecon.training.rates import element_rates, install_element_rates, lr_groups
 from simplerecon.viz.colormaps import depth_to_rgb, error_to_rgb, hstack
 
 __all__ = [
@@ -233,28 +233,10 @@ class DepthTrainingModule(pl.LightningModule):
             for factor, params in lr_groups(self.model, o.lr_multipliers).items()
         ]
         opt = torch.optim.AdamW(groups, lr=o.lr, weight_decay=o.weight_decay)
+        install_element_rates(opt, element_rates(self.model, o.lr_multipliers))
         steps, gamma = list(o.lr_steps), float(o.lr_gamma)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, steps, gamma))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
-
-
-def lr_groups(model: nn.Module, multipliers: dict[str, float]) -> dict[float, list[nn.Parameter]]:
-    """Trainable parameters of ``model`` by LR factor: the factor of the longest name prefix in
-    ``multipliers`` that matches, else 1 (first group). Raises ConfigError for a prefix that matches
-    nothing or a factor that is not a positive number."""
-    for prefix, factor in multipliers.items():
-        if not isinstance(factor, (int, float)) or not factor > 0:
-            raise ConfigError(f"optim.lr_multipliers[{prefix!r}] must be a positive number, got {factor!r}")
-    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    unused = [k for k in multipliers if not any(n.startswith(k) for n, _ in named)]
-    if unused:
-        raise ConfigError(f"optim.lr_multipliers: no parameter of the model starts with {', '.join(map(repr, unused))}")
-    groups: dict[float, list[nn.Parameter]] = {1.0: []}
-    for name, p in named:
-        hits = [k for k in multipliers if name.startswith(k)]
-        factor = float(multipliers[max(hits, key=len)]) if hits else 1.0
-        groups.setdefault(factor, []).append(p)
-    return {f: ps for f, ps in groups.items() if ps}
 
 
 class RNGStateCallback(pl.Callback):
