@@ -18,7 +18,7 @@ from simplerecon.cli import main
 from simplerecon.core.errors import ConfigError
 from simplerecon.data.formats import load_scan
 from simplerecon.data.tuples import FrameTuple, write_tuples
-from simplerecon.model import load_model
+from simplerecon.model import load_model, save_model
 from simplerecon.model.depth_model import DepthModel
 from simplerecon.model.presets import get_preset
 from simplerecon.training.config import TrainConfig, config_from_dict
@@ -423,7 +423,7 @@ def test_export_averages_the_weights_of_several_checkpoints(room_root, tmp_path)
 def test_averaging_checkpoints_of_different_architectures_names_the_file(room_root, tmp_path, capsys):
     cfg = tiny_config(room_root, tmp_path / "run")
     _fake_checkpoint(tmp_path / "a.ckpt", cfg, seed=0)
-    other = tiny_config(room_root, tmp_path / "run", model_overrides={**TINY, "num_planes": 4})
+    other = tiny_config(room_root, tmp_path / "run", model_overrides={**TINY, "mlp_hidden": [16, 8]})
     _fake_checkpoint(tmp_path / "b.ckpt", other, seed=1)
     assert (
         main(
@@ -441,6 +441,37 @@ def test_averaging_checkpoints_of_different_architectures_names_the_file(room_ro
     err = capsys.readouterr().err
     assert "b.ckpt" in err and "differs" in err
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_averaging_a_model_of_another_depth_sweep_resamples_it_to_the_first_ones(tmp_path):
+    """A start model (6 planes to 2 m) and its fine-tune extended by 2 planes of the same spacing average on
+    the first member's sweep: the old planes are the mean of both, the new planes half the fine-tune's
+    (the start reads them with weight 0); every other tensor is the plain mean."""
+    arch = {**TINY, "image_width": 64, "image_height": 64, "num_views": 3}
+    r = (2.0 / 0.25) ** (1 / 5)
+    torch.manual_seed(2)
+    start = DepthModel(get_preset("lite", **{**arch, "num_planes": 6, "max_depth": 2.0}))
+    tuned = DepthModel(get_preset("lite", **{**arch, "num_planes": 8, "max_depth": 2.0 * r**2}))
+    tuned.load_state_dict(resample_planes(start.state_dict(), plane_depths(start), tuned))
+    with torch.no_grad():
+        for p in tuned.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    save_model(start, tmp_path / "start.safetensors")
+    save_model(tuned, tmp_path / "tuned.safetensors")
+    model, _, _ = average_checkpoints([tmp_path / "tuned.safetensors", tmp_path / "start.safetensors"])
+    assert model.config.num_planes == 8
+    got, a, b = model.state_dict(), start.state_dict(), tuned.state_dict()
+    w = "cost_volume_net.convs.ds_conv_0.conv1.weight"
+    torch.testing.assert_close(got[w][:, :6], (a[w] + b[w][:, :6]) / 2)
+    torch.testing.assert_close(got[w][:, 6:], b[w][:, 6:] / 2)
+    d = "cost_volume_net.convs.ds_conv_0.downsample.0.weight"
+    torch.testing.assert_close(got[d][:, :6], (a[d] + b[d][:, :6]) / 2)
+    k = "depth_decoder.convs.in_conv_04.0.conv1.weight"
+    torch.testing.assert_close(got[k], (a[k] + b[k]) / 2)
+    # the other order gives the start's sweep (the new planes are cut, with a warning)
+    assert (
+        average_checkpoints([tmp_path / "start.safetensors", tmp_path / "tuned.safetensors"])[0].config.num_planes == 6
+    )
 
 
 class _WeightsAtStart(pl.Callback):

@@ -27,13 +27,14 @@ __all__ = [
     "plane_depths",
     "plane_resampling_matrix",
     "resample_planes",
+    "SWEEP_FIELDS",
     "WeightsUnavailable",
 ]
 
 log = logging.getLogger(__name__)
 
 _HEAD_PREFIXES = ("_conv_head.", "_bn1.", "_fc.")
-_SWEEP_FIELDS = ("num_planes", "min_depth", "max_depth")  # config fields init_from_weights may change
+SWEEP_FIELDS = ("num_planes", "min_depth", "max_depth")  # config fields init_from_weights may change
 
 
 def lite0_imagenet_state_dict() -> dict[str, torch.Tensor]:
@@ -197,7 +198,7 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
     diff = [
         f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
         for f in dataclasses.fields(got)
-        if f.name not in _SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
+        if f.name not in SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
     ]  # (the sweep: resampled)
     if diff:
         raise CheckpointError(
