@@ -163,6 +163,7 @@ def test_indexed_lr_multiplier_is_a_learning_rate_of_those_elements_alone():
         ({"decoder.nope.weight[0]": 2}, "no trainable parameter"),
         ({w1 + "[:, x]": 2}, "not an integer or a start:stop slice"),
         ({w1 + "[:, 1:": 2}, "NAME\\[i, a:b"),
+        ({w1 + "[:, 1:]": 2, w1 + "[0]": 3}, "overlaps another indexed key"),
     ):
         with pytest.raises(ConfigError, match=match):
             element_rates(model, bad)

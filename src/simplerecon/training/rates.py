@@ -104,7 +104,7 @@ def element_rates(model: nn.Module, multipliers: dict[str, float]) -> list[Eleme
     check_multipliers(multipliers)
     named = dict(model.named_parameters())
     prefixes = _prefixes(multipliers)
-    rates = []
+    rates, taken = [], {}  # parameter name -> elements already given a rate
     for key, factor in multipliers.items():
         name, index = _split_key(key)
         if index is None:
@@ -120,6 +120,10 @@ def element_rates(model: nn.Module, multipliers: dict[str, float]) -> list[Eleme
             ) from None
         if n_sel == 0:
             raise ConfigError(f"optim.lr_multipliers[{key!r}] selects no element of {tuple(p.shape)}")
+        mask = taken.setdefault(name, p.detach().new_zeros(p.shape, dtype=bool))
+        if mask[index].any():  # (the two steps would compound)
+            raise ConfigError(f"optim.lr_multipliers[{key!r}] overlaps another indexed key of {name!r}")
+        mask[index] = True
         rates.append(ElementRate(p, index, float(factor) / _prefix_factor(name, prefixes)))
     return rates
 
