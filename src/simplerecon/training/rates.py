@@ -130,7 +130,7 @@ def element_rates(model: nn.Module, multipliers: dict[str, float]) -> list[Eleme
 
 def install_element_rates(optimizer: torch.optim.Optimizer, rates: list[ElementRate]) -> None:
     """Scale ``optimizer``'s step on each rate's elements by its factor (module docstring), via step hooks."""
-    import torch
+    import torch  # lazy: config.py imports this module for its checks, without torch
 
     rates = [r for r in rates if r.factor != 1.0]
     if not rates:
