@@ -27,6 +27,7 @@ __all__ = [
     "plane_depths",
     "plane_resampling_matrix",
     "resample_planes",
+    "state_on_sweep",
     "SWEEP_FIELDS",
     "WeightsUnavailable",
 ]
@@ -171,6 +172,38 @@ def resample_planes(
     return out
 
 
+def state_on_sweep(
+    src: nn.Module, model: nn.Module, path: str | Path, other: str, tag: str, hint: str = ""
+) -> dict[str, torch.Tensor]:
+    """``src``'s state dict on ``model``'s depth sweep (:func:`resample_planes`, logged; a warning when planes
+    are dropped or the range is cut). Every config field but the sweep (:data:`SWEEP_FIELDS`) must match:
+    else CheckpointError naming ``path``, ``other`` (what ``model`` is) and the differing fields, each with
+    ``model``'s value after ``tag`` (e.g. "run"), then ``hint``."""
+    got, want = src.config, model.config
+    diff = [
+        f"{f.name}={getattr(got, f.name)!r} ({tag}: {getattr(want, f.name)!r})"
+        for f in dataclasses.fields(got)
+        if f.name not in SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
+    ]
+    if diff:
+        raise CheckpointError(f"{path}: architecture differs from {other}: {', '.join(diff)}{hint}")
+    try:
+        sd = resample_planes(src.state_dict(), plane_depths(src), model)
+    except ValueError as e:  # (CheckpointError, or plane counts the sweep cannot have)
+        raise CheckpointError(f"{path}: {e}") from None
+    sweeps = [tuple(getattr(c, f) for f in SWEEP_FIELDS) for c in (got, want)]
+    if sweeps[0] != sweeps[1]:
+        # planes dropped or a range cut lose what they carried: say so louder than a (near-exact) refinement
+        lost = want.num_planes < got.num_planes or want.min_depth > got.min_depth or want.max_depth < got.max_depth
+        (log.warning if lost else log.info)(
+            "%s: resampled the cost-volume encoder from %d planes over %g-%g m to %d over %g-%g m",
+            path,
+            *sweeps[0],
+            *sweeps[1],
+        )
+    return sd
+
+
 def init_from_weights(model: nn.Module, source: str | Path) -> int:
     """Copy every tensor of the saved model ``source`` into ``model`` (a DepthModel of the same architecture).
 
@@ -194,32 +227,10 @@ def init_from_weights(model: nn.Module, source: str | Path) -> int:
         src = load_model(path, image_size=(want.image_width, want.image_height))
     except CheckpointError as e:
         raise CheckpointError(f"init weights: {e}") from None
-    got = src.config
-    diff = [
-        f"{f.name}={getattr(got, f.name)!r} (run: {getattr(want, f.name)!r})"
-        for f in dataclasses.fields(got)
-        if f.name not in SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
-    ]  # (the sweep: resampled)
-    if diff:
-        raise CheckpointError(
-            f"{path}: architecture differs from the run's model: {', '.join(diff)}; "
-            "pick the matching --preset / --set model_overrides"
-        )
-    try:
-        sd = resample_planes(src.state_dict(), plane_depths(src), model)
-    except ValueError as e:  # (CheckpointError, or plane counts the sweep cannot have)
-        raise CheckpointError(f"{path}: {e}") from None
+    sd = state_on_sweep(
+        src, model, path, "the run's model", "run", hint="; pick the matching --preset / --set model_overrides"
+    )
     dst = model.state_dict()
     model.load_state_dict({k: v.to(dst[k].dtype) for k, v in sd.items()}, strict=True)
-    sweeps = [(c.num_planes, c.min_depth, c.max_depth) for c in (got, want)]
-    if sweeps[0] != sweeps[1]:
-        # planes dropped or a range cut lose what they carried: say so louder than a (near-exact) refinement
-        lost = want.num_planes < got.num_planes or want.min_depth > got.min_depth or want.max_depth < got.max_depth
-        (log.warning if lost else log.info)(
-            "%s: resampled the cost-volume encoder from %d planes over %g-%g m to %d over %g-%g m",
-            path,
-            *sweeps[0],
-            *sweeps[1],
-        )
     log.info("initialised %d tensors from %s", len(dst), path)
     return len(dst)

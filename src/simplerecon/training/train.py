@@ -30,7 +30,7 @@ from simplerecon.core.io import remove_stale_temp_files
 from simplerecon.model import save_model
 from simplerecon.model.checkpoints import read_checkpoint
 from simplerecon.training.config import TrainConfig, config_from_dict, save_config
-from simplerecon.training.init import SWEEP_FIELDS, init_from_weights, plane_depths, resample_planes
+from simplerecon.training.init import init_from_weights, state_on_sweep
 from simplerecon.training.module import (
     AtomicCheckpointIO,
     DepthDataModule,
@@ -352,38 +352,6 @@ def _model_to_average(path: Path):
     return _model_from_checkpoint(path)
 
 
-def _state_on_sweep_of(other, model, path: Path, first: Path) -> dict[str, torch.Tensor]:
-    """``other``'s state dict for averaging into ``model``: resampled to ``model``'s depth sweep when only
-    the sweep differs (:func:`~simplerecon.training.init.resample_planes`); CheckpointError naming ``path``
-    when anything else in the architecture does."""
-    cfg_o, cfg_m = getattr(other, "config", None), getattr(model, "config", None)
-    same_but_sweep = (
-        cfg_o is not None
-        and cfg_m is not None
-        and dataclasses.replace(cfg_o, **{f: getattr(cfg_m, f) for f in SWEEP_FIELDS}) == cfg_m
-    )
-    if not same_but_sweep:
-        raise CheckpointError(
-            f"{path}: model config differs from {first}'s; only checkpoints of one architecture can be averaged"
-        )
-    sd = other.state_dict()
-    if cfg_o != cfg_m:
-        log.info(
-            "%s: resampled from %d planes over %g-%g m to %s's %d over %g-%g m for the average",
-            path,
-            *(getattr(cfg_o, f) for f in SWEEP_FIELDS),
-            first,
-            *(getattr(cfg_m, f) for f in SWEEP_FIELDS),
-        )
-        try:
-            sd = resample_planes(sd, plane_depths(other), model)
-        except ValueError as e:
-            raise CheckpointError(f"{path}: {e}") from None
-    if sd.keys() != model.state_dict().keys():
-        raise CheckpointError(f"{path}: its tensors differ from {first}'s; it cannot be averaged with it")
-    return sd
-
-
 def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     """Uniform average of the model weights of several training checkpoints (or weights files).
 
@@ -409,7 +377,7 @@ def average_checkpoints(ckpt_paths: Sequence[str | Path]):
     for p in paths[1:]:
         other, _, ck_p = _model_to_average(p)
         ck = ck_p if ck_p is not None else ck
-        sd = _state_on_sweep_of(other, model, p, paths[0])
+        sd = state_on_sweep(other, model, p, f"{paths[0]}'s model", "first")  # (both DepthModels: they have a config)
         for k, v in sd.items():
             acc[k] = acc[k] + v.double() if v.is_floating_point() else v.clone()
     n = float(len(paths))
