@@ -207,6 +207,14 @@ def test_model_config_validation():
     assert OfficialOptions(a=1).a == 1
 
 
+def test_model_config_differences_list_changed_fields_in_order_except_ignored():
+    a = ModelConfig(name="lite", num_planes=32)
+    b = a.replace(num_planes=37, max_depth=8.0, image_width=256)
+    assert a.differences(b) == [("image_width", 512, 256), ("num_planes", 32, 37), ("max_depth", 5.0, 8.0)]
+    assert b.differences(a, ignore={"image_width", "max_depth"}) == [("num_planes", 37, 32)]
+    assert a.differences(a.replace()) == []
+
+
 def test_saved_model_file_is_world_readable(tmp_path):
     """Shipped weights must be readable by other users (not mkstemp's 0600)."""
     import os

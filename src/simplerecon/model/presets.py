@@ -82,6 +82,17 @@ class ModelConfig:
         if len(self.cv_channels) != 4 or len(self.dec_channels) != 4:
             raise ConfigError("cv_channels and dec_channels need 4 entries each")
 
+    def differences(
+        self, other: ModelConfig, ignore: frozenset[str] | set[str] = frozenset()
+    ) -> list[tuple[str, Any, Any]]:
+        """``(field, self's value, other's value)`` for every field that differs, in field order, except
+        those named in ``ignore`` (e.g. the input size, which the weights do not depend on)."""
+        return [
+            (f.name, getattr(self, f.name), getattr(other, f.name))
+            for f in dataclasses.fields(self)
+            if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)
+        ]
+
     def replace(self, **changes: Any) -> ModelConfig:
         """Copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)

@@ -9,7 +9,6 @@ they are matched *in order*, checking every shape; the classifier head (``_conv_
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from pathlib import Path
@@ -180,11 +179,7 @@ def state_on_sweep(
     else CheckpointError naming ``path``, ``other`` (what ``model`` is) and the differing fields, each with
     ``model``'s value after ``tag`` (e.g. "run"), then ``hint``."""
     got, want = src.config, model.config
-    diff = [
-        f"{f.name}={getattr(got, f.name)!r} ({tag}: {getattr(want, f.name)!r})"
-        for f in dataclasses.fields(got)
-        if f.name not in SWEEP_FIELDS and getattr(got, f.name) != getattr(want, f.name)
-    ]
+    diff = [f"{name}={a!r} ({tag}: {b!r})" for name, a, b in got.differences(want, ignore=set(SWEEP_FIELDS))]
     if diff:
         raise CheckpointError(f"{path}: architecture differs from {other}: {', '.join(diff)}{hint}")
     try:

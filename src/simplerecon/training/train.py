@@ -10,7 +10,6 @@ folder and in ``checkpoints/`` (``simplerecon.core.io.remove_stale_temp_files``)
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import sys
@@ -197,11 +196,7 @@ def _check_resume_checkpoint(ckpt: str | Path, model: torch.nn.Module) -> None:
     if old is not None and new is not None:
         # the input size may change (its buffers follow the config); the weights' shapes may not
         free = {"image_width", "image_height"}
-        diff = [
-            f"{f.name} {getattr(old, f.name)!r} -> {getattr(new, f.name)!r}"
-            for f in dataclasses.fields(old)
-            if f.name not in free and getattr(old, f.name) != getattr(new, f.name)
-        ]
+        diff = [f"{name} {a!r} -> {b!r}" for name, a, b in old.differences(new, ignore=free)]
         if diff:
             raise ConfigError(f"{ckpt}: holds a model with other settings ({'; '.join(diff)}); {hint}")
 
