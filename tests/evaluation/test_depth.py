@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from simplerecon.evaluation import DEPTH_METRIC_KEYS, average_frames, average_scenes, depth_metrics
-from simplerecon.evaluation.depth import upsample_nearest
+from simplerecon.evaluation.depth import depth_edge_mask, upsample_nearest
 
 
 def test_known_perturbation_matches_hand_computed():
@@ -101,3 +101,19 @@ def test_frame_and_scene_averages():
     assert res["frame_average"]["n_frames"] == 3
     assert res["scene_average"]["abs_diff"] == pytest.approx(0.15)  # (0.3 + 0) / 2
     assert res["scene_average"]["n_scenes"] == 2
+
+
+def test_depth_edge_mask_marks_jumps_and_holes_within_the_radius_only():
+    gt = np.full((20, 30), 2.0)
+    gt[:, 15:] = 2.0 * math.exp(0.2)  # a 22 % step between columns 14 and 15
+    gt[:, :15] = 2.0 * np.exp(np.linspace(-0.5, 0.0, 15))  # a ramp of 3.6 % per pixel: no edge
+    gt[10, 25] = np.nan  # a GT hole
+    e0 = depth_edge_mask(gt, 0)
+    assert e0[:, 14].all() and e0[:, 15].all()
+    assert e0[10, 24] and e0[10, 26] and e0[9, 25] and e0[10, 25]
+    assert e0.sum() == 2 * 20 + 5  # both columns of the step, the hole and its 4 neighbours
+    e2 = depth_edge_mask(gt, 2)
+    assert e2[:, 12:18].all() and not e2[:, 11].any() and not e2[:, :11].any()
+    assert e2[8:13, 22:29].all() and e2[7, 25] and not e2[6, 25] and not e2[10, 21]
+    assert not depth_edge_mask(gt, 2, log_jump=0.25)[:, :12].any()  # the step is below this threshold
+    assert depth_edge_mask(gt, 2, log_jump=0.25)[10, 25]  # holes are edges whatever the threshold

@@ -24,6 +24,7 @@ from simplerecon.viz import (
     look_at,
     normals_to_rgb,
     orbit_cameras,
+    ratio_to_rgb,
     render_mesh,
     render_mesh_views,
     write_video,
@@ -86,6 +87,24 @@ def test_error_map():
     # Lower-resolution prediction is nearest-upsampled to the GT.
     small = np.full((5, 5), 2.5, np.float32)
     np.testing.assert_array_equal(error_to_rgb(small, gt, vmax=0.2, bar=False)[5, 5], lut[255])
+
+
+def test_ratio_map_is_signed_and_centred_on_exact_depth():
+    gt = np.full((10, 10), 2.0, np.float32)
+    pred = gt.copy()
+    pred[:, 3:6] = 2.0 * np.exp(0.125)  # too far by half the scale
+    pred[:, 6:] = 2.0 * np.exp(-1.0)  # too near, beyond the scale: clipped
+    gt[0, 0] = np.nan
+    pred[1, 1] = 0.0
+    rgb = ratio_to_rgb(pred, gt, vmax=0.25, bar=False)
+    lut = CMAPS["diverging"]
+    np.testing.assert_array_equal(rgb[5, 0], lut[128])  # ln 1 = 0: the middle of the scale
+    np.testing.assert_array_equal(rgb[5, 4], lut[191])  # +0.125 of [-0.25, 0.25]: 3/4 of the way
+    np.testing.assert_array_equal(rgb[5, 8], lut[0])
+    np.testing.assert_array_equal(rgb[0, 0], INVALID_RGB)
+    np.testing.assert_array_equal(rgb[1, 1], INVALID_RGB)
+    assert lut[0][2] > lut[0][0] and lut[255][0] > lut[255][2]  # near: blue, far: red
+    assert ratio_to_rgb(pred[::2, ::2], gt, vmax=0.25).shape[1] > 10  # upsampled to the GT, bar appended
 
 
 def _plane_depth(K, n_cam, d0, H, W):

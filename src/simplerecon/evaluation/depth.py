@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+from scipy import ndimage
 
 from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.image import check_depth_raw
@@ -37,6 +38,7 @@ __all__ = [
     "MIN_GT_DEPTH",
     "upsample_nearest",
     "valid_gt_mask",
+    "depth_edge_mask",
     "depth_metrics",
     "average_frames",
     "average_scenes",
@@ -100,6 +102,29 @@ def valid_gt_mask(gt_hw: np.ndarray, min_depth: float = MIN_GT_DEPTH) -> np.ndar
     gt = np.asarray(gt_hw, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         return np.isfinite(gt) & (gt > min_depth)
+
+
+def depth_edge_mask(gt_hw: np.ndarray, radius_px: int, log_jump: float = 0.1) -> np.ndarray:
+    """Boolean [H, W]: pixels within ``radius_px`` pixels (square neighbourhood) of a GT depth edge.
+
+    An edge lies between 4-neighbours whose GT depths (metres) differ by more than ``log_jump`` in
+    log depth (0.1: about 10 %), or where one of them has no GT (NaN / ≤ 0: occlusion holes border
+    edges). Used to score thin structures and object boundaries apart from the surfaces between them.
+    """
+    gt = np.asarray(gt_hw, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = np.where(np.isfinite(gt) & (gt > 0), np.log(gt), np.nan)
+    with np.errstate(invalid="ignore"):
+        dx = ~(np.abs(np.diff(g, axis=1)) <= log_jump)  # NaN on either side counts as an edge
+        dy = ~(np.abs(np.diff(g, axis=0)) <= log_jump)
+    edge = np.zeros(gt.shape, bool)
+    edge[:, 1:] |= dx
+    edge[:, :-1] |= dx
+    edge[1:] |= dy
+    edge[:-1] |= dy
+    if radius_px > 0:
+        edge = ndimage.maximum_filter(edge, size=2 * int(radius_px) + 1, mode="constant", cval=False)
+    return edge
 
 
 def depth_metrics(pred_hw, gt_hw) -> dict[str, float]:

@@ -10,6 +10,8 @@ from simplerecon.viz.colormaps import (
     hstack,
     label_image,
     normals_to_rgb,
+    ratio_to_rgb,
+    vstack,
 )
 from simplerecon.viz.plots import line_plot_svg
 from simplerecon.viz.render import look_at, orbit_cameras, render_mesh, render_mesh_views
@@ -23,7 +25,9 @@ __all__ = [
     "depth_normals_rgb",
     "depth_to_rgb",
     "error_to_rgb",
+    "ratio_to_rgb",
     "hstack",
+    "vstack",
     "label_image",
     "normals_to_rgb",
     "look_at",

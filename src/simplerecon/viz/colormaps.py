@@ -26,9 +26,11 @@ __all__ = [
     "with_colour_bar",
     "depth_to_rgb",
     "error_to_rgb",
+    "ratio_to_rgb",
     "normals_to_rgb",
     "depth_normals_rgb",
     "hstack",
+    "vstack",
     "label_image",
 ]
 
@@ -62,6 +64,16 @@ _ANCHORS = {
         (0.99, 0.99, 0.75),
     ],
     "gray": [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)],
+    # diverging, for signed errors: blue (too near) - white (exact) - red (too far)
+    "diverging": [
+        (0.02, 0.19, 0.38),
+        (0.26, 0.58, 0.76),
+        (0.82, 0.90, 0.94),
+        (0.97, 0.97, 0.97),
+        (0.99, 0.86, 0.78),
+        (0.84, 0.38, 0.30),
+        (0.40, 0.00, 0.12),
+    ],
 }
 
 
@@ -157,6 +169,13 @@ def hstack(images: Sequence[np.ndarray], gap: int = 4, fill: int = 255) -> np.nd
     return np.concatenate(parts, 1)
 
 
+def vstack(images: Sequence[np.ndarray], gap: int = 4, fill: int = 255) -> np.ndarray:
+    """Place uint8 RGB images one above the other (left-aligned, padded to the widest)."""
+    return np.ascontiguousarray(
+        hstack([np.ascontiguousarray(im.transpose(1, 0, 2)) for im in images], gap, fill).transpose(1, 0, 2)
+    )
+
+
 def with_colour_bar(image_hw3: np.ndarray, vmin: float, vmax: float, label: str, cmap: str) -> np.ndarray:
     """``image_hw3`` with a :func:`colour_bar` of the same height on its right."""
     return hstack([image_hw3, colour_bar(vmin, vmax, image_hw3.shape[0], label, cmap)])
@@ -189,6 +208,25 @@ def error_to_rgb(
     err[~(gt > 0)] = np.nan
     rgb = apply_cmap(err, 0.0, vmax, cmap)
     return with_colour_bar(rgb, 0.0, vmax, "|error| [m]", cmap) if bar else rgb
+
+
+def ratio_to_rgb(
+    pred_hw: np.ndarray, gt_hw: np.ndarray, vmax: float = 0.25, bar: bool = True, cmap: str = "diverging"
+) -> np.ndarray:
+    """Colourise the signed depth error ln(pred / gt) on the fixed scale [-vmax, vmax] (0.25: about 25 %
+    too near or too far): red where the prediction is too far, blue where it is too near.
+
+    Pixels where either depth is invalid (NaN, or ≤ 0) are drawn as :data:`INVALID_RGB`; ``pred_hw`` is
+    resized (nearest) to ``gt_hw``'s shape if they differ. With ``bar``, a colour bar "ln(pred/gt)".
+    """
+    pred = np.asarray(pred_hw, np.float32)
+    gt = np.asarray(gt_hw, np.float32)
+    if pred.shape != gt.shape:
+        pred = resize_nearest(pred, (gt.shape[1], gt.shape[0]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where((gt > 0) & (pred > 0), np.log(pred / gt), np.nan)
+    rgb = apply_cmap(r, -vmax, vmax, cmap)
+    return with_colour_bar(rgb, -vmax, vmax, "ln(pred/gt)", cmap) if bar else rgb
 
 
 def normals_to_rgb(normals_3hw: np.ndarray) -> np.ndarray:
