@@ -36,7 +36,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default="rooms",
         help="scene generator: rooms = furnished rooms (GL or ray cast, for training); studio = an independently "
         "written second generator (open-plan studios, ray cast, own textures, shading and camera paths; "
-        "OUT/studio_<seed>/; --style, --paths, --rooms, --focal, --backend and --workers do not apply), to check that a model "
+        "OUT/studio_<seed>/; --style, --paths, --rooms, --objects, --focal, --backend and --workers do not apply), to check that a model "
         "generalises across generators (default rooms)",
     )
     p.add_argument(
@@ -58,6 +58,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         choices=["standard", "large"],
         default="standard",
         help="room size: standard = 3-8 m across; large = open-plan spaces and halls 5-12 m across (default standard)",
+    )
+    p.add_argument(
+        "--objects",
+        choices=["standard", "thin"],
+        default="standard",
+        help="furniture: standard; thin = standard plus 2-8 thin structures per room (bicycles, bar stools, coat "
+        "stands, wire racks, slatted screens: rods, spokes and wires a few pixels wide) (default standard)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
     add_quiet_option(p)
@@ -96,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             args.style,
             args.paths,
             args.rooms,
+            args.objects,
         ).validate()
         for k in range(args.scenes)
     ]

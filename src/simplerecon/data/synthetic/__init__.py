@@ -42,7 +42,7 @@ from simplerecon.data.synthetic.lens import (
     scene_camera,
 )
 from simplerecon.data.synthetic.render import Renderer, make_renderer
-from simplerecon.data.synthetic.room import ROOM_SIZES, Room, make_room
+from simplerecon.data.synthetic.room import OBJECT_SETS, ROOM_SIZES, Room, make_room
 from simplerecon.data.synthetic.textures import gloss_table
 from simplerecon.data.synthetic.trajectory import PATHS, camera_path, make_trajectory
 from simplerecon.data.synthetic.writer import (
@@ -78,7 +78,8 @@ class SynthConfig:
     exposure drift); ``paths``: camera motion (:mod:`.trajectory`: ``"walk"`` a walk at chest
     height, ``"varied"`` per-scene height, clearance, close-ups, steeper pitch and step size);
     ``rooms``: room size (:func:`.room.make_room`: ``"standard"`` 3-8 m across, ``"large"``
-    open-plan spaces 5-12 m across).
+    open-plan spaces 5-12 m across); ``objects``: ``"standard"`` furniture, or ``"thin"`` with thin
+    structures added (bicycles, bar stools, coat stands, wire racks, slatted screens).
     """
 
     seed: int
@@ -92,6 +93,7 @@ class SynthConfig:
     style: str = "base"
     paths: str = "walk"
     rooms: str = "standard"
+    objects: str = "standard"
 
     def validate(self) -> SynthConfig:
         """Return ``self`` if every setting is in range, else raise :class:`UserError`."""
@@ -109,6 +111,8 @@ class SynthConfig:
             raise UserError(f"unknown camera paths {self.paths!r}; use one of {', '.join(PATHS)}")
         if self.rooms not in ROOM_SIZES:
             raise UserError(f"unknown room size {self.rooms!r}; use one of {', '.join(ROOM_SIZES)}")
+        if self.objects not in OBJECT_SETS:
+            raise UserError(f"unknown object set {self.objects!r}; use one of {', '.join(OBJECT_SETS)}")
         return self
 
     def camera(self) -> SceneCamera:
@@ -118,7 +122,7 @@ class SynthConfig:
     def stamp(self) -> dict:
         """The settings that identify the scan's files (the renderer and a default style, paths and
         room size are left out, so scans written before those existed still resume)."""
-        defaults = {"style": "base", "paths": "walk", "rooms": "standard"}
+        defaults = {"style": "base", "paths": "walk", "rooms": "standard", "objects": "standard"}
         return {k: v for k, v in asdict(self).items() if k != "backend" and defaults.get(k, object()) != v}
 
 
@@ -127,7 +131,7 @@ _ROOMS: LRUCache[Room] = LRUCache(2)  # the room is needed for mesh, frames and 
 
 def _room(cfg: SynthConfig) -> Room:
     """The room of ``cfg`` (:func:`make_room`) with a small per-process cache."""
-    key = (cfg.seed, cfg.texture_size, cfg.rooms)
+    key = (cfg.seed, cfg.texture_size, cfg.rooms, cfg.objects)
     return _ROOMS.get_or_make(key, lambda: make_room(*key))
 
 
@@ -424,6 +428,7 @@ def generate_scan(
     style: str = "base",
     paths: str = "walk",
     rooms: str = "standard",
+    objects: str = "standard",
 ) -> Path:
     """Generate one synthetic scan and return its folder ``<out_root>/synth_<seed:05d>``.
 
@@ -441,6 +446,7 @@ def generate_scan(
             draws the field of view per scene and ignores ``focal_640`` and ``jpeg_quality``).
         paths: camera motion, ``"walk"`` or ``"varied"`` (see :class:`SynthConfig`).
         rooms: room size, ``"standard"`` or ``"large"`` (see :class:`SynthConfig`).
+        objects: ``"standard"`` or ``"thin"`` (thin structures added; see :class:`SynthConfig`).
 
     An interrupted call can be repeated: finished frames are kept and not rendered again.
     Raises :class:`UserError` for settings out of range.
@@ -457,5 +463,6 @@ def generate_scan(
         style,
         paths,
         rooms,
+        objects,
     ).validate()
     return run_jobs([cfg], Path(out_root), workers=workers, progress=progress)[0]

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 from simplerecon.core.errors import UserError
 from simplerecon.data.synthetic.textures import Material, MaterialLibrary, make_library
 
-__all__ = ["SceneMesh", "Light", "Box3", "Room", "MeshBuilder", "make_room", "ROOM_SIZES"]
+__all__ = ["SceneMesh", "Light", "Box3", "Room", "MeshBuilder", "make_room", "ROOM_SIZES", "OBJECT_SETS"]
 
 #: Room sizes (see make_room): side range (m), diagonal limit (m), height range (m).
 _ROOM_SHAPES = {"standard": (3.0, 8.0, 9.5, (2.4, 3.0)), "large": (5.0, 12.0, 14.0, (2.6, 3.6))}
@@ -260,6 +260,31 @@ class MeshBuilder:
                     P.append(b + (pt[0], pt[1], z))
                     UV.append((pt[0] / tile, pt[1] / tile))
             self._add(np.array(P), np.tile([0.0, 0.0, up], (len(P), 1)), np.array(UV), m, tint, emit)
+
+    def tube(
+        self,
+        p0: ArrayLike,
+        p1: ArrayLike,
+        radius: float,
+        mat: str,
+        tint: ArrayLike = (1.0, 1.0, 1.0),
+        segments: int = 6,
+        caps: bool = False,
+    ) -> None:
+        """Cylinder of ``radius`` m from ``p0`` to ``p1`` (local metres, any direction): rods, spokes, wires."""
+        a, c = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
+        axis = c - a
+        length = float(np.linalg.norm(axis))
+        if length < 1e-9:
+            return
+        z = axis / length
+        x = np.cross(z, (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0))
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        T[:3, 3] = a
+        with self.frame(T):
+            self.frustum((0, 0, 0), radius, radius, length, mat, tint, segments=segments, caps=(caps, caps))
 
     def sphere(
         self,
@@ -693,6 +718,133 @@ def _small_plant(b, rng, lib):
     return 2.4 * r, 2.4 * r, r * 3.4
 
 
+def _wheel(b: MeshBuilder, centre: tuple[float, float, float], r: float, spokes: int) -> None:
+    """Bicycle wheel in the local x-z plane: tyre and rim as rings of tubes, hub and spokes."""
+    cx, cy, cz = centre
+    ring = np.linspace(0, 2 * np.pi, 25)
+    for rr, rad, mat in ((r, 0.017, "speckle"), (r - 0.03, 0.006, "metal")):
+        pts = [(cx + rr * math.cos(t), cy, cz + rr * math.sin(t)) for t in ring]
+        for p, q in zip(pts[:-1], pts[1:]):
+            b.tube(p, q, rad, mat, (0.25, 0.25, 0.25) if mat == "speckle" else (1, 1, 1))
+    b.tube((cx, cy - 0.05, cz), (cx, cy + 0.05, cz), 0.02, "metal", caps=True)
+    for k in range(spokes):
+        t = 2 * np.pi * k / spokes
+        side = 0.02 if k % 2 else -0.02
+        b.tube(
+            (cx, cy + side, cz),
+            (cx + (r - 0.03) * math.cos(t), cy, cz + (r - 0.03) * math.sin(t)),
+            0.0015,
+            "metal",
+            segments=4,
+        )
+
+
+def bicycle(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Bicycle along x: two spoked wheels, a diamond frame of tubes, fork, handlebar and saddle. Size ``w`` × ``d`` × ``h`` m."""
+    r = min(0.36, h * 0.36)
+    xr, xf = -w / 2 + r, w / 2 - r
+    z = r
+    col = np.asarray(_tint(rng, 0.5)) * rng.uniform(0.3, 1.0)
+    mat = _pick(rng, ["metal", "white"])
+    spokes = int(rng.integers(12, 33))
+    _wheel(b, (xr, 0.0, z), r, spokes)
+    _wheel(b, (xf, 0.0, z), r, spokes)
+    bb = (xr + 0.42 * (xf - xr), 0.0, z - 0.05)  # bottom bracket
+    seat = (bb[0] - 0.12, 0.0, h - 0.12)
+    head = (xf - 0.12, 0.0, h - 0.1)
+    for p, q in ((bb, seat), (seat, head), (bb, head), (bb, (xr, 0.0, z)), (seat, (xr, 0.0, z)), (head, (xf, 0.0, z))):
+        b.tube(p, q, float(rng.uniform(0.012, 0.02)), mat, col)
+    top = (head[0] - 0.03, 0.0, h)
+    b.tube(head, top, 0.013, "metal")
+    bar = float(rng.uniform(0.22, d / 2))
+    b.tube((top[0], -bar, top[2]), (top[0], bar, top[2]), 0.011, "metal")
+    b.tube(seat, (seat[0], 0.0, seat[2] + 0.06), 0.012, "metal")
+    b.box((seat[0], 0.0, seat[2] + 0.075), (0.24, 0.1, 0.04), "speckle", (0.2, 0.2, 0.2), skip=())
+    return []
+
+
+def bar_stool(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Bar stool: round seat on 3-4 splayed thin legs joined by a foot ring. Size ``w`` × ``d`` × ``h`` m."""
+    n = int(rng.integers(3, 5))
+    r_top, r_foot = w * 0.3, w / 2 - 0.015
+    leg_r = float(rng.uniform(0.008, 0.015))
+    mat = _pick(rng, ["metal"] + lib.names("wood_"))
+    for k in range(n):
+        t = 2 * np.pi * k / n
+        foot = (r_foot * math.cos(t), r_foot * math.sin(t), 0.0)
+        b.tube(foot, (r_top * math.cos(t), r_top * math.sin(t), h - 0.04), leg_r, mat)
+    zr = h * float(rng.uniform(0.3, 0.4))
+    rr = r_foot + (r_top - r_foot) * zr / h
+    ring = [(rr * math.cos(t), rr * math.sin(t), zr) for t in np.linspace(0, 2 * np.pi, 17)]
+    for p, q in zip(ring[:-1], ring[1:]):
+        b.tube(p, q, leg_r * 0.7, mat, segments=4)
+    b.frustum(
+        (0, 0, h - 0.04), w * 0.4, w * 0.42, 0.04, _pick(rng, lib.names("fabric_") + lib.names("wood_")), _tint(rng)
+    )
+    return []
+
+
+def coat_stand(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Coat stand: a pole on 3-4 splayed feet with 4-8 hooks near the top. Size ``w`` × ``d`` × ``h`` m."""
+    mat = _pick(rng, ["metal"] + lib.names("wood_"))
+    pr = float(rng.uniform(0.012, 0.022))
+    b.tube((0, 0, 0.02), (0, 0, h), pr, mat, caps=True)
+    n = int(rng.integers(3, 5))
+    for k in range(n):
+        t = 2 * np.pi * k / n
+        b.tube((0, 0, 0.25), (w / 2 * math.cos(t), w / 2 * math.sin(t), 0.0), pr * 0.8, mat)
+    for k in range(int(rng.integers(4, 9))):
+        t = 2 * np.pi * k / 8 + float(rng.uniform(-0.2, 0.2))
+        z = h - float(rng.uniform(0.05, 0.25))
+        b.tube((0, 0, z - 0.08), (0.16 * math.cos(t), 0.16 * math.sin(t), z), pr * 0.5, mat, segments=4)
+    return []
+
+
+def wire_rack(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Open wire shelving: four corner posts and 3-5 shelves of parallel wires. Size ``w`` × ``d`` × ``h`` m."""
+    post = float(rng.uniform(0.008, 0.014))
+    wire = float(rng.uniform(0.002, 0.004))
+    gap = float(rng.uniform(0.02, 0.05))
+    tint = _tint(rng, 0.1) if rng.random() < 0.5 else (0.25, 0.25, 0.25)
+    hx, hy = w / 2 - post, d / 2 - post
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            b.tube((sx * hx, sy * hy, 0.0), (sx * hx, sy * hy, h), post, "metal", tint)
+    levels = np.linspace(0.12, h - 0.02, int(rng.integers(3, 6)))
+    for z in levels:
+        for sy in (-1, 1):
+            b.tube((-hx, sy * hy, z), (hx, sy * hy, z), wire * 1.5, "metal", tint, segments=4)
+        for x in np.arange(-hx, hx + 1e-6, gap):
+            b.tube((x, -hy, z), (x, hy, z), wire, "metal", tint, segments=4)
+    return [(0.0, 0.0, hx, hy, float(z) + wire) for z in levels]
+
+
+def slatted_screen(
+    b: MeshBuilder, rng: np.random.Generator, lib: MaterialLibrary, w: float, d: float, h: float
+) -> list[Support]:
+    """Room divider or railing: a frame of vertical slats 1-3 cm wide, 3-10 cm apart. Size ``w`` × ``d`` × ``h`` m."""
+    mat = _pick(rng, ["metal", "white"] + lib.names("wood_"))
+    tint = _tint(rng, 0.3)
+    slat = float(rng.uniform(0.01, 0.03))
+    pitch = slat + float(rng.uniform(0.03, 0.1))
+    fr = 0.04
+    for x in (-w / 2 + fr / 2, w / 2 - fr / 2):
+        b.box((x, 0, h / 2), (fr, d, h), mat, tint)
+    for z in (0.06, h - 0.03):
+        b.box((0, 0, z), (w - 2 * fr, d, 0.05), mat, tint, skip=())
+    for x in np.arange(-w / 2 + fr + pitch / 2, w / 2 - fr, pitch):
+        b.box((float(x), 0, h / 2), (slat, min(d, slat), h - 0.1), mat, tint, skip=("bottom", "top"))
+    return []
+
+
 CLUTTER: list[tuple[str, Callable]] = [
     ("mug", _mug),
     ("bottle", _bottle),
@@ -718,7 +870,18 @@ FURNITURE: dict[str, tuple[Callable, tuple, tuple, bool, bool]] = {
     "floor_lamp": (floor_lamp, (0.3, 0.3, 1.4), (0.44, 0.44, 1.8), False, False),
     "plant": (plant, (0.35, 0.35, 0.6), (0.7, 0.7, 1.5), False, False),
     "boxes": (cardboard_boxes, (0.3, 0.3, 0.25), (0.7, 0.6, 0.8), False, False),
+    # thin structures (the "thin" object set)
+    "bicycle": (bicycle, (1.6, 0.45, 0.95), (1.8, 0.6, 1.1), False, False),
+    "bar_stool": (bar_stool, (0.38, 0.38, 0.6), (0.48, 0.48, 0.8), False, False),
+    "coat_stand": (coat_stand, (0.4, 0.4, 1.65), (0.55, 0.55, 1.9), False, False),
+    "wire_rack": (wire_rack, (0.6, 0.3, 0.9), (1.2, 0.45, 1.8), True, True),
+    "slatted_screen": (slatted_screen, (0.9, 0.04, 0.9), (2.0, 0.06, 1.9), False, False),
 }
+
+#: Furniture of the "thin" object set: rods, wires, spokes and slats a few pixels wide or less.
+THIN_OBJECTS = ("bicycle", "bar_stool", "coat_stand", "wire_rack", "slatted_screen")
+#: Object sets of :func:`make_room`: ``"standard"``, or ``"thin"`` (standard plus thin structures).
+OBJECT_SETS = ("standard", "thin")
 
 ROOM_TYPES: dict[str, list[str]] = {
     "Bedroom / Hotel": ["bed", "wardrobe", "cabinet", "desk", "chair", "shelf", "plant", "floor_lamp", "boxes"],
@@ -1063,6 +1226,14 @@ def _place_furniture(lay: _Layout, scene_type: str) -> None:
             last_table = box
 
 
+def _place_thin_objects(lay: _Layout) -> None:
+    """Thin structures (:data:`THIN_OBJECTS`), about one per 4-7 m² of floor (2-8), between the furniture."""
+    rng = lay.rng
+    n = int(np.clip(round(lay.W * lay.D / rng.uniform(4.0, 7.0)), 2, 8))
+    for _ in range(n):
+        _add_object(lay, _pick(rng, THIN_OBJECTS))
+
+
 def _place_clutter(lay: _Layout) -> None:
     """0-3 small objects (:data:`CLUTTER`) on every support surface; each item's world box (a
     circle-bounding square) may touch only its support."""
@@ -1163,16 +1334,20 @@ def _add_lights(lay: _Layout) -> None:
             lights.append(Light(tuple(float(v) for v in p), (0.85, 0.92, 1.0), float(rng.uniform(0.8, 2.0))))
 
 
-def make_room(seed: int, texture_size: int = 256, size: str = "standard") -> Room:
+def make_room(seed: int, texture_size: int = 256, size: str = "standard", objects: str = "standard") -> Room:
     """Generate the room for ``seed`` (deterministic): layout, furniture, lights, textures.
 
     ``texture_size``: side of every texture in pixels; ``size``: one of :data:`ROOM_SIZES`
     (``"standard"`` rooms 3-8 m across, ``"large"`` spaces 5-12 m across; furniture and lights
-    scale with the floor area). The room spans [0, W] × [0, D] × [0, H] metres (z up); see
+    scale with the floor area); ``objects``: one of :data:`OBJECT_SETS` (``"thin"`` adds bicycles,
+    bar stools, coat stands, wire racks and slatted screens before the furniture; ``"standard"`` rooms
+    are unchanged by the option). The room spans [0, W] × [0, D] × [0, H] metres (z up); see
     :class:`Room`.
     """
     if size not in ROOM_SIZES:
         raise UserError(f"unknown room size {size!r}; use one of {', '.join(ROOM_SIZES)}")
+    if objects not in OBJECT_SETS:
+        raise UserError(f"unknown object set {objects!r}; use one of {', '.join(OBJECT_SETS)}")
     rng = np.random.default_rng([seed, 0])
     lib = make_library(np.random.default_rng([seed, 1]), texture_size)
     W, D, H = _room_shape(rng, size)
@@ -1185,6 +1360,8 @@ def make_room(seed: int, texture_size: int = 256, size: str = "standard") -> Roo
     _build_walls(lay.b, rng, lib, W, D, H, lay.openings, wall_mats)
     n_structure = sum(len(c[0]) for c in lay.b._chunks)  # vertices of floor, ceiling, walls, openings
     lay.blockers.extend(keepout)
+    if objects == "thin":  # first: a furnished room has little floor left for them
+        _place_thin_objects(lay)
     _place_furniture(lay, scene_type)
     _place_clutter(lay)
     _hang_paintings(lay)
