@@ -192,6 +192,15 @@ def depth_to_rgb(
     return with_colour_bar(rgb, vmin, vmax, "depth [m]", cmap) if bar else rgb
 
 
+def _on_gt_grid(pred_hw: np.ndarray, gt_hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pred, gt) as float32, the prediction resized (nearest) to the GT's shape if they differ."""
+    pred = np.asarray(pred_hw, np.float32)
+    gt = np.asarray(gt_hw, np.float32)
+    if pred.shape != gt.shape:
+        pred = resize_nearest(pred, (gt.shape[1], gt.shape[0]))
+    return pred, gt
+
+
 def error_to_rgb(
     pred_hw: np.ndarray, gt_hw: np.ndarray, vmax: float = 0.2, bar: bool = True, cmap: str = "magma"
 ) -> np.ndarray:
@@ -200,10 +209,7 @@ def error_to_rgb(
     Pixels where either depth is invalid (NaN, or gt ≤ 0) are drawn as :data:`INVALID_RGB`.
     ``pred_hw`` is resized (nearest) to ``gt_hw``'s shape if they differ.
     """
-    pred = np.asarray(pred_hw, np.float32)
-    gt = np.asarray(gt_hw, np.float32)
-    if pred.shape != gt.shape:
-        pred = resize_nearest(pred, (gt.shape[1], gt.shape[0]))
+    pred, gt = _on_gt_grid(pred_hw, gt_hw)
     err = np.abs(pred - gt)
     err[~(gt > 0)] = np.nan
     rgb = apply_cmap(err, 0.0, vmax, cmap)
@@ -219,10 +225,7 @@ def ratio_to_rgb(
     Pixels where either depth is invalid (NaN, or ≤ 0) are drawn as :data:`INVALID_RGB`; ``pred_hw`` is
     resized (nearest) to ``gt_hw``'s shape if they differ. With ``bar``, a colour bar "ln(pred/gt)".
     """
-    pred = np.asarray(pred_hw, np.float32)
-    gt = np.asarray(gt_hw, np.float32)
-    if pred.shape != gt.shape:
-        pred = resize_nearest(pred, (gt.shape[1], gt.shape[0]))
+    pred, gt = _on_gt_grid(pred_hw, gt_hw)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.where((gt > 0) & (pred > 0), np.log(pred / gt), np.nan)
     rgb = apply_cmap(r, -vmax, vmax, cmap)
