@@ -23,6 +23,7 @@ LAYERS: dict[str, int] = {
     "fusion": 2,
     "evaluation": 2,
     "viz": 2,
+    "selfsup": 2,
     "pipeline": 3,
     "training": 3,
     "cli": 4,

@@ -23,6 +23,7 @@ from simplerecon.core.errors import UserError
 from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, RUNTIMES, TUPLE_CHOICES, ReconstructConfig
+from simplerecon.selfsup.config import AdaptConfig
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -60,6 +61,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="do not score against GT")
     p.add_argument("--no-resume", action="store_true", help="recompute depth maps even if present")
     _add_scoring_options(p, d)
+    _add_adapt_options(p)
     p.add_argument(
         "--runtime",
         choices=RUNTIMES,
@@ -113,6 +115,41 @@ def _add_consistency_options(p: argparse.ArgumentParser, d: ReconstructConfig) -
         metavar="N",
         help=f"neighbours that must confirm a pixel (fewer where fewer neighbours see it) ({f.consistency_min_views})",
     )
+
+
+def _add_adapt_options(p: argparse.ArgumentParser) -> None:
+    """``--adapt``, ``--adapt-steps``, ``--save-adapted`` (AdaptConfig defaults)."""
+    a = AdaptConfig()
+    p.add_argument(
+        "--adapt",
+        action="store_true",
+        help="before predicting, fine-tune a copy of the network on the scan's own frames and poses "
+        f"(self-supervised: photometric, smoothness and multi-view consistency losses; {a.steps} steps; "
+        "reads no depth). The loss before and after goes in the report",
+    )
+    p.add_argument(
+        "--adapt-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"adaptation steps (implies --adapt; default {a.steps})",
+    )
+    p.add_argument(
+        "--save-adapted",
+        default=None,
+        metavar="FILE",
+        help="with --adapt: write the adapted weights to FILE.safetensors ({scan} is replaced by the scan's "
+        "name), for `live --weights FILE` or a re-run",
+    )
+
+
+def adapt_config(args: argparse.Namespace) -> AdaptConfig | None:
+    """The adaptation the flags ask for (None: none)."""
+    if args.adapt_steps is not None:
+        if args.adapt_steps < 0:
+            raise UserError(f"--adapt-steps must be >= 0, got {args.adapt_steps}")
+        return AdaptConfig(steps=args.adapt_steps) if args.adapt_steps > 0 else None
+    return AdaptConfig() if args.adapt else None
 
 
 def _add_scoring_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> None:
@@ -173,6 +210,8 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
         rerun_save=args.rerun_save,
         rerun_mesh_every=args.rerun_mesh_every,
         progress=show_progress(args),
+        adapt=adapt_config(args),
+        save_adapted=args.save_adapted,
     ).validate()
 
 
@@ -199,6 +238,9 @@ def run(args: argparse.Namespace) -> int:
     if cfg.rerun_save and "{scan}" not in cfg.rerun_save and (len(scans) > 1 or world > 1):
         p = Path(cfg.rerun_save)  # one recording per scan
         cfg = cfg.replace(rerun_save=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
+    if cfg.save_adapted and "{scan}" not in cfg.save_adapted and (len(scans) > 1 or world > 1):
+        p = Path(cfg.save_adapted)  # one weights file per scan
+        cfg = cfg.replace(save_adapted=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
         scan = load_scan(scans[0], format=cfg.scan_format)
         model = with_runtime(load_pipeline_model(args.weights, args.device), cfg.runtime, args.threads)
@@ -220,6 +262,13 @@ def _print_outputs(res) -> None:
         f"{res.n_skipped} skipped)"
     )
     print(f"mesh: {res.mesh_path}")
+    if res.adaptation is not None:
+        a = res.adaptation
+        print(
+            f"adaptation: {a['steps']} steps in {a['seconds']:.1f} s, self-supervised loss "
+            f"{a['loss_before']:.4f} -> {a['loss_after']:.4f}"
+            + (f"; adapted weights: {res.adapted_path}" if res.adapted_path is not None else "")
+        )
     outputs = [("mesh", res.glb_path), ("mesh", res.obj_path), ("points", res.points_path)]
     outputs += [("video", res.video_path), ("rerun recording", res.rerun_path), ("report", res.report_path)]
     for label, p in outputs:

@@ -405,26 +405,15 @@ class DepthModel(nn.Module):
         images = images_bv3hw
         if flip_prior:
             images = torch.flip(images, dims=[-1])
-        ref_image = images[:, 0]
-        if fast and ref_image.device.type == "cpu":
-            ref_image = ref_image.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
-        cur_feats = run_part("image_encoder", keep, self.encoder, ref_image)
-
         feats = self._view_features(images, matching_feats_bvchw, fast, flip_prior, keep)
 
         cv_args = (feats[:, 0], feats[:, 1:], src_T_ref, ref_T_src, K_s1[:, 1:], ref_invK)
         cost, argmax_depth, mask = run_part(
             "cost_volume", keep, self.cost_volume, *cv_args, return_mask=return_mask, fast=fast
         )
-        if flip_prior:
-            cost = torch.flip(cost, dims=[-1])
-        cost_in = cost.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost
-        if fast and cost_in.device.type == "cpu":
-            cost_in = cost_in.contiguous(memory_format=torch.channels_last)
-        cv_feats = run_part("cv_encoder", keep, self.cost_volume_net, cost_in, cur_feats[1:], fused=fast)
-        dec_in = [cur_feats[0], *cv_feats]
-        opts = {"all_heads": not fast, "fused": fast, "fp32_heads": "heads" in keep}
-        log_depths = run_part("decoder", keep, self.depth_decoder, dec_in, **opts)
+        log_depths = self.decode_cost_volume(
+            images[:, 0], torch.flip(cost, dims=[-1]) if flip_prior else cost, fast=fast, fp32_parts=keep
+        )
 
         out: dict[str, torch.Tensor | None] = {}
         for i in (3, 2, 1, 0):
@@ -437,6 +426,35 @@ class DepthModel(nn.Module):
         if return_cost_volume:
             out["cost_volume"] = cost
         return out
+
+    def decode_cost_volume(
+        self,
+        ref_image_b3hw: torch.Tensor,
+        cost_bdhw: torch.Tensor,
+        *,
+        fast: bool | None = None,
+        fp32_parts: frozenset[str] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The image prior, cost-volume encoder and decoder: ``log_depth_s0..s3`` (natural log of metres,
+        [B, 1, H/2, W/2] ... [B, 1, H/16, W/16]) from the ImageNet-normalised reference image [B, 3, H, W]
+        and its cost volume [B, D, H/4, W/4] (``forward(return_cost_volume=True)``).
+
+        The part of the network that does not look at the source frames: self-supervised adaptation
+        trains it over cost volumes computed once (:mod:`simplerecon.selfsup`). ``fast=False`` keeps
+        autograd working (all heads, no fused kernels)."""
+        fast = self.fast if fast is None else fast
+        keep = frozenset() if fp32_parts is None else fp32_parts
+        ref_image = ref_image_b3hw
+        if fast and ref_image.device.type == "cpu":
+            ref_image = ref_image.contiguous(memory_format=torch.channels_last)  # faster oneDNN convolutions
+        cur_feats = run_part("image_encoder", keep, self.encoder, ref_image)
+        cost_in = cost_bdhw.to(cur_feats[1].dtype) if not torch.is_autocast_enabled() else cost_bdhw
+        if fast and cost_in.device.type == "cpu":
+            cost_in = cost_in.contiguous(memory_format=torch.channels_last)
+        cv_feats = run_part("cv_encoder", keep, self.cost_volume_net, cost_in, cur_feats[1:], fused=fast)
+        dec_in = [cur_feats[0], *cv_feats]
+        opts = {"all_heads": not fast, "fused": fast, "fp32_heads": "heads" in keep}
+        return run_part("decoder", keep, self.depth_decoder, dec_in, **opts)
 
     def _view_features(self, images_bv3hw, matching_feats_bvchw, fast: bool, flip_prior: bool, keep) -> torch.Tensor:
         """Matching features [B, V, C, H/4, W/4] of all views: computed, or the given precomputed ones."""

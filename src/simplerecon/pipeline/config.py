@@ -11,6 +11,7 @@ from typing import Any
 from simplerecon.core.errors import UserError
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.fusion.config import FusionConfig
+from simplerecon.selfsup.config import AdaptConfig
 
 __all__ = [
     "TUPLE_CHOICES",
@@ -40,6 +41,18 @@ def _check_rerun(save: str | None, mesh_every: int, what: str) -> None:
         raise UserError(f"--rerun-save {save}: the recording file must end in .rrd")
     if int(mesh_every) < 0:
         raise UserError(f"{what} must be >= 0, got {mesh_every}")
+
+
+def _adapt_setting(value: Any) -> AdaptConfig | None:
+    """``adapt=`` as given to :meth:`ReconstructConfig.from_kwargs`: an AdaptConfig, True (its defaults),
+    a number of steps, or False / None / 0 (off)."""
+    if isinstance(value, AdaptConfig) or value is None:
+        return value
+    if isinstance(value, bool):
+        return AdaptConfig() if value else None
+    if isinstance(value, int):
+        return AdaptConfig(steps=value) if value > 0 else None
+    raise UserError(f"adapt must be an AdaptConfig, True/False or a number of steps, got {value!r}")
 
 
 def split_fusion_kwargs(kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -81,6 +94,10 @@ class ReconstructConfig:
         rerun_save: record the same to this ``.rrd`` file instead (no viewer); ``{scan}`` is
             replaced by the scan's name.
         rerun_mesh_every: with Rerun, re-extract and log the mesh every N keyframes (0: at the end).
+        adapt: self-supervised adaptation of a copy of the network to the scan before it predicts
+            (None: off; ``from_kwargs(adapt=True)`` or ``adapt=N`` steps give :class:`AdaptConfig`'s defaults);
+            reads colour and poses only, never depth.
+        save_adapted: write the adapted weights to this ``.safetensors`` file (with ``adapt``).
     """
 
     tuples: str = "default"
@@ -106,6 +123,8 @@ class ReconstructConfig:
     rerun: bool = False
     rerun_save: str | None = None
     rerun_mesh_every: int = 10
+    adapt: AdaptConfig | None = None
+    save_adapted: str | None = None
 
     @property
     def rerun_enabled(self) -> bool:
@@ -127,6 +146,10 @@ class ReconstructConfig:
             rest["exports"] = tuple(rest["exports"])
         if rest.get("rerun_save") is not None:
             rest["rerun_save"] = str(rest["rerun_save"])
+        if "adapt" in rest:
+            rest["adapt"] = _adapt_setting(rest["adapt"])
+        if rest.get("save_adapted") is not None:
+            rest["save_adapted"] = str(rest["save_adapted"])
         return replace(base, fusion=base.fusion.replace(**fusion_kw), **rest)
 
     def replace(self, **changes: Any) -> ReconstructConfig:
@@ -153,7 +176,25 @@ class ReconstructConfig:
         if int(self.report_max_faces) < 1000:
             raise UserError(f"report_max_faces must be >= 1000, got {self.report_max_faces}")
         _check_rerun(self.rerun_save, self.rerun_mesh_every, "rerun_mesh_every")
+        self._check_adapt()
         return self
+
+    @property
+    def adapting(self) -> bool:
+        """Whether the network is adapted to each scan before it predicts."""
+        return self.adapt is not None and self.adapt.enabled
+
+    def _check_adapt(self) -> None:
+        if self.adapt is not None:
+            self.adapt.validate()
+        if self.save_adapted is not None and not str(self.save_adapted).endswith(".safetensors"):
+            raise UserError(f"--save-adapted {self.save_adapted}: the weights file must end in .safetensors")
+        if self.save_adapted is not None and not self.adapting:
+            raise UserError("--save-adapted needs --adapt (or --adapt-steps N > 0)")
+        if self.adapting and self.runtime != "torch":
+            raise UserError(f"--adapt trains the network in PyTorch; use --runtime torch, not {self.runtime}")
+        if self.adapting and self.depth_source != "model":
+            raise UserError("--adapt changes the network; it has no effect with --depth-source gt")
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ folder behind.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 import warnings
@@ -52,7 +53,7 @@ from simplerecon.evaluation import average_frames, depth_metrics, evaluate_mesh
 from simplerecon.fusion import fuse_point_cloud, save_mesh_ply, save_point_cloud_ply
 from simplerecon.fusion.consistency import DepthView, NeighbourSchedule
 from simplerecon.fusion.meshing import save_mesh
-from simplerecon.model import DepthModel
+from simplerecon.model import DepthModel, save_model
 from simplerecon.model.runtimes import weights_fingerprint
 from simplerecon.pipeline.config import TUPLE_CHOICES, ReconstructConfig
 from simplerecon.pipeline.engine import KeyframeInput, ReconstructionEngine, latency_summary, model_input
@@ -68,6 +69,7 @@ from simplerecon.pipeline.outputs import (  # noqa: F401  (save_depth ... re-exp
 from simplerecon.pipeline.report import pick_shown, scan_up, write_report
 from simplerecon.pipeline.rerun_log import RerunLogger, open_rerun
 from simplerecon.pipeline.weights import DEFAULT_WEIGHTS, default_weights_path, load_pipeline_model  # noqa: F401
+from simplerecon.selfsup.adapt import adapt_to_scan
 from simplerecon.viz import depth_to_rgb, write_video
 
 __all__ = [
@@ -204,6 +206,8 @@ class ReconstructResult:
     flip_average: bool = False
     trunc_voxels: float = 3.0
     consistency_kept: list[float] = field(default_factory=list)  # per fused keyframe, with the filter
+    adaptation: dict[str, Any] | None = None  # AdaptReport.to_json() with --adapt
+    adapted_path: Path | None = None  # --save-adapted
     predictions: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
     def skip(self, frame_id: str, reason: str) -> None:
@@ -291,7 +295,7 @@ class Reconstructor:
             run = self._start(scan, out)
             try:
                 # disable=None: tqdm's own test, quiet when stderr is not a terminal
-                bar = tqdm(run.plan, desc=scan.name, unit="frame", disable=None if cfg.progress else True)
+                bar = tqdm(run.plan, desc=scan.name, unit="keyframe", disable=None if cfg.progress else True)
                 for tup in bar:
                     self._keyframe(run, tup)
                     if cfg.progress and run.res.depth_times:
@@ -318,11 +322,12 @@ class Reconstructor:
                 f"{scan.root}: scan {scan.name} gives no keyframe with source frames "
                 f"({len(scan)} frames; is the camera moving?)"
             )
+        model, adaptation = self._adapted_model(scan, plan, out)
         rerun = None
         if cfg.rerun_enabled:
             rerun = open_rerun(cfg.rerun, cfg.rerun_save, scan.name, up=scan_up(scan.poses()))
         engine = ReconstructionEngine(
-            self.model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average, observer=rerun, precision=cfg.precision
+            model, cfg.fusion, cfg.device, cfg.color, cfg.flip_average, observer=rerun, precision=cfg.precision
         )
         res = ReconstructResult(
             scan.name,
@@ -336,14 +341,31 @@ class Reconstructor:
         res.skipped = [(fid, reason) for fid, reason in scan.dropped]
         res.keyframes = [t.ref for t in plan]
         res.rerun_path = None if rerun is None else rerun.path
+        if adaptation is not None:
+            res.adaptation, res.adapted_path = adaptation
         run = _Run(scan, out, plan, engine, _InputCache(scan, self.input_size), res, rerun=rerun)
         if cfg.depth_source == "model":
-            run.weights = weights_fingerprint(self.model)
+            run.weights = weights_fingerprint(model)
         run.show_ids = frozenset(pick_shown(res.keyframes, 4)) if cfg.report else frozenset()
         if cfg.fusion.consistency_views > 0:
             poses = [scan[scan.index_of(t.ref)].world_T_cam for t in plan]
             run.schedule = NeighbourSchedule(res.keyframes, poses, cfg.fusion.consistency_views)
         return run
+
+    def _adapted_model(self, scan: Scan, plan: list[FrameTuple], out: Path):
+        """The network that predicts: the loaded one, or with ``adapt`` a copy fine-tuned on the scan's frames
+        and poses (its report and the saved weights' path second; None without adaptation)."""
+        cfg = self.config
+        if not cfg.adapting:
+            return self.model, None
+        adapted, rep = adapt_to_scan(self.model, scan, plan, cfg.adapt, progress=cfg.progress)
+        saved = None
+        if cfg.save_adapted is not None:
+            path = Path(str(cfg.save_adapted).replace("{scan}", scan.name))
+            meta = {"simplerecon.adapted_to": str(scan.root), "simplerecon.adapt": json.dumps(rep.config)}
+            saved = save_model(adapted, path, metadata=meta)
+        atomic_write_json(out / "adaptation.json", rep.to_json())
+        return adapted, (rep.to_json(), saved)
 
     def _keyframe(self, run: _Run, tup: FrameTuple) -> None:
         """Depth (GT, resumed or predicted) for one keyframe, then fusion (held back until its

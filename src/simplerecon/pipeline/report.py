@@ -106,6 +106,7 @@ def write_report(
     _viewer_section(rep, scan, res, mesh, preds, max_faces)
     _strips_section(rep, scan, preds)
     _metrics_section(rep, res.scores or {})
+    _adaptation_section(rep, getattr(res, "adaptation", None))
     _latency_section(rep, res)
     if settings:
         rep.heading("Settings")
@@ -235,6 +236,29 @@ def _metrics_section(rep: HtmlReport, scores: dict[str, Any]) -> None:
                 rep.text(f"{key.replace('_', ' ')}: {scores['mesh'][key]}")
     if not scores.get("depth") and not scores.get("mesh"):
         rep.text("No ground truth (or --no-eval): no scores.")
+
+
+def _adaptation_section(rep: HtmlReport, adaptation: dict[str, Any] | None) -> None:
+    """Self-supervised adaptation (``--adapt``): what was trained, how long, and the loss it lowered."""
+    if not adaptation:
+        return
+    rep.heading("Self-supervised adaptation")
+    c = adaptation["config"]
+    rep.text(
+        f"A copy of the network was fine-tuned on this scan's own frames and poses (no depth read): "
+        f"{adaptation['steps']} steps of {c['batch']} keyframes, parts {', '.join(c['parts'])}, lr {c['lr']:g}, "
+        f"{adaptation['keyframes']} keyframes; {adaptation['seconds']:.1f} s "
+        f"({adaptation['setup_seconds']:.1f} s of it loading frames and computing cost volumes). bf16: {adaptation['bf16']}."
+    )
+    rows = [{"loss on probe keyframes": "before", "value": adaptation["loss_before"]}]
+    rows.append({"loss on probe keyframes": "after", "value": adaptation["loss_after"]})
+    rep.table(rows, ["loss on probe keyframes", "value"])
+    hist = adaptation.get("history") or []
+    if hist:
+        k = max(1, len(hist) // 50)
+        smooth = [float(np.mean(hist[i : i + k])) for i in range(0, len(hist), k)]
+        title = f"self-supervised loss (mean of {k} steps per point)"
+        rep.raw(line_plot_svg({"training loss": smooth}, title, xlabel=f"step / {k}", ylabel="loss"))
 
 
 def _latency_section(rep: HtmlReport, res: Any) -> None:
