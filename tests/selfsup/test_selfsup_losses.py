@@ -123,3 +123,13 @@ def test_gradients_reach_the_depth(views):
     loss, _ = photometric_loss(imgs[:1], imgs[1:][None], depth, K[None], K.expand(1, 3, 4, 4), src_T_ref)
     loss.backward()
     assert depth.grad is not None and torch.isfinite(depth.grad).all() and float(depth.grad.abs().sum()) > 0
+
+
+def test_default_step_count_follows_the_scan_length():
+    from simplerecon.selfsup.config import AdaptConfig
+
+    cfg = AdaptConfig()  # steps=None: a fixed number of passes over the keyframes
+    short, long = cfg.steps_for(8), cfg.steps_for(400)
+    assert short == cfg.min_steps
+    assert long == round(cfg.epochs * 400 / cfg.batch) and long > 10 * short
+    assert AdaptConfig(steps=7).steps_for(400) == 7 and not AdaptConfig(steps=0).enabled

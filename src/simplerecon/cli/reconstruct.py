@@ -124,15 +124,16 @@ def _add_adapt_options(p: argparse.ArgumentParser) -> None:
         "--adapt",
         action="store_true",
         help="before predicting, fine-tune a copy of the network on the scan's own frames and poses "
-        f"(self-supervised: photometric, smoothness and multi-view consistency losses; {a.steps} steps; "
-        "reads no depth). The loss before and after goes in the report",
+        "(self-supervised: photometric, smoothness and multi-view consistency losses; "
+        f"{a.epochs:g} passes over the keyframes, at least {a.min_steps} steps; reads no depth). "
+        "The loss before and after goes in the report",
     )
     p.add_argument(
         "--adapt-steps",
         type=int,
         default=None,
         metavar="N",
-        help=f"adaptation steps (implies --adapt; default {a.steps})",
+        help="adaptation steps (implies --adapt; default: from the number of keyframes)",
     )
     p.add_argument(
         "--save-adapted",

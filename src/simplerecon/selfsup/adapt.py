@@ -373,11 +373,13 @@ def _train(model, params, costs, views, items, cfg: AdaptConfig, rep: AdaptRepor
     opt = torch.optim.Adam(params, lr=cfg.lr)
     batcher = _Batcher(items, int(cfg.batch), int(cfg.seed))
     torch.manual_seed(int(cfg.seed))
-    bar = tqdm(range(int(cfg.steps)), desc="adapt", unit="step", disable=None if progress else True)
+    steps = cfg.steps_for(len(items))
+    warmup = max(1, min(int(cfg.warmup), steps // 5))
+    bar = tqdm(range(steps), desc="adapt", unit="step", disable=None if progress else True)
     for step in bar:
         # linear warm-up, then cosine decay to a tenth: late steps refine instead of wandering
-        warm = min(1.0, (step + 1) / max(1, int(cfg.warmup)))
-        frac = step / max(1, int(cfg.steps) - 1)
+        warm = min(1.0, (step + 1) / warmup)
+        frac = step / max(1, steps - 1)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * warm * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
         idx = batcher.next()

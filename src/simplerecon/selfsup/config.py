@@ -23,7 +23,11 @@ class AdaptConfig:
     """How a copy of the depth network is fine-tuned on a scan's own posed frames before it predicts.
 
     Attributes:
-        steps: optimiser steps (0: no adaptation).
+        steps: optimiser steps (0: no adaptation; None: ``epochs`` passes over the scan's keyframes, so the
+            time grows with the scan as the plain reconstruction's does).
+        epochs: with ``steps=None``, keyframes seen per keyframe of the scan (steps = epochs x keyframes / batch,
+            at least ``min_steps``).
+        min_steps: the fewest steps of an epoch-sized run.
         batch: keyframes per step (pairs of neighbouring keyframes, for the consistency term).
         lr: Adam learning rate.
         parts: the parts of :data:`ADAPT_PARTS` that are trained; the rest stay as loaded.
@@ -42,13 +46,15 @@ class AdaptConfig:
             "bf16", or "auto" (bf16 on a CPU with native bf16).
     """
 
-    steps: int = 100
+    steps: int | None = None
+    epochs: float = 1.5
+    min_steps: int = 10
     batch: int = 4
     lr: float = 1e-4
     parts: tuple[str, ...] = ("encoder", "cost_volume_net", "depth_decoder")
     future: int = 2
-    photo_sources: int = 9
-    scales: tuple[int, ...] = (0, 1)
+    photo_sources: int = 5
+    scales: tuple[int, ...] = (0,)
     photometric: float = 1.0
     smoothness: float = 1e-3
     consistency: float = 0.1
@@ -62,7 +68,13 @@ class AdaptConfig:
 
     @property
     def enabled(self) -> bool:
-        return int(self.steps) > 0
+        return self.steps is None or int(self.steps) > 0
+
+    def steps_for(self, keyframes: int) -> int:
+        """Optimiser steps for a scan of ``keyframes`` adaptation keyframes."""
+        if self.steps is not None:
+            return int(self.steps)
+        return max(int(self.min_steps), int(round(float(self.epochs) * keyframes / int(self.batch))))
 
     def replace(self, **changes: Any) -> AdaptConfig:
         """A copy with ``changes``."""
@@ -79,8 +91,10 @@ class AdaptConfig:
 
     def validate(self) -> AdaptConfig:
         """Raise :class:`UserError` naming the first bad value; returns self."""
-        if int(self.steps) < 0:
+        if self.steps is not None and int(self.steps) < 0:
             raise UserError(f"--adapt-steps must be >= 0, got {self.steps}")
+        if not float(self.epochs) > 0 or int(self.min_steps) < 1:
+            raise UserError(f"adaptation epochs must be > 0 and min_steps >= 1, got {self.epochs}, {self.min_steps}")
         if int(self.batch) < 1:
             raise UserError(f"adaptation batch must be >= 1, got {self.batch}")
         if not float(self.lr) > 0:
