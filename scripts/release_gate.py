@@ -6,13 +6,18 @@ Synthetic held-out sets: ``--set NAME BASE_RUN CAND_RUN`` (repeatable; the ``sco
 rounded to 3 decimals as in the tables. A set named ``studio_test`` is the unseen generator.
 Real pair: ``--real LOG``, the output of ``benchmarks/real_pair.py --weights CANDIDATE`` (its first row is the
 shipped model, the second the candidate).
+Real captures: ``--capture NAME BASE_RUN CAND_RUN`` (repeatable), the run folders of ``simplerecon reconstruct``
+on a real posed capture with GT depth (for example the DeepVideoMVS HoloLens office sample, validation only),
+base and candidate weights with the same settings; keyframe-averaged abs_rel and δ<1.05 from ``scores.json``.
 
 Rules: on every synthetic set abs_rel at most 0.001 above the base and F at most 0.005 below; on the real pair
-abs_rel at most 0.0025 above and δ<1.05 at most 2 points below; and a gain beyond those margins somewhere:
-studio abs_rel 0.002 lower or F 0.010 higher, or real-pair abs_rel 0.003 lower or δ<1.05 3 points higher.
+abs_rel at most 0.0025 above and δ<1.05 at most 2 points below, and the same on each real capture; and a gain
+beyond those margins somewhere: studio abs_rel 0.002 lower or F 0.010 higher, or on the real pair or a real
+capture abs_rel 0.003 lower or δ<1.05 3 points higher.
 
     python scripts/release_gate.py --set synth_test runs/heldout_mix runs/heldout_X \\
-        --set studio_test runs/studio_mix runs/studio_X --real logs/real_pair_X.txt
+        --set studio_test runs/studio_mix runs/studio_X --real logs/real_pair_X.txt \\
+        --capture hololens runs/hololens_base runs/hololens_X
 """
 
 from __future__ import annotations
@@ -51,10 +56,35 @@ def real_pair_scores(log: str) -> tuple[tuple[float, float], tuple[float, float]
         raise SystemExit(f"{log}: cannot read the real-pair table ({e})") from None
 
 
+def capture_scores(run: str) -> tuple[float, float]:
+    """(abs_rel, δ<1.05 %) of a ``reconstruct`` run folder on one real capture (or a many-scan run's frame
+    average), rounded to 4 and 1 decimals."""
+    path = Path(run) / "scores.json"
+    try:
+        d = json.loads(path.read_text())["depth"]
+        d = d.get("frame_average", d)
+        return round(float(d["abs_rel"]), 4), round(float(d["a5"]), 1)
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise SystemExit(f"{path}: cannot read the capture's depth scores ({e})") from None
+
+
+def _real_check(label: str, base: tuple[float, float], cand: tuple[float, float]) -> tuple[bool, bool]:
+    """(holds, a gain) of a real-data row: the real pair's margins."""
+    (b_rel, b_a5), (c_rel, c_a5) = base, cand
+    hold = c_rel <= b_rel + REAL_ABS_REL_UP + EPS and c_a5 >= b_a5 - REAL_A5_DOWN - EPS
+    better = c_rel <= b_rel - GAIN_REAL_ABS_REL + EPS or c_a5 >= b_a5 + GAIN_REAL_A5 - EPS
+    print(
+        f"{label}: abs_rel {b_rel:.4f} -> {c_rel:.4f}, δ<1.05 {b_a5:.1f} -> {c_a5:.1f} %: "
+        f"{'holds' if hold else 'WORSE'}" + (", a gain" if better else "")
+    )
+    return hold, better
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", nargs=3, action="append", default=[], metavar=("NAME", "BASE_RUN", "CAND_RUN"))
     ap.add_argument("--real", help="benchmarks/real_pair.py output with the candidate as --weights")
+    ap.add_argument("--capture", nargs=3, action="append", default=[], metavar=("NAME", "BASE_RUN", "CAND_RUN"))
     a = ap.parse_args(argv)
     ok, gain = True, False
     for name, base_run, cand_run in a.set:
@@ -69,14 +99,10 @@ def main(argv: list[str]) -> int:
         )
         ok &= hold
         gain |= better
-    if a.real:
-        (b_rel, b_a5), (c_rel, c_a5) = real_pair_scores(a.real)
-        hold = c_rel <= b_rel + REAL_ABS_REL_UP + EPS and c_a5 >= b_a5 - REAL_A5_DOWN - EPS
-        better = c_rel <= b_rel - GAIN_REAL_ABS_REL + EPS or c_a5 >= b_a5 + GAIN_REAL_A5 - EPS
-        print(
-            f"real pair: abs_rel {b_rel:.4f} -> {c_rel:.4f}, δ<1.05 {b_a5:.1f} -> {c_a5:.1f} %: "
-            f"{'holds' if hold else 'WORSE'}" + (", a gain" if better else "")
-        )
+    real = [("real pair", *real_pair_scores(a.real))] if a.real else []
+    real += [(name, capture_scores(b), capture_scores(c)) for name, b, c in a.capture]
+    for label, base, cand in real:
+        hold, better = _real_check(label, base, cand)
         ok &= hold
         gain |= better
     verdict = "release" if ok and gain else ("no gain beyond the margins" if ok else "a held-out set is worse")

@@ -1,20 +1,59 @@
-"""Shared fixtures: small synthetic scans in the ScanNet exported layout (generated once per session)."""
+"""Shared fixtures: small synthetic scans in the ScanNet exported layout (generated once per session).
+
+The tests leave nothing in ``$HOME``: before any library is imported, every cache and config folder
+the libraries derive from it (and the package's own cache) is pointed into one temporary folder of the
+session, :data:`SESSION_HOME_CACHES`, removed when the session ends. Temporary folders of passing tests
+are removed as soon as each test ends (``tmp_path_retention_policy`` in pyproject.toml).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest  # (already loaded: it is running this file; the environment below is for what tests import)
 
 # Before torch loads: busy-waiting OpenMP threads make torch 10-30x slower on a shared 2-core CI machine.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import contextlib
-import signal
-import subprocess
-import sys
-from pathlib import Path
+#: The session's stand-in for the caches under ``$HOME`` (also inherited by the subprocesses tests start).
+SESSION_HOME_CACHES = Path(tempfile.mkdtemp(prefix="simplerecon-test-home-"))
 
-import pytest
+# Set, not setdefault: a developer's own cache must neither be filled nor read by the tests.
+for _var, _sub in {
+    "XDG_CACHE_HOME": "cache",  # the package cache (user_cache_dir: weights, exports, kernels, demo), Mesa shaders
+    "XDG_CONFIG_HOME": "config",
+    "XDG_DATA_HOME": "data",
+    "MPLCONFIGDIR": "matplotlib",
+    "TORCH_HOME": "torch",  # torch.hub / timm downloads
+    "HF_HOME": "huggingface",
+    "TRITON_CACHE_DIR": "triton",  # torch.compile kernels on CUDA (~/.triton otherwise)
+    "TORCHINDUCTOR_CACHE_DIR": "torchinductor",  # (<tmp>/torchinductor_<user> otherwise, kept across sessions)
+}.items():
+    os.environ[_var] = str(SESSION_HOME_CACHES / _sub)
+# The package's overrides of single caches would bypass XDG_CACHE_HOME: every cache derives from it.
+for _var in ("SIMPLERECON_CACHE", "SIMPLERECON_WEIGHTS_DIR", "SIMPLERECON_EXPORT_DIR", "SIMPLERECON_KERNEL_DIR"):
+    os.environ.pop(_var, None)
+# OpenVINO's telemetry writes ~/intel/openvino_telemetry unless opted out (openvino_telemetry.main.Telemetry).
+os.environ["OPENVINO_TELEMETRY_OPTOUT"] = "1"
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Remove the session's cache folder (compiled kernels and exports are rebuilt next session: seconds)."""
+    shutil.rmtree(SESSION_HOME_CACHES, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def session_home_caches() -> Path:
+    """The folder standing in for the caches under ``$HOME`` this session (see the module docstring)."""
+    return SESSION_HOME_CACHES
 
 
 @pytest.fixture(scope="session")

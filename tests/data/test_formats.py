@@ -308,6 +308,14 @@ def test_unknown_missing_and_wrong_format(tmp_path):
     with pytest.raises(ScanError, match="nothing_here: scan folder not found"):
         load_scan(tmp_path / "nothing_here")
     (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / ".DS_Store").write_text("")  # hidden files do not make a folder a capture
+    with pytest.raises(ScanError) as e:
+        load_scan(tmp_path / "empty")
+    assert (
+        str(e.value)
+        == f"{tmp_path / 'empty'}: the folder is empty (a scan folder holds the images and poses of a capture)"
+    )
+    (tmp_path / "empty" / "notes.txt").write_text("x")
     with pytest.raises(ScanError, match=r"empty: unknown scan layout"):
         load_scan(tmp_path / "empty")
     (tmp_path / "file.txt").write_text("x")
@@ -333,5 +341,8 @@ def test_dataset_root_and_list_scans(tmp_path):
     assert list_scans(root / "scans") == [b, a]
     with pytest.raises(ScanError, match=r"root: is a dataset root holding 3 scans"):
         load_scan(root)
+    with pytest.raises(ScanError) as e:  # one scan: singular, and the scan to pass instead
+        load_scan(root / "7scenes")
+    assert str(e.value) == f"{root / '7scenes'}: is a dataset root holding 1 scan ({c}); pass that scan folder"
     with pytest.raises(ScanError, match="folder not found"):
         list_scans(tmp_path / "nope")

@@ -204,4 +204,7 @@ def test_tuples_cli(tmp_path, capsys):
     assert "missing: scan folder not found" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(["tuples", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    assert f"{tmp_path / 'empty'}: the folder is empty" in capsys.readouterr().err
+    (tmp_path / "empty" / "x.txt").write_text("x")
+    assert main(["tuples", str(tmp_path / "empty"), "--out", str(out)]) == 2
     assert "unknown scan layout" in capsys.readouterr().err

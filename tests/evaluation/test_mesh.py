@@ -14,7 +14,8 @@ N = 50_000
 
 def test_mesh_against_itself(plane):
     m = mesh_metrics(plane, plane, n_points=N)
-    assert list(m) == [*MESH_METRIC_KEYS, "pred_points", "gt_points"]
+    assert list(m) == [*MESH_METRIC_KEYS, "pred_points", "gt_points", "gt_culled", "gt_kept_fraction"]
+    assert m["gt_culled"] is False and m["gt_kept_fraction"] == 1.0  # no --cull-gt: the full GT
     assert m["pred_points"] == "50,000 surface samples of a mesh (80,000 faces)" and m["gt_points"] == "vertices"
     # GT points are the vertices (2.5 mm grid): sampled points are at most 1.8 mm from one
     assert m["acc"] < 0.0015 and m["comp"] < 0.0015

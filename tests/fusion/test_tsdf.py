@@ -591,7 +591,14 @@ def _cube_rule_blocks(d, K, T, voxel: float, trunc: float, res: int = 8) -> int:
 
 @pytest.mark.parametrize(
     "voxel, tile, kernel",
-    [(0.04, None, True), (0.02, None, True), (0.04, 4, True), (0.02, 3, True), (0.04, None, False), (0.04, 4, False)],
+    [
+        (0.04, None, True),
+        pytest.param(0.02, None, True, marks=pytest.mark.slow),
+        (0.04, 4, True),
+        pytest.param(0.02, 3, True, marks=pytest.mark.slow),
+        (0.04, None, False),
+        (0.04, 4, False),
+    ],
 )
 def test_band_allocation_keeps_every_band_voxel_of_dense_reference(room_scene, sweep_scene, voxel, tile, kernel):
     """Blocks are allocated along each pixel's viewing cone within [d - trunc, d + trunc] only, yet

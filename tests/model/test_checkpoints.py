@@ -7,6 +7,7 @@ import os
 import pickle
 import sys
 import types
+from pathlib import Path
 
 import pytest
 import torch
@@ -232,12 +233,19 @@ def test_saved_model_file_is_world_readable(tmp_path):
 
 
 # ----------------------------------------------------------------------------- safe loading paths
-def test_official_checkpoint_is_read_by_torch_weights_only_loader(tmp_path, lite, monkeypatch):
+@pytest.fixture(scope="module")
+def official_ckpt(tmp_path_factory, lite) -> Path:
+    """An official-layout ``hero_model.ckpt`` of ``lite``'s weights, written once for the tests that only read it."""
+    p = tmp_path_factory.mktemp("official") / "hero_model.ckpt"
+    _write_official_ckpt(p, lite.state_dict())
+    return p
+
+
+def test_official_checkpoint_is_read_by_torch_weights_only_loader(official_ckpt, lite, monkeypatch):
     """torch.load(weights_only=True) + safe_globals does the job; the restricted unpickler is not used."""
     from simplerecon.model import checkpoints
 
-    p = tmp_path / "hero_model.ckpt"
-    _write_official_ckpt(p, lite.state_dict())
+    p = official_ckpt
 
     def boom(path):
         raise AssertionError("restricted unpickler used although torch can read the file")
@@ -249,11 +257,10 @@ def test_official_checkpoint_is_read_by_torch_weights_only_loader(tmp_path, lite
     _same_weights(load_model(p), lite)
 
 
-def test_restricted_unpickler_fallback_without_safe_globals(tmp_path, lite, monkeypatch):
+def test_restricted_unpickler_fallback_without_safe_globals(tmp_path, official_ckpt, lite, monkeypatch):
     """Where torch has no safe_globals (torch < 2.5) the restricted unpickler reads official files and refuses
     everything else."""
-    p = tmp_path / "hero_model.ckpt"
-    _write_official_ckpt(p, lite.state_dict())
+    p = official_ckpt
     evil = tmp_path / "evil.ckpt"
     torch.save({"state_dict": lite.state_dict(), "hyper_parameters": {"x": _Evil()}}, evil)
     monkeypatch.delattr(torch.serialization, "safe_globals")

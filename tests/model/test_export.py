@@ -108,6 +108,7 @@ def _check_graph_outputs(outs, torch_outputs):
     assert mask.dtype == np.bool_ and (mask == ref["mask"].numpy()).mean() > 0.999
 
 
+@pytest.mark.slow
 def test_onnx_matches_pytorch_on_real_frames(exported, net_inputs, torch_outputs):
     import onnxruntime as ort
 
@@ -121,6 +122,7 @@ def test_onnx_matches_pytorch_on_real_frames(exported, net_inputs, torch_outputs
     _check_graph_outputs(outs, torch_outputs)
 
 
+@pytest.mark.slow
 def test_pt2_matches_pytorch_on_real_frames(exported, net_inputs, torch_outputs):
     program, meta = export.load_program(exported["pt2"])
     assert meta[export.META_OUTPUTS] == "depth,log_depth,argmax_depth,mask"
@@ -137,6 +139,7 @@ def _predict(model, frames, n_sources=7, **kw):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["onnxruntime", "pt2"])
 def test_runtime_predict_matches_depth_model_predict(kind, exported, shipped, frames):
     model = (
@@ -161,6 +164,7 @@ def test_runtime_predict_matches_depth_model_predict(kind, exported, shipped, fr
         assert np.isclose(got.argmax_depth, want.argmax_depth, rtol=1e-5).mean() > 0.999
 
 
+@pytest.mark.slow
 def test_openvino_predict_matches_depth_model_predict(exported, shipped, frames):
     pytest.importorskip("openvino")
     model = runtimes.load_runtime_model(exported["onnx"], "openvino")
@@ -184,6 +188,7 @@ def test_fp16_onnx_export_accuracy(shipped, frames, tmp_path):
         _predict(model, frames, precision="bf16")
 
 
+@pytest.mark.slow
 def test_runtime_errors(exported, tmp_path):
     with pytest.raises(UserError, match="no such exported model file"):
         runtimes.OnnxDepthModel(tmp_path / "missing.onnx")
@@ -199,6 +204,7 @@ def test_runtime_errors(exported, tmp_path):
         export.load_program(bad)
 
 
+@pytest.mark.slow
 def test_with_runtime_exports_once_then_reuses(exported, shipped, monkeypatch, tmp_path):
     assert runtimes.with_runtime(shipped, "torch") is shipped
     monkeypatch.setenv("SIMPLERECON_EXPORT_DIR", str(tmp_path))
@@ -224,6 +230,7 @@ def test_cli_export_rejects_bad_options_before_tracing(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_cli_export_any_preset_and_views(tmp_path, frames, capsys):
     """`export --weights dot_product --views 3 --size 128x96`: a preset with another number of views."""
     out = tmp_path / "dot.pt2"

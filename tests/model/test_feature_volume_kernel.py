@@ -139,6 +139,7 @@ def test_lite_model_with_kernel_matches_tensor_ops():
     _compare_models(model, (images, K, Tw), 1e-5)
 
 
+@pytest.mark.slow
 def test_hero_fixture_with_kernel_matches_tensor_ops():
     torch.set_num_threads(2)
     fx = load_fixture()

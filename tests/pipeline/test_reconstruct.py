@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,6 +131,17 @@ def test_cli_reconstruct_real_model(tiny_scan_dir, tmp_path, tiny_weights, capsy
     mm = scores["mesh"]
     if mm["fscore"] > 0:
         assert 0 < mm["acc"] <= 1.0 and 0 < mm["comp"] <= 1.0
+
+
+def test_cli_reconstruct_writes_to_outputs_by_default(tiny_scan_dir, tmp_path, tiny_weights, capsys, monkeypatch):
+    """Without --out one scan goes to outputs/reconstruct/<scan> in the working folder (as live: outputs/live/<scan>)."""
+    monkeypatch.chdir(tmp_path)
+    w = ["--weights", str(tiny_weights)]
+    assert main(["reconstruct", str(tiny_scan_dir), *w, "--depth-source", "gt", "--no-eval", "--no-report", "-q"]) == 0
+    out = Path("outputs") / "reconstruct" / "scene_tiny"
+    assert f"mesh: {out / 'mesh.ply'}" in capsys.readouterr().out.splitlines()
+    assert (tmp_path / out / "mesh.ply").stat().st_size > 0
+    assert sorted(p.name for p in (tmp_path / "outputs").iterdir()) == ["reconstruct"]
 
 
 def test_cli_flip_average_changes_the_depth_maps_and_resumes_only_its_own(
@@ -352,6 +364,7 @@ def test_many_scans_worker_processes(dataset_root, tmp_path, tiny_weights, capsy
     _check_combined(out, capsys.readouterr().out)
 
 
+@pytest.mark.slow
 def test_many_scans_torchrun_two_ranks(dataset_root, tmp_path, tiny_weights):
     import os
     import subprocess

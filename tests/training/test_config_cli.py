@@ -132,7 +132,7 @@ def test_official_defaults():
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "r")]) == 2
-    assert "--data is required" in capsys.readouterr().err
+    assert "--data or --self-supervised is required" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
     assert "training data folder not found" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--set", "bogus=1"]) == 2

@@ -62,3 +62,25 @@ def test_gate_releases_only_a_gain_with_no_set_beyond_its_margin(tmp_path, capsy
 def test_gate_names_an_unreadable_file(tmp_path):
     with pytest.raises(SystemExit, match="scores.json: cannot read"):
         _gate().main(["--set", "synth_test", str(tmp_path), str(tmp_path)])
+
+
+def _capture_run(tmp_path: Path, name: str, abs_rel: float, a5: float) -> str:
+    d = tmp_path / name
+    d.mkdir()
+    (d / "scores.json").write_text(json.dumps({"scan": "000", "depth": {"abs_rel": abs_rel, "a5": a5}, "mesh": None}))
+    return str(d)
+
+
+@pytest.mark.parametrize(
+    "cand, rc, line",
+    [
+        ((0.0805, 55.2), 0, "hololens: abs_rel 0.0971 -> 0.0805, δ<1.05 48.6 -> 55.2 %: holds, a gain"),
+        ((0.0990, 48.0), 1, "hololens: abs_rel 0.0971 -> 0.0990, δ<1.05 48.6 -> 48.0 %: holds"),
+        ((0.0960, 46.0), 1, "hololens: abs_rel 0.0971 -> 0.0960, δ<1.05 48.6 -> 46.0 %: WORSE"),
+    ],
+)
+def test_gate_scores_a_real_capture_run(tmp_path, capsys, cand, rc, line):
+    args = ["--set", "synth_test", _run(tmp_path, "b1", 0.033, 0.662), _run(tmp_path, "c1", 0.033, 0.662)]
+    args += ["--capture", "hololens", _capture_run(tmp_path, "hb", 0.09709, 48.62), _capture_run(tmp_path, "hc", *cand)]
+    assert _gate().main(args) == rc
+    assert line in capsys.readouterr().out.splitlines()

@@ -351,6 +351,7 @@ class SaveRankWeights(pl.Callback):
         torch.save({"sd": sd, "step": trainer.global_step}, Path(self.folder) / f"rank{trainer.global_rank}.pt")
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_end_identical(room_root, tuple_file, tmp_path):
     cfg = tiny_config(
         room_root,

@@ -18,11 +18,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse
 import importlib
 import logging
+import re
 import sys
 
 from simplerecon.core.errors import SimpleReconError, UserError
 
-__all__ = ["COMMANDS", "UserError", "build_parser", "main"]
+__all__ = ["COMMANDS", "HelpParser", "UserError", "build_parser", "main", "plain_text"]
 
 # name -> module; order is the order of ``--help``.
 COMMANDS: dict[str, str] = {
@@ -40,8 +41,41 @@ COMMANDS: dict[str, str] = {
 }
 
 
+# reST markup of the docstrings that help texts reuse: ``literal``, :role:`~dotted.Name`, a literal-block "::"
+_ROLE = re.compile(r":[a-z]+:`~?(?:[\w.]*\.)?([^`]+)`")
+_LITERAL = re.compile(r"``([^`]+)``")
+_BLOCK = re.compile(r"(\w)::$", re.MULTILINE)
+
+
+def plain_text(text: str) -> str:
+    """``text`` without reST markup: ``x`` -> x, :class:`~a.B` -> B, a line ending in "Examples::" -> "Examples:"."""
+    return _BLOCK.sub(r"\1:", _LITERAL.sub(r"\1", _ROLE.sub(r"\1", text)))
+
+
+class _PlainTextMixin:
+    """Help formatter part that strips reST markup before the text is wrapped (see :func:`plain_text`)."""
+
+    def _format_text(self, text: str) -> str:
+        return super()._format_text(plain_text(text))  # type: ignore[misc]  (argparse.HelpFormatter's)
+
+    def _expand_help(self, action: argparse.Action) -> str:
+        return plain_text(super()._expand_help(action))  # type: ignore[misc]
+
+
+class HelpParser(argparse.ArgumentParser):
+    """ArgumentParser whose help shows no reST markup, whatever formatter class a command picks.
+
+    Sub-command parsers are made with the class of their parent, so every ``simplerecon`` parser is one.
+    """
+
+    def __init__(self, *args, formatter_class: type[argparse.HelpFormatter] = argparse.HelpFormatter, **kwargs):
+        plain = type(f"Plain{formatter_class.__name__}", (_PlainTextMixin, formatter_class), {})
+        super().__init__(*args, formatter_class=plain, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="simplerecon", description=__doc__.splitlines()[0])
+    """The ``simplerecon`` parser with every built sub-command (imports no heavy layer)."""
+    parser = HelpParser(prog="simplerecon", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMANDS.values():

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from simplerecon.cli.options import add_format_option, add_quiet_option, show_progress
+from simplerecon.core.errors import UserError
+from simplerecon.core.paths import require_path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -25,6 +28,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_path(args.scan, "scan folder", kind="dir")  # before torch loads: a wrong path is reported at once
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise UserError(f"{args.out}: exists and is not a folder (OUT is the output root)")
     # lazy: the data layer imports torch (keeps `simplerecon --help` fast)
     from simplerecon.data.convert import convert_scan
     from simplerecon.data.formats import load_scan

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from simplerecon.cli.options import (
     add_export_option,
@@ -12,6 +13,7 @@ from simplerecon.cli.options import (
     prepare_cpu,
     show_progress,
 )
+from simplerecon.core.paths import check_weights_arg
 from simplerecon.core.tables import format_table
 from simplerecon.pipeline.config import MESH_EXPORTS, DemoConfig, ReconstructConfig
 
@@ -54,7 +56,11 @@ def _size(s: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # before torch loads: a wrong flag or path is reported at once
+    DemoConfig(frames=args.frames, size=args.size).validate()
+    check_weights_arg(args.weights)
     from simplerecon.pipeline.demo import run_demo  # lazy: imports torch (keeps `simplerecon --help` fast)
+    from simplerecon.pipeline.reconstruct import SUMMARY_LEGEND  # lazy: as above
 
     prepare_cpu(args.threads)
     out = run_demo(
@@ -68,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
     )
     res = out["result"]
     print(format_table([res.summary_row()]))
-    print(f"demo finished in {out['time']:.0f} s")
-    print(f"report: {out['report'].resolve()}")
+    print(f"({SUMMARY_LEGEND})")
+    t = out["times"]
+    print(
+        f"demo finished in {out['time']:.0f} s: model {t['model']:.1f} s, room {t['scene']:.1f} s "
+        f"(rendered once, then cached), reconstruction {t['reconstruct']:.1f} s (the report's total time), "
+        f"report {t['report']:.1f} s"
+    )
+    print(f"report:     {out['report'].resolve()}  (open in a browser)")
+    if res.mesh_path is not None:
+        print(f"mesh:       {Path(res.mesh_path).resolve()}")
+    print(f"depth maps: {(Path(res.out_dir) / 'depth').resolve()}  (<frame>.png uint16 mm, <frame>.npz metres)")
     return 0

@@ -13,7 +13,7 @@ Mesh::
 
     simplerecon evaluate mesh --pred mesh.ply --gt GT.ply [--scan SCAN]
         [--protocol transformerfusion|doubletake|atlas] [--visibility FILE]
-        [--gt-points auto|vertices|surface] [--out DIR]
+        [--gt-points auto|vertices|surface] [--cull-gt [--cull-max-depth M]] [--out DIR]
 
 Repeat ``--pred/--gt`` (and ``--scan``/``--visibility``) for several scenes, or give folders:
 ``--pred DIR`` with ``<scene>.ply`` files, ``--gt DIR`` with ``<scene>.ply``,
@@ -25,6 +25,12 @@ threshold (more than a quarter of its surface farther than the threshold from ev
 samples its surface at about threshold / 3 spacing; ``surface`` always samples. Each scene's result
 says what was scored (``pred_points``: surface samples, a point cloud's points, or an empty
 prediction; ``gt_points``), and the table lists departures from the protocol below it.
+
+``--cull-gt`` (needs ``--scan``; off by default: the published protocols score the full GT): for
+GT meshes of whole rooms (synthetic, Replica), completion and recall count only the GT surface the
+scan's cameras saw, within ``--cull-max-depth`` metres (default the fusion's 3 m), found by
+ray-casting the GT mesh into the cameras (no GT depth needed); accuracy and precision are the
+protocol's. Each scene's result records ``gt_culled`` and ``gt_kept_fraction``.
 
 Outputs ``depth_metrics.json|.md`` / ``mesh_metrics_<protocol>.json|.md`` in ``--out``
 (default ``./evaluation``): per scene and averaged; distances in the tables are in cm.
@@ -41,8 +47,10 @@ from pathlib import Path
 from simplerecon.cli.options import add_format_option
 from simplerecon.core.errors import UserError
 from simplerecon.core.io import atomic_write_text
+from simplerecon.core.paths import require_path
 from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import GT_POINT_MODES, PROTOCOLS
+from simplerecon.fusion.config import FusionConfig
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +126,19 @@ def add_parser(subparsers) -> None:
     m.add_argument(
         "--frame-stride", type=int, default=1, help="use every n-th camera for visibility / re-fusion (default 1 = all)"
     )
+    m.add_argument(
+        "--cull-gt",
+        action="store_true",
+        help="completion/recall only on the GT surface the scan's cameras saw (for whole-room synthetic or "
+        "Replica GT meshes; needs --scan; off: the published protocols)",
+    )
+    m.add_argument(
+        "--cull-max-depth",
+        type=float,
+        metavar="M",
+        help=f"with --cull-gt: GT farther than M metres from every camera is culled (default the fusion's "
+        f"{FusionConfig.max_depth:g})",
+    )
     add_format_option(m)
     m.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     m.set_defaults(func=run)
@@ -165,8 +186,7 @@ def _eval_depth_scan(scan, pred_dir: Path) -> tuple[list[dict], list[str], int]:
     # lazy: the evaluation layer imports numpy; importing it in the command keeps `simplerecon --help` fast
     from simplerecon.evaluation.depth import depth_metrics, read_predicted_depth
 
-    if not pred_dir.is_dir():
-        raise UserError(f"{pred_dir}: prediction folder not found")
+    require_path(pred_dir, "prediction folder", kind="dir")
     files = _pred_files(pred_dir)
     by_norm = {_norm_id(k): v for k, v in files.items()}
     if not scan.has_depth:
@@ -206,11 +226,14 @@ def _depth_table(res: dict, keys: tuple[str, ...]) -> str:
 
 
 def _run_depth(args) -> int:
-    # lazy: the data and evaluation layers import numpy; importing them here keeps `simplerecon --help` fast
+    scans_arg = _pair(args.pred, args.scan, "scan")
+    for pred_dir, scan_path in zip(args.pred, scans_arg):  # before torch loads: a wrong path is reported at once
+        require_path(pred_dir, "prediction folder", kind="dir", option="--pred")
+        require_path(scan_path, "scan folder", kind="dir", option="--scan")
+    # lazy: the data and evaluation layers import torch; importing them here keeps `simplerecon --help` fast
     from simplerecon.data.formats import list_scans, load_scan
     from simplerecon.evaluation.depth import DEPTH_METRIC_KEYS, average_scenes  # lazy: as above
 
-    scans_arg = _pair(args.pred, args.scan, "scan")
     per_scene: dict[str, list[dict]] = {}
     frames: dict[str, list[str]] = {}
     for pred_dir, scan_path in zip(args.pred, scans_arg):
@@ -296,7 +319,11 @@ def _departures(m: dict) -> list[str]:
     if "point cloud" in pred or "empty result" in pred:
         out.append(f"prediction: {pred}")
     if gt.startswith("surface samples") or "no surface" in gt:
-        out.append(f"GT: {gt}")
+        out.append(f"GT: {gt}")  # says how it was culled, if it was
+    elif m.get("gt_culled") and m.get("gt_kept_fraction") is not None:
+        out.append(
+            f"GT culled to the cameras' view for comp/recall: {m['gt_kept_fraction']:.0%} of the GT surface kept"
+        )
     return out
 
 
@@ -310,37 +337,71 @@ def _mesh_table(res: dict, protocol: str) -> str:
     table = format_table(rows, ["scene", *_MESH_COLUMNS], markdown=True, titles=titles)
     notes = [f"- {s}: {d}" for s, m in res["scenes"].items() for d in _departures(m)]
     notes_md = "\nScored differently from the protocol:\n\n" + "\n".join(notes) + "\n" if notes else ""
-    return f"# Mesh metrics ({protocol} protocol)\n\n" + table + "\n" + notes_md
+    gt_used = ", GT culled to the cameras' view" if res.get("cull_gt") else ""
+    return f"# Mesh metrics ({protocol} protocol{gt_used})\n\n" + table + "\n" + notes_md
 
 
-def _run_mesh(args) -> int:
-    # lazy: the data and evaluation layers import numpy and torch; here they keep `simplerecon --help` fast
-    from simplerecon.data.formats import load_scan
-    from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh  # lazy: as above
-
+def _check_mesh_args(args: argparse.Namespace) -> list[tuple[str, Path, Path, Path | None, Path | None]]:
+    """The scenes to score (:func:`_mesh_jobs`) after checking the flags and that the GT meshes, scans
+    and visibility files exist; imports nothing heavy. (A missing prediction is scored as an empty
+    result, as the protocols do for a method that produced no mesh.)"""
     if args.n_points <= 0:
         raise UserError("--n-points must be positive")
     if args.protocol == "atlas" and not args.scan:
         raise UserError("--protocol atlas needs --scan (the GT cameras to render the prediction into)")
     if args.protocol == "doubletake" and not args.scan and not args.visibility:
         raise UserError("--protocol doubletake needs --scan (to build the visibility volume) or --visibility")
+    if args.cull_gt and not args.scan:
+        raise UserError("--cull-gt needs --scan (the cameras whose view the GT mesh is culled to)")
+    if args.cull_max_depth is not None and not args.cull_gt:
+        raise UserError("--cull-max-depth only applies with --cull-gt")
+    if args.cull_max_depth is not None and not (math.isfinite(args.cull_max_depth) and args.cull_max_depth > 0):
+        raise UserError(f"--cull-max-depth must be a positive number of metres, got {args.cull_max_depth}")
+    for gt in args.gt:
+        require_path(gt, "GT mesh", option="--gt")
+    for scan in args.scan or []:
+        require_path(scan, "scan folder", kind="dir", option="--scan")
+    jobs = _mesh_jobs(args)
+    for _, _, gt, _, vis in jobs:
+        require_path(gt, "GT mesh", kind="file", option="--gt")
+        if vis is not None:
+            what = "occlusion mask" if vis.suffix == ".npy" else "visibility volume"
+            require_path(vis, what, kind="file", option="--visibility")
+    return jobs
+
+
+def _run_mesh(args) -> int:
+    jobs = _check_mesh_args(args)  # before torch loads: a wrong path is reported at once
+    # lazy: the data and evaluation layers import numpy and torch; here they keep `simplerecon --help` fast
+    from simplerecon.data.formats import load_scan
+    from simplerecon.evaluation.mesh import average_meshes, evaluate_mesh  # lazy: as above
+    from simplerecon.evaluation.visibility import GTCull  # lazy: as above
+
+    cull_depth = FusionConfig.max_depth if args.cull_max_depth is None else float(args.cull_max_depth)
     per_scene: dict[str, dict] = {}
-    for scene, pred, gt, scan_path, vis in _mesh_jobs(args):
+    for scene, pred, gt, scan_path, vis in jobs:
         scan = load_scan(scan_path, format=args.format) if scan_path is not None else None
         if args.protocol == "transformerfusion" and vis is None and scan is None:
             log.warning("%s: no visibility mask and no scan: no visibility culling", scene)
+        gt_cull = GTCull.from_scan(scan, cull_depth, args.frame_stride) if args.cull_gt else None
+        vis_scan = scan
+        if gt_cull is not None and args.protocol == "transformerfusion" and vis is None and not scan.has_depth:
+            # the scan came for its cameras: without GT depth it has no visibility volume to give
+            log.warning("%s: scan without GT depth: predicted points not visibility-culled", scene)
+            vis_scan = None
         log.info("evaluating %s (%s protocol)", scene, args.protocol)
         m = evaluate_mesh(
             pred,
             gt,
             protocol=args.protocol,
-            scan=scan,
+            scan=vis_scan,
             visibility=vis,
             n_points=args.n_points,
             threshold=args.threshold,
             seed=args.seed,
             frame_stride=args.frame_stride,
             gt_points=args.gt_points,
+            gt_cull=gt_cull,
         )
         name = scene if scene not in per_scene else f"{scene}#{len(per_scene)}"
         per_scene[name] = m
@@ -351,6 +412,8 @@ def _run_mesh(args) -> int:
         "n_points": args.n_points,
         "seed": args.seed,
         "gt_points": args.gt_points,
+        "cull_gt": bool(args.cull_gt),
+        "cull_max_depth_m": cull_depth if args.cull_gt else None,
         "units": "acc, comp, chamfer in metres",
         "scenes": per_scene,
         "average": average_meshes(per_scene),

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from simplerecon.core.errors import UserError
+from simplerecon.core.paths import check_weights_arg
 
 __all__ = ["add_parser", "run"]
 
@@ -76,16 +77,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{out}: the output must end in .onnx (ONNX) or .pt2 (torch.export program)")
     if out.is_dir():
         raise UserError(f"{out}: is a folder; give a file name ending in {out.suffix}")
+    if args.size is not None:
+        w, h = args.size
+        if w <= 0 or h <= 0 or w % 32 or h % 32:
+            raise UserError(f"--size {w}x{h}: width and height must be positive multiples of 32")
+    check_weights_arg(args.weights)  # before torch loads: a wrong path is reported at once
     # lazy: torch and the model load only when the command runs, so `simplerecon --help` stays fast
     from simplerecon.model.export import export_onnx, export_program, trace_program
     from simplerecon.pipeline.weights import load_pipeline_model  # lazy: as above
 
     model = load_pipeline_model(args.weights, "cpu")
     if args.size is not None:
-        w, h = args.size
-        if w <= 0 or h <= 0 or w % 32 or h % 32:
-            raise UserError(f"--size {w}x{h}: width and height must be positive multiples of 32")
-        model.set_image_size(w, h)
+        model.set_image_size(*args.size)
     program = trace_program(model, args.views, args.precision)
     if out.suffix.lower() == ".onnx":
         export_onnx(model, out, program=program, optimize=not args.no_optimize)

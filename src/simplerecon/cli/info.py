@@ -6,6 +6,7 @@ import argparse
 import warnings
 
 from simplerecon.cli.options import add_format_option
+from simplerecon.core.paths import require_path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -23,6 +24,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_path(args.scan, "scan folder", kind="dir")  # before torch loads: a wrong path is reported at once
     # lazy: the data layer imports torch (keeps `simplerecon --help` fast)
     from simplerecon.data.checks import check_conventions
     from simplerecon.data.formats import load_scan

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from simplerecon.fusion.config import BACKENDS, FusionConfig
 from simplerecon.pipeline.config import PRECISIONS
@@ -14,6 +15,7 @@ __all__ = [
     "show_progress",
     "bar_disable",
     "add_rerun_options",
+    "default_out_dir",
     "add_export_option",
     "export_formats",
     "add_model_options",
@@ -48,6 +50,21 @@ def show_progress(args: argparse.Namespace) -> bool:
 def bar_disable(progress: bool) -> bool | None:
     """tqdm's ``disable`` for a bar: True (off) without ``progress``, else None (on only in a terminal)."""
     return None if progress and sys.stderr is not None else True
+
+
+#: Where ``live`` and ``reconstruct`` write without ``--out`` (relative to the working folder).
+OUTPUTS_DIR = Path("outputs")
+
+
+def default_out_dir(command: str, scan_name: str | None = None) -> Path:
+    """The output folder of ``command`` without ``--out``: ``outputs/<command>``, or for one scan
+    ``outputs/<command>/<scan>`` (the sub-folder name a run over several scans gives that scan)."""
+    out = OUTPUTS_DIR / command
+    if scan_name is None:
+        return out
+    from simplerecon.pipeline.outputs import depth_file_stem  # lazy: imports numpy (keeps --help fast)
+
+    return out / depth_file_stem(scan_name)
 
 
 def add_rerun_options(p: argparse.ArgumentParser) -> None:

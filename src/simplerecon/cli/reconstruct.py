@@ -1,4 +1,4 @@
-"""``simplerecon reconstruct SCAN [SCAN ...] --out DIR``: depth maps, mesh and scores for scans."""
+"""``simplerecon reconstruct SCAN [SCAN ...] [--out DIR]``: depth maps, mesh and scores for scans."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from simplerecon.cli.options import (
     add_precision_option,
     add_quiet_option,
     add_rerun_options,
+    default_out_dir,
     export_formats,
     fusion_config,
     prepare_cpu,
@@ -20,6 +21,7 @@ from simplerecon.cli.options import (
     show_progress,
 )
 from simplerecon.core.errors import UserError
+from simplerecon.core.paths import check_weights_arg, scan_arg_paths
 from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, RUNTIMES, TUPLE_CHOICES, ReconstructConfig
@@ -41,7 +43,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folder, dataset root, or .txt list of scans")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help=f"output folder (default {default_out_dir('reconstruct')}/<scan>; with several scans "
+        f"{default_out_dir('reconstruct')}, one sub-folder per scan)",
+    )
     add_model_options(p)
     add_precision_option(p, d.precision)
     add_format_option(p)
@@ -154,7 +162,7 @@ def adapt_config(args: argparse.Namespace) -> AdaptConfig | None:
 
 
 def _add_scoring_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> None:
-    """``--mesh-eval-points``, ``--mesh-protocol``, ``--depth-source``, ``--flip-average``."""
+    """``--mesh-eval-points``, ``--mesh-protocol``, ``--cull-gt``, ``--depth-source``, ``--flip-average``."""
     p.add_argument(
         "--mesh-eval-points",
         type=int,
@@ -167,6 +175,12 @@ def _add_scoring_options(p: argparse.ArgumentParser, d: ReconstructConfig) -> No
         choices=PROTOCOLS,
         default=d.mesh_protocol,
         help=f"mesh metric protocol (default {d.mesh_protocol})",
+    )
+    p.add_argument(
+        "--cull-gt",
+        action="store_true",
+        help="mesh completion/recall only on the GT surface the cameras saw within --max-depth (for whole-room "
+        "synthetic or Replica GT meshes; off: the published protocols)",
     )
     p.add_argument(
         "--depth-source",
@@ -202,6 +216,7 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
         evaluate=not args.no_eval,
         mesh_eval_points=args.mesh_eval_points,
         mesh_protocol=args.mesh_protocol,
+        cull_gt=args.cull_gt,
         resume=not args.no_resume,
         depth_source=args.depth_source,
         flip_average=args.flip_average,
@@ -216,13 +231,11 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     ).validate()
 
 
-def run(args: argparse.Namespace) -> int:
-    # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
-    from simplerecon.data.formats import load_scan
-    from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
-    from simplerecon.pipeline.reconstruct import Reconstructor
-    from simplerecon.pipeline.weights import load_pipeline_model, with_runtime
+def check_args(args: argparse.Namespace) -> tuple[ReconstructConfig, list[str] | None]:
+    """The run's config and CUDA devices (``--gpus``), after checking every flag and input path.
 
+    Imports nothing heavy: a wrong path or flag is reported before torch loads (seconds on a busy machine).
+    """
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     devices = None
@@ -232,6 +245,22 @@ def run(args: argparse.Namespace) -> int:
     if args.device != "cpu" and not args.device.startswith("cuda"):
         raise UserError(f"--device {args.device}: use cpu, cuda or cuda:N")
     cfg = config_from_args(args)
+    scan_arg_paths(args.scans)
+    if cfg.tuples not in TUPLE_CHOICES and not Path(cfg.tuples).is_file():
+        # the same message as the pipeline's own check (plan_tuples), here before the model loads
+        raise UserError(f"--tuples {cfg.tuples}: not one of {', '.join(TUPLE_CHOICES)} and no such tuple file")
+    check_weights_arg(args.weights)
+    return cfg, devices
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, devices = check_args(args)
+    # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
+    from simplerecon.data.formats import load_scan
+    from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
+    from simplerecon.pipeline.reconstruct import SUMMARY_LEGEND, Reconstructor
+    from simplerecon.pipeline.weights import load_pipeline_model, with_runtime
+
     if args.workers == 1:
         prepare_cpu(args.threads)
     scans = expand_scan_args(args.scans)
@@ -246,14 +275,17 @@ def run(args: argparse.Namespace) -> int:
         scan = load_scan(scans[0], format=cfg.scan_format)
         model = with_runtime(load_pipeline_model(args.weights, args.device), cfg.runtime, args.threads)
         report_precision(model, cfg.precision)
-        res = Reconstructor(model, cfg).run(scan, args.out)
+        res = Reconstructor(model, cfg).run(scan, args.out or default_out_dir("reconstruct", scan.name))
         print(format_table([res.summary_row()]))
+        print(f"({SUMMARY_LEGEND})")
+        print(f"finished in {res.total_time:.1f} s")
         _print_outputs(res)
         return 0
-    result = reconstruct_many(scans, args.out, weights=args.weights, workers=args.workers, devices=devices, config=cfg)
+    out = args.out or default_out_dir("reconstruct")  # each scan in <out>/<scan>, as with one scan
+    result = reconstruct_many(scans, out, weights=args.weights, workers=args.workers, devices=devices, config=cfg)
     if "table" in result:
         print(result["table"])
-        print(f"combined scores: {args.out}/scores.json")
+        print(f"combined scores: {out}/scores.json")
     return 1 if result.get("errors") else 0
 
 

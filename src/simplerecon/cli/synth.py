@@ -77,19 +77,20 @@ def run(args: argparse.Namespace) -> int:
 
     Raises :class:`UserError` for bad options, an unusable output folder or no working renderer.
     """
+    # before the data layer loads: a wrong flag or output path is reported at once
+    if args.scenes < 1:
+        raise UserError(f"--scenes must be >= 1, got {args.scenes}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    if args.generator == "studio":
+        return _run_studio(args)
     # lazy: the data layer (numpy, torch) and tqdm load only when the command runs, so `simplerecon --help` stays fast
     from tqdm import tqdm
 
     from simplerecon.data.synthetic import SCANNET_FOCAL_640, SynthConfig, run_jobs  # lazy: as above
 
-    if args.scenes < 1:
-        raise UserError(f"--scenes must be >= 1, got {args.scenes}")
-    if args.generator == "studio":
-        return _run_studio(args)
     workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
     cfgs = [
         SynthConfig(
             args.seed + k,
@@ -127,9 +128,7 @@ def _run_studio(args: argparse.Namespace) -> int:
     # lazy: open3d and the generator load only when the command runs
     from simplerecon.data.synthetic.studio import generate_studio_scan
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
+    out = Path(args.out)  # (checked by run)
     for seed in range(args.seed, args.seed + args.scenes):
         print(generate_studio_scan(out, seed, args.frames, args.width, args.height, jpeg_quality=args.jpeg_quality))
     return 0

@@ -1,12 +1,19 @@
-"""``simplerecon train``: train a depth model on scans with ground-truth depth.
+"""``simplerecon train``: train a depth model on scans with ground-truth depth, unlabelled posed captures, or both.
 
 Examples::
 
     simplerecon train --data data_cache/synth_train --val-data data_cache/synth_test --out runs/lite
     simplerecon train --data D --preset hero --steps 110000 --devices 2 --strategy ddp --out runs/hero
     simplerecon train --data D --out runs/lite --set data.batch_size=4 --set optim.lr_steps=[7000,8000]
-    simplerecon train --data-config scannet --data scans/ --train-tuples train_eight_view_deepvmvs.txt \
+    simplerecon train --data-config scannet --data scans/ --train-tuples train_eight_view_deepvmvs.txt \\
         --preset hero --out runs/hero
+    simplerecon train --init-weights src/simplerecon/weights/default.safetensors --image-size 256x192 \\
+        --data data_cache/synth_train --self-supervised my_scans/ --steps 2000 --out runs/mine
+
+``--self-supervised SCAN...`` adds posed captures without depth (any format ``reconstruct`` reads): their
+tuples train through the photometric reprojection loss (SSIM + L1 of the sources warped through the
+predicted depth, minimum over sources, auto-masking) and edge-aware smoothness, mixed into the batches with
+the labelled tuples of ``--data`` (or alone without it). No depth file of theirs is read.
 
 Running the same command again resumes from ``OUT/checkpoints/last.ckpt``. ``--export CKPT``
 only writes the model of a checkpoint in the project format (``--to PATH``); ``--export A B C``
@@ -23,6 +30,7 @@ from typing import Any
 
 from simplerecon.cli.options import add_quiet_option
 from simplerecon.core.errors import ConfigError, UserError
+from simplerecon.core.paths import require_path
 from simplerecon.training.config import (
     TrainConfig,
     apply_overrides,
@@ -40,6 +48,7 @@ _INSTALL_TRAIN = "pip install 'simplerecon[train]'"
 #: flag (argparse dest) -> the config key it sets; a flag not given (None, or an empty string) keeps the config's value
 _FLAG_KEYS = {
     "data": "data.train_root",
+    "self_supervised": "data.selfsup_scans",
     "val_data": "data.val_root",
     "train_tuples": "data.train_tuples",
     "val_tuples": "data.val_tuples",
@@ -94,6 +103,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_quiet_option(p)
     p.add_argument("--data", help="folder of training scans (one sub-folder per scan)")
+    p.add_argument(
+        "--self-supervised",
+        nargs="+",
+        metavar="SCAN",
+        help="posed captures without depth (scan folders or folders of scans) trained self-supervised, "
+        "mixed with --data",
+    )
     p.add_argument("--val-data", help="folder of held-out validation scans")
     p.add_argument("--train-tuples", help="tuple file for training (default: DVMVS train crawl of every scan)")
     p.add_argument("--val-tuples", help="tuple file for validation (default: keyframe test tuples)")
@@ -155,9 +171,7 @@ def _base_config(path: str | None) -> TrainConfig:
     """The ``--config`` file's config (flat files of older versions too), else the defaults."""
     if not path:
         return TrainConfig()
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{p}: config file not found")
+    p = require_path(path, "config file", kind="file")
     try:
         return config_from_dict(json.loads(p.read_text()))
     except json.JSONDecodeError as e:
@@ -200,12 +214,14 @@ def _apply_flags(cfg: TrainConfig, args: argparse.Namespace) -> None:
 
 
 def _check_folders(cfg: TrainConfig, args: argparse.Namespace, need_train_data: bool) -> None:
-    if need_train_data and not cfg.data.train_root:
-        raise UserError("--data is required (a folder of training scans)")
-    if cfg.data.train_root and not Path(cfg.data.train_root).is_dir():
-        raise UserError(f"{cfg.data.train_root}: training data folder not found")
-    if cfg.data.val_root and not Path(cfg.data.val_root).is_dir():
-        raise UserError(f"{cfg.data.val_root}: validation data folder not found")
+    if need_train_data and not cfg.data.train_root and not cfg.data.selfsup_scans:
+        raise UserError("--data or --self-supervised is required (a folder of training scans)")
+    for scan in cfg.data.selfsup_scans or []:
+        require_path(scan, "self-supervised scan folder", kind="dir", option="--self-supervised")
+    if cfg.data.train_root:
+        require_path(cfg.data.train_root, "training data folder", kind="dir")
+    if cfg.data.val_root:
+        require_path(cfg.data.val_root, "validation data folder", kind="dir")
     if not args.out and not args.config:
         raise UserError("--out is required (the run folder)")
 
@@ -259,11 +275,23 @@ def _check_tensorboard() -> None:
     raise UserError(f"training needs the `train` extra (tensorboard is not installed): {_INSTALL_TRAIN}")
 
 
+def _check_checkpoint_args(args: argparse.Namespace) -> None:
+    """The checkpoint files the flags name exist (checked before torch and Lightning load)."""
+    for ckpt in args.export or []:
+        require_path(ckpt, "checkpoint", kind="file")
+    if args.validate:
+        require_path(args.validate, "checkpoint", kind="file")
+    if args.resume and not args.fresh:
+        require_path(args.resume, "checkpoint to resume from", kind="file")
+
+
 def run(args: argparse.Namespace) -> int:
-    training = _import_training()
+    # Flags, config and paths first: torch and Lightning take seconds to import on a busy machine.
+    _check_checkpoint_args(args)
     if args.export:
         if not args.to:
             raise UserError("--export needs --to (output .safetensors file or folder)")
+        training = _import_training()
         try:
             out = training.export_checkpoint(args.export, args.to, half=args.half)
         except ValueError as e:
@@ -276,6 +304,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = build_config(args, need_train_data=False)
         if not cfg.data.val_root:
             raise UserError("--validate needs --val-data (a folder of validation scans)")
+        training = _import_training()
         try:
             metrics = training.validate(cfg, args.validate)
         except ValueError as e:
@@ -283,6 +312,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(metrics, indent=2, sort_keys=True))
         return 0
     cfg = build_config(args)
+    if cfg.model.init_weights:
+        require_path(cfg.model.init_weights, "init weights file")  # (a folder holding model.safetensors too)
+    training = _import_training()
     _check_tensorboard()
     resume = None if args.fresh else (args.resume or "auto")
     try:

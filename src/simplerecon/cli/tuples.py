@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
-from pathlib import Path
 
 from simplerecon.cli.options import add_format_option
 from simplerecon.core.errors import FrameDroppedWarning, UserError
+from simplerecon.core.paths import require_path
 
 TYPES = ("default", "dense", "offline", "dense_offline", "train")
 
@@ -35,13 +35,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    # lazy: the data layer imports numpy; importing it here keeps `simplerecon --help` fast
+    if args.num_sources < 1:
+        raise UserError(f"--num-sources must be >= 1, got {args.num_sources}")
+    root = require_path(args.scan, "scan folder", kind="dir")  # before torch loads: reported at once
+    # lazy: the data layer imports torch; importing it here keeps `simplerecon --help` fast
     from simplerecon.data.formats import detect_format, list_scans, load_scan
     from simplerecon.data.tuples import make_tuples, write_tuples  # lazy: as above
 
-    if args.num_sources < 1:
-        raise UserError(f"--num-sources must be >= 1, got {args.num_sources}")
-    root = Path(args.scan)
     if args.format == "auto" and root.is_dir() and detect_format(root) is None:
         paths = list_scans(root)
         if not paths:

@@ -14,6 +14,7 @@ import argparse
 import sys
 
 from simplerecon.core.errors import UserError
+from simplerecon.core.paths import check_weights_arg
 from simplerecon.core.tables import format_table
 
 __all__ = ["add_parser"]
@@ -137,16 +138,18 @@ def run_fetch(args: argparse.Namespace) -> int:
 
 
 def run_convert(args: argparse.Namespace) -> int:
+    if not args.out.endswith(".safetensors"):
+        raise UserError(f"{args.out}: the output name must end in .safetensors")
+    check_weights_arg(args.checkpoint)  # before torch loads: a wrong path is reported at once
     # lazy: the model package imports torch; `simplerecon --help` must not
     from simplerecon.model.checkpoints import convert_checkpoint
 
-    if not args.out.endswith(".safetensors"):
-        raise UserError(f"{args.out}: the output name must end in .safetensors")
     print(convert_checkpoint(args.checkpoint, args.out))
     return 0
 
 
 def run_info(args: argparse.Namespace) -> int:
+    check_weights_arg(args.file)  # before torch loads: a wrong path is reported at once
     # lazy: the model package imports torch; `simplerecon --help` must not
     from simplerecon.model.checkpoints import describe_checkpoint
 

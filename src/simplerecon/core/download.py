@@ -13,7 +13,8 @@
   its confirmation form or link followed, with the cookies Drive set;
 * a progress bar (tqdm) is drawn on stderr when it is a terminal.
 
-:func:`user_cache_dir` is ``$XDG_CACHE_HOME/simplerecon`` (default ``~/.cache/simplerecon``).
+:func:`user_cache_dir` (defined in :mod:`simplerecon.core.paths`, kept importable from here) is
+``$XDG_CACHE_HOME/simplerecon`` (default ``~/.cache/simplerecon``).
 Nothing here knows about models: :mod:`simplerecon.model.registry` holds the known weights.
 """
 
@@ -41,6 +42,7 @@ from tqdm import tqdm
 
 from simplerecon.core.errors import SimpleReconError
 from simplerecon.core.io import atomic_write_json, file_mode
+from simplerecon.core.paths import user_cache_dir
 
 try:
     import fcntl
@@ -64,12 +66,6 @@ _DRIVE_HOSTS = ("drive.google.com", "drive.usercontent.google.com", "docs.google
 
 class DownloadError(SimpleReconError, OSError):
     """A download that failed: the message names the URL, what went wrong and what is left on disk."""
-
-
-def user_cache_dir(*parts: str) -> Path:
-    """``$XDG_CACHE_HOME/simplerecon/<parts>`` (``~/.cache/simplerecon/...`` when the variable is unset)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base, "simplerecon", *parts)
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = CHUNK) -> str:

@@ -26,6 +26,8 @@ import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
 
+from simplerecon.core.paths import user_cache_dir
+
 __all__ = [
     "compiler",
     "kernel_files",
@@ -48,8 +50,7 @@ def kernels_enabled() -> bool:
 def _cache_dir() -> str:
     d = os.environ.get("SIMPLERECON_KERNEL_DIR")
     if not d:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        d = os.path.join(base, "simplerecon", "kernels")
+        d = str(user_cache_dir("kernels"))  # the package's one cache root (XDG_CACHE_HOME honoured)
     try:
         os.makedirs(d, exist_ok=True)
         if not os.access(d, os.W_OK):

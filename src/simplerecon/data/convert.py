@@ -55,7 +55,9 @@ def _write_scannet(scan: Scan, out: Path, progress: bool) -> Path:
     d = out / scan.name
     sd = d / "sensor_data"
     n_depth = 0
-    for i, f in enumerate(tqdm(scan.frames, desc=f"convert {scan.name}", disable=None if progress else True)):
+    for i, f in enumerate(
+        tqdm(scan.frames, desc=f"convert {scan.name}", unit="frame", disable=None if progress else True)
+    ):
         color, depth = _frame_data(f)
         write_image(sd / f"frame-{i:06d}.color.jpg", color)
         write_matrix(sd / f"frame-{i:06d}.pose.txt", f.world_T_cam)
@@ -79,7 +81,9 @@ def _write_scannet(scan: Scan, out: Path, progress: bool) -> Path:
 def _write_generic(scan: Scan, out: Path, progress: bool) -> Path:
     d = out / scan.name
     same = _same_cameras(scan)
-    for i, f in enumerate(tqdm(scan.frames, desc=f"convert {scan.name}", disable=None if progress else True)):
+    for i, f in enumerate(
+        tqdm(scan.frames, desc=f"convert {scan.name}", unit="frame", disable=None if progress else True)
+    ):
         stem = f"{i:06d}"
         color, depth = _frame_data(f)
         write_image(d / "images" / f"{stem}.png", color)

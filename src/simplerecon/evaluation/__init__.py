@@ -4,6 +4,8 @@
 * :func:`mesh_metrics` – TransformerFusion mesh protocol; :func:`evaluate_mesh` picks
   ``"transformerfusion" | "doubletake" | "atlas"``.
 * :class:`VisibilityVolume` – DoubleTake-style visibility from GT depth, or TransformerFusion masks.
+* :class:`GTCull` – ``--cull-gt``: the GT surface the scan's cameras saw (from GT mesh renders), for
+  completion / recall against whole-room GT meshes.
 * :func:`atlas_metrics` – ATLAS / NeuralRecon protocol (render, re-fuse, 2 cm downsampling).
 * :func:`gt_point_set` – the GT point set of a GT mesh: its vertices, or surface samples when it is
   too coarse for the threshold (``gt_points="auto" | "vertices" | "surface"``).
@@ -29,6 +31,7 @@ _LAZY = {
     "GT_POINT_MODES": "simplerecon.evaluation.protocols",
     "gt_point_set": "simplerecon.evaluation.points",
     "VisibilityVolume": "simplerecon.evaluation.visibility",
+    "GTCull": "simplerecon.evaluation.visibility",
     "crop_to_observed": "simplerecon.evaluation.visibility",
     "atlas_metrics": "simplerecon.evaluation.atlas",
     "MeshRaycaster": "simplerecon.evaluation.raycast",

@@ -37,6 +37,7 @@ from simplerecon.core.errors import ScanError
 from simplerecon.core.mesh import load_mesh
 from simplerecon.evaluation.points import empty_prediction_metrics, gt_point_set, point_metrics
 from simplerecon.evaluation.raycast import MeshRaycaster
+from simplerecon.evaluation.visibility import GTCull, apply_gt_cull
 from simplerecon.fusion.fuser import TSDFFuser
 
 log = logging.getLogger(__name__)
@@ -126,6 +127,7 @@ def atlas_metrics(
     frame_stride: int = 1,
     gt_points: str = "auto",
     seed: int = 0,
+    gt_cull: GTCull | None = None,
 ) -> dict[str, Any]:
     """ATLAS-protocol metrics (module docstring) of a predicted mesh against a GT mesh.
 
@@ -140,10 +142,13 @@ def atlas_metrics(
         frame_stride: use every n-th camera (1 = all, the protocol).
         gt_points: ``"auto"`` | ``"vertices"`` | ``"surface"``: the GT point set before downsampling
             (:func:`~simplerecon.evaluation.points.gt_point_set`; ``seed`` seeds its samples).
+        gt_cull: None (the full GT), or measure ``comp`` / ``recall`` on the GT points the scan's
+            cameras saw (culled before downsampling; :class:`~simplerecon.evaluation.visibility.GTCull`).
 
     Returns:
         dict ``acc``, ``comp``, ``chamfer`` (m, unclamped), ``precision``, ``recall``, ``fscore``,
-        ``pred_points``, ``gt_points``.
+        ``pred_points``, ``gt_points`` (and, when GT points were scored, ``gt_culled`` and
+        ``gt_kept_fraction``).
     """
     gt_mesh = load_mesh(gt, what="GT mesh")
     if len(gt_mesh.vertices) == 0:
@@ -163,7 +168,10 @@ def atlas_metrics(
         return {**out, "pred_points": what, "gt_points": "not used"}
     gt_name = gt if not hasattr(gt, "vertices") else "GT mesh"
     gt_raw, gt_desc = gt_point_set(gt_mesh, gt_points, threshold, seed, name=str(gt_name))
+    gt_seen, gt_desc, culled = apply_gt_cull(gt_cull, gt_raw, gt_desc, gt_mesh, seed)
     gt_pts = voxel_downsample(gt_raw, downsample)
-    out = point_metrics(pred_pts, gt_pts, None, threshold=threshold, clamp=None)
+    gt_seen = gt_pts if gt_cull is None else voxel_downsample(gt_seen, downsample)
+    out = point_metrics(pred_pts, gt_pts, None, threshold=threshold, clamp=None, gt_complete=gt_seen)
     pred_desc = f"{len(pred_pts):,} points: the re-fused mesh's vertices, {downsample:g} m voxel-downsampled"
-    return {**out, "pred_points": pred_desc, "gt_points": f"{gt_desc}, {downsample:g} m voxel-downsampled"}
+    gt_desc = f"{gt_desc}, {downsample:g} m voxel-downsampled"
+    return {**out, "pred_points": pred_desc, "gt_points": gt_desc, **culled}

@@ -24,6 +24,13 @@ Besides the metrics, a result holds ``pred_points`` and ``gt_points``: what was 
 (e.g. ``"12,345 points of a point cloud (no faces): points used directly instead of surface
 samples"``, ``"vertices"``); they are also logged when they depart from the protocol.
 
+Optional GT culling (``gt_cull``, ``--cull-gt``; off by default, the published protocols do not
+cull): for GT meshes of whole rooms (synthetic, Replica) the GT point set is cut to what the scan's
+cameras saw (:class:`~simplerecon.evaluation.visibility.GTCull`, from GT mesh renders, no GT depth)
+for ``comp`` / ``recall``, under every protocol; ``acc`` / ``precision`` are the protocol's own
+(against the full GT: a predicted wall no camera saw is still right where the GT has one).
+Results then say ``gt_culled`` and ``gt_kept_fraction`` (fraction of the GT surface kept).
+
 DoubleTake variant (``protocol="doubletake"``): the same with a visibility volume built from the
 scan (see :mod:`simplerecon.evaluation.visibility`) and points kept where visibility > 0.5.
 ATLAS protocol (``protocol="atlas"``): see :mod:`simplerecon.evaluation.atlas`.
@@ -48,7 +55,7 @@ from simplerecon.evaluation.points import (  # noqa: F401  (nn_distances, point_
     point_metrics,
 )
 from simplerecon.evaluation.protocols import PROTOCOLS
-from simplerecon.evaluation.visibility import VisibilityVolume
+from simplerecon.evaluation.visibility import GTCull, VisibilityVolume, apply_gt_cull
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +129,7 @@ def mesh_metrics(
     visibility_threshold: float = TF_VISIBILITY_THRESHOLD,
     clamp: float | None = 1.0,
     gt_points: str = "auto",
+    gt_cull: GTCull | None = None,
 ) -> dict[str, Any]:
     """TransformerFusion mesh metrics of a predicted mesh against a GT mesh (module docstring).
 
@@ -142,10 +150,13 @@ def mesh_metrics(
         gt_points: the GT point set: ``"vertices"`` (the protocol exactly), ``"surface"`` (uniform
             samples at about threshold / 3 spacing) or ``"auto"`` (vertices unless the GT mesh is too
             coarse for ``threshold``; see :func:`~simplerecon.evaluation.points.gt_point_set`).
+        gt_cull: None (the full GT), or keep the GT points the scan's cameras saw
+            (:class:`~simplerecon.evaluation.visibility.GTCull`).
 
     Returns:
         dict ``acc``, ``comp``, ``chamfer`` (metres), ``precision``, ``recall``, ``fscore`` (0-1),
-        then ``pred_points`` and ``gt_points``: what was scored, in words.
+        then ``pred_points`` and ``gt_points``: what was scored, in words, ``gt_culled`` and
+        ``gt_kept_fraction`` (fraction of the GT surface kept; None for an empty prediction).
     """
     if gt_points not in GT_POINT_MODES:
         raise UserError(f"unknown gt_points {gt_points!r}; use one of {', '.join(GT_POINT_MODES)}")
@@ -156,9 +167,10 @@ def mesh_metrics(
     pts, pred_desc = prediction_points(pred, n_points, seed)
     if len(pts) == 0:
         out: dict[str, Any] = empty_prediction_metrics(1.0 if clamp is None else clamp)
-        return {**out, "pred_points": pred_desc, "gt_points": "not used (empty prediction)"}
+        return {**out, "pred_points": pred_desc, "gt_points": "not used (empty prediction)", **_unused_cull(gt_cull)}
     gt_name = gt if not hasattr(gt, "vertices") else "GT mesh"
     gt_pts, gt_desc = gt_point_set(gt_mesh, gt_points, threshold, seed, name=str(gt_name))
+    gt_seen, gt_desc, culled = apply_gt_cull(gt_cull, gt_pts, gt_desc, gt_mesh, seed)
     keep = None
     vol = _visibility_of(visibility)
     if vol is not None:
@@ -166,8 +178,13 @@ def mesh_metrics(
         if not keep.any():
             log.warning("no predicted point is inside the visible volume: keeping all points")
             keep = None
-    out = point_metrics(pts, gt_pts, keep, threshold=threshold, clamp=clamp)
-    return {**out, "pred_points": pred_desc, "gt_points": gt_desc}
+    out = point_metrics(pts, gt_pts, keep, threshold=threshold, clamp=clamp, gt_complete=gt_seen)
+    return {**out, "pred_points": pred_desc, "gt_points": gt_desc, **culled}
+
+
+def _unused_cull(gt_cull: GTCull | None) -> dict[str, Any]:
+    """The cull keys of a result that scored no GT point (an empty prediction): nothing was measured."""
+    return {"gt_culled": gt_cull is not None, "gt_kept_fraction": None if gt_cull is not None else 1.0}
 
 
 def evaluate_mesh(
@@ -181,6 +198,7 @@ def evaluate_mesh(
     seed: int = 0,
     frame_stride: int = 1,
     gt_points: str = "auto",
+    gt_cull: GTCull | None = None,
 ) -> dict[str, Any]:
     """Mesh metrics under a named protocol.
 
@@ -194,7 +212,10 @@ def evaluate_mesh(
 
     ``frame_stride`` thins the cameras used to build visibility / re-fuse (1 = all, the protocol).
     ``gt_points``: ``"auto"`` | ``"vertices"`` | ``"surface"``, as in :func:`mesh_metrics` (for every
-    protocol). The result holds the metrics, ``pred_points`` and ``gt_points``.
+    protocol). ``gt_cull``: keep only the GT surface the scan's cameras saw
+    (:meth:`GTCull.from_scan <simplerecon.evaluation.visibility.GTCull.from_scan>`; None: the full GT,
+    as published). The result holds the metrics, ``pred_points``, ``gt_points``, ``gt_culled`` and
+    ``gt_kept_fraction``.
     """
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
@@ -203,9 +224,17 @@ def evaluate_mesh(
     if protocol == "atlas":
         if scan is None:
             raise ScanError("the atlas protocol needs the scan (GT cameras): pass scan")
-        return atlas_metrics(
-            pred, gt, scan, threshold=threshold, frame_stride=frame_stride, gt_points=gt_points, seed=seed
+        out = atlas_metrics(
+            pred,
+            gt,
+            scan,
+            threshold=threshold,
+            frame_stride=frame_stride,
+            gt_points=gt_points,
+            seed=seed,
+            gt_cull=gt_cull,
         )
+        return {**_unused_cull(gt_cull), **out}  # an empty prediction's result has no cull keys of its own
     vol = _visibility_of(visibility)
     if vol is None and scan is not None:
         vol = VisibilityVolume.from_scan(scan, gt_mesh=gt, frame_stride=frame_stride)
@@ -214,8 +243,10 @@ def evaluate_mesh(
             raise ScanError("the doubletake protocol needs a visibility volume or the scan to build one")
         # DoubleTake: visible if sampled visibility > 0.5.
         dt = np.nextafter(DT_VISIBILITY_THRESHOLD, 1)
-        return mesh_metrics(pred, gt, vol, n_points, threshold, seed, visibility_threshold=dt, gt_points=gt_points)
-    return mesh_metrics(pred, gt, vol, n_points, threshold, seed, gt_points=gt_points)
+        return mesh_metrics(
+            pred, gt, vol, n_points, threshold, seed, visibility_threshold=dt, gt_points=gt_points, gt_cull=gt_cull
+        )
+    return mesh_metrics(pred, gt, vol, n_points, threshold, seed, gt_points=gt_points, gt_cull=gt_cull)
 
 
 def average_meshes(per_scene: dict[str, dict[str, float]]) -> dict[str, float]:

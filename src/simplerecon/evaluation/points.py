@@ -94,6 +94,7 @@ def point_metrics(
     pred_keep: np.ndarray | None = None,
     threshold: float = 0.05,
     clamp: float | None = 1.0,
+    gt_complete: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Accuracy / completion / chamfer (m) and precision / recall / F between two point sets.
 
@@ -104,10 +105,14 @@ def point_metrics(
             (e.g. the visible ones). ``comp`` / ``recall`` always use all predicted points.
         threshold: distance (m) under which a point is matched (strictly less).
         clamp: distances are clamped at this (m); None = no clamp.
+        gt_complete: optional GT points (m) that ``comp`` / ``recall`` are measured on instead of
+            ``gt_m3`` (the GT culled to what the cameras saw); ``acc`` / ``precision`` still measure
+            against all of ``gt_m3``, since predicted surface on unseen GT is still right.
     """
     pred = np.asarray(pred_n3, dtype=np.float64).reshape(-1, 3)
     gt = np.asarray(gt_m3, dtype=np.float64).reshape(-1, 3)
-    if len(gt) == 0:
+    gt_c = gt if gt_complete is None else np.asarray(gt_complete, dtype=np.float64).reshape(-1, 3)
+    if len(gt) == 0 or len(gt_c) == 0:
         raise UserError("GT point set is empty")
     if len(pred) == 0:
         return empty_prediction_metrics(1.0 if clamp is None else clamp)
@@ -115,7 +120,7 @@ def point_metrics(
     if len(acc_pts) == 0:
         acc_pts = pred
     d_pred = nn_distances(acc_pts, gt, clamp)
-    d_gt = nn_distances(gt, pred, clamp)
+    d_gt = nn_distances(gt_c, pred, clamp)
     acc = float(d_pred.mean())
     comp = float(d_gt.mean())
     prec = float(np.mean(d_pred < threshold))

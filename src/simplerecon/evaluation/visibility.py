@@ -16,6 +16,11 @@ Sources:
   completion / recall only count surface the capture saw.
 * :meth:`VisibilityVolume.from_transformerfusion` reads TransformerFusion's
   ``occlusion_mask.npy`` + ``world2grid.txt`` (visibility = 1 - occlusion, grid axes x, y, z).
+* :class:`GTCull` (``--cull-gt``) keeps the GT *points* that the scan's cameras saw (for completion
+  and recall), from the GT
+  mesh alone (no GT depth): the mesh is ray-cast into the cameras at a reduced resolution and a
+  point is kept if some camera has it in the image, no further than ``max_depth`` (the fusion
+  depth) and not hidden behind the rendered surface by more than a tolerance.
 
 Poses are ``world_T_cam`` (camera -> world), OpenCV axes, metres.
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,10 +38,33 @@ import torch
 from simplerecon.core.errors import ScanError, UserError
 from simplerecon.core.geometry import invert_pose, scale_intrinsics
 from simplerecon.core.io import atomic_path
-from simplerecon.core.mesh import crop_to_observed, load_mesh, observed_vertex_mask  # noqa: F401  (re-exported here)
+from simplerecon.core.mesh import (  # noqa: F401  (crop_to_observed, observed_vertex_mask re-exported here)
+    crop_to_observed,
+    load_mesh,
+    observed_vertex_mask,
+    sample_surface,
+)
 from simplerecon.evaluation.raycast import MeshRaycaster
+from simplerecon.fusion.config import FusionConfig
 
-__all__ = ["VisibilityVolume", "observed_vertex_mask", "crop_to_observed"]
+__all__ = [
+    "VisibilityVolume",
+    "GTCull",
+    "apply_gt_cull",
+    "camera_visible_mask",
+    "view_cameras",
+    "observed_vertex_mask",
+    "crop_to_observed",
+]
+
+#: GT culling: a point is hidden when it is this far (m) behind the rendered GT surface ...
+CULL_TOLERANCE = 0.05
+#: ... in renders this wide (pixels; DoubleTake renders at 256 x 192) ...
+CULL_WIDTH = 256
+#: ... of at most this many of the scan's frames (evenly spaced: a scan's neighbouring frames see the same).
+CULL_MAX_FRAMES = 200
+#: Area-weighted GT surface samples on which the kept fraction of the GT surface is measured.
+CULL_PROBE_POINTS = 50_000
 
 
 @dataclass
@@ -312,3 +341,143 @@ def _depth_bounds(depths, Ks, poses) -> tuple[np.ndarray, np.ndarray]:
         lo = np.minimum(lo, pw.min(0))
         hi = np.maximum(hi, pw.max(0))
     return lo, hi
+
+
+# ---------------------------------------------------------------------- GT culling (--cull-gt)
+#: A camera for culling: (K_33 at ``size`` in pixels, world_T_cam 4x4 in metres, size = (width, height)).
+Camera = tuple[np.ndarray, np.ndarray, tuple[int, int]]
+
+
+def view_cameras(
+    scan, frame_stride: int = 1, width: int = CULL_WIDTH, max_frames: int = CULL_MAX_FRAMES
+) -> list[Camera]:
+    """The scan's colour cameras (the ones the prediction was fused from), thinned, at a reduced resolution.
+
+    Every ``frame_stride``-th frame, then at most ``max_frames`` of those evenly spaced; frames with
+    a non-finite (lost-tracking) pose are dropped; intrinsics are scaled to ``width`` pixels wide
+    (never up) with the frame's aspect ratio.
+    """
+    frames = [f for f in list(scan.frames)[:: max(1, int(frame_stride))] if np.isfinite(f.world_T_cam).all()]
+    if len(frames) > max_frames:
+        frames = [frames[i] for i in np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))]
+    cams: list[Camera] = []
+    for f in frames:
+        w0, h0 = (int(x) for x in f.K_size)
+        w = min(int(width), w0)
+        size = (w, max(1, round(h0 * w / w0)))
+        cams.append((np.asarray(f.K_at(size), dtype=np.float64)[:3, :3], np.asarray(f.world_T_cam, np.float64), size))
+    return cams
+
+
+def _max3x3(d: np.ndarray) -> np.ndarray:
+    """Largest value of each pixel's 3x3 neighbourhood (edge pixels: of the neighbours inside)."""
+    p = np.pad(d, 1, mode="edge")
+    H, W = d.shape
+    return np.max([p[i : i + H, j : j + W] for i in range(3) for j in range(3)], axis=0)
+
+
+def camera_visible_mask(
+    points_n3: np.ndarray, mesh, cameras: Sequence[Camera], max_depth: float, tol: float = CULL_TOLERANCE
+) -> np.ndarray:
+    """Which world points [N, 3] (m) some camera saw, judged from ``mesh`` alone: bool [N].
+
+    ``mesh`` (a Trimesh, the occluder: the GT mesh itself) is ray-cast into each camera. A point
+    at camera depth z is seen if z > 0, its pixel floor(K X / z) is in the image, z <= ``max_depth``
+    (m) and z <= D + ``tol`` (m), with D the largest rendered depth of that pixel and its 8
+    neighbours; a ray that misses the mesh hides nothing. The 3x3 maximum keeps a surface seen at
+    a grazing angle, whose depth changes by more than ``tol`` across one low-resolution pixel,
+    from hiding itself; it lets a point peek one pixel past an occluder's edge.
+    """
+    X = np.asarray(points_n3, dtype=np.float64).reshape(-1, 3)
+    seen = np.zeros(len(X), dtype=bool)
+    caster = MeshRaycaster(mesh)
+    for K, T, (W, H) in cameras:
+        todo = np.flatnonzero(~seen)
+        if len(todo) == 0:
+            break
+        D = caster.render_depth(K, T, (W, H))
+        D = _max3x3(np.where(np.isfinite(D), D, np.inf)).reshape(-1)
+        cam_T_world = invert_pose(np.asarray(T, dtype=np.float64))
+        cam = X[todo] @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+        z = cam[:, 2]
+        front = (z > 1e-6) & (z <= max_depth)
+        zs = np.where(front, z, 1.0)
+        u = np.floor((K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / zs + K[0, 2])
+        v = np.floor(K[1, 1] * cam[:, 1] / zs + K[1, 2])
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        pix = (np.clip(v, 0, H - 1) * W + np.clip(u, 0, W - 1)).astype(np.int64)
+        seen[todo[inside & (z <= D[pix] + tol)]] = True
+    return seen
+
+
+@dataclass(frozen=True)
+class GTCull:
+    """Cull the GT point set to what the scan's cameras saw (``--cull-gt``; off in the published protocols).
+
+    Synthetic and Replica-style GT meshes are whole rooms; a capture sees part of one, and recall
+    would count every unseen wall as missed. ScanNet GT meshes need no cull: they are fused from the
+    scan itself.
+
+    Attributes:
+        cameras: :data:`Camera` tuples (:func:`view_cameras`).
+        max_depth: a point farther than this (m) from a camera is not seen by it (the fusion depth).
+        tol: how far (m) behind the rendered GT surface a point still counts as seen.
+    """
+
+    cameras: tuple[Camera, ...]
+    max_depth: float = FusionConfig.max_depth
+    tol: float = CULL_TOLERANCE
+
+    @classmethod
+    def from_scan(
+        cls, scan, max_depth: float = FusionConfig.max_depth, frame_stride: int = 1, tol: float = CULL_TOLERANCE
+    ) -> GTCull:
+        """The cull for ``scan``'s cameras (:func:`view_cameras`; ``frame_stride`` thins them first).
+
+        Needs only poses and intrinsics, no GT depth. ``max_depth``: the fusion depth (m).
+        """
+        if not (np.isfinite(max_depth) and max_depth > 0):
+            raise UserError(f"cull max depth must be a positive number of metres, got {max_depth!r}")
+        cams = view_cameras(scan, frame_stride)
+        if not cams:
+            raise ScanError(f"{scan.root}: scan {scan.name} has no camera with a valid pose to cull the GT mesh to")
+        return cls(tuple(cams), float(max_depth), float(tol))
+
+    def apply(self, gt_pts: np.ndarray, gt_mesh, seed: int = 0) -> tuple[np.ndarray, float, str]:
+        """The kept GT points [K, 3], the fraction (0-1) of the GT surface kept, and what was done, in words.
+
+        The fraction is measured on :data:`CULL_PROBE_POINTS` area-weighted samples of ``gt_mesh``
+        (the GT points may be vertices, whose density varies); without faces, on the points.
+        Raises ScanError if nothing is in view (the scan and the GT mesh are not in one frame).
+        """
+        pts = np.asarray(gt_pts, dtype=np.float64).reshape(-1, 3)
+        v, f = np.asarray(gt_mesh.vertices, dtype=np.float64), np.asarray(gt_mesh.faces, dtype=np.int64)
+        probe = sample_surface(v, f, CULL_PROBE_POINTS, seed=[int(seed), 2]) if len(f) else np.zeros((0, 3))
+        seen = camera_visible_mask(np.concatenate([pts, probe]), gt_mesh, self.cameras, self.max_depth, self.tol)
+        keep, probe_seen = seen[: len(pts)], seen[len(pts) :]
+        if not keep.any():
+            raise ScanError(
+                f"no GT point is in view of the scan's {len(self.cameras)} cameras within {self.max_depth:g} m: "
+                "are the scan's poses and the GT mesh in the same frame?"
+            )
+        frac = float(probe_seen.mean()) if len(probe_seen) else float(keep.mean())
+        how = (
+            f"culled to the cameras' view for comp/recall ({int(keep.sum()):,} of {len(pts):,} kept, "
+            f"{frac:.0%} of the GT surface; {len(self.cameras)} cameras, depth <= {self.max_depth:g} m)"
+        )
+        return pts[keep], frac, how
+
+
+def apply_gt_cull(
+    gt_cull: GTCull | None, gt_pts: np.ndarray, gt_desc: str, gt_mesh, seed: int = 0
+) -> tuple[np.ndarray, str, dict[str, Any]]:
+    """What every mesh protocol does with ``gt_cull``: (the GT points ``comp`` / ``recall`` use, the GT
+    description, result keys); ``acc`` / ``precision`` keep all of ``gt_pts``.
+
+    The keys are ``gt_culled`` (bool) and ``gt_kept_fraction`` (fraction of the GT surface kept, 1.0
+    without a cull).
+    """
+    if gt_cull is None:
+        return gt_pts, gt_desc, {"gt_culled": False, "gt_kept_fraction": 1.0}
+    pts, frac, how = gt_cull.apply(gt_pts, gt_mesh, seed)
+    return pts, f"{gt_desc}, {how}", {"gt_culled": True, "gt_kept_fraction": frac}

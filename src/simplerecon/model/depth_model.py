@@ -72,6 +72,13 @@ def normalize_images(images_bchw_01: torch.Tensor) -> torch.Tensor:
     return (images_bchw_01.float() - mean) / std
 
 
+def denormalize_images(images_bchw: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`normalize_images`: ImageNet-normalised images back to RGB in [0, 1] (float32)."""
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=images_bchw.device).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=images_bchw.device).view(3, 1, 1)
+    return (images_bchw.float() * std + mean).clamp(0, 1)
+
+
 def prepare_image(image: ImageLike, size: tuple[int, int], device: str | torch.device | None = None) -> torch.Tensor:
     """Any RGB image -> ImageNet-normalised float32 [3, h, w] at ``size`` = (w, h).
 

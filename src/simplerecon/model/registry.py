@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from simplerecon.core.download import drive_download_url, user_cache_dir
+from simplerecon.core.download import drive_download_url
 from simplerecon.core.errors import CheckpointError
 from simplerecon.core.io import atomic_write_json
+from simplerecon.core.paths import user_cache_dir
 
 __all__ = [
     "REGISTRY",

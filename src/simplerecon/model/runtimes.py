@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from simplerecon.core.download import user_cache_dir
 from simplerecon.core.errors import UserError
+from simplerecon.core.paths import user_cache_dir
 from simplerecon.model.depth_model import DepthModel, DepthPrediction, ImageLike, MatchingFeatureCache
 from simplerecon.model.export import INPUT_NAMES, META_CONFIG, META_OUTPUTS, META_PRECISION, OPSET, export_onnx
 from simplerecon.model.export import load_program as _load_program

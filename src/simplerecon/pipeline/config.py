@@ -80,6 +80,8 @@ class ReconstructConfig:
         evaluate: write ``scores.json`` when GT depth or a GT mesh exists.
         mesh_eval_points: points sampled on the predicted mesh for the mesh metrics.
         mesh_protocol: one of :data:`~simplerecon.evaluation.protocols.PROTOCOLS`.
+        cull_gt: score completion / recall on the GT surface the scan's cameras saw within the fusion's
+            ``max_depth`` only (whole-room synthetic / Replica GT meshes; off: the published protocols).
         progress: show a progress bar (only when stderr is a terminal).
         resume: reuse depth ``.npz`` files already in ``<out>/depth``.
         keep_predictions: keep the depth maps in memory (``result.predictions``) for reports.
@@ -111,6 +113,7 @@ class ReconstructConfig:
     evaluate: bool = True
     mesh_eval_points: int = 200_000
     mesh_protocol: str = "transformerfusion"
+    cull_gt: bool = False
     progress: bool = True
     resume: bool = True
     keep_predictions: bool = False
@@ -281,3 +284,9 @@ class DemoConfig:
     seed: int = 0
     max_depth: float = 5.0
     mesh_eval_points: int = 100_000
+
+    def validate(self) -> DemoConfig:
+        """Raise :class:`UserError` naming the first bad value; returns self."""
+        if self.frames < 3:
+            raise UserError(f"--frames must be >= 3, got {self.frames}")
+        return self

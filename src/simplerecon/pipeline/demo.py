@@ -1,8 +1,9 @@
 """The built-in demo: a synthetic room -> shipped model -> depth, mesh, scores -> ``report.html``.
 
 The synthetic scan (:func:`simplerecon.data.synthetic.generate_scan`) is rendered once and
-cached (``$SIMPLERECON_CACHE``, else ``~/.cache/simplerecon``, else ``<out>/cache`` when the home
-cache cannot be written). The reconstruction is a :class:`~simplerecon.pipeline.reconstruct.Reconstructor` run
+cached (``$SIMPLERECON_CACHE``, else the package cache ``$XDG_CACHE_HOME/simplerecon`` =
+``~/.cache/simplerecon`` by default, else ``<out>/cache`` when that cannot be written). The
+reconstruction is a :class:`~simplerecon.pipeline.reconstruct.Reconstructor` run
 into ``<out>/recon``; ``<out>/report.html`` is the report every reconstruction writes
 (:func:`simplerecon.pipeline.report.write_report`), titled for the demo, with the model named.
 """
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from simplerecon.core.errors import UserError
+from simplerecon.core.paths import user_cache_dir
 from simplerecon.data.formats import detect_format, load_scan
 from simplerecon.data.synthetic import generate_scan
 from simplerecon.fusion.config import FusionConfig
@@ -44,7 +46,7 @@ def cache_root(out_dir: Path | None = None) -> Path:
     cands = []
     if os.environ.get("SIMPLERECON_CACHE"):
         cands.append(Path(os.environ["SIMPLERECON_CACHE"]))
-    cands.append(Path.home() / ".cache" / "simplerecon")
+    cands.append(user_cache_dir())  # the package's one cache root (XDG_CACHE_HOME honoured, as for weights)
     if out_dir is not None:
         cands.append(Path(out_dir) / "cache")
     for c in cands:
@@ -97,14 +99,18 @@ def run_demo(
     progress: bool = True,
     exports: tuple[str, ...] = ("glb",),
 ) -> dict[str, Any]:
-    """Run the demo; returns ``{"report": Path, "result": ReconstructResult, "scan": Path, "time": s}``."""
+    """Run the demo; returns ``{"report": Path, "result": ReconstructResult, "scan": Path, "time": s,
+    "times": {"model": s, "scene": s, "reconstruct": s, "report": s}}`` (``reconstruct`` is the report's
+    total time; ``scene`` renders the room, cached after the first run)."""
     t0 = time.perf_counter()
-    if n_frames < 3:
-        raise UserError(f"--frames must be >= 3, got {n_frames}")
+    DemoConfig(frames=n_frames, size=size).validate()
+    times: dict[str, float] = {}
     with output_folder(out_dir) as out:
         model = load_pipeline_model(weights, device)
+        times["model"] = time.perf_counter() - t0
         scan_dir = demo_scan(n_frames, size, cache=cache_root(out))
         scan = load_scan(scan_dir)
+        times["scene"] = time.perf_counter() - t0 - times["model"]
         config = ReconstructConfig(
             fusion=FusionConfig(max_depth=DEMO_MAX_DEPTH),
             device=device,
@@ -116,6 +122,8 @@ def run_demo(
             report=False,  # the demo's report is written below, with the model named
         )
         res = Reconstructor(model, config).run(scan, out / "recon")
+        times["reconstruct"] = res.total_time
+        t_report = time.perf_counter()
         report = write_report(
             scan,
             res,
@@ -125,4 +133,5 @@ def run_demo(
             f"{model.image_size[0]}x{model.image_size[1]}; weights: "
             f"{weights or 'shipped default'}.",
         )
-    return {"report": report, "result": res, "scan": scan_dir, "time": time.perf_counter() - t0}
+        times["report"] = time.perf_counter() - t_report
+    return {"report": report, "result": res, "scan": scan_dir, "time": time.perf_counter() - t0, "times": times}

@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from simplerecon.core.errors import SimpleReconError, UserError
 from simplerecon.core.io import atomic_write_bytes
+from simplerecon.core.paths import scan_arg_paths
 from simplerecon.core.tables import format_table
 from simplerecon.data.formats import detect_format, list_scans, load_scan
 from simplerecon.evaluation import average_meshes, average_scenes
@@ -71,28 +72,17 @@ def expand_scan_args(args: Sequence[str]) -> list[Path]:
     """Scan folders named by the command line: scan folders, dataset roots, or ``.txt`` lists.
 
     A ``.txt`` file lists one scan folder or dataset root per line (relative paths are relative
-    to the file; ``#`` comments allowed). Duplicates are removed, order kept.
+    to the file; ``#`` comments allowed). Duplicates are removed, order kept. The paths are checked
+    by :func:`simplerecon.core.paths.scan_arg_paths` (the command line runs it before importing torch).
     """
     out: list[Path] = []
-    for a in args:
-        p = Path(a)
-        if p.is_file() and p.suffix == ".txt":
-            lines = [ln.split("#", 1)[0].strip() for ln in p.read_text().splitlines()]
-            sub = [str(q if Path(q).is_absolute() else p.parent / q) for q in lines if q]
-            if not sub:
-                raise UserError(f"{p}: scan list is empty")
-            out += expand_scan_args(sub)
-            continue
-        if not p.exists():
-            raise UserError(f"{p}: scan folder not found")
-        if not p.is_dir():
-            raise UserError(f"{p}: not a scan folder, dataset root or .txt list of scans")
+    for p in scan_arg_paths(args):
         if detect_format(p):
             out.append(p)
             continue
         found = list_scans(p)
         if not found:
-            # Let load_scan give its detailed "unknown layout" message.
+            # Let load_scan give its detailed message (an empty folder, an unknown layout).
             out.append(p)
         out += found
     seen: set[Path] = set()

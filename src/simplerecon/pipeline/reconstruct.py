@@ -49,7 +49,7 @@ from simplerecon.core.tables import format_table  # noqa: F401  (re-exported her
 from simplerecon.data.checks import warn_conventions
 from simplerecon.data.scan import Scan
 from simplerecon.data.tuples import FrameTuple, make_tuples, read_tuples
-from simplerecon.evaluation import average_frames, depth_metrics, evaluate_mesh
+from simplerecon.evaluation import GTCull, average_frames, depth_metrics, evaluate_mesh
 from simplerecon.fusion import fuse_point_cloud, save_mesh_ply, save_point_cloud_ply
 from simplerecon.fusion.consistency import DepthView, NeighbourSchedule
 from simplerecon.fusion.meshing import save_mesh
@@ -239,6 +239,14 @@ class ReconstructResult:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("predictions", "scores")}
         d["latency"] = latency_stats(self.depth_times, self.fusion_times)
         return jsonable(d)
+
+
+#: What the columns of :meth:`ReconstructResult.summary_row` mean (printed under the table).
+SUMMARY_LEGEND = (
+    "depth_fps: keyframes per second of network time; fuse_ms: TSDF time per keyframe; abs_diff: mean "
+    "|pred - gt| (m); abs_rel: mean |pred - gt| / gt; a5 / a25: % of pixels within 5 % / 25 % of GT; "
+    "chamfer: mesh chamfer distance (m); fscore: mesh F-score at 5 cm"
+)
 
 
 @dataclass
@@ -485,7 +493,8 @@ class Reconstructor:
         if cfg.video and run.video_frames:
             res.video_path = write_video(run.video_frames, out / "depth.mp4", fps=10)
         if cfg.evaluate and (run.depth_scores or run.scan.gt_mesh_path is not None):
-            res.scores = _scores(run.scan, mesh, run.depth_scores, cfg.mesh_eval_points, cfg.mesh_protocol)
+            cull_depth = cfg.fusion.max_depth if cfg.cull_gt else None  # the GT seen within the fusion depth
+            res.scores = _scores(run.scan, mesh, run.depth_scores, cfg.mesh_eval_points, cfg.mesh_protocol, cull_depth)
             atomic_write_json(out / "scores.json", res.scores)
         res.total_time = time.perf_counter() - t_start
         if cfg.report:
@@ -506,7 +515,7 @@ def reconstruct_scan(
     ``settings`` change single fields of ``config`` (default :class:`ReconstructConfig`), with the
     fusion ones flat: ``tuples=``, ``device=``, ``fuser=`` ("torch" | "open3d"), ``voxel_size=``,
     ``max_depth=`` and ``trunc_voxels=`` (metres / voxels), ``color=``, ``points=``, ``video=``,
-    ``evaluate=``, ``mesh_eval_points=``, ``mesh_protocol=``, ``progress=``, ``resume=``,
+    ``evaluate=``, ``mesh_eval_points=``, ``mesh_protocol=``, ``cull_gt=``, ``progress=``, ``resume=``,
     ``keep_predictions=``, ``depth_source=`` ("model" | "gt"), ``flip_average=``.
     """
     try:
@@ -531,8 +540,14 @@ def _write_points(predictions: dict[str, dict[str, Any]], path: Path, max_depth:
 
 
 def _scores(
-    scan: Scan, mesh, depth_scores: dict[str, dict[str, float]], n_points: int, protocol: str = "transformerfusion"
+    scan: Scan,
+    mesh,
+    depth_scores: dict[str, dict[str, float]],
+    n_points: int,
+    protocol: str = "transformerfusion",
+    cull_max_depth: float | None = None,
 ) -> dict[str, Any]:
+    """Depth and mesh scores; ``cull_max_depth`` (m): cull the GT mesh to the cameras' view (None: full GT)."""
     scores: dict[str, Any] = {"scan": scan.name, "depth": None, "mesh": None}
     if depth_scores:
         scores["depth"] = average_frames(depth_scores.values())
@@ -540,12 +555,14 @@ def _scores(
     if scan.gt_mesh_path is not None and Path(scan.gt_mesh_path).is_file():
         scores["mesh_protocol"] = protocol
         try:
+            cull = None if cull_max_depth is None else GTCull.from_scan(scan, cull_max_depth)
             scores["mesh"] = evaluate_mesh(
                 mesh,
                 scan.gt_mesh_path,
                 protocol=protocol,
                 scan=None if protocol == "transformerfusion" else scan,
                 n_points=n_points,
+                gt_cull=cull,
             )
         except ScanError as e:
             _warn(f"scan {scan.name}: mesh not scored: {e}")

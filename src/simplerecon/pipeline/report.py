@@ -234,8 +234,18 @@ def _metrics_section(rep: HtmlReport, scores: dict[str, Any]) -> None:
         for key in ("pred_points", "gt_points"):
             if scores["mesh"].get(key):
                 rep.text(f"{key.replace('_', ' ')}: {scores['mesh'][key]}")
+        rep.text(_gt_used(scores["mesh"]))
     if not scores.get("depth") and not scores.get("mesh"):
         rep.text("No ground truth (or --no-eval): no scores.")
+
+
+def _gt_used(mesh_scores: dict[str, Any]) -> str:
+    """Which GT the mesh scores used: the full GT mesh, or the part the cameras saw (``--cull-gt``)."""
+    if not mesh_scores.get("gt_culled"):
+        return "GT: full GT mesh."
+    frac = mesh_scores.get("gt_kept_fraction")
+    kept = f" ({100 * frac:.0f} % of the GT surface kept)" if frac is not None else ""
+    return f"GT: GT mesh culled to the cameras' view{kept}, for completion and recall."
 
 
 def _adaptation_section(rep: HtmlReport, adaptation: dict[str, Any] | None) -> None:

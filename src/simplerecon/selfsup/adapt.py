@@ -33,6 +33,7 @@ from simplerecon.model.precision import choose_precision, cpu_has_native_bf16
 from simplerecon.selfsup.config import AdaptConfig
 from simplerecon.selfsup.losses import (
     consistency_loss,
+    depth_from_log,
     identity_error,
     photometric_loss,
     self_supervised_loss,
@@ -220,12 +221,10 @@ def _photo_tensors(views: ScanViews, items: list[_Item], idx: list[int], dev: to
     ref_img = _as_batch(views, refs, dev)
     src_img = _as_batch(views, [f for row in src_ids for f in row], dev).view(len(idx), K, *ref_img.shape[1:])
     Ks = torch.from_numpy(np.stack([[views.K[f] for f in row] for row in src_ids])).float().to(dev)
-    T_ref = np.stack([geometry.invert_pose(views.pose[r]) for r in refs])  # ref cam_T_world
     src_T_ref = np.stack(
         [[geometry.invert_pose(views.pose[f]) @ views.pose[r] for f in row] for r, row in zip(refs, src_ids)]
     )
     ref_K = torch.from_numpy(np.stack([views.K[r] for r in refs])).float().to(dev)
-    del T_ref
     return ref_img, src_img, ref_K, Ks, torch.from_numpy(src_T_ref).float().to(dev), torch.tensor(valid, device=dev)
 
 
@@ -250,13 +249,13 @@ def _step_losses(
     ident = identity_error(ref_img, src_img, valid) if automask else False
     photo = []
     for s in cfg.scales:
-        depth = F.interpolate(torch.exp(log_depths[f"log_depth_s{s}"].float()), size=(H, W), mode="bilinear")
+        depth = F.interpolate(depth_from_log(log_depths[f"log_depth_s{s}"]), size=(H, W), mode="bilinear")
         loss, _ = photometric_loss(
             ref_img, src_img, depth, ref_K, src_K, src_T_ref,
             automask=ident, brightness=cfg.brightness, source_valid_bk=valid,
         )  # fmt: skip
         photo.append(loss)
-    d0 = torch.exp(log_depths["log_depth_s0"].float())
+    d0 = depth_from_log(log_depths["log_depth_s0"])
     terms = {"photometric": torch.stack(photo).mean(), "smoothness": smoothness_loss(d0, ref_img)}
     if cfg.consistency > 0:
         terms["consistency"] = _pair_consistency(d0, idx, items, views, (W, H))

@@ -19,6 +19,7 @@ Conventions: images float RGB in [0, 1] [B, 3, H, W]; depth z-depth in metres [B
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import torch
@@ -37,6 +38,8 @@ __all__ = [
     "smoothness_loss",
     "consistency_loss",
     "self_supervised_loss",
+    "tuple_terms",
+    "depth_from_log",
 ]
 
 #: Monodepth2's mix of structural and absolute error.
@@ -210,6 +213,44 @@ def consistency_loss(
     diff = (torch.log(z.clamp(min=1e-3)) - torch.log(d_b.clamp(min=1e-3))).abs()
     ok = inside & (diff.detach() < max_log_diff)
     return torch.where(ok, diff, torch.zeros_like(diff)).sum() / ok.sum().clamp(min=1)
+
+
+def depth_from_log(log_depth: torch.Tensor, min_depth: float = 1e-2, max_depth: float = 1e3) -> torch.Tensor:
+    """Metres from the network's log depth, clamped first: an early or diverging network's log depth can
+    exceed what ``exp`` holds, and a clamp after ``exp`` would give ``0 · inf`` = NaN gradients."""
+    return torch.exp(log_depth.float().clamp(math.log(min_depth), math.log(max_depth)))
+
+
+def tuple_terms(
+    images_bv3hw: torch.Tensor,
+    K_bv44: torch.Tensor,
+    world_T_cam_bv44: torch.Tensor,
+    depth_b1hw: torch.Tensor,
+    *,
+    brightness: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Photometric and smoothness terms of multi-view tuples (view 0 the reference, views 1.. its sources),
+    as training batches hold them: the sources warped into the reference through ``depth_b1hw`` (metres).
+
+    ``images_bv3hw`` float RGB in [0, 1] with ``K_bv44`` at their resolution (pixels) and camera-to-world
+    ``world_T_cam_bv44``; the depth may be coarser (images and intrinsics are resized to it). Repeated
+    sources (short tuples padded by repetition) are harmless: the loss takes a per-pixel minimum.
+    """
+    B, V, _, H, W = images_bv3hw.shape
+    h, w = depth_b1hw.shape[-2:]
+    with torch.autocast(device_type=depth_b1hw.device.type, enabled=False):
+        imgs = images_bv3hw.float().flatten(0, 1)
+        if (h, w) != (H, W):
+            imgs = F.interpolate(imgs, size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+        imgs = imgs.view(B, V, 3, h, w)
+        K = K_bv44.float().clone()
+        K[:, :, 0] *= w / W  # pixel centres at +0.5: intrinsics scale exactly with the image
+        K[:, :, 1] *= h / H
+        poses = world_T_cam_bv44.float()
+        src_T_ref = torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]
+        depth = depth_b1hw.float()
+        photo, _ = photometric_loss(imgs[:, 0], imgs[:, 1:], depth, K[:, 0], K[:, 1:], src_T_ref, brightness=brightness)
+        return {"photometric": photo, "smoothness": smoothness_loss(depth, imgs[:, 0])}
 
 
 def self_supervised_loss(terms: Mapping[str, torch.Tensor], weights: Mapping[str, float]) -> torch.Tensor:

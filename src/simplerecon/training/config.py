@@ -82,6 +82,9 @@ class DataConfig:
         batch_size: per process (official 16). val_batch_size: per process.
         num_workers: DataLoader workers per process.
         max_val_tuples: cap on validation tuples (spread evenly over the list).
+        selfsup_scans: unlabelled posed captures trained self-supervised (photometric reprojection and
+            smoothness, :mod:`simplerecon.selfsup.losses`; no depth is read): scan folders or folders of
+            scans, mixed into the batches with the labelled tuples of ``train_root`` (or alone without it).
     """
 
     train_root: str = ""
@@ -102,6 +105,7 @@ class DataConfig:
     val_batch_size: int = 4
     num_workers: int = 2
     max_val_tuples: int = 200
+    selfsup_scans: list[str] | None = None
 
 
 @dataclass
@@ -144,6 +148,8 @@ class OptimConfig:
             ``last.ckpt`` is written at that step and, with validation data, it validates once more. A
             re-run resumes with a fresh budget.
         loss_weights: grad / normals / mv weights of the total loss (official 1, 1, 0.2; ``ms`` 1);
+            ``photometric`` / ``smoothness`` weigh the self-supervised terms of ``data.selfsup_scans``
+            tuples (defaults 1 and 1e-3);
             weights not given keep those of ``training.losses.LossWeights``.
         lr_multipliers: LR factor per parameter-name prefix of the depth model (the longest matching
             prefix wins), e.g. ``{"cost_volume_net.convs.ds_conv_0.": 20}``, or per indexed part of one
@@ -258,11 +264,16 @@ class TrainConfig:
             raise ConfigError(f"optim.lr must be positive, got {o.lr}")
         if list(o.lr_steps) != sorted(o.lr_steps):
             raise ConfigError(f"optim.lr_steps must be increasing, got {o.lr_steps}")
-        unknown = set(o.loss_weights) - {"ms", "grad", "normals", "mv"}
+        unknown = set(o.loss_weights) - set(LOSS_WEIGHT_KEYS)
         if unknown:
-            raise ConfigError(f"optim.loss_weights has unknown keys {sorted(unknown)} (use grad, normals, mv)")
+            raise ConfigError(
+                f"optim.loss_weights has unknown keys {sorted(unknown)} (use {', '.join(LOSS_WEIGHT_KEYS)})"
+            )
         check_multipliers(o.lr_multipliers)  # the names are checked against the model when it is built
 
+
+#: the weights ``optim.loss_weights`` may set (supervised terms, then the self-supervised ones)
+LOSS_WEIGHT_KEYS = ("ms", "grad", "normals", "mv", "photometric", "smoothness")
 
 #: section name -> its dataclass
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelSection, "optim": OptimConfig}

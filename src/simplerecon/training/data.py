@@ -185,6 +185,8 @@ class TupleDataset(Dataset):
             sources, drawn uniformly; :meth:`frames_of` then repeats the kept ones.
         sort_sources: order sources by ascending DVMVS pose distance to the reference (official).
         cache: :class:`FrameCache` for resized frames (default: in-memory).
+        labelled: False for scans trained self-supervised (no depth is read: items carry NaN depth and
+            ``labelled`` False; no colour jitter, which would break the photometric match between views).
     """
 
     def __init__(
@@ -199,6 +201,7 @@ class TupleDataset(Dataset):
         few_views_prob: float = DataConfig.few_views_prob,
         sort_sources: bool = True,
         cache: FrameCache | None = None,
+        labelled: bool = True,
     ):
         w, h = int(image_size[0]), int(image_size[1])
         if w % 2 or h % 2:
@@ -224,8 +227,9 @@ class TupleDataset(Dataset):
             if len(idx) < 2:
                 raise ScanError(f"tuple {n} ({scan_name} {ref}) has no source frame")
             self.items.append((scan_name, idx[0], idx[1:]))
+        self.labelled = bool(labelled)
         self._jitter = None
-        if train and color_jitter > 0:
+        if train and color_jitter > 0 and self.labelled:
             self._jitter = T.ColorJitter(color_jitter, color_jitter, color_jitter, min(color_jitter, 0.5))
 
     def __len__(self) -> int:
@@ -282,7 +286,7 @@ class TupleDataset(Dataset):
             if self._jitter is not None:  # on PIL images: several times faster than on tensors
                 rgb = np.asarray(self._jitter(Image.fromarray(rgb)))
             img = torch.from_numpy(np.array(rgb, dtype=np.float32)).permute(2, 0, 1) / 255.0
-            depth = self.cache.depth(f, (dw, dh))
+            depth = self.cache.depth(f, (dw, dh)) if self.labelled else np.full((dh, dw), np.nan, np.float32)
             K = np.eye(4)
             K[:3, :3] = f.K_at((w, h))
             pose = np.asarray(f.world_T_cam, dtype=np.float64)
@@ -309,4 +313,30 @@ class TupleDataset(Dataset):
             "depth_v1hw": torch.from_numpy(np.stack(depths))[:, None].float(),
             "flipped": torch.tensor(flip),
             "index": torch.tensor(i, dtype=torch.int64),
+            "labelled": torch.tensor(self.labelled),
         }
+
+
+class MixedDataset(Dataset):
+    """Several :class:`TupleDataset` s as one (labelled and self-supervised tuples in the same batches);
+    keys may be ``(i, seed)`` as :class:`ResumableSampler` gives them."""
+
+    def __init__(self, parts: Sequence[TupleDataset]):
+        self.parts = [p for p in parts if len(p)]
+        self._starts = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def _locate(self, i: int) -> tuple[TupleDataset, int]:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(np.searchsorted(self._starts, i, side="right")) - 1
+        return self.parts[k], i - int(self._starts[k])
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        if isinstance(key, (tuple, list)):
+            part, j = self._locate(int(key[0]))
+            return part[(j, int(key[1]))]
+        part, j = self._locate(int(key))
+        return part[j]

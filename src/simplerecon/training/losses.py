@@ -52,6 +52,8 @@ class LossWeights:
     grad: float = 1.0
     normals: float = 1.0
     mv: float = 0.2
+    photometric: float = 1.0
+    smoothness: float = 1e-3
 
 
 def valid_depth_mask(depth_b1hw: torch.Tensor) -> torch.Tensor:

@@ -39,8 +39,10 @@ from simplerecon.data.scan import read_depth_raw
 from simplerecon.data.tuples import make_tuples, read_tuples_numbered
 from simplerecon.evaluation import DEPTH_METRIC_KEYS, depth_metrics
 from simplerecon.model import build_model, get_preset
+from simplerecon.model.depth_model import denormalize_images
+from simplerecon.selfsup.losses import depth_from_log, tuple_terms
 from simplerecon.training.config import TrainConfig, config_from_dict
-from simplerecon.training.data import FrameCache, ResumableSampler, TupleDataset
+from simplerecon.training.data import FrameCache, MixedDataset, ResumableSampler, TupleDataset
 from simplerecon.training.init import init_from_lite0_imagenet
 from simplerecon.training.losses import LossWeights, compute_losses
 from simplerecon.training.rates import element_rates, install_element_rates, lr_groups
@@ -62,6 +64,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: the keys of :func:`compute_losses` (zero in a batch of self-supervised tuples only)
+_SUPERVISED_KEYS = (
+    "loss", "ms_loss", "grad_loss", "normals_loss", "mv_loss", "si_loss", "abs_loss", "inv_abs_loss", "log_l1_loss",
+)  # fmt: skip
 
 
 def lr_factor(step: int, lr_steps: list[int], gamma: float) -> float:
@@ -141,6 +148,33 @@ class DepthTrainingModule(pl.LightningModule):
         return self.model(images, batch["K_v44"], batch["world_T_cam_v44"], **kw)
 
     def _losses(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The supervised losses of the labelled tuples plus the self-supervised ones of the rest
+        (``batch["labelled"]`` False: tuples of ``data.selfsup_scans``), each the mean over its tuples."""
+        labelled = batch.get("labelled")
+        if labelled is None or bool(labelled.all()):
+            return self._supervised(batch, out)
+        B = labelled.shape[0]
+        pick = {k: v for k, v in out.items() if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == B}
+        sup = None
+        if bool(labelled.any()):
+            m = labelled.to(batch["depth_v1hw"].device)
+            sup = self._supervised({k: v[m] for k, v in batch.items()}, {k: v[m] for k, v in pick.items()})
+        u = ~labelled.to(batch["images_v3hw"].device)
+        w = self.loss_weights
+        terms = tuple_terms(
+            denormalize_images(batch["images_v3hw"][u]),
+            batch["K_v44"][u],
+            batch["world_T_cam_v44"][u],
+            depth_from_log(out["log_depth_s0"][u]),
+        )
+        selfsup = w.photometric * terms["photometric"] + w.smoothness * terms["smoothness"]
+        zero = selfsup.detach() * 0
+        losses = dict(sup) if sup is not None else dict.fromkeys(_SUPERVISED_KEYS, zero)
+        losses["loss"] = (losses["loss"] if sup is not None else zero) + selfsup
+        losses.update(photometric_loss=terms["photometric"].detach(), smoothness_loss=terms["smoothness"].detach())
+        return losses
+
+    def _supervised(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         depth = batch["depth_v1hw"]
         return compute_losses(
             out,
@@ -420,8 +454,9 @@ def make_callbacks(
 # ---------------------------------------------------------------------- data module
 
 
-def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> dict[str, Any]:
-    """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name."""
+def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto", need_depth: bool = True) -> dict[str, Any]:
+    """Scans under ``root`` (or only ``names``, folder names relative to root), keyed by scan name.
+    ``need_depth=False`` for scans trained self-supervised."""
     root = Path(root)
     paths = [root / n for n in names] if names else list_scans(root)
     if not paths:
@@ -429,8 +464,11 @@ def load_scans(root: str | Path, names: list[str] | None, fmt: str = "auto") -> 
     scans = {}
     for p in paths:
         s = load_scan(p, fmt)
-        if not s.has_depth:
-            raise ScanError(f"{p}: scan has no depth maps; training needs ground-truth depth")
+        if need_depth and not s.has_depth:
+            raise ScanError(
+                f"{p}: scan has no depth maps; supervised training needs ground-truth depth "
+                "(train it self-supervised with --self-supervised)"
+            )
         if s.name in scans:
             raise ScanError(f"{p}: two scans are named {s.name!r}")
         scans[s.name] = s
@@ -570,29 +608,56 @@ class DepthDataModule(pl.LightningDataModule):
                 names = present
         return load_scans(root, names, self.cfg.data.format)
 
+    def _train_set(self, scans: dict[str, Any], tuples: list, cache: FrameCache, labelled: bool) -> TupleDataset:
+        d = self.cfg.data
+        return TupleDataset(
+            scans,
+            tuples,
+            self.image_size,
+            d.num_views,
+            train=True,
+            color_jitter=d.color_jitter,
+            few_views_prob=d.few_views_prob,
+            flip_prob=d.flip_prob,
+            cache=cache,
+            labelled=labelled,
+        )
+
+    def _labelled_set(self, cache: FrameCache, depth_size: tuple[int, int]) -> TupleDataset:
+        d = self.cfg.data
+        scans = self._scans(d.train_root, d.train_scans, d.train_tuples)
+        check_depth_targets(scans, cache, depth_size)
+        tuples = self._tuples(scans, d.train_tuples, "train")
+        if not tuples:
+            raise ScanError(f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)")
+        return self._train_set(scans, tuples, cache, labelled=True)
+
+    def _selfsup_set(self, cache: FrameCache) -> TupleDataset:
+        """Tuples of the unlabelled captures (``data.selfsup_scans``): the same train crawl, no depth read."""
+        d = self.cfg.data
+        scans: dict[str, Any] = {}
+        for root in d.selfsup_scans or []:
+            for name, scan in load_scans(root, None, d.format, need_depth=False).items():
+                if name in scans:
+                    raise ScanError(f"{root}: two self-supervised scans are named {name!r}")
+                scans[name] = scan
+        tuples = self._tuples(scans, None, "train")
+        if not tuples:
+            raise ScanError(
+                f"{', '.join(d.selfsup_scans or [])}: the train crawl found no tuples in the self-supervised "
+                "scans (too few frames or too little motion)"
+            )
+        return self._train_set(scans, tuples, cache, labelled=False)
+
     def setup(self, stage: str | None = None) -> None:
         d = self.cfg.data
         cache = FrameCache(d.cache_dir)
         depth_size = (self.image_size[0] // 2, self.image_size[1] // 2)
         if self.train_set is None and stage in (None, "fit"):
-            scans = self._scans(d.train_root, d.train_scans, d.train_tuples)
-            check_depth_targets(scans, cache, depth_size)
-            tuples = self._tuples(scans, d.train_tuples, "train")
-            if not tuples:
-                raise ScanError(
-                    f"{d.train_root}: the train crawl found no tuples (too few frames or too little motion)"
-                )
-            self.train_set = TupleDataset(
-                scans,
-                tuples,
-                self.image_size,
-                d.num_views,
-                train=True,
-                color_jitter=d.color_jitter,
-                few_views_prob=d.few_views_prob,
-                flip_prob=d.flip_prob,
-                cache=cache,
-            )
+            parts = [self._selfsup_set(cache)] if d.selfsup_scans else []
+            if d.train_root:
+                parts.insert(0, self._labelled_set(cache, depth_size))
+            self.train_set = parts[0] if len(parts) == 1 else MixedDataset(parts)
         if self.val_set is None and d.val_root and stage in (None, "fit", "validate"):
             scans = self._scans(d.val_root, d.val_scans, d.val_tuples)
             check_depth_targets(scans, cache, depth_size)
@@ -608,7 +673,10 @@ class DepthDataModule(pl.LightningDataModule):
         # on the CPU copy, so that the check costs no device synchronisation
         trainer = getattr(self, "trainer", None)
         if trainer is not None and trainer.training and isinstance(batch, dict) and "depth_v1hw" in batch:
-            if not bool(torch.isfinite(batch["depth_v1hw"][:, 0]).any()):
+            ref_depth = batch["depth_v1hw"][:, 0]
+            if "labelled" in batch:  # self-supervised tuples carry no depth by design
+                ref_depth = ref_depth[batch["labelled"]]
+            if ref_depth.numel() and not bool(torch.isfinite(ref_depth).any()):
                 self._no_gt_batches += 1  # such a batch gives loss 0: say so, but not every time
                 if self._no_gt_batches in (1, 10, 100, 1000, 10000):
                     log.warning(

@@ -114,9 +114,13 @@ def load_scan(path: str | os.PathLike, format: str = "auto") -> Scan:
         fmt = detect_format(p)
         if fmt is None:
             scans = list_scans(p)
+            if len(scans) == 1:
+                raise ScanError(f"{p}: is a dataset root holding 1 scan ({scans[0]}); pass that scan folder")
             if scans:
                 eg = ", ".join(str(s) for s in scans[:3])
                 raise ScanError(f"{p}: is a dataset root holding {len(scans)} scans (e.g. {eg}); pass one scan folder")
+            if not any(not e.name.startswith(".") for e in p.iterdir()):  # hidden files (.DS_Store) do not count
+                raise ScanError(f"{p}: the folder is empty (a scan folder holds the images and poses of a capture)")
             raise ScanError(
                 f"{p}: unknown scan layout; expected ScanNet (sensor_data/), SensReader (color/, pose/), "
                 f"7-Scenes (frame-XXXXXX.color.png), nerfstudio (transforms.json), COLMAP (images/ + sparse/), TUM RGB-D (rgb.txt + "
