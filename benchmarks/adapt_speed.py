@@ -49,6 +49,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.scan) if args.scan else generate_scan(Path(tmp) / "scan", seed=3, n_frames=args.frames)
         model = load_pipeline_model(None)
+        # warm-up: kernels built, caches and allocator filled, so neither timed run pays for them
+        warm_s, _ = _run(model, load_scan(root), Path(tmp) / "warm", None)
         plain_s, plain = _run(model, load_scan(root), Path(tmp) / "plain", None)
         adapt_s, adapted = _run(model, load_scan(root), Path(tmp) / "adapt", adapt)
     a = adapted.adaptation
@@ -62,6 +64,7 @@ def main(argv=None) -> int:
         },
     ]
     print(format_table(rows, markdown=True))
+    print(f"\n(warm-up run, not counted: {warm_s:.1f} s)")
     print(
         f"\nadaptation {a['seconds']:.1f} s (setup {a['setup_seconds']:.1f} s: frames and cost volumes), "
         f"self-supervised loss {a['loss_before']:.4f} -> {a['loss_after']:.4f}; budget: 3x plain "

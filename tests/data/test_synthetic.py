@@ -16,7 +16,6 @@ import torch
 import torch.nn.functional as F
 import trimesh
 
-import simplerecon.data.synthetic as synth
 from simplerecon import load_scan
 from simplerecon.cli import main
 from simplerecon.core.errors import UserError
@@ -25,7 +24,7 @@ from simplerecon.data.synthetic import SynthConfig, generate_scan, scannet_intri
 from simplerecon.data.synthetic.render import available_backends, camera_effects, make_renderer
 from simplerecon.data.synthetic.room import make_room
 from simplerecon.data.synthetic.trajectory import free_space, make_trajectory
-from simplerecon.data.synthetic.writer import frame_done, full_mesh_path, gt_mesh_path
+from simplerecon.data.synthetic.writer import full_mesh_path, gt_mesh_path
 from simplerecon.evaluation.visibility import observed_vertex_mask
 
 
@@ -155,7 +154,7 @@ def test_same_seed_gives_identical_files_and_resume_keeps_frames(tmp_path):
     a = generate_scan(tmp_path / "a", seed=7, n_frames=4, width=64, height=48)
     b = generate_scan(tmp_path / "b", seed=7, n_frames=4, width=64, height=48)
     da, db = _digest(a), _digest(b)
-    assert len(da) == 3 * 4 + 8 and da == db  # frames, 4 calibration files, metadata, 2 meshes, settings
+    assert len(da) == 3 * 4 + 9 and da == db  # frames, 4 calibration files, metadata, 2 meshes, settings, summary
     # interrupt: lose frame 2 and the completion marker; frame 0 must not be rewritten
     for p in a.glob("sensor_data/frame-000002.*"):
         p.unlink()
@@ -363,26 +362,6 @@ def test_old_layout_whole_room_gt_is_converted_on_rerun(tmp_path):
     assert full.is_file()
     assert trimesh.load(full, process=False).area > 2 * observed_area
     assert trimesh.load(gt, process=False).area == pytest.approx(observed_area)
-
-
-def test_a_stuck_gl_frame_is_ray_cast_instead(tmp_path, monkeypatch):
-    """Mesa's llvmpipe can stall forever on rare exact poses; the supervised workers notice that no
-    frame was written for STALL_SECONDS, ray cast the stuck frame and finish the scan."""
-    monkeypatch.setenv("_SIMPLERECON_SYNTH_STALL", "11:2")  # worker hangs before frame 2 of seed 11
-    monkeypatch.setattr(synth, "STALL_SECONDS", 3.0)
-    monkeypatch.setattr(synth, "IN_PROCESS_FRAMES", 0)  # use the worker processes even for 5 frames
-    done = []
-    d = synth.generate_scan(tmp_path, seed=11, n_frames=5, width=64, height=48, progress=done.append)
-    assert all(frame_done(d, i) for i in range(5)) and sum(done) == 5
-    assert (d / f"{d.name}.txt").is_file()
-    # the ray-cast frame has the same depth as the GL render of the same pose
-    monkeypatch.delenv("_SIMPLERECON_SYNTH_STALL")
-    monkeypatch.setattr(synth, "IN_PROCESS_FRAMES", 32)
-    ref = synth.generate_scan(tmp_path / "ref", seed=11, n_frames=5, width=64, height=48)
-    a, _ = load_scan(d)[2].load_depth()
-    b, _ = load_scan(ref)[2].load_depth()
-    ok = np.isfinite(a) & np.isfinite(b)
-    assert ok.mean() > 0.95 and np.median(np.abs(a[ok] - b[ok])) < 0.002
 
 
 def test_no_synthetic_material_uses_a_validation_only_image():

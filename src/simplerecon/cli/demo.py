@@ -81,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
         f"(rendered once, then cached), reconstruction {t['reconstruct']:.1f} s (the report's total time), "
         f"report {t['report']:.1f} s"
     )
-    print(f"report:     {out['report'].resolve()}  (open in a browser)")
+    print(f"report: {out['report'].resolve()}  (open in a browser)")
     if res.mesh_path is not None:
-        print(f"mesh:       {Path(res.mesh_path).resolve()}")
+        print(f"mesh: {Path(res.mesh_path).resolve()}")
     print(f"depth maps: {(Path(res.out_dir) / 'depth').resolve()}  (<frame>.png uint16 mm, <frame>.npz metres)")
     return 0

@@ -19,6 +19,12 @@ and reused whenever it serves as a source later; clean; fuse), and the mesh is r
 ``mesh_every`` keyframes (incrementally: only changed chunks are re-meshed). Poses are
 ``world_T_cam`` (camera-to-world, metres); a pose that is None or not finite counts as lost tracking.
 
+For a replay on a clock (frames arrive at the capture's pace, the newest keyframe is taken when the
+reconstructor is busy and the older waiting ones are dropped) the two halves of ``add_frame`` are
+separate: :meth:`LiveReconstructor.decide` (the keyframe decision, microseconds), then
+:meth:`LiveReconstructor.submit` or :meth:`LiveReconstructor.drop` for a keyframe with sources;
+:mod:`simplerecon.pipeline.realtime` runs that loop.
+
 With ``rerun`` / ``rerun_save`` (:class:`~simplerecon.pipeline.rerun_log.RerunLogger`, the same
 engine observer as ``reconstruct``) each keyframe's colour, depth and camera and every mesh update
 go to the Rerun viewer or an ``.rrd`` recording; :meth:`LiveReconstructor.finish` closes it.
@@ -28,17 +34,21 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable, Hashable
+from concurrent import futures
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import trimesh
 
 from simplerecon.core.cache import LRUCache
+from simplerecon.core.errors import ScanError
 from simplerecon.core.image import DEFAULT_RESAMPLE
 from simplerecon.data.keyframes import BUFFER_SIZE, KeyframeSelector
 from simplerecon.fusion import save_mesh_ply
@@ -71,6 +81,42 @@ class LiveFrameResult:
     mesh_ms: float | None = None
     pending: bool = False  # depth still being predicted by a worker (``workers > 1``)
     completed: list[LiveFrameResult] = field(default_factory=list)  # keyframes fused during this call
+    dropped: bool = False  # a keyframe whose depth was never predicted (:meth:`LiveReconstructor.drop`)
+    # (reference input, source inputs) of a decided keyframe with sources, until submitted or dropped
+    _job: tuple | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def needs_depth(self) -> bool:
+        """Whether this is a decided keyframe with sources still to submit or drop."""
+        return self._job is not None
+
+
+class _LazyInput:
+    """A keyframe's network input made on first use: a replay from disk decodes a keyframe only when
+    its depth is predicted or it serves as a source (a dropped keyframe may never be decoded). A frame
+    that cannot be read raises the same :class:`ScanError` on every use without reading it again."""
+
+    def __init__(self, make: Callable[[], KeyframeInput]) -> None:
+        self._make: Callable[[], KeyframeInput] | None = make
+        self._value: KeyframeInput | None = None
+        self._error: ScanError | None = None
+
+    def get(self) -> KeyframeInput:
+        if self._error is not None:
+            raise self._error
+        if self._value is None:
+            try:
+                self._value = self._make()
+            except ScanError as e:
+                self._error = e
+                raise
+            finally:
+                self._make = None  # drop the closure (it may hold a frame) once it has run
+        return self._value
+
+
+def _resolve(x: KeyframeInput | _LazyInput) -> KeyframeInput:
+    return x.get() if isinstance(x, _LazyInput) else x
 
 
 class LiveReconstructor:
@@ -105,13 +151,16 @@ class LiveReconstructor:
         )
         self.fuser = self.engine.fuser
         self.mesh_every = int(cfg.mesh_every)
-        self._inputs: LRUCache[KeyframeInput] = LRUCache(_KEEP_FRAMES)  # keyframes that can still be sources
+        # keyframes that can still be sources (a replay's are made on first use)
+        self._inputs: LRUCache[KeyframeInput | _LazyInput] = LRUCache(_KEEP_FRAMES)
         self.mesh: trimesh.Trimesh | None = None
-        self.n_frames = self.n_keyframes = self.n_predicted = 0
+        self.n_frames = self.n_keyframes = self.n_predicted = self.n_dropped = 0
         self.keyframe_poses: list[np.ndarray] = []
         self.workers = int(cfg.workers)
         self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="sr-depth") if self.workers > 1 else None
         self._pending: deque[tuple[LiveFrameResult, KeyframeInput, list[KeyframeInput], Future]] = deque()
+        #: a real-time replay's summary (:class:`~simplerecon.pipeline.realtime.RealtimeStats`), in ``latency()``
+        self.realtime: dict[str, Any] | None = None
 
     @property
     def depth_ms(self) -> list[float]:
@@ -146,6 +195,27 @@ class LiveReconstructor:
         the filter that brings the image to the network's input size (a scan frame's
         ``color_resample``: bicubic for 7-Scenes), as offline reconstruction does.
         """
+        out = self.decide(image, K_33, world_T_cam, frame_id, gap, resample)
+        if out.needs_depth:
+            out.completed = self.submit(out, wait=True)
+        return out
+
+    def decide(
+        self,
+        image: np.ndarray | Callable[[], np.ndarray],
+        K_33: np.ndarray,
+        world_T_cam: np.ndarray | None,
+        frame_id: Hashable | None = None,
+        gap: int = 1,
+        resample: str = DEFAULT_RESAMPLE,
+    ) -> LiveFrameResult:
+        """The keyframe decision for the next frame (arguments as :meth:`add_frame`), no depth yet.
+
+        A keyframe becomes a possible source of later keyframes at once (its image is made when first
+        needed); one with sources comes back with ``needs_depth`` set, for :meth:`submit` or :meth:`drop`.
+        Its sources are fixed here, from the keyframes decided before it, so a keyframe predicted late
+        gets the same sources (and depth) as in a stream fed without waiting.
+        """
         fid = self.n_frames if frame_id is None else frame_id
         self.n_frames += 1
         t0 = time.perf_counter()
@@ -156,21 +226,111 @@ class LiveReconstructor:
             return out
         self.n_keyframes += 1
         self.keyframe_poses.append(np.asarray(world_T_cam, np.float64))
+        size = self.size
         if callable(image):
-            image = image()
-        ref = resize_input(fid, image, K_33, world_T_cam, self.size, resample)
-        srcs = [self._inputs[s] for s in sources if s in self._inputs]
+            ref = _LazyInput(lambda: resize_input(fid, image(), K_33, world_T_cam, size, resample))
+        else:
+            ref = resize_input(fid, image, K_33, world_T_cam, size, resample)
+        srcs = [self._inputs[s] for s in sources if s in self._inputs]  # before the put: the same LRU order
         self._inputs.put(fid, ref)
+        if srcs:
+            out._job = (ref, srcs)
+        return out
+
+    @property
+    def busy(self) -> bool:
+        """Whether :meth:`submit` would wait: every depth worker has a keyframe (always False with
+        one worker, where ``submit`` itself does the work)."""
+        return self._pool is not None and len(self._pending) >= self.workers
+
+    @property
+    def in_flight(self) -> int:
+        """Keyframes submitted to the workers and not fused yet."""
+        return len(self._pending)
+
+    def submit(self, out: LiveFrameResult, wait: bool = False) -> list[LiveFrameResult]:
+        """Predict and fuse a keyframe from :meth:`decide`; returns the keyframes fused during the call.
+
+        One worker: done before returning (``[out]``). ``workers > 1``: handed to a worker (``out.pending``)
+        and the finished keyframes at the head of the queue are fused; ``wait`` also waits until at most
+        ``workers`` are in flight (what :meth:`add_frame` does). Raises :class:`ValueError` for a result
+        that needs no depth.
+        """
+        if out._job is None:
+            raise ValueError(f"frame {out.frame_id}: not a keyframe waiting for depth (submitted or dropped?)")
+        lazy_ref, lazy_srcs = out._job
+        out._job = None
+        ref = _resolve(lazy_ref)  # an unreadable frame raises here (and is skipped as a source later)
+        srcs = self._sources(lazy_srcs)
         if not srcs:
-            return out
+            return []
         if self._pool is None:
             self._fused(out, self.engine.step(ref, srcs))
-            out.completed = [out]
-            return out
+            return [out]
         out.pending = True
         self._pending.append((out, ref, srcs, self._pool.submit(self.engine.predict, ref, srcs)))
-        out.completed = self._collect(wait=len(self._pending) > self.workers)
-        return out
+        return self._collect(wait=wait and len(self._pending) > self.workers)
+
+    @staticmethod
+    def _sources(lazy: list) -> list[KeyframeInput]:
+        """The inputs of a keyframe's sources; one whose image cannot be read is left out (the error was
+        reported when that frame's own depth was asked for, or is reported here if it never was)."""
+        srcs = []
+        for x in lazy:
+            try:
+                srcs.append(_resolve(x))
+            except ScanError as e:
+                warnings.warn(f"source frame skipped: {e}", stacklevel=3)
+        return srcs
+
+    def drop(self, out: LiveFrameResult) -> None:
+        """Give up a keyframe from :meth:`decide` without predicting its depth (a real-time stream that
+        fell behind); it stays a possible source of later keyframes."""
+        if out._job is None:
+            raise ValueError(f"frame {out.frame_id}: not a keyframe waiting for depth (submitted or dropped?)")
+        out._job, out.dropped = None, True
+        self.n_dropped += 1
+
+    def wait(self, timeout: float | None = None) -> list[LiveFrameResult]:
+        """Wait up to ``timeout`` seconds for the oldest keyframe in flight, then fuse the finished ones
+        at the head of the queue (keyframe order); returns them. No wait when none is in flight."""
+        if self._pending:
+            futures.wait([self._pending[0][3]], timeout=timeout)
+        return self._collect()
+
+    def warm_up(
+        self,
+        image: np.ndarray | Callable[[], np.ndarray],
+        K_33: np.ndarray,
+        world_T_cam: np.ndarray,
+        resample: str = DEFAULT_RESAMPLE,
+    ) -> float:
+        """One throw-away prediction per depth worker (arguments as :meth:`add_frame`); returns seconds.
+
+        A network's first calls pay one-time costs (memory pools, kernel choice) that an app pays while
+        it starts, before its camera runs; a real-time replay does this before its clock starts so its
+        lag is the stream's. Nothing is cached, fused or timed in :meth:`latency`."""
+        t0 = time.perf_counter()
+        img = image() if callable(image) else image
+        ref = resize_input("warm-up", img, K_33, world_T_cam, self.size, resample)
+        n = max(1, int(self.model.config.num_sources))
+        poses = np.repeat(ref.world_T_cam[None], n, 0)
+        poses[:, 0, 3] += 0.05 * np.arange(1, n + 1)  # a baseline, so the cost volume is not degenerate
+        prec = self.config.precision
+
+        def predict() -> None:
+            with torch.inference_mode():
+                srcs = [ref.image] * n
+                self.model.predict(
+                    ref.image, ref.K, ref.world_T_cam, srcs, np.stack([ref.K] * n), poses, precision=prec
+                )
+
+        if self._pool is None:
+            predict()
+        else:
+            for f in [self._pool.submit(predict) for _ in range(self.workers)]:
+                f.result()
+        return time.perf_counter() - t0
 
     def _fused(self, out: LiveFrameResult, kf) -> None:
         """Record a fused keyframe in its result; re-extract the mesh on schedule."""
@@ -199,14 +359,19 @@ class LiveReconstructor:
         return done
 
     def latency(self) -> dict[str, Any]:
-        """p50 / p95 / mean (ms) of depth, fusion and mesh updates, plus counts."""
-        return {
+        """p50 / p95 / mean (ms) of depth, fusion and mesh updates, plus counts; after a real-time replay
+        also ``"realtime"`` (keyframe lag in seconds, dropped keyframes and their ids)."""
+        out = {
             "frames": self.n_frames,
             "keyframes": self.n_keyframes,
             "predicted": self.n_predicted,
+            "dropped": self.n_dropped,
             "feature_cache": self.cache is not None,
             **self.engine.latency.summary(["depth", "fusion", "mesh_update", "keyframe_decision"]),
         }
+        if self.realtime is not None:
+            out["realtime"] = self.realtime
+        return out
 
     def finish(self, out_dir: str | os.PathLike | None = None) -> trimesh.Trimesh:
         """Final mesh; with ``out_dir`` also writes ``mesh.ply``, the ``exports`` (``mesh.glb``) and

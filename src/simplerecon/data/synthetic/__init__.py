@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import filecmp
 import json
+import logging
 import math
 import multiprocessing as mp
 import os
+import queue
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -49,11 +52,14 @@ from simplerecon.data.synthetic.writer import (
     frame_done,
     full_mesh_path,
     gt_mesh_path,
+    read_summary,
+    record_raycast_frames,
     scene_name,
     write_frame,
     write_intrinsics,
     write_mesh,
     write_metadata,
+    write_summary,
 )
 
 __all__ = [
@@ -65,6 +71,8 @@ __all__ = [
     "SCANNET_FOCAL_640",
     "STYLES",
 ]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -190,10 +198,27 @@ class _Scene:
 
 
 _WORKER_SCENE: _Scene | None = None
+_EVENTS: Any = None  # in a worker process: the supervisor's event queue (see _worker_init)
 
 
-def _worker_init() -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # one rasteriser thread per worker process
+def _worker_init(events: Any = None) -> None:
+    """Pool initializer: one rasteriser thread per worker process, and the queue on which
+    :func:`_task` tells the supervisor when it starts, is set up and writes each frame."""
+    global _EVENTS
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    _EVENTS = events
+
+
+def _scene_for(cfg: SynthConfig) -> _Scene:
+    """The scene of ``cfg``, reusing the one built for the previous call in this process when the
+    config is the same (the renderer of a replaced scene is closed)."""
+    global _WORKER_SCENE
+    if _WORKER_SCENE is None or _WORKER_SCENE.cfg != cfg:
+        if _WORKER_SCENE is not None and _WORKER_SCENE.renderer is not None:
+            _WORKER_SCENE.renderer.close()
+        _WORKER_SCENE = None  # a failed build below must not leave a closed renderer cached
+        _WORKER_SCENE = _Scene(cfg)
+    return _WORKER_SCENE
 
 
 def render_frames(
@@ -204,15 +229,10 @@ def render_frames(
     Reuses the scene built for the previous call in this process when the config is the same.
     ``on_frame(i)`` is called after frame ``i`` is written. Returns the number of frames written.
     """
-    global _WORKER_SCENE
     todo = [i for i in indices if not frame_done(scene_dir, i)]
     if not todo:
         return 0
-    if _WORKER_SCENE is None or _WORKER_SCENE.cfg != cfg:
-        if _WORKER_SCENE is not None and _WORKER_SCENE.renderer is not None:
-            _WORKER_SCENE.renderer.close()
-        _WORKER_SCENE = _Scene(cfg)
-    sc = _WORKER_SCENE
+    sc = _scene_for(cfg)
     for i in todo:
         colour, depth, pose = sc.frame(i)
         write_frame(scene_dir, i, colour, depth, pose, sc.jpeg_quality(i))
@@ -224,16 +244,36 @@ def render_frames(
 _Task = tuple[SynthConfig, str, list[int]]  # (config, scene folder, frame indices)
 
 
-def _task(args: _Task) -> tuple[int, int]:
-    cfg, scene_dir, indices = args
+def _report(*event: Any) -> None:
+    """Send ``event`` to the supervisor (no-op outside a supervised worker)."""
+    if _EVENTS is not None:
+        _EVENTS.put(event)
+
+
+def _task(key: int, task: _Task) -> tuple[int, int]:
+    """Worker: render task number ``key`` of the supervisor's list, reporting ``(key, "start")``,
+    ``(key, "ready", backend, note)`` once the scene is set up and ``(key, "frame", i, seconds)``
+    after each frame is written (render + write time), which is what the watchdog times."""
+    cfg, scene_dir, indices = task
+    _report(key, "start")
+    renderer = _scene_for(cfg).renderer
+    _report(key, "ready", renderer.backend, renderer.note)
+    last = time.perf_counter()
+
+    def written(i: int) -> None:
+        nonlocal last
+        now = time.perf_counter()
+        _report(key, "frame", i, now - last)
+        last = now
+
     stall = os.environ.get("_SIMPLERECON_SYNTH_STALL")  # "seed:frame": test hook imitating a stuck GL frame
     if stall:
         seed, frame = (int(v) for v in stall.split(":"))
         if cfg.seed == seed and frame in indices:
             k = list(indices).index(frame)
-            render_frames(cfg, Path(scene_dir), indices[:k])
+            render_frames(cfg, Path(scene_dir), indices[:k], written)
             time.sleep(3600)
-    return cfg.seed, render_frames(cfg, Path(scene_dir), indices)
+    return cfg.seed, render_frames(cfg, Path(scene_dir), indices, written)
 
 
 def prepare_scene(cfg: SynthConfig, out_root: Path) -> Path:
@@ -302,20 +342,35 @@ def write_observed_gt_mesh(scene_dir: Path, size: tuple[int, int] | None = None)
     return out
 
 
-def finish_scene(cfg: SynthConfig, scene_dir: Path) -> None:
-    """Write the observed GT mesh and ``<scene>.txt`` (the completion marker, last) once every
-    frame exists; raises :class:`ScanError` if a frame is missing."""
+def finish_scene(cfg: SynthConfig, scene_dir: Path, renderer: tuple[str, str] | None = None) -> None:
+    """Write the observed GT mesh, ``synth_summary.json`` and ``<scene>.txt`` (the completion
+    marker, last) once every frame exists; raises :class:`ScanError` if a frame is missing.
+
+    ``renderer``: (backend, note) of the renderer that drew this run's frames (None: no frame was
+    rendered now; the summary keeps what an earlier run recorded)."""
     missing = [i for i in range(cfg.n_frames) if not frame_done(scene_dir, i)]
     if missing:
         raise ScanError(f"{scene_dir}: {len(missing)} frames missing, e.g. frame {missing[0]}")
     if not _gt_mesh_is_observed_part(scene_dir):
         write_observed_gt_mesh(scene_dir)
+    summary = read_summary(scene_dir)
+    summary["frames"] = cfg.n_frames
+    if renderer is not None:
+        summary["renderer"] = renderer[0]
+        summary["renderer_note"] = "" if renderer[0] == "gl" else renderer[1]
+    summary.setdefault("renderer", "unknown")  # a scan whose frames an older version rendered
+    summary.setdefault("renderer_note", "")
+    summary["raycast_frames"] = [r for r in summary.get("raycast_frames", []) if int(r["frame"]) < cfg.n_frames]
+    write_summary(scene_dir, summary)
     K = cfg.camera().K_33
     write_metadata(scene_dir, K, cfg.width, cfg.height, cfg.n_frames, _room(cfg).scene_type)
 
 
 IN_PROCESS_FRAMES = 32  # fewer frames than this (one worker) render in the calling process
-STALL_SECONDS = 120.0  # no frame written for this long: a worker is stuck (normal frames take < 2 s)
+STALL_SECONDS = 120.0  # watchdog limit before any frame has been timed (worker start-up, scene set-up)
+STALL_FACTOR = 20.0  # then a frame is stuck once it runs this many times the median frame time so far,
+MIN_STALL_SECONDS = 5.0  # but never sooner (a worker's first frame also compiles its shaders: ~1 s)
+_POLL_SECONDS = 0.5  # how often the supervisor looks at its workers
 
 
 def _advance(pending: list[_Task], pos: list[int]) -> int:
@@ -329,56 +384,182 @@ def _advance(pending: list[_Task], pos: list[int]) -> int:
     return n
 
 
-def _run_pool(pending: list[_Task], workers: int, progress: Callable[[int], None] | None) -> bool:
-    """Run ``pending`` in ``workers`` spawned processes until all finish or no frame has been
-    written for ``STALL_SECONDS`` seconds; returns True if it stopped because of a stall."""
-    with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-        results = [pool.apply_async(_task, (t,)) for t in pending]
+@dataclass
+class _Stuck:
+    """A task the watchdog stopped: in ``stage`` ("setup" or "frame") for ``waited_s`` seconds,
+    over the limit ``limit_s``; ``median_s``: the median frame time it was derived from (0: none);
+    ``backend``: its renderer ("gl", "raycast"; "" before its scene was set up)."""
+
+    stage: str
+    waited_s: float
+    limit_s: float
+    median_s: float
+    backend: str = ""
+
+
+@dataclass
+class _Watch:
+    """What the supervisor knows of its workers: the time of every frame written so far (kept
+    across pool restarts), and for each running task when it last made progress and whether it is
+    still setting up its scene. Times are ``time.monotonic()`` of the supervisor."""
+
+    frame_s: list[float] = field(default_factory=list)
+    since: dict[int, float] = field(default_factory=dict)
+    stage: dict[int, str] = field(default_factory=dict)
+    backend: dict[int, tuple[str, str]] = field(default_factory=dict)  # task -> (renderer backend, note)
+
+    def limit(self) -> tuple[float, float]:
+        """(seconds a frame may run before it counts as stuck, the median frame time it follows):
+        ``STALL_FACTOR`` x the median, at least ``MIN_STALL_SECONDS``; ``STALL_SECONDS`` (and median
+        0) while no frame has been timed."""
+        if not self.frame_s:
+            return STALL_SECONDS, 0.0
+        median = float(np.median(self.frame_s))
+        return max(MIN_STALL_SECONDS, STALL_FACTOR * median), median
+
+    def take(self, event: tuple, finished: set[int]) -> None:
+        """Record one worker event (see :func:`_task`); events of finished tasks arrive late and are ignored."""
+        key, kind = event[0], event[1]
+        if key in finished:
+            return
+        self.since[key] = time.monotonic()
+        self.stage[key] = "setup" if kind == "start" else "frame"
+        if kind == "ready":
+            self.backend[key] = (event[2], event[3])
+        elif kind == "frame":
+            self.frame_s.append(float(event[3]))
+
+    def stuck(self) -> dict[int, _Stuck]:
+        """The running tasks whose current stage has run over its limit (set-up always gets
+        ``STALL_SECONDS``: it is not a frame)."""
+        now, (limit, median) = time.monotonic(), self.limit()
+        out = {}
+        for key, t in self.since.items():
+            frame = self.stage[key] == "frame"
+            lim = limit if frame else STALL_SECONDS
+            if now - t > lim:
+                backend = self.backend.get(key, ("", ""))[0]
+                out[key] = _Stuck(self.stage[key], now - t, lim, median if frame else 0.0, backend)
+        return out
+
+
+def _run_pool(
+    pending: list[_Task], workers: int, progress: Callable[[int], None] | None, watch: _Watch
+) -> dict[int, _Stuck]:
+    """Run ``pending`` in ``workers`` spawned processes until all finish or the watchdog finds a
+    stuck one (:meth:`_Watch.stuck`); returns the stuck tasks (empty: all finished)."""
+    ctx = mp.get_context("spawn")
+    events = ctx.Queue()
+    watch.since, watch.stage = {}, {}
+    finished: set[int] = set()
+    stuck: dict[int, _Stuck] = {}
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(events,)) as pool:
+        results = [pool.apply_async(_task, (k, t)) for k, t in enumerate(pending)]
         pos = [0] * len(pending)
         _advance(pending, pos)
-        last_change = time.monotonic()
-        while not all(r.ready() for r in results):
-            time.sleep(0.5)
+        while len(finished) < len(results):
+            _drain(events, watch, finished, _POLL_SECONDS)
+            for k, r in enumerate(results):
+                if r.ready() and k not in finished:
+                    finished.add(k)
+                    watch.since.pop(k, None)
+                    r.get()  # re-raise a worker's error
             n = _advance(pending, pos)
-            if n:
-                if progress is not None:
-                    progress(n)
-                last_change = time.monotonic()
-            elif time.monotonic() - last_change > STALL_SECONDS:
+            if progress is not None and n:
+                progress(n)
+            stuck = watch.stuck()
+            if stuck:
                 break
-        stalled = not all(r.ready() for r in results)
-        for r in results:
-            if r.ready():
-                r.get()  # re-raise a worker's error
+        _drain(events, watch, finished, 0.0)  # the renderer backends of tasks that ended meanwhile
         pool.terminate()
+    events.close()
     n = _advance(pending, pos)
     if progress is not None and n:
         progress(n)
-    return stalled
+    return stuck
 
 
-def _render_supervised(tasks: list[_Task], workers: int, progress: Callable[[int], None] | None) -> None:
-    """Render ``tasks`` in spawned worker processes, watching the frames written.
+def _drain(events: Any, watch: _Watch, finished: set[int], wait: float) -> None:
+    """Hand every queued worker event to ``watch``, waiting up to ``wait`` seconds for the first."""
+    try:
+        watch.take(events.get(timeout=wait) if wait > 0 else events.get_nowait(), finished)
+        while True:
+            watch.take(events.get_nowait(), finished)
+    except queue.Empty:
+        pass
 
-    Mesa's llvmpipe (the CPU OpenGL) can stall forever on rare exact camera poses (seen once in
-    8000 frames; a pose 1 cm away renders in 0.1 s). If no frame is written for ``STALL_SECONDS``
-    seconds, the workers are stopped, the first missing frame of every unfinished task is ray
-    cast in this process (same depth, numpy camera effects) and the rest is handed out again.
+
+def _stall_record(frame: int, st: _Stuck) -> dict[str, Any]:
+    """The summary's record of a frame ray cast because its worker was stuck."""
+    if st.stage == "setup":
+        detail = f"the worker's scene set-up did not finish within {st.limit_s:.0f} s"
+    else:
+        detail = (
+            f"the {st.backend} render did not finish within {st.limit_s:.1f} s ({STALL_FACTOR:g} x the median "
+            f"frame time {st.median_s:.3f} s, at least {MIN_STALL_SECONDS:g} s)"
+            if st.median_s > 0
+            else f"the {st.backend} render did not finish within {st.limit_s:.0f} s (no frame timed yet)"
+        )
+    return {
+        "frame": frame,
+        "cause": f"{st.stage}-stall",
+        "detail": detail,
+        "waited_s": round(st.waited_s, 2),
+        "limit_s": round(st.limit_s, 2),
+        "median_frame_s": round(st.median_s, 4),
+    }
+
+
+def _ray_cast_frame(cfg: SynthConfig, scene_dir: Path, i: int, st: _Stuck) -> None:
+    """Ray cast frame ``i`` in this process (same depth, numpy camera effects) and record why."""
+    sc = _Scene(replace(cfg, backend="raycast"))
+    colour, depth, pose = sc.frame(i)
+    write_frame(scene_dir, i, colour, depth, pose, sc.jpeg_quality(i))
+    rec = _stall_record(i, st)
+    record_raycast_frames(scene_dir, [rec])
+    log.warning(
+        "%s: frame %d ray cast instead: %s (stopped after %.1f s)", scene_dir.name, i, rec["detail"], st.waited_s
+    )
+
+
+def _render_supervised(
+    tasks: list[_Task], workers: int, progress: Callable[[int], None] | None
+) -> dict[str, tuple[str, str]]:
+    """Render ``tasks`` in spawned worker processes under a watchdog; returns, per scene folder,
+    the (backend, note) its workers' renderers reported.
+
+    Mesa's llvmpipe (the CPU OpenGL) could stall for minutes on rare exact camera poses (issue 38:
+    its anisotropic sampler; the shader filters itself now), and a worker can stall or die for
+    other reasons. A frame running longer than :meth:`_Watch.limit` (``STALL_FACTOR`` x the median
+    frame time, at least ``MIN_STALL_SECONDS``) stops the workers; the stuck frame is ray cast in
+    this process, recorded in the scene's ``synth_summary.json`` (frame, cause, limit), and the
+    rest is handed out again. A stuck scene set-up has its task's frames ray cast by the workers.
     """
-    pending = list(tasks)
+    watch, pending, backends = _Watch(), list(tasks), {}
     while pending:
-        stalled = _run_pool(pending, workers, progress)
-        left = [(c, d, [i for i in idx if not frame_done(Path(d), i)]) for c, d, idx in pending]
-        left = [t for t in left if t[2]]
-        if not stalled or not left:
+        stuck = _run_pool(pending, workers, progress, watch)
+        for k, (_c, d, _idx) in enumerate(pending):
+            if k in watch.backend:
+                backends.setdefault(d, watch.backend[k])  # the first report: before any task was forced to ray cast
+        watch.backend = {}
+        nxt = []
+        for k, (c, d, idx) in enumerate(pending):
+            idx = [i for i in idx if not frame_done(Path(d), i)]
+            if idx and k in stuck and stuck[k].stage == "frame":
+                _ray_cast_frame(c, Path(d), idx[0], stuck[k])
+                if progress is not None:
+                    progress(1)
+                idx = idx[1:]
+            elif idx and k in stuck:
+                record_raycast_frames(Path(d), [_stall_record(i, stuck[k]) for i in idx])
+                log.warning("%s: GL set-up stalled; ray casting frames %d-%d", Path(d).name, idx[0], idx[-1])
+                c = replace(c, backend="raycast")
+            if idx:
+                nxt.append((c, d, idx))
+        if not stuck:
             break
-        for c, d, idx in left:  # the stuck frame is the first missing one of some task
-            sc = _Scene(replace(c, backend="raycast"))
-            colour, depth, pose = sc.frame(idx[0])
-            write_frame(Path(d), idx[0], colour, depth, pose, sc.jpeg_quality(idx[0]))
-            if progress is not None:
-                progress(1)
-        pending = [(c, d, idx[1:]) for c, d, idx in left if idx[1:]]
+        pending = nxt
+    return backends
 
 
 def run_jobs(
@@ -404,13 +585,16 @@ def run_jobs(
             size = max(1, len(todo))
         tasks += [(c, str(d), todo[k : k + size]) for k in range(0, len(todo), size)]
     n_todo = sum(len(t[2]) for t in tasks)
+    backends: dict[str, tuple[str, str]] = {}
     if n_todo <= IN_PROCESS_FRAMES and workers <= 1:
         for c, d, idx in tasks:
-            render_frames(c, Path(d), idx, (lambda i: progress(1)) if progress else None)
+            if render_frames(c, Path(d), idx, (lambda i: progress(1)) if progress else None):
+                r = _scene_for(c).renderer  # the scene just used (cached)
+                backends[d] = (r.backend, r.note)
     elif n_todo:
-        _render_supervised(tasks, max(1, workers), progress)
+        backends = _render_supervised(tasks, max(1, workers), progress)
     for c, d in zip(cfgs, dirs):
-        finish_scene(c, d)
+        finish_scene(c, d, backends.get(str(d)))
     return dirs
 
 

@@ -8,6 +8,10 @@ Two backends share one interface (``Renderer.render(world_T_cam) -> (radiance, d
 * ``"raycast"``: Open3D ``RaycastingScene`` (CPU) for depth plus the same shading in NumPy,
   with shadow rays; used when no OpenGL context can be created. Slower, otherwise equivalent.
 
+GL textures are filtered anisotropically in the fragment shader (at most ``MAX_ANISO`` trilinear
+taps), not by the sampler: llvmpipe's sampler anisotropy has no bound on the texels it visits, and
+a frame in which a surface is seen almost exactly edge-on took minutes (issue 38).
+
 Depth is the camera-frame z (metres) of the surface seen through each pixel centre
 (u + 0.5, v + 0.5), for OpenCV pinhole intrinsics K. Poses are ``world_T_cam``
 (camera -> world, OpenCV axes: x right, y down, z forward).
@@ -35,6 +39,7 @@ NEAR, FAR = 0.02, 30.0
 SHADOW_SIZE = 512
 MAX_LIGHTS = 4
 MAX_LAYERS = 64  # texture layers with their own specular settings
+MAX_ANISO = 4  # most trilinear taps per pixel of the shader's anisotropic texture filter
 
 _VS = """
 #version 330
@@ -56,7 +61,8 @@ void main() {
 }
 """.replace("%(FAR)s", repr(FAR)).replace("%(NEAR)s", repr(NEAR))
 
-_FS_COLOUR = """
+_FS_COLOUR = (
+    """
 #version 330
 uniform sampler2DArray tex;
 uniform sampler3D vis;        // per-light visibility (shadows), one channel per light
@@ -69,11 +75,34 @@ uniform vec3 cam_pos;
 uniform float ambient;
 uniform float spec_k[%(NL)s];  // Blinn-Phong specular strength per texture layer (0: matte)
 uniform float spec_n[%(NL)s];  // Blinn-Phong exponent per texture layer
+uniform vec2 tex_size;        // texture layer size in texels
 in vec3 v_world; in vec3 v_normal; in vec2 v_uv; in float v_layer; in vec3 v_tint; in float v_emit; in float v_z;
 layout(location = 0) out vec4 out_colour;
 layout(location = 1) out float out_depth;
+// Anisotropic filtering in the shader, with a bounded number of taps: llvmpipe's own (sampler
+// anisotropy > 1, Mesa 22.3) visits every texel of the footprint's bounding box with no cap, and
+// on a surface seen almost exactly edge-on (the eye millimetres from its plane) that footprint,
+// taken from coordinate differences across a 2x2 pixel quad, is enormous: one such triangle kept
+// a frame busy for over 120 s (issue 38). Here: up to %(NA)s trilinear taps along the footprint's
+// longer axis at the level of detail of its shorter one (the GL specification's rule), and the
+// coarsest level for a non-finite footprint.
+vec3 filtered_texel(vec2 uv, float layer) {
+    vec2 dx = dFdx(uv), dy = dFdy(uv);
+    float px = length(dx * tex_size), py = length(dy * tex_size);
+    float pmax = max(px, py), pmin = min(px, py);
+    if (!(pmax < 1e6)) return textureLod(tex, vec3(uv, layer), 1e3).rgb;
+    float n = clamp(ceil(pmax / max(pmin, 1e-6)), 1.0, %(NA)s.0);
+    float lod = log2(max(pmax / n, 1e-6));
+    vec2 step = (px > py ? dx : dy) / n;
+    vec3 c = vec3(0.0);
+    for (int k = 0; k < %(NA)s; k++) {
+        if (float(k) >= n) break;
+        c += textureLod(tex, vec3(uv + (float(k) + 0.5 - 0.5 * n) * step, layer), lod).rgb;
+    }
+    return c / n;
+}
 void main() {
-    vec3 albedo = pow(texture(tex, vec3(v_uv, v_layer)).rgb, vec3(2.2)) * v_tint;
+    vec3 albedo = pow(filtered_texel(v_uv, v_layer), vec3(2.2)) * v_tint;
     vec3 n = normalize(v_normal);
     if (dot(n, cam_pos - v_world) < 0.0) n = -n;
     vec4 visible = texture(vis, (v_world + n * vis_offset - vis_origin) / vis_extent);
@@ -101,7 +130,10 @@ void main() {
     out_colour = vec4(rgb, log(dot(rgb, vec3(0.2126, 0.7152, 0.0722)) + 1e-4));  // alpha: for auto exposure
     out_depth = v_z;
 }
-""".replace("%(L)s", str(MAX_LIGHTS)).replace("%(NL)s", str(MAX_LAYERS))
+""".replace("%(L)s", str(MAX_LIGHTS))
+    .replace("%(NL)s", str(MAX_LAYERS))
+    .replace("%(NA)s", str(MAX_ANISO))
+)
 
 _FS_DIST = """
 #version 330
@@ -224,6 +256,8 @@ class Renderer:
     """Base class: ``render(world_T_cam [4, 4]) -> (radiance float32 [H, W, 3], depth float32 [H, W] m)``."""
 
     backend = ""
+    #: why this backend renders the scene when it is not the preferred one (set by :func:`make_renderer`)
+    note = ""
 
     def __init__(
         self, room: Room, width: int, height: int, K: np.ndarray, gloss: tuple[np.ndarray, np.ndarray] | None = None
@@ -278,7 +312,7 @@ class GLRenderer(Renderer):
         self.tex = ctx.texture_array((S, S, L), 3, np.ascontiguousarray(imgs).tobytes())
         self.tex.build_mipmaps()
         self.tex.filter = (ctx.LINEAR_MIPMAP_LINEAR, ctx.LINEAR)
-        self.tex.anisotropy = 4.0
+        self.tex.anisotropy = 1.0  # the shader filters anisotropically (see _FS_COLOUR: llvmpipe's can hang)
         self.tex.repeat_x = self.tex.repeat_y = True
         self._shadows()
         W, H = self.width, self.height
@@ -347,6 +381,8 @@ class GLRenderer(Renderer):
         self.prog["spec_n"].write(self.spec_n.tobytes())
         self.prog["tex"].value = 0
         self.prog["vis"].value = 1
+        S = self.room.library.images.shape[1]
+        self.prog["tex_size"].value = (float(S), float(S))
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """See :meth:`Renderer.render`."""
@@ -579,19 +615,24 @@ def make_renderer(
     ``backend``: "gl", "raycast" or "auto" (GL if an EGL context can be created, else raycast).
     The environment variable SIMPLERECON_SYNTH_BACKEND overrides "auto".
     """
+    asked = backend
     if backend == "auto":
         backend = os.environ.get("SIMPLERECON_SYNTH_BACKEND", "auto")
+    note = f"requested (SIMPLERECON_SYNTH_BACKEND={backend})" if asked == "auto" else "requested"
     if backend in ("auto", "gl"):
         try:
             return GLRenderer(room, width, height, K, gloss)
         except Exception as e:
             if backend == "gl":
                 raise RuntimeError(f"OpenGL (moderngl + EGL) renderer unavailable: {e}") from None
+            note = f"OpenGL (moderngl + EGL) unavailable: {e}"
     if backend in ("auto", "raycast"):
         try:
-            return RaycastRenderer(room, width, height, K, gloss)
+            r = RaycastRenderer(room, width, height, K, gloss)
         except ImportError as e:
             raise RuntimeError(f"no renderer available: install moderngl (EGL) or open3d ({e})") from None
+        r.note = note  # the summary of a scan says why its frames were ray cast
+        return r
     raise UserError(f"unknown renderer backend {backend!r}; use 'auto', 'gl' or 'raycast'")
 
 

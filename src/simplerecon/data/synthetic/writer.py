@@ -11,6 +11,8 @@
     <scene>/<scene>_full.ply                   the whole room (world metres, vertex colours)
     <scene>/<scene>_vh_clean_2.ply             ground-truth mesh: the part of the room the frames'
                                                depth observed (like ScanNet's), written at the end
+    <scene>/synth_summary.json                 how the frames were rendered: the renderer, and
+                                               which frames were ray cast instead and why
     <scene>/<scene>.txt                        ``key = value`` metadata, written last
 
 Every file is written atomically (temporary file in the same folder, then ``os.replace``), so an
@@ -20,7 +22,9 @@ interrupted run never leaves a half-written frame.
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -38,6 +42,10 @@ __all__ = [
     "write_metadata",
     "write_mesh",
     "scene_name",
+    "SUMMARY_NAME",
+    "read_summary",
+    "record_raycast_frames",
+    "write_summary",
     "full_mesh_path",
     "gt_mesh_path",
 ]
@@ -141,3 +149,36 @@ def write_mesh(scene_dir: Path, mesh: trimesh.Trimesh, max_edge: float | None = 
     out = full_mesh_path(scene_dir)
     atomic_write_bytes(out, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     return out
+
+
+SUMMARY_NAME = "synth_summary.json"
+
+
+def read_summary(scene_dir: Path) -> dict[str, Any]:
+    """The scene's ``synth_summary.json`` (``{}`` if absent or unreadable): ``frames``, ``renderer``
+    (the backend of every frame not listed), ``renderer_note`` (why that backend, when not GL) and
+    ``raycast_frames`` (``[{"frame", "cause", "detail", ...}]``: frames ray cast instead, and why)."""
+    try:
+        out = json.loads((Path(scene_dir) / SUMMARY_NAME).read_text())
+    except (OSError, ValueError):
+        return {}
+    return out if isinstance(out, dict) else {}
+
+
+def write_summary(scene_dir: Path, summary: dict[str, Any]) -> None:
+    """Write ``synth_summary.json`` (keys sorted, ray-cast frames in frame order, so that the same
+    run gives the same bytes)."""
+    out = dict(summary)
+    out["raycast_frames"] = sorted(out.get("raycast_frames", []), key=lambda r: int(r["frame"]))
+    atomic_write_bytes(Path(scene_dir) / SUMMARY_NAME, (json.dumps(out, indent=1, sort_keys=True) + "\n").encode())
+
+
+def record_raycast_frames(scene_dir: Path, records: list[dict[str, Any]]) -> None:
+    """Add ``records`` (``{"frame": i, "cause": ..., "detail": ...}``) to the scene's summary at once,
+    replacing older records of the same frames, so that a resumed run still knows which frames
+    were ray cast."""
+    summary = read_summary(scene_dir)
+    new = {int(r["frame"]) for r in records}
+    kept = [r for r in summary.get("raycast_frames", []) if int(r["frame"]) not in new]
+    summary["raycast_frames"] = kept + [dict(r, frame=int(r["frame"])) for r in records]
+    write_summary(scene_dir, summary)
