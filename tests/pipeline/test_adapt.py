@@ -61,6 +61,26 @@ def test_adaptation_reads_no_depth(tiny_scan_dir, tiny_weights, tmp_path, monkey
         torch.testing.assert_close(without.state_dict()[k], v, rtol=0, atol=0)
 
 
+def test_the_anchor_term_keeps_the_adapted_depth_near_the_loaded_models(tiny_scan_dir, tiny_weights):
+    model, free, _ = _adapt(tiny_scan_dir, tiny_weights)
+    _, held, rep = _adapt(tiny_scan_dir, tiny_weights, CFG.replace(anchor=100.0))
+    scan = load_scan(tiny_scan_dir)
+    tup = plan_tuples(scan, "default", model.config.num_sources)[-1]
+    frames = [scan[scan.index_of(f)] for f in (tup.ref, *tup.sources)]
+    views = [(f.load_color()[0], f.load_color()[1], f.world_T_cam) for f in frames]
+
+    def log_depth(m):
+        (img, K, T), src = views[0], views[1:]
+        with torch.inference_mode():
+            d = m.predict(img, K, T, [s[0] for s in src], np.stack([s[1] for s in src]), np.stack([s[2] for s in src]))
+        return torch.log(d.depth.float().clamp(min=1e-3))
+
+    base = log_depth(model)
+    drift_free = float((log_depth(free) - base).abs().mean())
+    drift_held = float((log_depth(held) - base).abs().mean())
+    assert rep.steps == CFG.steps and drift_held < 0.5 * drift_free, (drift_held, drift_free)
+
+
 def test_cli_adapt_reports_saves_and_reloads(tiny_scan_dir, tiny_weights, tmp_path, capsys):
     out, saved = tmp_path / "rec", tmp_path / "adapted.safetensors"
     args = ["reconstruct", str(tiny_scan_dir), "--out", str(out), "--weights", str(tiny_weights), "--quiet"]

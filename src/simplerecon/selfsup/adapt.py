@@ -115,7 +115,8 @@ class ScanViews:
             except ScanError:
                 bad.append(fid)
                 continue
-            self.images[fid] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).contiguous()
+            # a writable copy: decoded frames may be read-only, which torch.from_numpy warns about
+            self.images[fid] = torch.from_numpy(np.array(img)).permute(2, 0, 1).contiguous()
             K44 = np.eye(4)
             K44[:3, :3] = np.asarray(K, np.float64)
             self.K[fid] = K44
@@ -134,6 +135,7 @@ class _Item:
     sources: list[str]  # the network's sources, in the model's order
     photo: list[str]  # frames warped into it for the loss (its sources, then later keyframes)
     next_index: int | None  # the neighbouring keyframe for the consistency term
+    anchor: torch.Tensor | None = None  # the loaded model's log depth [1, h, w] (the anchor term), if used
 
 
 def _spread(n: int, k: int) -> list[int]:
@@ -257,6 +259,9 @@ def _step_losses(
         photo.append(loss)
     d0 = depth_from_log(log_depths["log_depth_s0"])
     terms = {"photometric": torch.stack(photo).mean(), "smoothness": smoothness_loss(d0, ref_img)}
+    if cfg.anchor > 0:  # |log d - log d_loaded|: where the photometric signal is weak, stay as loaded
+        held = torch.stack([items[i].anchor for i in idx]).to(dev)
+        terms["anchor"] = (log_depths["log_depth_s0"].float() - held).abs().mean()
     if cfg.consistency > 0:
         terms["consistency"] = _pair_consistency(d0, idx, items, views, (W, H))
     return terms
@@ -290,7 +295,23 @@ def _pair_consistency(d0: torch.Tensor, idx: list[int], items: list[_Item], view
 
 
 def _weights(cfg: AdaptConfig) -> dict[str, float]:
-    return {"photometric": cfg.photometric, "smoothness": cfg.smoothness, "consistency": cfg.consistency}
+    return {
+        "photometric": cfg.photometric,
+        "smoothness": cfg.smoothness,
+        "consistency": cfg.consistency,
+        "anchor": cfg.anchor,
+    }
+
+
+@torch.no_grad()
+def _set_anchors(model: DepthModel, costs: torch.Tensor, views: ScanViews, items: list[_Item]) -> None:
+    """Each item's log depth from the loaded weights (before any step): what the anchor term holds to."""
+    for k in range(0, len(items), 8):
+        idx = list(range(k, min(k + 8, len(items))))
+        ref = normalize_images(_as_batch(views, [items[i].ref for i in idx], model.device))
+        log_d = model.decode_cost_volume(ref, costs[idx].to(model.device), fast=False)["log_depth_s0"].float()
+        for j, i in enumerate(idx):
+            items[i].anchor = log_d[j].cpu()
 
 
 def _probe_loss(model, costs, views, items, probe: list[int], cfg: AdaptConfig) -> float:
@@ -345,6 +366,9 @@ def adapt_to_scan(
     costs = _cost_volumes(adapted, items, views, progress)
     rep = AdaptReport(cfg.to_dict(), len(items), len(views.images))
     probe = _spread(len(items), PROBE_KEYFRAMES)
+    if cfg.anchor > 0:
+        adapted.eval()
+        _set_anchors(adapted, costs, views, items)
     adapted.train()
     _freeze_norm_stats(adapted)
     params = _trainable(adapted, cfg.parts)

@@ -37,6 +37,8 @@ class AdaptConfig:
         scales: decoder outputs (0 = finest) whose depth enters the photometric loss, each upsampled to the
             network input size.
         photometric, smoothness, consistency: loss weights (``selfsup.losses``).
+        anchor: weight of |log depth - the loaded model's log depth| (0: off), which keeps the adapted model
+            near the loaded one where the capture's own signal is weak.
         automask: leave out pixels that match better unwarped (static camera, moving objects).
         brightness: fit gain and offset per source and channel before comparing (auto exposure).
         max_keyframes: keyframes used at most (spread over the scan; bounds the cost-volume memory).
@@ -58,6 +60,7 @@ class AdaptConfig:
     photometric: float = 1.0
     smoothness: float = 1e-3
     consistency: float = 0.1
+    anchor: float = 0.0
     automask: bool = True
     brightness: bool = True
     max_keyframes: int = 400
