@@ -744,6 +744,7 @@ def test_mixed_precision_steps_run_on_the_cpu(room_root, tuple_file, tmp_path):
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
 
 
+@pytest.mark.slow  # the full-size official presets: 1.5-2 GB of training memory each, the suite's peak
 @pytest.mark.parametrize("preset", ["hero", "dot_product"])
 def test_official_presets_train_and_export(preset, room_root, tuple_file, tmp_path):
     """The official architectures (EfficientNetV2-S prior; metadata MLP or dot-product volume) take
