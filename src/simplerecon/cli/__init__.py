@@ -9,19 +9,30 @@ only argparse and config dataclasses at the top and the heavy layers inside ``fu
 
 from __future__ import annotations
 
-import os
-
-# Before torch is imported: with busy-waiting OpenMP threads a shared or oversubscribed CPU runs the
-# network 10-30x slower; passive waiting costs nothing measurable on an idle machine.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import argparse
 import importlib
 import logging
+import os
 import re
 import sys
 
 from simplerecon.core.errors import SimpleReconError, UserError
+
+
+def _busy_at_start() -> bool:
+    """Whether the 1-minute load average already fills the usable cores (True where it cannot be read)."""
+    try:
+        return os.getloadavg()[0] >= max(1, len(os.sched_getaffinity(0)))
+    except (OSError, AttributeError):
+        return True
+
+
+# Before torch is imported: with busy-waiting OpenMP threads a shared or oversubscribed CPU runs the
+# network 10-30x slower, so a busy machine gets passive waiting. On an idle one OpenMP's default is kept:
+# passive waiting costs inference nothing measurable there but makes the many small operations of a
+# training step (reconstruct --adapt, train) 1.6x slower (1.94 against 1.22 s per adaptation step).
+if _busy_at_start():
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __all__ = ["COMMANDS", "HelpParser", "UserError", "build_parser", "main", "plain_text"]
 
