@@ -48,6 +48,11 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         ),
         "reconstruct-workers": (["reconstruct", str(tmp), "--workers", "0"], "--workers must be >= 1, got 0"),
         "live": (["live", str(m)], f"{m}: scan folder not found"),
+        "pose": (["pose", str(m), str(tmp / "o")], f"{m}: video file or image folder not found"),
+        "pose-distance": (
+            ["pose", str(tmp), str(tmp / "o"), "--known-distance", "a", "b", "x"],
+            "--known-distance: the distance must be a number of metres, got 'x'",
+        ),
         "info": (["info", str(m)], f"{m}: scan folder not found"),
         "convert": (["convert", str(m), str(tmp / "o")], f"{m}: scan folder not found"),
         "tuples": (["tuples", str(m), "--out", str(tmp / "t.txt")], f"{m}: scan folder not found"),

@@ -24,6 +24,7 @@ LAYERS: dict[str, int] = {
     "evaluation": 2,
     "viz": 2,
     "selfsup": 2,
+    "sfm": 2,
     "pipeline": 3,
     "training": 3,
     "cli": 4,

@@ -41,6 +41,7 @@ COMMANDS: dict[str, str] = {
     "demo": "simplerecon.cli.demo",
     "info": "simplerecon.cli.info",
     "convert": "simplerecon.cli.convert",
+    "pose": "simplerecon.cli.pose",
     "reconstruct": "simplerecon.cli.reconstruct",
     "live": "simplerecon.cli.live",
     "synth": "simplerecon.cli.synth",

@@ -20,6 +20,7 @@ from simplerecon.cli.options import (
     report_precision,
     show_progress,
 )
+from simplerecon.cli.pose import add_pose_options, known_distance, pose_config, print_pose_summary
 from simplerecon.core.errors import UserError
 from simplerecon.core.paths import check_weights_arg, scan_arg_paths
 from simplerecon.core.tables import format_table
@@ -42,7 +43,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "Re-running with the same --out resumes from the depth maps already written."
         ),
     )
-    p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folder, dataset root, or .txt list of scans")
+    p.add_argument(
+        "scans",
+        nargs="+",
+        metavar="SCAN",
+        help="scan folder, dataset root, or .txt list of scans; or one video file or folder of photos without "
+        "poses (posed first, as `simplerecon pose` does, into DIR/scan)",
+    )
     p.add_argument(
         "--out",
         default=None,
@@ -70,6 +77,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="recompute depth maps even if present")
     _add_scoring_options(p, d)
     _add_adapt_options(p)
+    add_pose_options(p)
     p.add_argument(
         "--runtime",
         choices=RUNTIMES,
@@ -245,7 +253,9 @@ def check_args(args: argparse.Namespace) -> tuple[ReconstructConfig, list[str] |
     if args.device != "cpu" and not args.device.startswith("cuda"):
         raise UserError(f"--device {args.device}: use cpu, cuda or cuda:N")
     cfg = config_from_args(args)
-    scan_arg_paths(args.scans)
+    if not _video_arg(args.scans):
+        scan_arg_paths(args.scans)
+    pose_config(args), known_distance(args)
     if cfg.tuples not in TUPLE_CHOICES and not Path(cfg.tuples).is_file():
         # the same message as the pipeline's own check (plan_tuples), here before the model loads
         raise UserError(f"--tuples {cfg.tuples}: not one of {', '.join(TUPLE_CHOICES)} and no such tuple file")
@@ -256,14 +266,15 @@ def check_args(args: argparse.Namespace) -> tuple[ReconstructConfig, list[str] |
 def run(args: argparse.Namespace) -> int:
     cfg, devices = check_args(args)
     # lazy: the heavy layers (torch) load only when the command runs, so `simplerecon --help` stays fast
-    from simplerecon.data.formats import load_scan
+    from simplerecon.core.io import atomic_write_json
     from simplerecon.pipeline.many import dist_env, expand_scan_args, reconstruct_many
+    from simplerecon.pipeline.posing import needs_pose
     from simplerecon.pipeline.reconstruct import SUMMARY_LEGEND, Reconstructor
     from simplerecon.pipeline.weights import load_pipeline_model, with_runtime
 
     if args.workers == 1:
         prepare_cpu(args.threads)
-    scans = expand_scan_args(args.scans)
+    scans = [Path(args.scans[0])] if needs_pose(args.scans[0]) else expand_scan_args(args.scans)
     _, world, _ = dist_env()
     if cfg.rerun_save and "{scan}" not in cfg.rerun_save and (len(scans) > 1 or world > 1):
         p = Path(cfg.rerun_save)  # one recording per scan
@@ -272,10 +283,13 @@ def run(args: argparse.Namespace) -> int:
         p = Path(cfg.save_adapted)  # one weights file per scan
         cfg = cfg.replace(save_adapted=str(p.with_name(f"{p.stem}-{{scan}}{p.suffix}")))
     if len(scans) == 1 and world == 1 and len(args.scans) == 1:
-        scan = load_scan(scans[0], format=cfg.scan_format)
-        model = with_runtime(load_pipeline_model(args.weights, args.device), cfg.runtime, args.threads)
+        model = load_pipeline_model(args.weights, args.device)
+        scan, out, scale = _single_scan(args, scans[0], model, cfg)
+        model = with_runtime(model, cfg.runtime, args.threads)
         report_precision(model, cfg.precision)
-        res = Reconstructor(model, cfg).run(scan, args.out or default_out_dir("reconstruct", scan.name))
+        res = Reconstructor(model, cfg).run(scan, out)
+        if scale is not None:
+            atomic_write_json(out / "scale.json", scale)
         print(format_table([res.summary_row()]))
         print(f"({SUMMARY_LEGEND})")
         print(f"finished in {res.total_time:.1f} s")
@@ -287,6 +301,36 @@ def run(args: argparse.Namespace) -> int:
         print(result["table"])
         print(f"combined scores: {out}/scores.json")
     return 1 if result.get("errors") else 0
+
+
+def _video_arg(scans: list[str]) -> bool:
+    from simplerecon.sfm.frames import is_video  # lazy: loads torch; keeps the command line fast
+
+    return len(scans) == 1 and is_video(scans[0])
+
+
+def _single_scan(args: argparse.Namespace, path: Path, model, cfg: ReconstructConfig):
+    """The scan to reconstruct, its output folder and the scale record (None: the poses were metric).
+
+    A video or photo folder is posed first into ``<out>/scan``; a scan whose poses are not metric gets
+    ``--scale`` or the network's estimate."""
+    from simplerecon.data.formats import load_scan  # lazy: loads torch; keeps the command line fast
+    from simplerecon.pipeline.posing import needs_pose, pose_capture  # lazy: loads torch; keeps the command line fast
+    from simplerecon.pipeline.scale import ensure_metric  # lazy: loads torch; keeps the command line fast
+
+    if needs_pose(path):
+        out = Path(args.out or default_out_dir("reconstruct", path.stem))
+        res = pose_capture(
+            path, out / "scan", pose_config(args), scale=args.scale, known_distance=known_distance(args),
+            model=model, precision=cfg.precision, progress=cfg.progress, verbose=args.verbose,
+        )  # fmt: skip
+        print_pose_summary(res)
+        return load_scan(out / "scan", format="colmap"), out, res.scale
+    if args.known_distance is not None:
+        raise UserError("--known-distance applies to a video or photo folder that is posed first")
+    scan = load_scan(path, format=cfg.scan_format)
+    scan, scale = ensure_metric(model, scan, args.scale, precision=cfg.precision, progress=cfg.progress)
+    return scan, Path(args.out or default_out_dir("reconstruct", scan.name)), scale
 
 
 def _print_outputs(res) -> None:

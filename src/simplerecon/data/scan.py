@@ -47,6 +47,7 @@ __all__ = [
     "resize_nearest",
     "read_depth_raw",
     "warn_implausible_depth",
+    "scale_scan",
 ]
 
 
@@ -384,6 +385,9 @@ class Scan:
         gt_mesh_path: optional ground-truth mesh (PLY).
         format: the reader that produced it ("scannet", "sensreader", "7scenes", "generic").
         dropped: (frame_id, reason) of frames excluded while reading.
+        metric: whether the poses are in metres (False: structure from motion or a normalised scene
+            without a known scale; :func:`~simplerecon.pipeline.scale.ensure_metric` estimates one).
+        metric_note: with ``metric`` False, the file that makes the poses non-metric and why.
     """
 
     name: str
@@ -392,6 +396,8 @@ class Scan:
     gt_mesh_path: Path | None = None
     format: str = "generic"
     dropped: list[tuple[str, str]] = field(default_factory=list)
+    metric: bool = True
+    metric_note: str = ""
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -447,3 +453,17 @@ class Scan:
         if not self.frames:
             raise ScanError(f"{self.root}: scan {self.name} has no usable frames")
         return self
+
+
+def scale_scan(scan: Scan, scale: float) -> Scan:
+    """``scan`` with every camera position multiplied by ``scale`` (metres per pose unit), marked metric.
+
+    Depth files are untouched (they are metric already when present)."""
+    if not scale > 0:
+        raise ScanError(f"scan {scan.name}: the scale must be positive, got {scale}")
+    frames = []
+    for f in scan.frames:
+        T = np.array(f.world_T_cam, dtype=np.float64)
+        T[:3, 3] *= scale
+        frames.append(replace(f, world_T_cam=T))
+    return replace(scan, frames=frames, metric=True, metric_note="")

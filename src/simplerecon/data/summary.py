@@ -54,4 +54,5 @@ def summarize(scan: Scan) -> dict[str, Any]:
         "median frame baseline": f"{1000 * median_baseline(scan):.1f} mm",
         "median keyframe baseline": f"{1000 * keyframe_baseline(scan):.1f} mm",
         "ground-truth mesh": str(scan.gt_mesh_path) if scan.gt_mesh_path is not None else "none",
+        "metric poses": "yes" if scan.metric else f"no: {scan.metric_note}; reconstruct estimates the scale",
     }

@@ -17,7 +17,7 @@ RADIAL, OPENCV, OPENCV_FISHEYE and FULL_OPENCV are read; distortion is undone on
 COLMAP reconstructions have no metric scale. Positions are multiplied by ``scale.txt`` when it is
 present; else, with metric ``depth/``, by the median ratio of that depth to the depth of the model's own
 points (``points3D``) seen in the frames, with a warning saying so; else the model units are used as
-they are and a warning names the file that fixes it.
+they are, the scan is marked non-metric (``Scan.metric``) and a warning names the file that fixes it.
 """
 
 from __future__ import annotations
@@ -287,10 +287,12 @@ def read_colmap(path: Path) -> Scan:
                 SimpleReconWarning,
                 stacklevel=3,
             )
+    metric = scale is not None
     if scale is None:
         warnings.warn(
-            f"{root}: COLMAP models have no metric scale and no scale.txt was found: depth will be in model units. "
-            "Write the metres per model unit to scale.txt in the scan folder.",
+            f"{root}: COLMAP models have no metric scale and no scale.txt was found: the poses are in model "
+            "units; `reconstruct` estimates the scale with the network (or pass --scale, or write the metres per "
+            "model unit to scale.txt in the scan folder).",
             SimpleReconWarning,
             stacklevel=3,
         )
@@ -300,4 +302,7 @@ def read_colmap(path: Path) -> Scan:
             e.pose = e.pose.copy()
             e.pose[:3, 3] *= scale
     frames, dropped = build_frames(entries, None, None, depth_scale=depth_scale)
-    return assemble_scan(root.name, root, frames, dropped, "colmap")
+    scan = assemble_scan(root.name, root, frames, dropped, "colmap")
+    if not metric:
+        scan.metric, scan.metric_note = False, f"{model} (COLMAP model without scale.txt or depth)"
+    return scan

@@ -18,6 +18,9 @@ Conventions, as the nerfstudio documentation and dataparser define them:
 * ``applied_scale`` (a scale the exporter multiplied the positions by) is divided out so positions
   are in the capture's own units again; ``applied_transform`` (a rigid change of world frame) is
   kept, since any rigid world frame is fine.
+* Poses in unknown units -- instant-ngp's ``aabb_scale`` / ``scale`` / ``offset`` keys (COLMAP units,
+  normalised for a NeRF) or every camera inside the unit cube, without depth -- mark the scan
+  non-metric (``Scan.metric``) with a warning; ``reconstruct`` then estimates the scale.
 * Depth files are uint16 millimetres (nerfstudio's default ``depth_unit_scale_factor`` 1e-3) or
   ``.npy`` metres; ``<scan>/depth_scale.txt`` overrides the raw units per metre.
 """
@@ -26,13 +29,14 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from simplerecon.core.camera import Distortion
-from simplerecon.core.errors import ScanError
+from simplerecon.core.errors import ScanError, SimpleReconWarning
 from simplerecon.core.geometry import make_K
 from simplerecon.data.formats._common import FrameEntry, build_frames, natural_key
 from simplerecon.data.scan import Scan, assemble_scan, read_text_file
@@ -153,4 +157,30 @@ def read_nerfstudio(path: Path) -> Scan:
         e.index = i
     frames, dropped = build_frames(entries, None, None, depth_scale=_depth_scale(root, entries))
     gt = next((root / n for n in ("mesh.ply", "gt_mesh.ply") if (root / n).is_file()), None)
-    return assemble_scan(root.name, root, frames, dropped, "nerfstudio", gt_mesh_path=gt)
+    scan = assemble_scan(root.name, root, frames, dropped, "nerfstudio", gt_mesh_path=gt)
+    why = None if scan.has_depth else non_metric_reason(meta, scan.poses())
+    if why:
+        scan.metric, scan.metric_note = False, f"{json_path} ({why})"
+        warnings.warn(
+            f"{json_path}: the poses are not in metres ({why}); `reconstruct` estimates the scale with the "
+            "network, or pass --scale METRES_PER_UNIT",
+            SimpleReconWarning,
+            stacklevel=3,
+        )
+    return scan
+
+
+#: Keys instant-ngp's colmap2nerf writes: the scene is in COLMAP's arbitrary units, normalised for a NeRF.
+NORMALISED_KEYS = ("aabb_scale", "scale", "offset")
+
+
+def non_metric_reason(meta: dict[str, Any], poses_n44: np.ndarray) -> str | None:
+    """Why a transforms.json's poses are not metric, or None: instant-ngp normalisation keys, or every
+    camera inside the unit cube (a scene normalised for a NeRF; a real room walk leaves it)."""
+    keys = [k for k in NORMALISED_KEYS if k in meta]
+    if keys:
+        return f"instant-ngp normalisation key{'s' if len(keys) > 1 else ''} {', '.join(keys)}"
+    c = np.asarray(poses_n44)[:, :3, 3]
+    if len(c) >= 10 and np.abs(c).max() <= 1.0 and np.ptp(c, 0).max() > 0:
+        return "every camera inside the unit cube, as a normalised scene"
+    return None

@@ -154,3 +154,51 @@ def write_generic(
         for s, dep in zip(stems, depths):
             write_depth_png(d / "depth" / f"{s}.png", dep)
     return d
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a 3x3 rotation (the inverse of the COLMAP reader's)."""
+    R = np.asarray(R, np.float64)
+    m = (
+        np.array(
+            [
+                [R[0, 0] - R[1, 1] - R[2, 2], R[1, 0] + R[0, 1], R[2, 0] + R[0, 2], R[2, 1] - R[1, 2]],
+                [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], R[2, 1] + R[1, 2], R[0, 2] - R[2, 0]],
+                [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], R[1, 0] - R[0, 1]],
+                [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
+            ]
+        )
+        / 3.0
+    )
+    w, v = np.linalg.eigh(m)
+    x, y, z, qw = v[:, np.argmax(w)]
+    q = np.array([qw, x, y, z])
+    return q if q[0] >= 0 else -q
+
+
+def write_colmap_text(
+    out_dir: Path,
+    colors: Sequence[np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    stems: Sequence[str] | None = None,
+    pose_scale: float = 1.0,
+) -> Path:
+    """Write a COLMAP text model scan (images/, sparse/0/cameras|images|points3D.txt, one PINHOLE camera);
+    positions are multiplied by ``pose_scale`` (model units per metre: COLMAP's own models have no metric
+    scale). Returns the folder."""
+    d = Path(out_dir)
+    stems = list(stems) if stems is not None else [f"{i:05d}" for i in range(len(colors))]
+    h, w = np.asarray(colors[0]).shape[:2]
+    rows = []
+    for i, (s, c, T) in enumerate(zip(stems, colors, poses), start=1):
+        write_image(d / "images" / f"{s}.png", c)
+        cam_T_world = invert_pose(np.asarray(T, np.float64))
+        q, t = rotation_to_quaternion(cam_T_world[:3, :3]), cam_T_world[:3, 3] * pose_scale
+        rows += [" ".join([str(i), *(f"{v:.12g}" for v in (*q, *t)), "1", f"{s}.png"]), ""]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    model = d / "sparse" / "0"
+    write_text(model / "cameras.txt", f"1 PINHOLE {w} {h} {fx:.12g} {fy:.12g} {cx:.12g} {cy:.12g}\n")
+    write_text(model / "images.txt", "\n".join(rows) + "\n")
+    write_text(model / "points3D.txt", "")
+    return d
