@@ -32,8 +32,8 @@ def test_plain_text_strips_literals_roles_and_literal_blocks():
 
 def test_no_help_text_shows_rest_markup():
     parsers = _parsers(build_parser())
-    # the root, 11 commands, evaluate depth|mesh, weights list|fetch|convert|info
-    assert len(parsers) == 18, sorted(parsers)
+    # the root, 12 commands, evaluate depth|mesh, weights list|fetch|convert|info
+    assert len(parsers) == 19, sorted(parsers)
     for prog, p in parsers.items():
         found = _MARKUP.findall(p.format_help())
         assert not found, f"{prog} --help shows {found}"

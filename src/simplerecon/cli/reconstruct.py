@@ -27,6 +27,7 @@ from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, RUNTIMES, TUPLE_CHOICES, ReconstructConfig
 from simplerecon.selfsup.config import AdaptConfig
+from simplerecon.sfm.config import VIDEO_SUFFIXES
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -304,9 +305,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _video_arg(scans: list[str]) -> bool:
-    from simplerecon.sfm.frames import is_video  # lazy: loads torch; keeps the command line fast
-
-    return len(scans) == 1 and is_video(scans[0])
+    """One scan argument that is a video file (checked without the heavy layers)."""
+    return len(scans) == 1 and Path(scans[0]).is_file() and Path(scans[0]).suffix.lower() in VIDEO_SUFFIXES
 
 
 def _single_scan(args: argparse.Namespace, path: Path, model, cfg: ReconstructConfig):

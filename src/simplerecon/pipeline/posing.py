@@ -80,7 +80,8 @@ def needs_pose(path: str | os.PathLike) -> bool:
     return True
 
 
-def _transforms_prior(folder: Path, size: tuple[int, int]) -> CameraPrior | None:
+def _transforms_prior(folder: Path, width: int) -> CameraPrior | None:
+    """The intrinsics of a ``transforms.json`` beside the images, brought to images ``width`` pixels wide."""
     for cand in (folder / "transforms.json", folder.parent / "transforms.json"):
         if not cand.is_file():
             continue
@@ -89,7 +90,7 @@ def _transforms_prior(folder: Path, size: tuple[int, int]) -> CameraPrior | None
             fx, w = float(meta.get("fl_x") or meta["fl_y"]), float(meta["w"])
         except (ValueError, KeyError, TypeError, OSError):
             continue
-        s = size[0] / w
+        s = width / w
         cx, cy = meta.get("cx"), meta.get("cy")
         return CameraPrior(
             fx * s, None if cx is None else float(cx) * s, None if cy is None else float(cy) * s, source=str(cand)
@@ -97,25 +98,25 @@ def _transforms_prior(folder: Path, size: tuple[int, int]) -> CameraPrior | None
     return None
 
 
-def camera_prior(input_dir: Path | None, first_image: Path) -> CameraPrior | None:
-    """A focal prior for the frames: a nerfstudio/instant-ngp ``transforms.json`` or ``K.txt`` beside the
-    images, else the first photo's EXIF; None when nothing says (COLMAP then starts from 1.2 x the width)."""
-
-    with Image.open(first_image) as im:
-        size = im.size
+def camera_prior(input_dir: Path | None, original: Path, written: Path) -> CameraPrior | None:
+    """A focal prior for the written frames (``written``: the first of them; ``original``: the input image it
+    came from): a nerfstudio/instant-ngp ``transforms.json`` or ``K.txt`` beside the images, else the photo's
+    EXIF; None when nothing says (COLMAP then starts from 1.2 x the width)."""
+    with Image.open(original) as a, Image.open(written) as b:
+        w0, w1 = a.size[0], b.size[0]
     if input_dir is not None:
-        prior = _transforms_prior(input_dir, size)
+        prior = _transforms_prior(input_dir, w1)
         if prior is not None:
             return prior
         k_file = input_dir / "K.txt"
         if k_file.is_file():
             try:
-                K = np.loadtxt(k_file).reshape(-1)[:9].reshape(3, 3)
+                K = np.loadtxt(k_file).reshape(-1)[:9].reshape(3, 3) * (w1 / w0)
                 return CameraPrior(float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), source=str(k_file))
             except ValueError:
                 log.warning("%s: not a 3x3 matrix; ignored as a focal prior", k_file)
-    f = exif_focal(first_image)
-    return None if f is None else CameraPrior(f, source=f"{first_image} (EXIF)")
+    f = exif_focal(original)
+    return None if f is None else CameraPrior(f * w1 / w0, source=f"{original} (EXIF)")
 
 
 def scale_from_distance(scan_dir: Path, frame_a: str, frame_b: str, metres: float) -> float:
@@ -141,18 +142,15 @@ def _prepare_frames(inp: Path, out: Path, cfg: PoseConfig, progress: bool) -> tu
         shutil.rmtree(images)
     if is_video(inp):
         frames = sample_video(inp, images, cfg, progress)
-        prior = camera_prior(inp.parent, images / frames[0].name)
+        first = images / frames[0].name
+        prior = camera_prior(inp.parent, first, first)
         if prior is not None and prior.source.endswith("(EXIF)"):
             prior = None  # our own JPEGs carry no EXIF
         return [f.name for f in frames], prior
     src = find_images(inp)
     frames = sample_folder(src, images, cfg, progress)
     names = [f.name for f in frames]
-    prior = camera_prior(inp if src == inp else src.parent, src / names[0])
-    if prior is not None and prior.source.endswith("(EXIF)"):
-        with Image.open(src / names[0]) as a, Image.open(images / names[0]) as b:
-            prior.focal *= b.size[0] / a.size[0]  # EXIF is about the original size
-    return names, prior
+    return names, camera_prior(inp if src == inp else src.parent, src / names[0], images / names[0])
 
 
 def pose_capture(
@@ -204,9 +202,8 @@ def _set_scale(
         info = {"scale": scale_from_distance(out, a, b, metres), "method": f"known distance {a}-{b} = {metres} m"}
     else:
         if model is None:
-            from simplerecon.pipeline.weights import (
-                load_pipeline_model,  # lazy: loads torch; keeps the command line fast
-            )
+            # lazy: the weights module imports the model registry; only needed without a model
+            from simplerecon.pipeline.weights import load_pipeline_model
 
             model = load_pipeline_model(None, "cpu")
         with warnings.catch_warnings():

@@ -44,9 +44,9 @@ log = logging.getLogger(__name__)
 STEP_RANGE_M = (0.005, 1.0)
 #: Coarse grid ratio (sqrt 2) and the fine grid around its best (2^(1/8) steps, +-sqrt 2).
 COARSE_RATIO = 2**0.5
-FINE_STEPS = np.arange(-4, 5) / 8
-#: Frames either side of a reference that may serve as its sources.
+#: Frames either side of a reference that may serve as the network's sources.
 SOURCE_WINDOW = 30
+FINE_STEPS = np.arange(-4, 5) / 8
 
 
 @dataclass
@@ -104,7 +104,9 @@ class _Scorer:
         T[:3, 3] *= s
         return replace(x, world_T_cam=T)
 
-    def sources(self, r: int, s: float, n: int) -> list[int]:
+    def inputs(self, r: int, s: float, n: int) -> list[int]:
+        """The network's sources for ``r`` at candidate scale ``s``: chosen by metric baseline among the
+        frames near it, as the reconstruction would choose them at that scale."""
         lo, hi = max(0, r - SOURCE_WINDOW), min(len(self.poses), r + SOURCE_WINDOW + 1)
         cand = [j for j in range(lo, hi) if j != r]
         P = self.poses[cand].copy()
@@ -118,22 +120,20 @@ class _Scorer:
         out = []
         for r in self.refs:
             ref = self._input(r, s)
-            srcs = [self._input(j, s) for j in self.sources(r, s, n_sources)]
+            # scored against the network's own sources: fixed judges (the nearest frames in capture order)
+            # put the HoloLens optimum 23 % low, these 6 % high (docs/experiments.md)
+            srcs = [self._input(j, s) for j in self.inputs(r, s, n_sources)]
             depth, K, _ = self.engine.predict(ref, srcs)
             h, w = depth.shape
             size = self.engine.input_size
             src_K = torch.cat([_K44(scale_intrinsics(x.K, size, (w, h))) for x in srcs])[None]
             src_T_ref = np.stack([invert_pose(x.world_T_cam) @ ref.world_T_cam for x in srcs])
             d = torch.from_numpy(np.nan_to_num(depth, nan=float(np.nanmedian(depth))))[None, None]
+            ref_t = _to_tensor(ref.image, (h, w))
+            src_t = torch.cat([_to_tensor(x.image, (h, w)) for x in srcs])[None]
             with torch.no_grad():
                 loss, _ = photometric_loss(
-                    _to_tensor(ref.image, (h, w)),
-                    torch.cat([_to_tensor(x.image, (h, w)) for x in srcs])[None],
-                    d,
-                    _K44(K),
-                    src_K,
-                    torch.from_numpy(src_T_ref).float()[None],
-                    automask=False,
+                    ref_t, src_t, d, _K44(K), src_K, torch.from_numpy(src_T_ref).float()[None], automask=False
                 )
             out.append(float(loss))
         return np.asarray(out)

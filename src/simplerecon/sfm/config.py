@@ -7,7 +7,10 @@ from typing import Any, Literal
 
 from simplerecon.core.errors import UserError
 
-__all__ = ["PoseConfig", "MATCHERS", "MAPPERS"]
+__all__ = ["PoseConfig", "MATCHERS", "MAPPERS", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 MATCHERS = ("auto", "sequential", "exhaustive")
 MAPPERS = ("global", "incremental")

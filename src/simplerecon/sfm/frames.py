@@ -25,7 +25,7 @@ from tqdm import tqdm
 from simplerecon.core.errors import UserError
 from simplerecon.core.io import atomic_path, atomic_write_text
 from simplerecon.data.formats._common import natural_key
-from simplerecon.sfm.config import PoseConfig
+from simplerecon.sfm.config import IMAGE_SUFFIXES, VIDEO_SUFFIXES, PoseConfig
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -42,8 +42,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 #: Sharpness is measured on images brought to at most this many pixels on the longer side (cheap, and
 #: comparable between frames of different sizes).
 SHARPNESS_SIZE = 640
