@@ -240,7 +240,7 @@ def test_estimate_scale_recovers_a_known_factor(synthetic_scan_dir, shipped_mode
     errs = dict(a.candidates)
     assert errs[min(errs, key=errs.get)] < 0.8 * max(errs.values())  # a clear minimum, not a flat curve
     shrunk = replace(scale_scan(scan, 0.25), metric=False, metric_note="test.json (normalised)")
-    with pytest.warns(SimpleReconWarning, match=r"test\.json: the poses are not in metres; estimated scale"):
+    with pytest.warns(SimpleReconWarning, match=r"test\.json \(normalised\): the poses are not in metres; estimated scale"):
         fixed, info = ensure_metric(shipped_model, shrunk)
     assert fixed.metric and info["scale"] == pytest.approx(a.scale, rel=1e-3)
 
