@@ -240,10 +240,11 @@ def test_estimate_scale_recovers_a_known_factor(synthetic_scan_dir, shipped_mode
     errs = dict(a.candidates)
     assert errs[min(errs, key=errs.get)] < 0.8 * max(errs.values())  # a clear minimum, not a flat curve
     shrunk = replace(scale_scan(scan, 0.25), metric=False, metric_note="test.json (normalised)")
-    with pytest.warns(SimpleReconWarning, match=r"test\.json \(normalised\): the poses are not in metres; estimated scale"):
+    with pytest.warns(
+        SimpleReconWarning, match=r"test\.json \(normalised\): the poses are not in metres; estimated scale"
+    ):
         fixed, info = ensure_metric(shipped_model, shrunk)
     assert fixed.metric and info["scale"] == pytest.approx(a.scale, rel=1e-3)
-
 
 
 def test_ensure_metric_applies_a_given_scale_and_leaves_metric_scans(synthetic_scan_dir):
@@ -259,17 +260,19 @@ def test_ensure_metric_applies_a_given_scale_and_leaves_metric_scans(synthetic_s
 
 
 @pytest.mark.slow
-def test_video_goes_through_pose_and_reconstruct(synthetic_scan_dir_large, tmp_path, capsys):
+def test_video_goes_through_pose_and_reconstruct(tmp_path, capsys):
     """A rendered walk written as an mp4 with OpenCV: `simplerecon reconstruct VIDEO` poses it (pycolmap),
     estimates the scale with the network, reconstructs; the poses match the renderer's within a cm."""
     pytest.importorskip("pycolmap")
     import pycolmap
 
     from simplerecon.cli import main
+    from simplerecon.data.synthetic import generate_scan
     from simplerecon.sfm.merge import poses_of
 
-    scan = load_scan(synthetic_scan_dir_large)
-    video = write_video(tmp_path / "walk.mp4", _images(synthetic_scan_dir_large), fps=10)
+    scan_dir = generate_scan(tmp_path / "render", seed=0, n_frames=60, width=320, height=240)
+    scan = load_scan(scan_dir)
+    video = write_video(tmp_path / "walk.mp4", _images(scan_dir), fps=10)
     out = tmp_path / "out"
     assert main(["reconstruct", str(video), "--out", str(out), "--fps", "10", "--no-report", "-q"]) == 0
     printed = capsys.readouterr().out
