@@ -113,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
     from simplerecon.pipeline.live import LiveReconstructor
     from simplerecon.pipeline.outputs import output_folder
     from simplerecon.pipeline.reconstruct import drop_bad_poses
+    from simplerecon.pipeline.scale import ensure_metric
     from simplerecon.pipeline.weights import load_pipeline_model
 
     threads = prepare_cpu(args.threads)
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     scan = drop_bad_poses(load_scan(args.scan, format=args.format))
     warn_conventions(scan)  # before any network work
     model = load_pipeline_model(args.weights, args.device)
+    scan, _ = ensure_metric(model, scan, precision=cfg.precision, progress=show_progress(args))  # non-metric poses
     report_precision(model, cfg.precision)
     with output_folder(args.out or default_out_dir("live", scan.name)) as out:
         live = LiveReconstructor(model, cfg, name=scan.name)
