@@ -291,3 +291,16 @@ def test_video_goes_through_pose_and_reconstruct(tmp_path, capsys):
     assert 0.5 < scale / s < 2.0  # the network's estimate; a render this small pins it only loosely
     depth = sorted((out / "depth").glob("*.npz"))
     assert len(depth) > 10
+
+
+def test_known_distance_sets_the_scale(synthetic_scan_dir, tmp_path):
+    from simplerecon.data.formats.writers import write_colmap_text
+    from simplerecon.pipeline.posing import scale_from_distance
+
+    scan = load_scan(synthetic_scan_dir)
+    root = write_colmap_text(tmp_path / "c", _images(synthetic_scan_dir), scan.poses(), scan[0].K, pose_scale=0.2)
+    c = scan.poses()[:, :3, 3]
+    metres = float(np.linalg.norm(c[0] - c[20]))
+    assert scale_from_distance(root, "00000", "00020", metres) == pytest.approx(5.0, rel=1e-6)
+    with pytest.raises(UserError, match="frame nope is not registered"):
+        scale_from_distance(root, "00000", "nope", 1.0)
