@@ -19,13 +19,11 @@ import numpy as np
 from simplerecon.data.formats import load_scan
 from simplerecon.evaluation.depth import depth_metrics
 from simplerecon.pipeline.outputs import load_depth_npz
-from simplerecon.sfm.merge import fit_similarity
+from simplerecon.sfm.merge import fit_similarity, mean_rotation
 
 
 def rotation_errors(est: list[np.ndarray], ref: list[np.ndarray]) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(sum(r[:3, :3] @ e[:3, :3].T for e, r in zip(est, ref)))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
+    R = mean_rotation([r[:3, :3] @ e[:3, :3].T for e, r in zip(est, ref)])  # reference <- posed
     cos = [(np.trace((R @ e[:3, :3]).T @ r[:3, :3]) - 1) / 2 for e, r in zip(est, ref)]
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 

@@ -27,7 +27,7 @@ from simplerecon.core.tables import format_table
 from simplerecon.evaluation.protocols import PROTOCOLS
 from simplerecon.pipeline.config import DEPTH_SOURCES, MESH_EXPORTS, RUNTIMES, TUPLE_CHOICES, ReconstructConfig
 from simplerecon.selfsup.config import AdaptConfig
-from simplerecon.sfm.config import VIDEO_SUFFIXES
+from simplerecon.sfm.config import is_video
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -256,7 +256,8 @@ def check_args(args: argparse.Namespace) -> tuple[ReconstructConfig, list[str] |
     cfg = config_from_args(args)
     if not _video_arg(args.scans):
         scan_arg_paths(args.scans)
-    pose_config(args), known_distance(args)
+    pose_config(args)  # the pose flags are checked here too, before the model loads
+    known_distance(args)
     if cfg.tuples not in TUPLE_CHOICES and not Path(cfg.tuples).is_file():
         # the same message as the pipeline's own check (plan_tuples), here before the model loads
         raise UserError(f"--tuples {cfg.tuples}: not one of {', '.join(TUPLE_CHOICES)} and no such tuple file")
@@ -306,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _video_arg(scans: list[str]) -> bool:
     """One scan argument that is a video file (checked without the heavy layers)."""
-    return len(scans) == 1 and Path(scans[0]).is_file() and Path(scans[0]).suffix.lower() in VIDEO_SUFFIXES
+    return len(scans) == 1 and is_video(scans[0])
 
 
 def _single_scan(args: argparse.Namespace, path: Path, model, cfg: ReconstructConfig):

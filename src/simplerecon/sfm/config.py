@@ -2,15 +2,25 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 from typing import Any, Literal
 
 from simplerecon.core.errors import UserError
 
-__all__ = ["PoseConfig", "MATCHERS", "MAPPERS", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
+__all__ = ["PoseConfig", "MATCHERS", "MAPPERS", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES", "is_video"]
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def is_video(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a file with a video ending (here, importing nothing heavy: the command line asks
+    before torch loads)."""
+    p = Path(path)
+    return p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES
+
 
 MATCHERS = ("auto", "sequential", "exhaustive")
 MAPPERS = ("global", "incremental")

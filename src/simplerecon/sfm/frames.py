@@ -25,7 +25,7 @@ from tqdm import tqdm
 from simplerecon.core.errors import UserError
 from simplerecon.core.io import atomic_path, atomic_write_text
 from simplerecon.data.formats._common import natural_key
-from simplerecon.sfm.config import IMAGE_SUFFIXES, VIDEO_SUFFIXES, PoseConfig
+from simplerecon.sfm.config import IMAGE_SUFFIXES, VIDEO_SUFFIXES, PoseConfig, is_video
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -60,19 +60,10 @@ class SampledFrame:
     sharpness: float
 
 
-def is_video(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a file with a video ending."""
-    p = Path(path)
-    return p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES
-
-
 def sharpness(rgb_hw3: np.ndarray) -> float:
     """Variance of the 4-neighbour Laplacian of the grey image (0..255 units²), measured at most
     :data:`SHARPNESS_SIZE` pixels wide; motion blur lowers it."""
-    img = Image.fromarray(np.asarray(rgb_hw3, np.uint8)).convert("L")
-    s = SHARPNESS_SIZE / max(img.size)
-    if s < 1:
-        img = img.resize((max(1, round(img.width * s)), max(1, round(img.height * s))), Image.BILINEAR)
+    img = _fit(Image.fromarray(np.asarray(rgb_hw3, np.uint8)).convert("L"), SHARPNESS_SIZE, Image.BILINEAR)
     g = np.asarray(img, np.float32)
     if min(g.shape) < 3:
         return 0.0
@@ -131,11 +122,12 @@ def read_video(path: str | os.PathLike) -> Iterator[tuple[int, float, np.ndarray
         raise UserError(f"{p}: cannot decode the video ({type(e).__name__}: {e})") from None
 
 
-def _fit(img: Image.Image, max_size: int) -> Image.Image:
+def _fit(img: Image.Image, max_size: int, resample: int = Image.LANCZOS) -> Image.Image:
+    """``img`` brought to at most ``max_size`` pixels on its longer side (aspect kept; never enlarged)."""
     s = max_size / max(img.size)
     if s >= 1:
         return img
-    return img.resize((max(1, round(img.width * s)), max(1, round(img.height * s))), Image.LANCZOS)
+    return img.resize((max(1, round(img.width * s)), max(1, round(img.height * s))), resample)
 
 
 def _save_jpeg(rgb_hw3: np.ndarray, path: Path, max_size: int) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fit_similarity", "apply_similarity", "join_fragments", "poses_of"]
+__all__ = ["fit_similarity", "apply_similarity", "join_fragments", "mean_rotation", "poses_of"]
 
 
 def poses_of(rec) -> dict[str, np.ndarray]:
@@ -28,7 +28,8 @@ def poses_of(rec) -> dict[str, np.ndarray]:
     return out
 
 
-def _rotation_mean(Rs: list[np.ndarray]) -> np.ndarray:
+def mean_rotation(Rs: list[np.ndarray]) -> np.ndarray:
+    """The rotation nearest (chordal L2) to the sum of the 3x3 rotations ``Rs``."""
     U, _, Vt = np.linalg.svd(sum(Rs))
     D = np.eye(3)
     D[2, 2] = np.sign(np.linalg.det(U @ Vt))
@@ -117,7 +118,7 @@ def join_fragments(
             s, R, t = fit_similarity(_centres(frag, sh), _centres(joined, sh))
         elif sh and sk is not None:
             s = sk / s0
-            R = _rotation_mean([joined[n][:3, :3] @ frag[n][:3, :3].T for n in sh])
+            R = mean_rotation([joined[n][:3, :3] @ frag[n][:3, :3].T for n in sh])
             t = np.mean([joined[n][:3, 3] - s * R @ frag[n][:3, 3] for n in sh], axis=0)
         elif sk is not None and to_base is not None:
             common = [n for n in frag if n in scaffold]
