@@ -170,7 +170,8 @@ def report_precision(model, precision: str) -> None:
 
 
 def add_fusion_options(p: argparse.ArgumentParser, defaults: FusionConfig | None = None) -> None:
-    """``--fuser``, ``--voxel-size``, ``--max-depth``, ``--trunc-voxels`` with ``defaults``' values."""
+    """``--fuser``, ``--voxel-size``, ``--max-depth``, ``--trunc-voxels``, ``--confidence-ratio`` with
+    ``defaults``' values."""
     d = defaults or FusionConfig()
     p.add_argument("--fuser", choices=BACKENDS, default=d.backend, help=f"TSDF backend (default {d.backend})")
     p.add_argument(
@@ -195,12 +196,24 @@ def add_fusion_options(p: argparse.ArgumentParser, defaults: FusionConfig | None
         help=f"TSDF truncation in voxels ({d.trunc_voxels:g}, i.e. {100 * d.trunc_voxels * d.voxel_size:g} cm at "
         f"{100 * d.voxel_size:g} cm voxels)",
     )
+    p.add_argument(
+        "--confidence-ratio",
+        type=float,
+        default=d.confidence_ratio,
+        metavar="FRAC",
+        help="confidence filter before fusion: do not fuse pixels whose cost-volume contrast (matching "
+        f"evidence) is below FRAC x the run's median ({d.confidence_ratio:g}; 0: off)",
+    )
 
 
 def fusion_config(args: argparse.Namespace, base: FusionConfig | None = None) -> FusionConfig:
     """The :class:`FusionConfig` the fusion flags describe."""
     return (base or FusionConfig()).replace(
-        backend=args.fuser, voxel_size=args.voxel_size, max_depth=args.max_depth, trunc_voxels=args.trunc_voxels
+        backend=args.fuser,
+        voxel_size=args.voxel_size,
+        max_depth=args.max_depth,
+        trunc_voxels=args.trunc_voxels,
+        confidence_ratio=args.confidence_ratio,
     )
 
 

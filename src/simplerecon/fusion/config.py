@@ -32,6 +32,9 @@ class FusionConfig:
             this fraction of the neighbour's depth at that pixel (relative, e.g. 0.05 = 5 %).
         consistency_min_views: pixels agreeing with fewer neighbours than this (or than the number of
             neighbours that see them with valid depth, if fewer) are not fused.
+        confidence_ratio: confidence filter before the consistency filter
+            (:mod:`simplerecon.fusion.confidence`): pixels whose cost-volume contrast is below this
+            fraction of the run's running median contrast are not fused (0: off).
     """
 
     voxel_size: float = 0.04
@@ -42,6 +45,7 @@ class FusionConfig:
     consistency_views: int = 4
     consistency_tol: float = 0.05
     consistency_min_views: int = 1
+    confidence_ratio: float = 0.0
 
     def validate(self) -> FusionConfig:
         """Raise :class:`UserError` naming the first bad value; returns self."""
@@ -58,6 +62,9 @@ class FusionConfig:
         if self.backend not in BACKENDS:
             raise UserError(f"unknown fusion backend {self.backend!r}; use one of {', '.join(BACKENDS)}")
         self._validate_consistency()
+        r = self.confidence_ratio
+        if not (isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) and 0 <= r < 1):
+            raise UserError(f"confidence_ratio must be a fraction in [0, 1) of the median contrast (0: off), got {r!r}")
         return self
 
     def _validate_consistency(self) -> None:

@@ -38,7 +38,14 @@ from simplerecon.core import geometry
 from simplerecon.core.errors import ConfigError, UserError
 from simplerecon.core.native import load_kernel_file, run_parallel
 
-__all__ = ["BackprojectBuffer", "ProjectBuffer", "DotProductVolume", "FeatureVolume", "mlp_input_width"]
+__all__ = [
+    "BackprojectBuffer",
+    "ProjectBuffer",
+    "DotProductVolume",
+    "FeatureVolume",
+    "matching_contrast",
+    "mlp_input_width",
+]
 
 
 class BackprojectBuffer(nn.Module):
@@ -74,6 +81,16 @@ class ProjectBuffer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns pixel coords [B, 2, N] and depth z + eps [B, 1, N] (metres)."""
         return geometry.project_points(points_b4n, K_b44, cam_T_world_b44, eps=float(self.eps.flatten()[0]))
+
+
+def matching_contrast(cost_bdhw: torch.Tensor) -> torch.Tensor:
+    """The cost volume's own confidence: standard deviation of the cost over the depth planes [B, H, W].
+
+    A pixel whose cost barely changes from plane to plane (texture-less surfaces, views the sources do
+    not see) carries little matching evidence, so its depth comes from the image prior alone; on real
+    captures those pixels hold most of the depth error (docs/experiments.md). Units are the cost's own
+    (model-specific): compare contrasts of one model, e.g. against their median over a run. float32."""
+    return cost_bdhw.float().std(dim=1)
 
 
 def mlp_input_width(num_sources: int, matching_dim: int) -> int:

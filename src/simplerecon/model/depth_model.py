@@ -31,7 +31,13 @@ from simplerecon.core import geometry
 from simplerecon.core.cache import LRUCache
 from simplerecon.core.errors import UserError
 from simplerecon.core.runtime import tune_cpu_allocator  # (re-exported: it lived here before)
-from simplerecon.model.cost_volume import BackprojectBuffer, DotProductVolume, FeatureVolume, ProjectBuffer
+from simplerecon.model.cost_volume import (
+    BackprojectBuffer,
+    DotProductVolume,
+    FeatureVolume,
+    ProjectBuffer,
+    matching_contrast,
+)
 from simplerecon.model.decoder import CVEncoder, DepthDecoderPP
 from simplerecon.model.encoders import MatchingEncoder, build_image_encoder
 from simplerecon.model.precision import PrecisionChoice, choose_precision, run_part
@@ -169,6 +175,9 @@ class DepthPrediction:
     * ``K``: float64 [B, 3, 3] intrinsics of ``depth`` (pixel centres at +0.5).
     * ``argmax_depth``: [B, h/2, w/2] depth of the best cost-volume plane; ``K_argmax`` its intrinsics.
     * ``mask``: [B, h/2, w/2] bool cost-volume validity, or ``None`` (dot-product model).
+    * ``confidence``: [B, h, w] float32 matching contrast of the cost volume
+      (:func:`~simplerecon.model.cost_volume.matching_contrast`, cost units, higher = more matching
+      evidence), brought to the depth resolution (nearest); None where no cost volume was kept.
     * ``source_order``: per batch element, the input source indices fed to the network.
     * ``outputs``: the raw forward dict (device tensors).
     """
@@ -180,6 +189,7 @@ class DepthPrediction:
     mask: torch.Tensor | None
     source_order: list
     outputs: dict = field(repr=False, default_factory=dict)
+    confidence: torch.Tensor | None = None
 
     def squeeze(self) -> DepthPrediction:
         """Drop the batch dimension of a batch of one."""
@@ -191,6 +201,7 @@ class DepthPrediction:
             None if self.mask is None else self.mask[0],
             self.source_order[0],
             self.outputs,
+            None if self.confidence is None else self.confidence[0],
         )
 
 
@@ -586,6 +597,10 @@ class DepthModel(nn.Module):
         depth_bhw = out["depth_s0"][:, 0].float()
         if flip_average:
             depth_bhw = torch.exp(0.5 * (torch.log(depth_bhw[:B]) + torch.log(depth_bhw[B:].flip(-1))))
+        conf = out.pop("cost_volume", None)
+        if conf is not None:  # the unflipped pass's, as argmax and mask
+            conf = F.interpolate(matching_contrast(conf[:B])[:, None], size=depth_bhw.shape[-2:], mode="nearest")
+            conf = conf[:, 0].cpu()
         return DepthPrediction(
             depth=depth_bhw.cpu(),
             K=K_out,
@@ -594,6 +609,7 @@ class DepthModel(nn.Module):
             mask=None if mask is None else mask[:B].cpu(),
             source_order=orders,
             outputs=out,
+            confidence=conf,
         )
 
     def _tuple_views(
@@ -672,6 +688,7 @@ class DepthModel(nn.Module):
                     matching_feats_bvchw=feats,
                     fast=fast,
                     return_mask=True,
+                    return_cost_volume=True,
                     fp32_parts=choice.fp32_parts,
                 )
 

@@ -23,6 +23,7 @@ from simplerecon.core.geometry import scale_intrinsics
 from simplerecon.core.image import Size, resize_color
 from simplerecon.data.scan import Frame
 from simplerecon.fusion import TSDFFuser
+from simplerecon.fusion.confidence import ConfidenceFilter
 from simplerecon.fusion.config import FusionConfig
 from simplerecon.fusion.consistency import ConsistencyFilter, DepthView, nearest_views
 from simplerecon.model import DepthModel, MatchingFeatureCache
@@ -60,8 +61,9 @@ class KeyframeInput:
 class KeyframeResult:
     """A fused keyframe: depth float32 [h, w] metres (NaN invalid) with its K [3, 3], the pose, the
     sources used, the colour fused (uint8 [h, w, 3] or None) and the stage times (milliseconds).
-    With the consistency filter, ``fused_depth`` is the filtered depth that was fused (``depth`` stays
-    the keyframe's own) and ``kept`` the fraction of its valid pixels that passed (both None without it)."""
+    With the confidence or consistency filter, ``fused_depth`` is the filtered depth that was fused
+    (``depth`` stays the keyframe's own) and ``kept`` the fraction of its valid pixels that passed
+    (both None without a filter)."""
 
     frame_id: Hashable
     depth: np.ndarray
@@ -186,6 +188,7 @@ class ReconstructionEngine:
         self.feature_cache = feature_cache
         self.latency = LatencyLog()
         self.consistency = ConsistencyFilter.from_config(self.fusion)
+        self.confidence = ConfidenceFilter.from_config(self.fusion)
         self._past: deque[DepthView] = deque(maxlen=PAST_VIEWS)  # a stream's earlier keyframes
 
     @property
@@ -193,8 +196,11 @@ class ReconstructionEngine:
         """(width, height) of the network input."""
         return tuple(self.model.image_size)
 
-    def predict(self, ref: KeyframeInput, sources: Sequence[KeyframeInput]) -> tuple[np.ndarray, np.ndarray, float]:
-        """Depth of ``ref`` from its ``sources``: (float32 [h, w] metres, NaN invalid; K [3, 3]; milliseconds)."""
+    def predict(
+        self, ref: KeyframeInput, sources: Sequence[KeyframeInput]
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
+        """Depth of ``ref`` from its ``sources``: (float32 [h, w] metres, NaN invalid; K [3, 3]; milliseconds;
+        the cost volume's confidence float32 [h, w], see :class:`~simplerecon.model.DepthPrediction`, or None)."""
         if not sources:
             raise ValueError(f"keyframe {ref.frame_id}: no source frame")
         ids = [ref.frame_id, *(s.frame_id for s in sources)] if self.feature_cache is not None else None
@@ -214,9 +220,10 @@ class ReconstructionEngine:
             )
         depth = clean_depth(pred.depth.float().cpu().numpy())
         K = pred.K.cpu().numpy().astype(np.float64)
+        conf = None if pred.confidence is None else pred.confidence.float().cpu().numpy()
         ms = 1000 * (time.perf_counter() - t0)
         self.latency.add("depth", ms)
-        return depth, K, ms
+        return depth, K, ms, conf
 
     def fuse(
         self,
@@ -226,17 +233,26 @@ class ReconstructionEngine:
         world_T_cam: np.ndarray,
         image=None,
         neighbours: Sequence[DepthView] | None = None,
+        confidence: np.ndarray | None = None,
     ) -> KeyframeResult:
         """Integrate one depth map (``image`` at any size: its colour is fused when ``color`` is set).
 
-        With the consistency filter (``fusion.consistency_views > 0``) the depth is first checked
-        against ``neighbours`` (offline: the keyframe's nearest before and after it), or, when None,
-        against the nearest of the earlier keyframes fused this way (a stream: past views only).
+        With the confidence filter (``fusion.confidence_ratio > 0``) pixels of low cost-volume
+        ``confidence`` (float32 [h, w], from :meth:`predict`; None: none dropped) are dropped first.
+        With the consistency filter (``fusion.consistency_views > 0``) the depth is then checked
+        against ``neighbours`` (offline: the keyframe's nearest before and after it, their own depth
+        unfiltered), or, when None, against the nearest of the earlier keyframes fused this way (a
+        stream: past views only). ``kept``: the fraction of valid pixels that passed both.
         """
         col = color_for_depth(image, depth_hw.shape) if (self.color and image is not None) else None
         kept = fused = None
+        if self.confidence.enabled and confidence is not None:
+            fused, kept = self.confidence.apply(depth_hw, confidence)
         if self.consistency.enabled:
-            fused, kept = self._filter(depth_hw, K_33, world_T_cam, neighbours)
+            checked, kept_c = self._filter(
+                depth_hw if fused is None else fused, K_33, world_T_cam, neighbours, depth_hw
+            )
+            fused, kept = checked, kept_c * (1.0 if kept is None else kept)
         t0 = time.perf_counter()
         self.fuser.integrate(depth_hw if fused is None else fused, K_33, world_T_cam, col)
         ms = 1000 * (time.perf_counter() - t0)
@@ -245,15 +261,16 @@ class ReconstructionEngine:
         out.fused_depth = fused
         return out
 
-    def _filter(self, depth_hw, K_33, world_T_cam, neighbours) -> tuple[np.ndarray, float]:
-        """The consistency-filtered depth and the fraction kept, timed as stage "consistency"."""
+    def _filter(self, depth_hw, K_33, world_T_cam, neighbours, own_depth_hw) -> tuple[np.ndarray, float]:
+        """The consistency-filtered depth and the fraction kept, timed as stage "consistency"; a stream
+        remembers ``own_depth_hw`` (the unfiltered depth) for the keyframes after it."""
         t0 = time.perf_counter()
         view = DepthView(depth_hw, np.asarray(K_33), np.asarray(world_T_cam))
         if neighbours is None:  # a stream: the nearest earlier keyframes
             past = list(self._past)
             near = nearest_views(view.world_T_cam, [v.world_T_cam for v in past], self.consistency.views)
             neighbours = [past[i] for i in near]
-            self._past.append(view)
+            self._past.append(DepthView(own_depth_hw, view.K, view.world_T_cam))
         depth, kept = self.consistency.apply(view, neighbours)
         self.latency.add("consistency", 1000 * (time.perf_counter() - t0))
         return depth, kept
@@ -265,8 +282,8 @@ class ReconstructionEngine:
 
     def step(self, ref: KeyframeInput, sources: Sequence[KeyframeInput]) -> KeyframeResult:
         """Predict ``ref``'s depth from ``sources`` and fuse it (the observer is told)."""
-        depth, K, depth_ms = self.predict(ref, sources)
-        out = self.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image)
+        depth, K, depth_ms, conf = self.predict(ref, sources)
+        out = self.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image, confidence=conf)
         out.source_ids, out.depth_ms = tuple(s.frame_id for s in sources), depth_ms
         self.notify(out, ref.image)
         return out

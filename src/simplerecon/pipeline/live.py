@@ -350,8 +350,8 @@ class LiveReconstructor:
             if not (fut.done() or drain or (wait and len(self._pending) > self.workers)):
                 break
             self._pending.popleft()
-            depth, K, depth_ms = fut.result()
-            kf = self.engine.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image)
+            depth, K, depth_ms, conf = fut.result()
+            kf = self.engine.fuse(ref.frame_id, depth, K, ref.world_T_cam, ref.image, confidence=conf)
             kf.source_ids, kf.depth_ms = tuple(s.frame_id for s in srcs), depth_ms
             self.engine.notify(kf, ref.image)
             self._fused(out, kf)

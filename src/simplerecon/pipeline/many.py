@@ -60,12 +60,14 @@ SUMMARY_COLUMNS = (
     "a5",
     "a25",
     "chamfer",
+    "precision",
+    "recall",
     "fscore",
     "error",
 )
 
 
-_MEAN_COLUMNS = ("depth_fps", "fuse_ms", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "fscore")
+_MEAN_COLUMNS = ("depth_fps", "fuse_ms", "abs_diff", "abs_rel", "a5", "a25", "chamfer", "precision", "recall", "fscore")
 
 
 def expand_scan_args(args: Sequence[str]) -> list[Path]:
@@ -260,7 +262,7 @@ def combine_results(out_root: str | os.PathLike, errors: dict[str, str] | None =
             "faces": s.get("mesh_faces"),
         }
         row.update({k: d.get(k) for k in ("abs_diff", "abs_rel", "a5", "a25") if k in d})
-        row.update({k: m.get(k) for k in ("chamfer", "fscore") if k in m})
+        row.update({k: m.get(k) for k in ("chamfer", "precision", "recall", "fscore") if k in m})
         rows.append(row)
         if scores.get("depth_per_frame"):
             depth_frames[name] = [

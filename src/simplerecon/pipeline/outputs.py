@@ -73,14 +73,17 @@ def save_depth(
     source_ids: Sequence[str] = (),
     flip_average: bool = False,
     weights: str = "",
+    confidence_hw: np.ndarray | None = None,
 ) -> Path:
     """Write ``<frame>.png`` (uint16 mm, 0 invalid) then ``<frame>.npz``, atomically.
 
     The ``.npz`` holds ``depth`` float32 [h, w] metres (NaN invalid), ``K`` [3, 3] pixels at the
     depth resolution, ``world_T_cam`` [4, 4] camera-to-world, ``frame_id``, ``source_ids``,
-    ``flip_average`` and ``weights`` (the network's
-    :func:`~simplerecon.model.runtimes.weights_fingerprint`, "" if unknown). It is written last,
-    so its presence means the frame is complete.
+    ``flip_average``, ``weights`` (the network's
+    :func:`~simplerecon.model.runtimes.weights_fingerprint`, "" if unknown) and, when given,
+    ``confidence`` float32 [h, w] (the cost volume's matching contrast, see
+    :class:`~simplerecon.model.DepthPrediction`). It is written last, so its presence means the frame
+    is complete.
     """
     stem = depth_file_stem(frame_id)
     d = np.asarray(depth_hw, np.float32)
@@ -95,6 +98,7 @@ def save_depth(
         source_ids=np.array([str(s) for s in source_ids]),
         flip_average=np.array(bool(flip_average)),
         weights=np.array(str(weights)),
+        **({} if confidence_hw is None else {"confidence": np.asarray(confidence_hw, np.float32)}),
     )
     return core_io.atomic_write_bytes(depth_dir / f"{stem}.npz", buf.getvalue())
 
@@ -111,11 +115,14 @@ def load_depth_npz(path: str | os.PathLike) -> dict[str, Any] | None:
                 "source_ids": [str(s) for s in z["source_ids"]],
                 "flip_average": bool(z["flip_average"]) if "flip_average" in z.files else False,
                 "weights": str(z["weights"]) if "weights" in z.files else "",  # "" in files of older versions
+                "confidence": z["confidence"].astype(np.float32) if "confidence" in z.files else None,
             }
     except Exception:  # any damage means "not done": the frame is predicted again
         return None
     if out["depth"].ndim != 2 or out["K"].shape != (3, 3) or out["world_T_cam"].shape != (4, 4):
         return None
+    if out["confidence"] is not None and out["confidence"].shape != out["depth"].shape:
+        out["confidence"] = None  # damaged: fused as depth without a confidence map
     return out
 
 

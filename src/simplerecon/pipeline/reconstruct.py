@@ -232,7 +232,7 @@ class ReconstructResult:
         s = self.scores or {}
         d, m = s.get("depth") or {}, s.get("mesh") or {}
         row.update({k: d[k] for k in ("abs_diff", "abs_rel", "a5", "a25") if k in d})
-        row.update({k: m[k] for k in ("chamfer", "fscore") if k in m})
+        row.update({k: m[k] for k in ("chamfer", "precision", "recall", "fscore") if k in m})
         return row
 
     def to_json(self) -> dict[str, Any]:
@@ -245,7 +245,8 @@ class ReconstructResult:
 SUMMARY_LEGEND = (
     "depth_fps: keyframes per second of network time; fuse_ms: TSDF time per keyframe; abs_diff: mean "
     "|pred - gt| (m); abs_rel: mean |pred - gt| / gt; a5 / a25: % of pixels within 5 % / 25 % of GT; "
-    "chamfer: mesh chamfer distance (m); fscore: mesh F-score at 5 cm"
+    "chamfer: mesh chamfer distance (m); precision / recall: fraction of the mesh within 5 cm of GT / of GT "
+    "within 5 cm of the mesh; fscore: their harmonic mean (F-score at 5 cm)"
 )
 
 
@@ -402,7 +403,9 @@ class Reconstructor:
         cfg = self.config
         ref = run.inputs.get(frame_id) if (cfg.color or run.rerun is not None) else None
         image = ref.image if ref is not None else None
-        kf = run.engine.fuse(frame_id, rec["depth"], rec["K"], rec["world_T_cam"], image, neighbours=neighbours)
+        kf = run.engine.fuse(
+            frame_id, rec["depth"], rec["K"], rec["world_T_cam"], image, neighbours, rec.get("confidence")
+        )
         run.res.fusion_times.append(kf.fusion_ms / 1000)
         if kf.kept is not None:
             run.res.consistency_kept.append(kf.kept)
@@ -456,12 +459,12 @@ class Reconstructor:
         if ref is None or not sources:
             res.skip(tup.ref, run.inputs.bad.get(tup.ref, "no readable source frame"))
             return None
-        depth, K, ms = run.engine.predict(ref, sources)
+        depth, K, ms, conf = run.engine.predict(ref, sources)
         res.depth_times.append(ms / 1000)
         source_ids = [s.frame_id for s in sources]
-        save_depth(run.depth_dir, tup.ref, depth, K, frame.world_T_cam, source_ids, cfg.flip_average, run.weights)
+        save_depth(run.depth_dir, tup.ref, depth, K, frame.world_T_cam, source_ids, cfg.flip_average, run.weights, conf)
         res.n_predicted += 1
-        return {"depth": depth, "K": K, "world_T_cam": frame.world_T_cam, "depth_ms": ms}
+        return {"depth": depth, "K": K, "world_T_cam": frame.world_T_cam, "depth_ms": ms, "confidence": conf}
 
     def _reusable(self, run: _Run, rec: dict[str, Any]) -> bool:
         """Whether a saved depth map came from this network and settings; warns once per scan when not."""

@@ -123,7 +123,7 @@ class _Scorer:
             # scored against the network's own sources: fixed judges (the nearest frames in capture order)
             # put the HoloLens optimum 23 % low, these 6 % high (docs/experiments.md)
             srcs = [self._input(j, s) for j in self.inputs(r, s, n_sources)]
-            depth, K, _ = self.engine.predict(ref, srcs)
+            depth, K, _, _ = self.engine.predict(ref, srcs)
             h, w = depth.shape
             size = self.engine.input_size
             src_K = torch.cat([_K44(scale_intrinsics(x.K, size, (w, h))) for x in srcs])[None]

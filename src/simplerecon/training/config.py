@@ -78,6 +78,14 @@ class DataConfig:
         few_views_prob: probability per training tuple of keeping only 1 to ``num_views - 2`` of its
             sources (drawn uniformly), the rest filled by repeating the kept ones, as at inference
             on short captures or a stereo pair (0: off, the official setting).
+        sensor_effects: probability per labelled training frame (each frame on its own: real cameras
+            vary from frame to frame) of the simulated camera of :mod:`simplerecon.data.sensor`
+            (exposure, white balance, shot / read noise, motion blur, JPEG; ranges in its
+            ``SensorEffects``), applied after the ColorJitter, so that a model trained on renders
+            sees real-sensor images (0: off, the official setting; e.g. 0.8).
+        depth_holes: probability per labelled training frame of real-depth-sensor holes in its GT
+            depth (blobs and dropped discontinuity pixels, at most 15 % of the frame, NaN so the
+            losses skip them; 0: off, the official setting; e.g. 0.5).
         cache_dir: folder for resized frames (None: an in-memory cache per worker).
         batch_size: per process (official 16). val_batch_size: per process.
         num_workers: DataLoader workers per process.
@@ -100,6 +108,8 @@ class DataConfig:
     color_jitter: float = 0.2
     flip_prob: float = 0.5
     few_views_prob: float = 0.0
+    sensor_effects: float = 0.0
+    depth_holes: float = 0.0
     cache_dir: str | None = None
     batch_size: int = 16
     val_batch_size: int = 4
@@ -249,6 +259,9 @@ class TrainConfig:
             raise ConfigError(f"data.flip_prob must be in [0, 1], got {d.flip_prob}")
         if not 0.0 <= d.few_views_prob <= 1.0:
             raise ConfigError(f"data.few_views_prob must be in [0, 1], got {d.few_views_prob}")
+        for k in ("sensor_effects", "depth_holes"):  # probabilities per frame
+            if not 0.0 <= getattr(d, k) <= 1.0:
+                raise ConfigError(f"data.{k} must be in [0, 1] (a probability per frame), got {getattr(d, k)}")
         for k in ("image_width", "image_height"):
             v = getattr(d, k)
             if v is not None and (v <= 0 or v % 32 != 0):

@@ -6,12 +6,12 @@ Each item is one tuple (reference frame + ``num_views - 1`` sources) as a dict o
 ================  ==================  ============================================================
 key               shape               meaning
 ================  ==================  ============================================================
-images_v3hw       [V, 3, H, W] f32    RGB, ColorJitter per frame (train), ImageNet-normalised
+images_v3hw       [V, 3, H, W] f32    RGB (train: jitter, sensor effects), ImageNet-normalised
 K_v44             [V, 4, 4] f32       intrinsics at the input resolution (pixels, centres +0.5)
 K_s0_v44          [V, 4, 4] f32       intrinsics at s0
 invK_s0_v44       [V, 4, 4] f32       inverse of K_s0_v44
 world_T_cam_v44   [V, 4, 4] f32       camera -> world poses
-depth_v1hw        [V, 1, H/2, W/2]    GT z-depth at s0 in metres, NaN where invalid
+depth_v1hw        [V, 1, H/2, W/2]    GT z-depth at s0 (m), NaN: invalid or a simulated hole
 flipped           [] bool             geometric flip applied
 index             [] int64            position in the dataset
 ================  ==================  ============================================================
@@ -47,6 +47,7 @@ from simplerecon.core.errors import ScanError
 from simplerecon.core.geometry import flip_K, flip_pose
 from simplerecon.core.io import atomic_path
 from simplerecon.data.scan import Frame, Scan
+from simplerecon.data.sensor import apply_depth_holes, apply_sensor_effects
 from simplerecon.model.depth_model import normalize_images, order_sources
 from simplerecon.training.config import DataConfig
 
@@ -178,11 +179,15 @@ class TupleDataset(Dataset):
         tuples: (scan name, reference id, source ids) per item (e.g. ``simplerecon.data.tuples.FrameTuple``).
         image_size: network input (width, height); depth GT is loaded at half of it.
         num_views: 1 reference + (num_views - 1) sources per item.
-        train: enables colour jitter and the geometric flip.
+        train: enables colour jitter, sensor effects, depth holes and the geometric flip.
         color_jitter: ColorJitter strength (brightness, contrast, saturation, hue), per frame.
         flip_prob: probability of the geometric flip per tuple.
         few_views_prob: probability per tuple (train only) of keeping 1 to ``num_views - 2`` of its
             sources, drawn uniformly; :meth:`frames_of` then repeats the kept ones.
+        sensor_effects: probability per frame (train, labelled only) of the simulated camera of
+            :func:`simplerecon.data.sensor.apply_sensor_effects`, after the colour jitter.
+        depth_holes: probability per frame (train, labelled only) of
+            :func:`simplerecon.data.sensor.apply_depth_holes` on its GT depth, before the flip.
         sort_sources: order sources by ascending DVMVS pose distance to the reference (official).
         cache: :class:`FrameCache` for resized frames (default: in-memory).
         labelled: False for scans trained self-supervised (no depth is read: items carry NaN depth and
@@ -199,6 +204,8 @@ class TupleDataset(Dataset):
         color_jitter: float = DataConfig.color_jitter,
         flip_prob: float = DataConfig.flip_prob,
         few_views_prob: float = DataConfig.few_views_prob,
+        sensor_effects: float = DataConfig.sensor_effects,
+        depth_holes: float = DataConfig.depth_holes,
         sort_sources: bool = True,
         cache: FrameCache | None = None,
         labelled: bool = True,
@@ -228,6 +235,9 @@ class TupleDataset(Dataset):
                 raise ScanError(f"tuple {n} ({scan_name} {ref}) has no source frame")
             self.items.append((scan_name, idx[0], idx[1:]))
         self.labelled = bool(labelled)
+        # like the jitter: photometric changes would break the self-supervised match between views
+        self.sensor_effects = float(sensor_effects) if train and self.labelled else 0.0
+        self.depth_holes = float(depth_holes) if train and self.labelled else 0.0
         self._jitter = None
         if train and color_jitter > 0 and self.labelled:
             self._jitter = T.ColorJitter(color_jitter, color_jitter, color_jitter, min(color_jitter, 0.5))
@@ -276,6 +286,12 @@ class TupleDataset(Dataset):
         m = int(torch.randint(1, n_src, ()).item())  # 1 .. n_src - 1 distinct sources
         return sorted(torch.randperm(n_src)[:m].tolist())
 
+    @staticmethod
+    def _draw(p: float) -> bool:
+        """True with probability ``p``; draws from the torch RNG only when ``p > 0`` (so that runs
+        without the augmentation see the same random stream as before)."""
+        return p > 0 and torch.rand(()).item() < p
+
     def _item(self, i: int) -> dict[str, torch.Tensor]:
         (w, h), (dw, dh) = self.image_size, self.depth_size
         flip = bool(self.flip_prob > 0 and torch.rand(()).item() < self.flip_prob)
@@ -285,8 +301,12 @@ class TupleDataset(Dataset):
             rgb = self.cache.color(f, (w, h))
             if self._jitter is not None:  # on PIL images: several times faster than on tensors
                 rgb = np.asarray(self._jitter(Image.fromarray(rgb)))
+            if self._draw(self.sensor_effects):
+                rgb = apply_sensor_effects(rgb, None)  # global RNG: seeded per item by __getitem__
             img = torch.from_numpy(np.array(rgb, dtype=np.float32)).permute(2, 0, 1) / 255.0
             depth = self.cache.depth(f, (dw, dh)) if self.labelled else np.full((dh, dw), np.nan, np.float32)
+            if self._draw(self.depth_holes):
+                depth = apply_depth_holes(depth, None)  # a copy: the cached frame stays intact
             K = np.eye(4)
             K[:3, :3] = f.K_at((w, h))
             pose = np.asarray(f.world_T_cam, dtype=np.float64)

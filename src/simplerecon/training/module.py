@@ -618,6 +618,8 @@ class DepthDataModule(pl.LightningDataModule):
             train=True,
             color_jitter=d.color_jitter,
             few_views_prob=d.few_views_prob,
+            sensor_effects=d.sensor_effects,
+            depth_holes=d.depth_holes,
             flip_prob=d.flip_prob,
             cache=cache,
             labelled=labelled,
