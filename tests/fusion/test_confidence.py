@@ -79,7 +79,7 @@ def test_engine_drops_low_confidence_pixels_before_the_consistency_filter(sweep_
     views = sweep_scene[1]
     cfg = FusionConfig(confidence_ratio=0.5, max_depth=5.0)
     engine = ReconstructionEngine(model, cfg)
-    plain = ReconstructionEngine(model, FusionConfig(max_depth=5.0))
+    plain = ReconstructionEngine(model, FusionConfig(max_depth=5.0, confidence_ratio=0.0))
     for i, (d, K, T) in enumerate(views):
         conf = np.ones(d.shape, np.float32)
         conf[20:40, 30:70] = 0.01  # a patch without matching evidence

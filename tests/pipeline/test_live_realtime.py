@@ -114,7 +114,7 @@ def test_fast_stream_drops_the_older_waiting_keyframes(scan, model, reference):
     engine = ReconstructionEngine(model, live.config.fusion)
     for i in stats.kept:
         r = results[i]
-        engine.fuse(i, r.depth, r.K, scan[scan.index_of(i)].world_T_cam)
+        engine.fuse(i, r.depth, r.K, scan[scan.index_of(i)].world_T_cam, confidence=r.confidence)
     expected = engine.extract_mesh()
     assert len(mesh.faces) > 0
     np.testing.assert_array_equal(np.asarray(mesh.vertices), np.asarray(expected.vertices))

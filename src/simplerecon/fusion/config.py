@@ -34,7 +34,10 @@ class FusionConfig:
             neighbours that see them with valid depth, if fewer) are not fused.
         confidence_ratio: confidence filter before the consistency filter
             (:mod:`simplerecon.fusion.confidence`): pixels whose cost-volume contrast is below this
-            fraction of the run's running median contrast are not fused (0: off).
+            fraction of the run's running median contrast are not fused (0: off). Default 0.45 (with the
+            consistency filter): mesh precision / F@5cm on the HoloLens office sample 0.350 / 0.422 ->
+            0.379 / 0.442, held-out synth_test 0.677 / 0.664 -> 0.701 / 0.666, studio_test
+            0.344 / 0.343 -> 0.377 / 0.351 (recall -0.001, -0.016, -0.010).
     """
 
     voxel_size: float = 0.04
@@ -45,7 +48,7 @@ class FusionConfig:
     consistency_views: int = 4
     consistency_tol: float = 0.05
     consistency_min_views: int = 1
-    confidence_ratio: float = 0.0
+    confidence_ratio: float = 0.45
 
     def validate(self) -> FusionConfig:
         """Raise :class:`UserError` naming the first bad value; returns self."""

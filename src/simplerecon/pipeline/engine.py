@@ -63,7 +63,8 @@ class KeyframeResult:
     sources used, the colour fused (uint8 [h, w, 3] or None) and the stage times (milliseconds).
     With the confidence or consistency filter, ``fused_depth`` is the filtered depth that was fused
     (``depth`` stays the keyframe's own) and ``kept`` the fraction of its valid pixels that passed
-    (both None without a filter)."""
+    (both None without a filter). ``confidence``: the cost volume's map [h, w] the confidence filter
+    was given (None without one)."""
 
     frame_id: Hashable
     depth: np.ndarray
@@ -75,6 +76,7 @@ class KeyframeResult:
     fusion_ms: float | None = None
     kept: float | None = None
     fused_depth: np.ndarray | None = None
+    confidence: np.ndarray | None = None
 
 
 def model_input(frame: Frame, size: Size) -> KeyframeInput:
@@ -258,7 +260,7 @@ class ReconstructionEngine:
         ms = 1000 * (time.perf_counter() - t0)
         self.latency.add("fusion", ms)
         out = KeyframeResult(frame_id, depth_hw, K_33, np.asarray(world_T_cam), color=col, fusion_ms=ms, kept=kept)
-        out.fused_depth = fused
+        out.fused_depth, out.confidence = fused, confidence
         return out
 
     def _filter(self, depth_hw, K_33, world_T_cam, neighbours, own_depth_hw) -> tuple[np.ndarray, float]:

@@ -74,6 +74,7 @@ class LiveFrameResult:
     is_keyframe: bool
     depth: np.ndarray | None = None  # float32 [h, w] metres (NaN invalid) when predicted
     K: np.ndarray | None = None  # [3, 3] intrinsics of ``depth``
+    confidence: np.ndarray | None = None  # float32 [h, w] the cost volume's contrast (DepthPrediction.confidence)
     source_ids: tuple = ()
     depth_ms: float | None = None
     fusion_ms: float | None = None
@@ -335,7 +336,7 @@ class LiveReconstructor:
     def _fused(self, out: LiveFrameResult, kf) -> None:
         """Record a fused keyframe in its result; re-extract the mesh on schedule."""
         self.n_predicted += 1
-        out.depth, out.K, out.source_ids = kf.depth, kf.K, kf.source_ids
+        out.depth, out.K, out.source_ids, out.confidence = kf.depth, kf.K, kf.source_ids, kf.confidence
         out.depth_ms, out.fusion_ms, out.pending = kf.depth_ms, kf.fusion_ms, False
         if self.mesh_every > 0 and self.n_predicted % self.mesh_every == 0:
             self.mesh = self.engine.extract_mesh()
