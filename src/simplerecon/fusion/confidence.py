@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from simplerecon.fusion.config import FusionConfig
+from simplerecon.fusion.consistency import drop_pixels
 
 __all__ = ["ConfidenceFilter"]
 
@@ -59,6 +60,4 @@ class ConfidenceFilter:
         if c.shape != d.shape:
             raise ValueError(f"confidence map {c.shape} does not match the depth map {d.shape}")
         valid = np.isfinite(d) & (d > 0)
-        keep = valid & (c >= self.threshold(c, valid))
-        n_valid = int(valid.sum())
-        return np.where(keep, d, np.float32(np.nan)).astype(np.float32), (int(keep.sum()) / n_valid if n_valid else 1.0)
+        return drop_pixels(d, valid & (c >= self.threshold(c, valid)))

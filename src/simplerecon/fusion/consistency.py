@@ -33,6 +33,7 @@ __all__ = [
     "ConsistencyFilter",
     "NeighbourSchedule",
     "depth_agreement",
+    "drop_pixels",
     "nearest_views",
     "neighbour_lists",
     "project_into_view",
@@ -110,6 +111,16 @@ def neighbour_lists(world_T_cams, k: int, past_only: bool = False) -> list[list[
     return [[int(j) for j in order[i] if np.isfinite(dist[i, j])] for i in range(n)]
 
 
+def drop_pixels(depth_hw: np.ndarray, keep_hw: np.ndarray) -> tuple[np.ndarray, float]:
+    """``depth_hw`` (float32 [H, W] metres, NaN / <= 0 invalid) with the pixels outside ``keep_hw`` (bool
+    [H, W]) NaN, and the fraction of its valid pixels kept (1.0 when none is valid): the last step of
+    every filter before fusion."""
+    d = np.asarray(depth_hw, np.float32)
+    keep = np.asarray(keep_hw, bool)
+    n_valid = int((np.isfinite(d) & (d > 0)).sum())
+    return np.where(keep, d, np.float32(np.nan)).astype(np.float32), (int(keep.sum()) / n_valid if n_valid else 1.0)
+
+
 def _flat_depth(depth_hw, device) -> torch.Tensor:
     """float32 [H*W] with 0 for invalid (NaN, inf, <= 0)."""
     d = torch.as_tensor(np.asarray(depth_hw, np.float32), device=device).reshape(-1)
@@ -184,10 +195,7 @@ class ConsistencyFilter:
         """
         if not self.enabled or not neighbours:
             return view.depth, 1.0
-        d = np.asarray(view.depth, np.float32)
-        keep = self.keep_mask(view, neighbours)
-        n_valid = int((np.isfinite(d) & (d > 0)).sum())
-        return np.where(keep, d, np.float32(np.nan)).astype(np.float32), (int(keep.sum()) / n_valid if n_valid else 1.0)
+        return drop_pixels(view.depth, self.keep_mask(view, neighbours))
 
 
 class NeighbourSchedule:
