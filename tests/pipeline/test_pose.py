@@ -137,14 +137,45 @@ def test_join_fragments_restores_one_trajectory():
     scaffold = _moved(gt, names, -20, 0.4, [1, 2, 3])
     for T in scaffold.values():  # a global model: every frame, a few cm off
         T[:3, 3] += rng.normal(scale=0.4 * 0.03, size=3)
-    joined, used = join_fragments([b, a], scaffold)
-    assert used == [34, 28] and sorted(joined) == names
+    joined, placed = join_fragments([b, a], scaffold)
+    assert [p.frames for p in placed] == [34, 28] and sorted(joined) == names
+    assert [p.index for p in placed] == [1, 0] and [p.tie for p in placed] == ["largest", "scaffold"]
+    assert placed[1].scale == pytest.approx(1 / 3.0, rel=0.02)  # b's units -> a's
     assert _ate(joined, gt) < 0.01  # metres: the fragments' own accuracy, not the scaffold's (3 cm)
     assert _ate(scaffold, gt) > 0.02
     for n in names[:34]:  # the largest fragment's poses are kept exactly
         assert np.allclose(joined[n], a[n])
-    only_a, used = join_fragments([a], scaffold)  # frames no fragment holds come from the scaffold
-    assert used == [34] and sorted(only_a) == names and _ate(only_a, gt) < 0.05
+    only_a, placed = join_fragments([a], scaffold)  # frames no fragment holds come from the scaffold
+    assert [p.frames for p in placed] == [34] and sorted(only_a) == names and _ate(only_a, gt) < 0.05
+
+
+def _bent(gt: dict[str, np.ndarray], names: list[str], split: int, factor: float) -> dict[str, np.ndarray]:
+    """A global model whose frames after ``split`` are ``factor`` times too far apart (a scale error at a
+    fast turn)."""
+    out = {n: gt[n].copy() for n in names}
+    c0 = gt[names[split]][:3, 3]
+    for n in names[split:]:
+        out[n][:3, 3] = c0 + factor * (gt[n][:3, 3] - c0)
+    return out
+
+
+def test_join_fragments_takes_given_scales_over_a_bent_scaffold():
+    gt = _trajectory()
+    names = sorted(gt)
+    a = _moved(gt, names[:34], 0, 1.0, [0, 0, 0])
+    b = _moved(gt, names[32:], 70, 3.0, [5, 1, 2])  # 3 units per metre
+    scaffold = _bent(gt, names, 33, 1.25)
+    joined, placed = join_fragments([b, a], scaffold)
+    assert placed[1].scale == pytest.approx(1.25 / 3.0, rel=0.02)  # the scaffold's error is inherited
+    assert _ate(joined, gt) > 0.05
+    # metres per unit of each fragment, e.g. the network's estimates: b's scale comes from them
+    fixed, placed = join_fragments([b, a], scaffold, scales=[1 / 3.0, 1.0])
+    assert placed[1].tie == "given" and placed[1].scale == pytest.approx(1 / 3.0, rel=1e-9)
+    assert _ate(fixed, gt) < 0.005
+    for n in names[:34]:
+        assert np.allclose(fixed[n], a[n])
+    half, placed = join_fragments([b, a], scaffold, scales=[None, 1.0])  # unknown: the scaffold again
+    assert placed[1].tie == "scaffold" and _ate(half, gt) > 0.05
 
 
 def test_colmap_without_scale_is_non_metric_and_scale_scan(synthetic_scan_dir, tmp_path):

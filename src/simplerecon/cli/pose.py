@@ -114,4 +114,7 @@ def print_pose_summary(res) -> None:
     )
     spread = f" (spread {100 * sc['spread']:.1f} %)" if "spread" in sc else ""
     print(f"scale: {sc['scale']:.5g} m per model unit{spread}, {sc['method']}")
+    for f in sc.get("fragments", []):
+        fix = f"x{f['correction']:.3f} against the global model's"
+        print(f"  fragment {f['model']} ({f['frames']} frames): scale estimated on its own, {fix}")
     print(f"scan folder: {res.scan_dir}  ({res.seconds:.1f} s)")

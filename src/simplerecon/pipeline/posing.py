@@ -35,7 +35,7 @@ from simplerecon.data.formats.colmap import read_colmap
 from simplerecon.pipeline.scale import estimate_scale
 from simplerecon.sfm.config import PoseConfig
 from simplerecon.sfm.frames import exif_focal, is_video, list_images, sample_folder, sample_video
-from simplerecon.sfm.mapping import CameraPrior, SfmResult, register
+from simplerecon.sfm.mapping import CameraPrior, SfmResult, register, rejoin
 
 __all__ = ["PoseResult", "find_images", "camera_prior", "pose_capture", "needs_pose", "scale_from_distance"]
 
@@ -184,7 +184,7 @@ def pose_capture(
     if prior is not None:
         log.info("focal prior %.1f px from %s", prior.focal, prior.source)
     sfm = register(out, names, cfg, prior, progress=progress, verbose=verbose)
-    info = _set_scale(out, scale, known_distance, model, precision, progress, core=sfm.core)
+    info = _set_scale(out, scale, known_distance, model, precision, progress, sfm=sfm)
     res = PoseResult(out, sfm, info, time.perf_counter() - t0)
     record = res.to_json()
     record["focal_prior"] = None if prior is None else {"focal": prior.focal, "source": prior.source}
@@ -193,7 +193,7 @@ def pose_capture(
 
 
 def _set_scale(
-    out: Path, scale, known_distance, model, precision: str, progress: bool, core: list[str] | None = None
+    out: Path, scale, known_distance, model, precision: str, progress: bool, sfm: SfmResult | None = None
 ) -> dict[str, Any]:
     if scale is not None:
         info: dict[str, Any] = {"scale": float(scale), "method": "given (--scale)"}
@@ -209,10 +209,45 @@ def _set_scale(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "no scale.txt": that is what is being estimated
             scan = read_colmap(out)
-        if core:  # measured where the poses are one model's (joined fragments may differ in scale a little)
-            keep = {Path(n).stem for n in core}
-            scan = scan.subset([i for i, f in enumerate(scan.frames) if f.frame_id in keep])
-        est = estimate_scale(model, scan, precision=precision, progress=progress)
+        core = sfm.core if sfm is not None else None
+        # measured where the poses are one model's: the joined model is in the largest fragment's units
+        est = estimate_scale(model, _frames_named(scan, core) if core else scan, precision=precision, progress=progress)
         info = {**est.to_json(), "method": "estimated by the network (photometric)"}
+        if sfm is not None and any(f["tie"] == "scaffold" for f in sfm.fragments):
+            info["fragments"] = _fragment_scales(out, scan, sfm, est.scale, model, precision, progress)
     atomic_write_text(out / "scale.txt", f"{info['scale']:.9g}  # metres per model unit: {info['method']}\n")
     return info
+
+
+#: Fragments with fewer frames keep the global model's relative scale (too few views to judge their own).
+MIN_FRAGMENT_FRAMES = 20
+
+
+def _frames_named(scan, names: list[str]):
+    keep = {Path(n).stem for n in names}
+    return scan.subset([i for i, f in enumerate(scan.frames) if f.frame_id in keep])
+
+
+def _fragment_scales(
+    out: Path, scan, sfm: SfmResult, core_scale: float, model, precision: str, progress: bool
+) -> list[dict[str, Any]]:
+    """Each fragment the global model alone tied in scale gets its own network estimate, and the
+    fragments are joined again with them (``sfm.fragments`` updated). A walk splits where the camera
+    turns fast, with no baseline to carry the scale across: on the HoloLens walk the global model put
+    the two fragments' relative scale 13 % off, their own network estimates 5-9 % (depth abs_rel 0.121
+    -> 0.109-0.114, docs/experiments.md)."""
+    scales = {sfm.fragments[0]["model"]: core_scale}  # the joined units are the largest fragment's
+    rows = []
+    for f in sfm.fragments[1:]:
+        if f["tie"] != "scaffold" or f["frames"] < MIN_FRAGMENT_FRAMES:
+            continue
+        # in the joined model the fragment is a similarity copy of its own: metres per joined unit there,
+        # searched around the core's, times its placement scale = metres per unit of the fragment
+        est = estimate_scale(model, _frames_named(scan, f["names"]), precision=precision, progress=progress,
+                             around=core_scale)  # fmt: skip
+        scales[f["model"]] = est.scale * f["scale"]
+        rows.append({"model": f["model"], "frames": f["frames"], "correction": est.scale / core_scale,
+                     "spread": est.spread, "seconds": est.seconds})  # fmt: skip
+    if rows:
+        sfm.fragments = rejoin(out, sfm.fragments, scales)
+    return rows

@@ -158,11 +158,13 @@ def estimate_scale(
     n_views: int = 8,
     precision: str = "auto",
     progress: bool = False,
+    around: float | None = None,
 ) -> ScaleEstimate:
     """Metres per pose unit of ``scan`` (its poses in any units), from the network's photometric agreement.
 
     ``n_views`` reference frames spread over the capture are predicted at each candidate scale.
-    Raises :class:`ScanError` when the camera does not move (no translation to scale).
+    ``around`` (metres per pose unit known within +-40 %) skips the coarse grid: only the fine one
+    around it is scored. Raises :class:`ScanError` when the camera does not move (no translation to scale).
     """
 
     t0 = time.perf_counter()
@@ -174,7 +176,7 @@ def estimate_scale(
     scorer = _Scorer(model, scan, refs, precision)
     n_src = model.config.num_sources
     lo, hi = (np.log(v / step) for v in STEP_RANGE_M)
-    coarse = np.exp(np.arange(lo, hi + 1e-9, np.log(COARSE_RATIO)))
+    coarse = np.exp(np.arange(lo, hi + 1e-9, np.log(COARSE_RATIO))) if around is None else np.array([around])
     scored: dict[float, np.ndarray] = {}
     bar = tqdm(total=len(coarse) + len(FINE_STEPS), desc="estimating scale", unit="candidate",
                disable=None if progress else True)  # fmt: skip

@@ -32,7 +32,7 @@ from simplerecon.core.errors import UserError
 from simplerecon.sfm.config import PoseConfig
 from simplerecon.sfm.merge import join_fragments, poses_of
 
-__all__ = ["CameraPrior", "SfmResult", "load_pycolmap", "register", "weak_links"]
+__all__ = ["CameraPrior", "SfmResult", "load_pycolmap", "register", "rejoin", "weak_links"]
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,11 @@ class CameraPrior:
 @dataclass
 class SfmResult:
     """Outcome of :func:`register`: frames in and registered, the sizes of all models found, the fitted
-    camera (COLMAP model name and parameters), the mapper that produced the kept model and stage times."""
+    camera (COLMAP model name and parameters), the mapper that produced the kept model and stage times.
+    For a model joined from fragments, ``core`` names the largest fragment's frames (the joined model's
+    units are its units) and ``fragments`` says how each was placed: ``{"model": work-folder path,
+    "frames", "scale": its units -> the joined units, "tie": what the scale came from, "names"}``
+    (:class:`~simplerecon.sfm.merge.Placement`)."""
 
     frames: int
     registered: int
@@ -63,6 +67,7 @@ class SfmResult:
     seconds: dict[str, float] = field(default_factory=dict)
     unregistered: list[str] = field(default_factory=list)
     core: list[str] = field(default_factory=list)
+    fragments: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -264,7 +269,7 @@ def register(
     bar.update()
     bar.set_postfix_str("mapping")
     t0 = time.perf_counter()
-    rec, mapper, sizes, core = _map_all(db, images, work, names, cfg, prior)
+    rec, mapper, sizes, core, placed = _map_all(db, images, work, names, cfg, prior)
     times["mapping"] = time.perf_counter() - t0
     bar.update()
     bar.close()
@@ -283,6 +288,7 @@ def register(
         seconds=times,
         unregistered=[n for n in names if n not in done],
         core=[n for n in names if n in core] if core else sorted(done, key=names.index),
+        fragments=placed,
     )
 
 
@@ -292,32 +298,77 @@ def _largest(recs: dict):
 
 def _map_all(db: Path, images: Path, work: Path, names: list[str], cfg: PoseConfig, prior: CameraPrior | None):
     """The model to keep, how it was made, the sizes of the models found (None first when none holds
-    ``cfg.min_registered`` of the frames) and the names of its core frames (None: all). Incremental first; when it splits the capture, the global model
-    is the scaffold the fragments are joined on (:mod:`simplerecon.sfm.merge`)."""
+    ``cfg.min_registered`` of the frames), the names of its core frames (None: all) and, for a joined
+    model, the fragments' placements. Incremental first; when it splits the capture, the global model is
+    the scaffold the fragments are joined on (:mod:`simplerecon.sfm.merge`)."""
     n, need = len(names), int(np.ceil(cfg.min_registered * len(names)))
     first = cfg.mapper
     recs = _map(db, images, work / first, first, cfg, prior)
     sizes = _sizes(recs)
     if sizes and sizes[0] >= cfg.one_model * n:
-        return _largest(recs), first, sizes, None
+        return _largest(recs), first, sizes, None, []
     other = "global" if first == "incremental" else "incremental"
     log.info("%s mapping: models of %s frames (of %d); running %s mapping", first, sizes, n, other)
     recs2 = _map(db, images, work / other, other, cfg, prior)
     inc, glob = (recs, recs2) if first == "incremental" else (recs2, recs)
+    scaffold_key = max(glob, key=lambda k: glob[k].num_reg_images()) if glob else None
+    keys = [k for k in sorted(inc) if inc[k].num_reg_images() >= 3]
+    if (
+        scaffold_key is not None
+        and keys
+        and glob[scaffold_key].num_reg_images() > max(inc[k].num_reg_images() for k in keys)
+    ):
+        joined = _join(work, [f"incremental/{k}" for k in keys], f"global/{scaffold_key}")
+        if joined is not None:
+            rec, placed, core = joined
+            used = [p["frames"] for p in placed]
+            how = f"incremental fragments {used} joined on the global model"
+            return rec, how, [rec.num_reg_images(), *sizes], core, placed
     scaffold = _largest(glob)
-    frags = [r for r in inc.values() if r.num_reg_images() >= 3]
-    if scaffold is not None and frags and scaffold.num_reg_images() > max(r.num_reg_images() for r in frags):
-        merged, used = join_fragments([poses_of(r) for r in frags], poses_of(scaffold))
-        if used:
-            camera_from = max(frags, key=lambda r: r.num_reg_images())
-            rec = _posed_copy(scaffold, merged, camera_from)
-            core = set(poses_of(camera_from))
-            return rec, f"incremental fragments {used} joined on the global model", [len(merged), *sizes], core
     best = max((_largest(r) for r in (recs, recs2) if r), key=lambda r: r.num_reg_images(), default=None)
     all_sizes = sorted(set(sizes) | set(_sizes(recs2)), reverse=True)
     if best is None or best.num_reg_images() < need:
-        return None, "", all_sizes, None
-    return best, "global" if best is scaffold else "incremental", all_sizes, None
+        return None, "", all_sizes, None, []
+    return best, "global" if best is scaffold else "incremental", all_sizes, None, []
+
+
+def _join(work: Path, dirs: list[str], scaffold_dir: str, scales: list[float | None] | None = None):
+    """The fragments in ``work/<dirs>`` joined on the model in ``work/<scaffold_dir>`` (``scales``: see
+    :func:`~simplerecon.sfm.merge.join_fragments`): ``(model, placements as dicts, core frame names)``,
+    None when no fragment could be placed."""
+    pycolmap = load_pycolmap()
+
+    frags = [pycolmap.Reconstruction(str(work / d)) for d in dirs]
+    scaffold = pycolmap.Reconstruction(str(work / scaffold_dir))
+    poses = [poses_of(r) for r in frags]
+    merged, placed = join_fragments(poses, poses_of(scaffold), scales=scales)
+    if not placed:
+        return None
+    camera_from = frags[placed[0].index]
+    record = [
+        {"model": dirs[p.index], "frames": p.frames, "scale": p.scale, "tie": p.tie, "names": sorted(poses[p.index])}
+        for p in placed
+    ]
+    record[0]["scaffold"] = scaffold_dir
+    return _posed_copy(scaffold, merged, camera_from), record, set(poses[placed[0].index])
+
+
+def rejoin(
+    scan_dir: str | os.PathLike, fragments: list[dict[str, Any]], scales: dict[str, float]
+) -> list[dict[str, Any]]:
+    """Join the fragments of an earlier :func:`register` (its ``fragments`` record) again, with the scale
+    of some known (``scales``: metres, or any common unit, per unit of the fragment model named), and
+    rewrite ``scan_dir/sparse/0``. The joined model keeps the largest fragment's units. Returns the new
+    placements."""
+    scan_dir = Path(scan_dir)
+    work = scan_dir / "colmap"
+    dirs = [f["model"] for f in fragments]
+    joined = _join(work, dirs, fragments[0]["scaffold"], [scales.get(d) for d in dirs])
+    if joined is None:
+        raise UserError(f"{work}: the fragments recorded could not be joined again")
+    rec, record, _ = joined
+    _write_model(rec, scan_dir)
+    return record
 
 
 def _posed_copy(rec, poses: dict[str, np.ndarray], camera_from):

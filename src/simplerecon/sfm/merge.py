@@ -4,17 +4,20 @@ COLMAP's incremental mapper is accurate inside each model it builds but splits a
 few frames blur or turn fast; the global mapper registers every frame in one model, less accurately
 (bent over a long walk). The join keeps each fragment's own poses, places it by the frames it shares with
 the others, and takes from the scaffold only the fragments' relative scale (and the poses of frames no
-fragment holds). On the HoloLens walk: global alone ATE 31 cm / 10.7 degrees; the two incremental fragments
-joined this way 9.6 cm / 1.6 degrees, all 373 frames (docs/experiments.md).
+fragment holds), unless the caller knows each fragment's scale (the network's estimate,
+:mod:`simplerecon.pipeline.posing`). On the HoloLens walk: global alone ATE 31 cm / 10.7 degrees; the two
+incremental fragments joined this way 9.6 cm / 1.6 degrees, all 373 frames (docs/experiments.md).
 
 Poses here are ``world_T_cam`` [4, 4] (camera-to-world) keyed by image name.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["fit_similarity", "apply_similarity", "join_fragments", "mean_rotation", "poses_of"]
+__all__ = ["Placement", "fit_similarity", "apply_similarity", "join_fragments", "mean_rotation", "poses_of"]
 
 
 def poses_of(rec) -> dict[str, np.ndarray]:
@@ -86,9 +89,25 @@ def _scale_on(frag: dict[str, np.ndarray], scaffold: dict[str, np.ndarray], min_
     return fit_similarity(_centres(frag, common), _centres(scaffold, common))[0]
 
 
+@dataclass
+class Placement:
+    """How :func:`join_fragments` placed one fragment: its index in the list given, its size, the scale
+    from its units to the joined (largest fragment's) units, and what that scale came from: ``"largest"``
+    (the reference itself), ``"shared"`` (the similarity of >= ``min_common`` shared frames), ``"scaffold"``
+    (the global model's relative scale) or ``"given"`` (the caller's ``scales``)."""
+
+    index: int
+    frames: int
+    scale: float
+    tie: str
+
+
 def join_fragments(
-    fragments: list[dict[str, np.ndarray]], scaffold: dict[str, np.ndarray] | None = None, min_common: int = 5
-) -> tuple[dict[str, np.ndarray], list[int]]:
+    fragments: list[dict[str, np.ndarray]],
+    scaffold: dict[str, np.ndarray] | None = None,
+    min_common: int = 5,
+    scales: list[float | None] | None = None,
+) -> tuple[dict[str, np.ndarray], list[Placement]]:
     """Fragments joined in the largest one's frame and units, every frame of ``scaffold`` posed.
 
     Repeatedly the fragment sharing most frames with what is joined is moved onto it: by the similarity
@@ -97,39 +116,61 @@ def join_fragments(
     frames' poses and the scale relative to the joined part from both fitted onto the scaffold
     (:func:`fit_similarity` of camera centres; two shared frames a few cm apart cannot give it). A
     fragment sharing no frame is placed through the scaffold alone; frames in no fragment take the
-    scaffold's pose. Returns the poses and the sizes of the fragments used.
+    scaffold's pose.
+
+    ``scales`` (metres, or any common unit, per unit of each fragment, in the order given; None where
+    unknown) replace the scaffold's relative scale where fewer than ``min_common`` frames are shared: a
+    walk splits where the camera turns fast, with almost no baseline, so there the scaffold's scale is
+    poorly constrained (HoloLens walk: 13 % off, docs/experiments.md). Returns the poses and the
+    :class:`Placement` of each fragment used, in joining order.
     """
-    frags = sorted(fragments, key=len, reverse=True)
-    if not frags:
+    order = sorted(range(len(fragments)), key=lambda i: len(fragments[i]), reverse=True)
+    if not order:
         return dict(scaffold or {}), []
-    joined, used = dict(frags[0]), [len(frags[0])]
-    s0 = None if scaffold is None else _scale_on(frags[0], scaffold, min_common)
+    given = list(scales) if scales is not None else [None] * len(fragments)
+    first = order[0]
+    joined = dict(fragments[first])
+    placed = [Placement(first, len(joined), 1.0, "largest")]
+    s0 = None if scaffold is None else _scale_on(joined, scaffold, min_common)
     to_base = None  # scaffold -> the largest fragment's frame
     if s0 is not None:
-        common = [n for n in frags[0] if n in scaffold]
-        to_base = fit_similarity(_centres(scaffold, common), _centres(frags[0], common))
-    rest = frags[1:]
+        common = [n for n in joined if n in scaffold]
+        to_base = fit_similarity(_centres(scaffold, common), _centres(joined, common))
+    rest = order[1:]
     while rest:
-        shared = [[n for n in f if n in joined] for f in rest]
+        shared = [[n for n in fragments[i] if n in joined] for i in rest]
         k = int(np.argmax([len(x) for x in shared]))
-        frag, sh = rest.pop(k), shared[k]
+        i, sh = rest.pop(k), shared[k]
+        frag = fragments[i]
         sk = None if s0 is None else _scale_on(frag, scaffold, min_common)
+        rel = given[i] / given[first] if given[i] and given[first] else None  # fragment -> joined units
         if len(sh) >= min_common:  # enough shared frames to fit the whole similarity on them
             s, R, t = fit_similarity(_centres(frag, sh), _centres(joined, sh))
-        elif sh and sk is not None:
-            s = sk / s0
+            tie = "shared"
+        elif sh and (rel is not None or sk is not None):
+            s, tie = (rel, "given") if rel is not None else (sk / s0, "scaffold")
             R = mean_rotation([joined[n][:3, :3] @ frag[n][:3, :3].T for n in sh])
             t = np.mean([joined[n][:3, 3] - s * R @ frag[n][:3, 3] for n in sh], axis=0)
         elif sk is not None and to_base is not None:
             common = [n for n in frag if n in scaffold]
             base_scaffold = {n: apply_similarity(scaffold[n], *to_base) for n in common}
             s, R, t = fit_similarity(_centres(frag, common), _centres(base_scaffold, common))
+            tie = "scaffold"
+            if rel is not None:  # keep the given scale, place by the scaffold's positions
+                s, R, t = _fit_fixed_scale(_centres(frag, common), _centres(base_scaffold, common), rel)
+                tie = "given"
         else:
             continue
         for n, T in frag.items():
             joined.setdefault(n, apply_similarity(T, s, R, t))
-        used.append(len(frag))
+        placed.append(Placement(i, len(frag), float(s), tie))
     if to_base is not None:
         for n, T in scaffold.items():
             joined.setdefault(n, apply_similarity(T, *to_base))
-    return joined, used
+    return joined, placed
+
+
+def _fit_fixed_scale(src_n3: np.ndarray, tgt_n3: np.ndarray, s: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(s, R, t)`` with ``tgt ≈ s R src + t`` for a given ``s`` (rotation and translation fitted)."""
+    _, R, _ = fit_similarity(src_n3, tgt_n3)
+    return s, R, tgt_n3.mean(0) - s * R @ src_n3.mean(0)
