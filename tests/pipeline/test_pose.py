@@ -178,6 +178,57 @@ def test_join_fragments_takes_given_scales_over_a_bent_scaffold():
     assert placed[1].tie == "scaffold" and _ate(half, gt) > 0.05
 
 
+def _write_colmap_model(root: Path, imgs, poses: dict[str, np.ndarray], K: np.ndarray, where: Path) -> None:
+    """A COLMAP model of the given world_T_cam poses (names without extension) at ``where``."""
+    from simplerecon.data.formats.writers import write_colmap_text
+
+    names = sorted(poses)
+    write_colmap_text(root, [imgs[n] for n in names], np.stack([poses[n] for n in names]), K, stems=names)
+    where.parent.mkdir(parents=True, exist_ok=True)
+    (root / "sparse" / "0").rename(where)
+
+
+def test_rejoin_rewrites_the_model_with_the_fragments_scales(synthetic_scan_dir, tmp_path):
+    """The mappers' saved models joined again with known fragment scales: the scan folder's model is then
+    one trajectory in the largest fragment's units, the scaffold's bent scale gone."""
+    pytest.importorskip("pycolmap")
+    from simplerecon.data.formats.colmap import read_colmap
+    from simplerecon.sfm.mapping import _join, rejoin
+
+    scan = load_scan(synthetic_scan_dir)
+    ids = [f.frame_id for f in scan.frames]
+    gt = dict(zip(ids, scan.poses()))
+    imgs = dict(zip(ids, _images(synthetic_scan_dir)))
+    K = scan[0].K
+    work, out = tmp_path / "scan" / "colmap", tmp_path / "scan"
+    a = _moved(gt, ids[:17], 0, 1.0, [0, 0, 0])
+    b = _moved(gt, ids[15:], 50, 3.0, [1, 2, 0])  # 3 units per metre, 2 frames shared with a
+    _write_colmap_model(tmp_path / "w0", imgs, a, K, work / "incremental" / "0")
+    _write_colmap_model(tmp_path / "w1", imgs, b, K, work / "incremental" / "1")
+    _write_colmap_model(tmp_path / "w2", imgs, _bent(gt, ids, 16, 1.25), K, work / "global" / "0")
+    _write_colmap_model(tmp_path / "w3", imgs, a, K, out / "sparse" / "0")  # the scan folder as register left it
+    (out / "images").mkdir()
+    for n in ids:
+        Image.fromarray(imgs[n]).save(out / "images" / f"{n}.png")
+
+    def b_scale() -> float:  # metres per model unit along b's own frames (1: right)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # no scale.txt: units are the largest fragment's (metres here)
+            got = {f.frame_id: f.world_T_cam for f in read_colmap(out).frames}
+        x, y = (np.stack([P[n][:3, 3] for n in ids[17:]]) for P in (got, gt))
+        return fit_similarity(x, y, rounds=0)[0]
+
+    _, placed, core = _join(work, ["incremental/0", "incremental/1"], "global/0")
+    assert [(p["model"], p["tie"]) for p in placed] == [("incremental/0", "largest"), ("incremental/1", "scaffold")]
+    assert placed[1]["scale"] == pytest.approx(1.25 / 3.0, rel=0.03) and core == {f"{n}.png" for n in ids[:17]}
+    rejoin(out, placed, {})  # nothing known: the scaffold's relative scale, bent
+    assert b_scale() == pytest.approx(1 / 1.25, rel=0.03)
+    again = rejoin(out, placed, {"incremental/0": 1.0, "incremental/1": 1 / 3.0})
+    assert again[1]["tie"] == "given" and again[1]["scale"] == pytest.approx(1 / 3.0, rel=1e-6)
+    assert b_scale() == pytest.approx(1.0, rel=1e-4)
+    assert not list((out / "sparse").glob(".0.*"))  # no temporary or old model left behind
+
+
 def test_colmap_without_scale_is_non_metric_and_scale_scan(synthetic_scan_dir, tmp_path):
     from simplerecon.data.formats.writers import write_colmap_text
 
