@@ -176,6 +176,12 @@ def test_join_fragments_takes_given_scales_over_a_bent_scaffold():
         assert np.allclose(fixed[n], a[n])
     half, placed = join_fragments([b, a], scaffold, scales=[None, 1.0])  # unknown: the scaffold again
     assert placed[1].tie == "scaffold" and _ate(half, gt) > 0.05
+    apart = {n: T for n, T in b.items() if n >= names[34]}  # no frame shared: placed by the scaffold's positions
+    alone, placed = join_fragments([apart, a], scaffold, scales=[1 / 3.0, 1.0])
+    assert placed[1].tie == "given" and placed[1].scale == pytest.approx(1 / 3.0, rel=1e-9)
+    nb = sorted(apart)
+    x, y = (np.stack([P[n][:3, 3] for n in nb]) for P in (alone, gt))
+    assert fit_similarity(x, y, rounds=0)[0] == pytest.approx(1.0, rel=1e-6)  # the given scale, not 1.25
 
 
 def _write_colmap_model(root: Path, imgs, poses: dict[str, np.ndarray], K: np.ndarray, where: Path) -> None:

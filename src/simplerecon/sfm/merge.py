@@ -154,11 +154,12 @@ def join_fragments(
         elif sk is not None and to_base is not None:
             common = [n for n in frag if n in scaffold]
             base_scaffold = {n: apply_similarity(scaffold[n], *to_base) for n in common}
-            s, R, t = fit_similarity(_centres(frag, common), _centres(base_scaffold, common))
+            src, tgt = _centres(frag, common), _centres(base_scaffold, common)
+            s, R, t = fit_similarity(src, tgt)
             tie = "scaffold"
             if rel is not None:  # keep the given scale, place by the scaffold's positions
-                s, R, t = _fit_fixed_scale(_centres(frag, common), _centres(base_scaffold, common), rel)
-                tie = "given"
+                s, tie = rel, "given"
+                t = tgt.mean(0) - s * R @ src.mean(0)
         else:
             continue
         for n, T in frag.items():
@@ -168,9 +169,3 @@ def join_fragments(
         for n, T in scaffold.items():
             joined.setdefault(n, apply_similarity(T, *to_base))
     return joined, placed
-
-
-def _fit_fixed_scale(src_n3: np.ndarray, tgt_n3: np.ndarray, s: float) -> tuple[float, np.ndarray, np.ndarray]:
-    """``(s, R, t)`` with ``tgt ≈ s R src + t`` for a given ``s`` (rotation and translation fitted)."""
-    _, R, _ = fit_similarity(src_n3, tgt_n3)
-    return s, R, tgt_n3.mean(0) - s * R @ src_n3.mean(0)
